@@ -1,0 +1,1 @@
+"""facetrack's rig: fringe patterns, devices, capture, decoding and the service."""

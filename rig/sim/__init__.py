@@ -1,0 +1,1 @@
+"""The simulated rig: a projector and camera that render what the real ones would see."""

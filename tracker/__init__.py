@@ -1,0 +1,1 @@
+"""facetrack's tracker: the face model and the hierarchical deformable tracker."""
