@@ -32,6 +32,8 @@ __all__ = [
     "save_calibration",
     "from_projection_matrices",
     "look_at",
+    "project",
+    "distort",
 ]
 
 
@@ -143,16 +145,37 @@ class Calibration:
 
     def project_to_camera(self, xyz: np.ndarray) -> np.ndarray:
         """Project (N, 3) camera-frame points (mm) to (N, 2) distorted camera pixels."""
-        pts, _ = cv2.projectPoints(np.asarray(xyz, np.float64).reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                                   self.camera_matrix, self.camera_distortion)
-        return pts.reshape(-1, 2)
+        return project(xyz, self.camera_matrix, self.camera_distortion)
 
     def project_to_projector(self, xyz: np.ndarray) -> np.ndarray:
         """Project (N, 3) camera-frame points (mm) to (N, 2) distorted projector pixels."""
-        rvec, _ = cv2.Rodrigues(self.R)
-        pts, _ = cv2.projectPoints(np.asarray(xyz, np.float64).reshape(-1, 1, 3), rvec, self.T,
-                                   self.projector_matrix, self.projector_distortion)
-        return pts.reshape(-1, 2)
+        xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+        return project(xyz @ self.R.T + self.T, self.projector_matrix, self.projector_distortion)
+
+
+def distort(xy: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """Apply OpenCV's lens model (k1 k2 p1 p2 k3) to (N, 2) normalized image coordinates."""
+    k1, k2, p1, p2, k3 = distortion
+    x, y = xy[:, 0], xy[:, 1]
+    r2 = x * x + y * y
+    radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
+    yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
+    return np.stack([xd, yd], axis=1)
+
+
+def project(xyz: np.ndarray, matrix: np.ndarray, distortion: np.ndarray) -> np.ndarray:
+    """Pinhole projection with OpenCV's distortion and the full 3x3 matrix (skew included).
+
+    ``xyz`` (N, 3) mm in the device frame -> (N, 2) pixels; NaN for points at
+    or behind the centre of projection.
+    """
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    z = xyz[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = xyz[:, :2] / np.where(z > 0, z, np.nan)[:, None]
+    xy = distort(xy, distortion)
+    return xy @ matrix[:2, :2].T + matrix[:2, 2]
 
 
 _REQUIRED = ("camera_matrix", "camera_distortion", "camera_size", "projector_matrix",
@@ -180,8 +203,8 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationError(f"calibration file {path}: no such file")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"calibration file {path}: not an OpenCV FileStorage file ({exc.err})") from exc
+    except (cv2.error, SystemError) as exc:  # OpenCV's parser raises SystemError on some malformed YAML
+        raise CalibrationError(f"calibration file {path}: not an OpenCV FileStorage file ({exc})") from exc
     if not fs.isOpened():
         raise CalibrationError(f"calibration file {path}: could not be opened as OpenCV FileStorage")
     try:

@@ -1,0 +1,143 @@
+"""The ``rig`` command.
+
+``rig patterns``  write the projector images of one phase-shift set
+``rig decode``    decode one set of camera images into a scan
+``rig demo``      capture a simulated face, decode it, write the scan, print what it measured
+``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+__all__ = ["main"]
+
+
+class CommandError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def _read_gray(path: Path):
+    import cv2
+
+    if not path.is_file():
+        raise CommandError(f"image {path}: no such file")
+    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if image is None:
+        raise CommandError(f"image {path}: not an image OpenCV can read")
+    if image.ndim == 3:
+        raise CommandError(f"image {path}: expected a grayscale camera image, got {image.shape[2]} channels")
+    return image
+
+
+def cmd_patterns(args) -> int:
+    import cv2
+
+    from rig.patterns import fringe_patterns, load_spec, pack_dlpc350
+
+    spec = load_spec(args.spec)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    patterns = fringe_patterns(spec)
+    for k, image in enumerate(patterns):
+        if not cv2.imwrite(str(out / f"{k:02d}.png"), image):
+            raise CommandError(f"--out {out}: could not write {k:02d}.png")
+    if args.dlpc350:
+        if spec.n_patterns != 3:
+            raise CommandError(f"--dlpc350: packs exactly 3 patterns, the specification has {spec.n_patterns}")
+        rgb = pack_dlpc350(patterns)
+        cv2.imwrite(str(args.dlpc350), rgb[..., ::-1])
+    print(f"wrote {spec.n_patterns} patterns of {spec.width}x{spec.height} (pitch {spec.pitch:g} px, "
+          f"{spec.orientation.value} fringes) to {out}")
+    return 0
+
+
+def cmd_decode(args) -> int:
+    import numpy as np
+
+    from rig.calibration import load_calibration
+    from rig.decode import Decoder
+    from rig.patterns import load_spec
+
+    calibration = load_calibration(args.calibration)
+    spec = load_spec(args.spec)
+    out = Path(args.out)
+    if out.suffix.lower() not in (".ply", ".npz"):
+        raise CommandError(f"--out {out}: expected a .ply or .npz file name")
+    images = np.stack(_checked_images([Path(p) for p in args.images]))
+    scan = Decoder(calibration, spec).decode(images)
+    scan.save(out)
+    print(scan.summary())
+    return 0
+
+
+def _checked_images(paths: list[Path]) -> list:
+    images = [_read_gray(p) for p in paths]
+    shapes = {im.shape for im in images}
+    if len(shapes) > 1:
+        listed = ", ".join(f"{p.name} {im.shape}" for p, im in zip(paths, images))
+        raise CommandError(f"images: expected images of the same shape, got {listed}")
+    return images
+
+
+def cmd_demo(args) -> int:
+    from rig.demo import run_demo
+
+    run_demo(Path(args.out), seed=args.seed)
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from rig.bench import decode_benchmark
+
+    if args.what == "decode":
+        decode_benchmark(repeats=args.repeats)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="rig", description="facetrack's structured-light rig")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("patterns", help="write the projector images of one phase-shift set as PNGs")
+    p.add_argument("--out", required=True, help="folder for 00.png, 01.png, ... in projection order")
+    p.add_argument("--spec", help="pattern specification (JSON or YAML); default: the built-in one")
+    p.add_argument("--dlpc350", metavar="PNG", help="also write the three patterns packed into one 24-bit "
+                   "RGB frame in the DLPC350's bit-plane order (G, R, B)")
+    p.set_defaults(func=cmd_patterns)
+
+    p = sub.add_parser("decode", help="decode the camera images of one set into a scan")
+    p.add_argument("--calibration", required=True, help="calibration file (OpenCV FileStorage YAML)")
+    p.add_argument("--spec", help="pattern specification the images were captured with")
+    p.add_argument("images", nargs="+", help="camera images of one set, in projection order")
+    p.add_argument("--out", required=True, help=".ply (valid points) or .npz (organized xyz, texture, quality)")
+    p.set_defaults(func=cmd_decode)
+
+    p = sub.add_parser("demo", help="capture a simulated face, decode it and report what was measured")
+    p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the simulated camera noise")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
+    p.add_argument("what", choices=["decode"])
+    p.add_argument("--repeats", type=int, default=200, help="sets decoded per measurement")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    from rig.calibration import CalibrationError
+    from rig.patterns import PatternSpecError
+
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (CommandError, CalibrationError, PatternSpecError) as exc:
+        print(f"rig {args.command}: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,120 @@
+"""Fringe patterns, the marker, the specification file and DLPC350 packing."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from rig.patterns import (
+    MarkerSpec,
+    Orientation,
+    PatternSpec,
+    PatternSpecError,
+    fringe_patterns,
+    load_spec,
+    marker_mask,
+    pack_dlpc350,
+    unpack_dlpc350,
+)
+
+
+def _fit(patterns, spec):
+    """Least-squares A, B, phase per projector pixel, independent of the code under test."""
+    i = patterns.reshape(len(spec.shifts), -1).astype(np.float64)
+    d = np.asarray(spec.shifts)
+    m = np.stack([np.ones_like(d), np.cos(d), -np.sin(d)], axis=1)
+    a, bc, bs = np.linalg.lstsq(m, i, rcond=None)[0]
+    shape = patterns.shape[1:]
+    return a.reshape(shape), np.hypot(bc, bs).reshape(shape), np.arctan2(bs, bc).reshape(shape)
+
+
+def test_default_set_is_three_step_with_the_issue_shifts():
+    spec = PatternSpec()
+    patterns = fringe_patterns(spec)
+    assert patterns.shape == (3, 1140, 912) and patterns.dtype == np.uint8
+    np.testing.assert_allclose(spec.shifts, [-2 * math.pi / 3, 0, 2 * math.pi / 3])
+
+
+@pytest.mark.parametrize("orientation", [Orientation.vertical, Orientation.horizontal])
+def test_phase_follows_the_projector_coordinate(orientation):
+    spec = PatternSpec(pitch=18.5, orientation=orientation, marker=None)
+    a, b, phase = _fit(fringe_patterns(spec), spec)
+    u, v = np.meshgrid(np.arange(spec.width), np.arange(spec.height))
+    coord = u if orientation is Orientation.vertical else v
+    error = np.angle(np.exp(1j * (phase - 2 * np.pi * coord / 18.5)))
+    # 8-bit quantization of a 127.5 DN modulation: < 0.01 rad.
+    assert np.abs(error).max() < 0.01
+    np.testing.assert_allclose(a, 127.5, atol=0.5)
+    np.testing.assert_allclose(b, 127.5, atol=0.8)
+
+
+def test_any_three_shifts_encode_the_same_phase():
+    spec = PatternSpec(shifts=(0.0, math.pi / 2, math.pi), marker=None, width=64, height=8)
+    _, _, phase = _fit(fringe_patterns(spec), spec)
+    expected = 2 * np.pi * np.arange(64) / spec.pitch
+    assert np.abs(np.angle(np.exp(1j * (phase[0] - expected)))).max() < 0.01
+
+
+def test_marker_lowers_modulation_only():
+    spec = PatternSpec()
+    a, b, phase = _fit(fringe_patterns(spec), spec)
+    inside = marker_mask(spec)
+    assert 200 < inside.sum() < 400  # a thin cross: a few hundred of the 1M projector pixels
+    np.testing.assert_allclose(b[inside], 0.5 * 127.5, atol=0.8)
+    np.testing.assert_allclose(a[inside], 127.5, atol=0.5)
+    u = np.broadcast_to(np.arange(spec.width), inside.shape)[inside]
+    assert np.abs(np.angle(np.exp(1j * (phase[inside] - 2 * np.pi * u / spec.pitch)))).max() < 0.02
+    cu, cv = spec.marker.center
+    assert inside[int(cv), int(cu)] and not inside[int(cv) + 20, int(cu) + 20]
+    assert spec.marker_absolute_phase() == pytest.approx(2 * np.pi * cu / spec.pitch)
+
+
+@pytest.mark.parametrize("bits", [1, 4, 7])
+def test_bit_depth_limits_the_levels(bits):
+    spec = PatternSpec(bit_depth=bits, marker=None)
+    levels = np.unique(fringe_patterns(spec))
+    assert len(levels) <= 2**bits
+    assert levels.min() == 0 and levels.max() == 255
+
+
+def test_spec_files_json_and_yaml(tmp_path):
+    (tmp_path / "s.json").write_text(json.dumps({"pitch": 30, "orientation": "horizontal", "marker": None}))
+    (tmp_path / "s.yaml").write_text("pitch: 30\nshifts: [0, 1.5707963, 3.1415926]\nmarker:\n  contrast: 0.6\n")
+    js, ys = load_spec(tmp_path / "s.json"), load_spec(tmp_path / "s.yaml")
+    assert js.pitch == 30 and js.orientation is Orientation.horizontal and js.marker is None
+    assert ys.shifts[1] == pytest.approx(math.pi / 2) and ys.marker == MarkerSpec(contrast=0.6)
+    assert load_spec(None) == PatternSpec()
+
+
+@pytest.mark.parametrize(
+    "content, message",
+    [
+        ('{"pitch": 1}', "pitch"),
+        ('{"shifts": [0, 1]}', "at least 3 phase shifts"),
+        ('{"shifts": [0, 0, 6.283185307179586]}', "don't determine the phase"),
+        ('{"offset": 0.8, "modulation": 0.5}', "offset, modulation"),
+        ('{"marker": {"center": [5000, 10]}}', "marker.center"),
+        ('{"pich": 24}', "pich"),
+        ('[1, 2]', "expected a mapping"),
+        ('{"pitch": ', "not valid JSON/YAML"),
+    ],
+)
+def test_bad_spec_files_name_the_field(tmp_path, content, message):
+    path = tmp_path / "spec.json"
+    path.write_text(content)
+    with pytest.raises(PatternSpecError, match=message):
+        load_spec(path)
+
+
+def test_dlpc350_packing_is_green_red_blue():
+    rng = np.random.default_rng(1)
+    patterns = rng.integers(0, 256, size=(3, 4, 5), dtype=np.uint8)
+    frame = pack_dlpc350(patterns)
+    assert frame.shape == (4, 5, 3)
+    np.testing.assert_array_equal(frame[..., 1], patterns[0])  # G0-G7: first pattern
+    np.testing.assert_array_equal(frame[..., 0], patterns[1])  # R0-R7
+    np.testing.assert_array_equal(frame[..., 2], patterns[2])  # B0-B7
+    np.testing.assert_array_equal(unpack_dlpc350(frame), patterns)
+    with pytest.raises(ValueError, match=r"patterns: expected \(3, H, W\) uint8"):
+        pack_dlpc350(patterns[:2])
