@@ -1,0 +1,52 @@
+"""Umeyama and robust point-to-plane ICP recover known motions."""
+
+import numpy as np
+import pytest
+
+from tracker.model import generic_face
+from tracker.registration import prepare_scan, rigid_icp, rotation_from_vector, umeyama
+from tracker.synthetic import sample_scan
+
+
+def _placed_face():
+    tpl = generic_face()
+    v = tpl.fine_vertices + np.array([0.0, 0.0, 800.0])
+    return v, tpl.fine_faces
+
+
+def test_umeyama_recovers_a_known_similarity():
+    rng = np.random.default_rng(2)
+    src = rng.normal(size=(30, 3)) * 40
+    r = rotation_from_vector([0.1, -0.3, 0.2])
+    dst = 1.1 * src @ r.T + [5.0, -3.0, 800.0]
+    sim = umeyama(src, dst)
+    assert np.allclose(sim.rotation, r, atol=1e-9)
+    assert sim.scale == pytest.approx(1.1, abs=1e-9)
+    assert np.allclose(sim.translation, [5.0, -3.0, 800.0], atol=1e-7)
+
+
+def test_umeyama_rejects_collinear_points():
+    src = np.stack([np.arange(5.0), np.zeros(5), np.zeros(5)], axis=1)
+    with pytest.raises(ValueError, match="collinear"):
+        umeyama(src, src)
+
+
+def test_icp_recovers_a_known_rigid_motion_despite_outliers_and_holes():
+    rng = np.random.default_rng(3)
+    v, f = _placed_face()
+    # hair: a rough blob in front of the forehead that is not on the model
+    scan = sample_scan(v, f, rng=rng, n_holes=3).xyz.astype(np.float64)
+    hair = np.isfinite(scan[..., 2]) & (np.arange(scan.shape[0])[:, None] < 110)
+    scan[hair, 2] -= 6.0 + rng.uniform(0, 4, hair.sum())
+    surface = prepare_scan(scan)
+    r_true = rotation_from_vector(np.deg2rad([3.0, -4.0, 2.0]))
+    centre = v.mean(0)
+    t_true = centre - r_true @ centre + np.array([4.0, -3.0, 5.0])
+    # model points are the face moved by the inverse motion: ICP must find (r_true, t_true)
+    model_pts = (v[::4] - t_true) @ r_true
+    res = rigid_icp(surface, model_pts, max_iter=40, max_distance=15.0, trim=0.8)
+    angle = np.degrees(np.arccos(np.clip((np.trace(res.rotation.T @ r_true) - 1) / 2, -1, 1)))
+    assert angle < 0.05
+    assert np.linalg.norm(res.translation - t_true) < 0.1
+    assert res.converged
+    assert res.rms < 0.3

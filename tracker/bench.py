@@ -1,0 +1,138 @@
+"""``tracker bench``: speed and accuracy of the hierarchy, its ablations and peers, side by side.
+
+All methods run in the same process on the same synthetic sequences (direct
+sampled scans of :mod:`tracker.synthetic`: 0.5 mm lateral sampling, 0.2 mm
+depth noise, rigid head motion, expressions the model can't express
+exactly). Scans are made before timing starts. The per-frame time of the
+hierarchy is the median over the frames after the first (the first frame's
+registration from the landmarks is reported apart). Marker errors are RMS over
+the frames after the first and all markers.
+
+Peers: ``trimesh.registration.nricp_amberg`` and ``nricp_sumner`` on the same
+16K-node fine mesh, the first frame from the same landmarks (the template
+aligned to them by the same similarity, then registered with the landmarks
+as constraints), each later frame initialized from the previous result; they
+run on ``peer_frames`` frames only (~20 s per frame).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from tracker.evaluate import marker_errors
+from tracker.registration.hierarchy import Tracker, TrackerConfig
+from tracker.registration.rigid import umeyama
+from tracker.synthetic import make_sequence
+
+__all__ = ["run_bench"]
+
+ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "global"),
+             "local only": ("rigid", "local")}
+
+
+def _track(scans, landmarks, stages, config=None):
+    tracker = Tracker(config=config)
+    t0 = time.perf_counter()
+    frames = [tracker.initialize(scans[0], landmarks)]
+    init_ms = 1e3 * (time.perf_counter() - t0)
+    for s in scans[1:]:
+        frames.append(tracker.track(s, stages=stages))
+    return tracker, frames, init_ms
+
+
+def _stage_ms(frames) -> dict:
+    keys = ("scan", "rigid", "global", "fine", "local", "residual", "total")
+    return {k: float(np.median([f.timing_ms.get(k, 0.0) for f in frames[1:]])) for k in keys}
+
+
+def _peer(name, seq, scans, landmarks, n_frames, stride=3):
+    import trimesh
+    from trimesh import registration
+
+    tracker = Tracker()
+    tpl = tracker.template
+    numbers = sorted(landmarks)
+    idx = tpl.landmark_indices(numbers)
+    targets = np.array([landmarks[n] for n in numbers])
+    sim = umeyama(tpl.fine_vertices[idx], targets, with_scale=True)
+    source = sim.apply(tpl.fine_vertices)
+    fn = registration.nricp_amberg if name == "nricp_amberg" else registration.nricp_sumner
+    out = []
+    times = []
+    for k in range(n_frames):
+        xyz = scans[k]
+        pts = xyz[::stride, ::stride].reshape(-1, 3)
+        pts = pts[np.all(np.isfinite(pts), axis=1)].astype(np.float64)
+        lo, hi = source.min(0) - 20, source.max(0) + 20
+        pts = pts[np.all((pts > lo) & (pts < hi), axis=1)]
+        mesh = trimesh.Trimesh(source, tpl.fine_faces, process=False)
+        t0 = time.perf_counter()
+        if k == 0:
+            res = fn(mesh, pts, source_landmarks=idx, target_positions=targets, distance_threshold=5.0,
+                     use_faces=False, use_vertex_normals=False)
+        else:
+            res = fn(mesh, pts, distance_threshold=5.0, use_faces=False, use_vertex_normals=False)
+        times.append(1e3 * (time.perf_counter() - t0))
+        source = np.asarray(res, dtype=np.float64)
+        out.append(source.astype(np.float32))
+    err = marker_errors(np.stack(out), tpl.fine_faces, seq.markers[:n_frames], seq.marker_names)
+    return {"ms_per_frame": float(np.median(times[1:])) if n_frames > 1 else float(times[0]),
+            "marker_rms_mm": err.rms, "frames": n_frames, "first_frame_ms": float(times[0])}
+
+
+def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed"), peer_frames: int = 3,
+              seed: int = 7, peers: bool = True, log=print) -> dict:
+    """Run the benchmark; returns the figures (the command prints them as JSON on its last line)."""
+    config = TrackerConfig()
+    results = {"sequences": {}, "ablations": {}, "peers": {}}
+    all_ms, all_err = [], []
+    abl = {k: {"ms": [], "err": []} for k in ABLATIONS if k != "full"}
+    first_seq = None
+    for i, kind in enumerate(kinds):
+        seq = make_sequence(kind, n_frames, rng=seed + i, period_frames=min(n_frames, 40))
+        scans = [seq.scan(t).xyz for t in range(n_frames)]
+        landmarks = seq.landmarks(0)
+        if first_seq is None:
+            first_seq = (seq, scans, landmarks)
+        for name, stages in ABLATIONS.items():
+            tracker, frames, init_ms = _track(scans, landmarks, stages, config)
+            v = np.stack([f.fine_vertices for f in frames])
+            err = marker_errors(v, tracker.template.fine_faces, seq.markers, seq.marker_names)
+            ms = _stage_ms(frames)
+            if name == "full":
+                results["sequences"][kind] = {
+                    "marker_rms_mm": err.rms,
+                    "marker_rms_per_marker_mm": {n: float(e) for n, e in zip(err.names, err.rms_per_marker)},
+                    "marker_max_mm": float(np.nanmax(err.error)),
+                    "ms_per_frame": ms["total"], "stage_ms": ms, "first_frame_ms": init_ms,
+                    "failed_frames": int(sum(f.failed for f in frames)),
+                    "recovered_frames": int(sum(f.recovered for f in frames)),
+                    "residual_rms_mm": float(np.median([f.residual_rms_mm for f in frames])),
+                }
+                all_ms.append(ms["total"])
+                all_err.append(err.error[1:])
+                log(f"{kind:9s} full: marker RMS {err.rms:.3f} mm, {ms['total']:.1f} ms/frame "
+                    f"(rigid {ms['rigid']:.1f}, global {ms['global']:.1f}, local {ms['local']:.1f})")
+            else:
+                abl[name]["ms"].append(ms["total"])
+                abl[name]["err"].append(err.error[1:])
+                log(f"{kind:9s} {name}: marker RMS {err.rms:.3f} mm, {ms['total']:.1f} ms/frame")
+    results["ms_per_frame"] = float(np.median(all_ms))
+    results["marker_rms_mm"] = float(np.sqrt(np.nanmean(np.concatenate(all_err) ** 2)))
+    for name, d in abl.items():
+        results["peers"][name] = {"ms_per_frame": float(np.median(d["ms"])),
+                                  "marker_rms_mm": float(np.sqrt(np.nanmean(np.concatenate(d["err"]) ** 2)))}
+        results["ablations"][name] = results["peers"][name]
+    if peers and peer_frames > 0:
+        seq, scans, landmarks = first_seq
+        for name in ("nricp_amberg", "nricp_sumner"):
+            try:
+                results["peers"][name] = _peer(name, seq, scans, landmarks, min(peer_frames, n_frames))
+                log(f"{name}: marker RMS {results['peers'][name]['marker_rms_mm']:.3f} mm, "
+                    f"{results['peers'][name]['ms_per_frame']:.0f} ms/frame over {peer_frames} frames")
+            except ImportError as exc:
+                results["peers"][name] = {"ms_per_frame": None, "marker_rms_mm": None, "error": str(exc)}
+    results["frames_per_sequence"] = n_frames
+    return results

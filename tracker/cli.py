@@ -1,0 +1,239 @@
+"""The ``tracker`` command.
+
+``tracker track SCAN... --landmarks LM.json --out OUT``
+    track a sequence of scans (``.npz`` organized scans with ``xyz`` and
+    optionally ``texture``, or ``.ply`` point clouds), in time order, from
+    the first frame's landmarks (JSON: iBUG-68 number -> [x, y, z] mm). ``OUT``
+    ending in ``.npz`` gets ``vertices`` (T, N, 3) float32 mm (camera frame;
+    NaN rows for failed frames) and ``faces`` (F, 3) int, plus per-frame
+    ``failed``, ``recovered``, ``residual_rms_mm``, ``parameters``,
+    ``rotation``, ``translation``; ending in ``.obj`` or ``.ply`` it gets one
+    mesh per frame, ``OUT`` with the frame number before the suffix.
+``tracker evaluate RESULT.npz --markers MARKERS.npz --out DIR [--scans SCAN...]``
+    marker errors against ground truth (MARKERS.npz: ``markers`` (T, M, 3) mm,
+    ``names``), figures like the paper's Figures 5-8, the texture check of its
+    Figure 3 when the scans (with textures) are given; prints a JSON summary.
+``tracker synth --kind KIND --frames N --out DIR``
+    write a synthetic sequence: scans ``DIR/scan_0000.npz``..., ``landmarks.json``,
+    ``markers.npz``.
+``tracker bench``
+    speed and accuracy side by side with the peers; the last line is JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["main", "load_scan", "load_landmarks"]
+
+
+class CommandError(Exception):
+    """A user error: printed as one line, exit status 2."""
+
+
+def load_scan(path: Path):
+    """(xyz, texture) of a scan file: ``.npz`` (organized) or ``.ply`` (points)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CommandError(f"scan {path}: no such file")
+    if path.suffix.lower() == ".npz":
+        with np.load(path) as data:
+            if "xyz" not in data:
+                raise CommandError(f"scan {path}: expected an array 'xyz' (H, W, 3), got {sorted(data.files)}")
+            xyz = np.array(data["xyz"])
+            texture = np.array(data["texture"]) if "texture" in data else None
+        if xyz.ndim != 3 or xyz.shape[2] != 3:
+            raise CommandError(f"scan {path}: expected 'xyz' of shape (H, W, 3), got {xyz.shape}")
+        if texture is not None and texture.shape != xyz.shape[:2]:
+            texture = None
+        return xyz, texture
+    if path.suffix.lower() == ".ply":
+        from tracker.model.meshfile import MeshFileError, read_ply
+
+        try:
+            vertices, _ = read_ply(path)
+        except (MeshFileError, KeyError, ValueError) as exc:
+            raise CommandError(f"scan {path}: {exc}") from exc
+        return vertices, None
+    raise CommandError(f"scan {path}: expected a .npz or .ply scan, got {path.suffix!r}")
+
+
+def load_landmarks(path: Path) -> dict[int, list[float]]:
+    """Landmarks JSON: an object iBUG number (1-based, as a string) -> [x, y, z] mm."""
+    path = Path(path)
+    if not path.is_file():
+        raise CommandError(f"landmarks {path}: no such file")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise CommandError(f"landmarks {path}: not valid JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise CommandError(f"landmarks {path}: expected an object number -> [x, y, z], got {type(data).__name__}")
+    out = {}
+    for key, value in data.items():
+        try:
+            number = int(key)
+        except ValueError as exc:
+            raise CommandError(f"landmarks {path}: expected iBUG numbers as keys, got {key!r}") from exc
+        out[number] = value
+    return out
+
+
+def cmd_track(args) -> int:
+    from tracker.model.meshfile import write_obj, write_ply
+    from tracker.model.template import TemplateError, load_template
+    from tracker.registration.hierarchy import LandmarkError, Tracker
+    from tracker.registration.surface import ScanError
+
+    out = Path(args.out)
+    if out.suffix.lower() not in (".npz", ".obj", ".ply"):
+        raise CommandError(f"--out {out}: expected a .npz, .obj or .ply path, got {out.suffix!r}")
+    landmarks = load_landmarks(Path(args.landmarks))
+    template = None
+    if args.template:
+        try:
+            template = load_template(args.template)
+        except (TemplateError, ValueError) as exc:
+            raise CommandError(str(exc)) from exc
+    tracker = Tracker(template)
+    frames = []
+    for k, path in enumerate(args.scans):
+        xyz, texture = load_scan(Path(path))
+        if k == 0:
+            try:
+                frames.append(tracker.initialize(xyz, landmarks, texture))
+            except (LandmarkError, ScanError) as exc:
+                raise CommandError(f"first frame {path}: {exc}") from exc
+        else:
+            frames.append(tracker.track(xyz, texture))
+        f = frames[-1]
+        flag = " FAILED: " + f.message if f.failed else (" " + f.message if f.recovered else "")
+        print(f"frame {k}: residual {f.residual_rms_mm:.3f} mm, inliers {f.inlier_fraction:.2f}, "
+              f"{f.timing_ms.get('total', 0.0):.0f} ms{flag}")
+    vertices = np.stack([f.fine_vertices for f in frames]).astype(np.float32)
+    faces = tracker.template.fine_faces
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.suffix.lower() == ".npz":
+        np.savez_compressed(out, vertices=vertices, faces=faces.astype(np.int64),
+                            failed=np.array([f.failed for f in frames]),
+                            recovered=np.array([f.recovered for f in frames]),
+                            residual_rms_mm=np.array([f.residual_rms_mm for f in frames]),
+                            parameters=np.stack([f.parameters for f in frames]),
+                            parameter_names=np.array(tracker.model.names),
+                            rotation=np.stack([f.rotation for f in frames]),
+                            translation=np.stack([f.translation for f in frames]))
+    else:
+        writer = write_obj if out.suffix.lower() == ".obj" else write_ply
+        for k, v in enumerate(vertices):
+            writer(out.with_name(f"{out.stem}_{k:04d}{out.suffix}"), v, faces)
+    n_failed = sum(f.failed for f in frames)
+    print(f"tracked {len(frames)} frames ({n_failed} failed) -> {out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from tracker.evaluate import marker_errors, texture_check, write_figures
+
+    res_path, mk_path = Path(args.result), Path(args.markers)
+    for p in (res_path, mk_path):
+        if not p.is_file():
+            raise CommandError(f"{p}: no such file")
+    with np.load(res_path) as r:
+        vertices, faces = r["vertices"], r["faces"]
+    with np.load(mk_path) as m:
+        truth = m["markers"]
+        names = tuple(str(n) for n in m["names"]) if "names" in m else ()
+    if truth.shape[0] != vertices.shape[0]:
+        raise CommandError(f"--markers: expected {vertices.shape[0]} frames like the result, got {truth.shape[0]}")
+    errors = marker_errors(vertices, faces, truth, names)
+    texture = None
+    if args.scans:
+        if len(args.scans) != vertices.shape[0]:
+            raise CommandError(f"--scans: expected {vertices.shape[0]} scans, got {len(args.scans)}")
+        loaded = [load_scan(Path(p)) for p in args.scans]
+        if all(t is not None and x.ndim == 3 for x, t in loaded):
+            texture = texture_check(vertices, [x for x, _ in loaded], [t for _, t in loaded])
+    paths = write_figures(args.out, errors, title=res_path.stem, texture=texture, vertices=vertices, faces=faces)
+    first, last = errors.error[1: 1 + max(1, len(errors.error) // 10)], errors.error[-max(1, len(errors.error) // 10):]
+    summary = {
+        "marker_rms_mm": errors.rms,
+        "per_marker_rms_mm": {n: float(e) for n, e in zip(errors.names, errors.rms_per_marker)},
+        "drift_mm": {n: float(np.nanmean(last[:, k]) - np.nanmean(first[:, k])) for k, n in enumerate(errors.names)},
+        "texture_rms_difference": None if texture is None else float(np.nanmean(texture.rms_difference[1:])),
+        "figures": [str(p) for p in paths],
+    }
+    print(json.dumps(summary))
+    return 0
+
+
+def cmd_synth(args) -> int:
+    from tracker.synthetic import make_sequence
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    seq = make_sequence(args.kind, args.frames, rng=args.seed, period_frames=args.period)
+    for t in range(args.frames):
+        scan = seq.scan(t)
+        np.savez_compressed(out / f"scan_{t:04d}.npz", xyz=scan.xyz, texture=scan.texture)
+    (out / "landmarks.json").write_text(json.dumps({str(k): v for k, v in seq.landmarks(0).items()}))
+    np.savez_compressed(out / "markers.npz", markers=seq.markers, names=np.array(seq.marker_names))
+    print(f"wrote {args.frames} scans, landmarks.json and markers.npz to {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    from tracker.bench import run_bench
+
+    kinds = tuple(args.kinds.split(","))
+    results = run_bench(n_frames=args.frames, kinds=kinds, peer_frames=args.peer_frames, peers=not args.no_peers)
+    print(json.dumps(results))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="tracker", description="Hierarchical tracking of high-resolution faces")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("track", help="track a sequence of scans")
+    p.add_argument("scans", nargs="+", metavar="SCAN", help=".npz (xyz, texture) or .ply scans, in time order")
+    p.add_argument("--landmarks", required=True, metavar="LM.json", help="first frame's iBUG-68 landmarks (mm)")
+    p.add_argument("--out", required=True, metavar="OUT", help=".npz, or .obj/.ply for one mesh per frame")
+    p.add_argument("--template", metavar="MESH", help="own template (.obj/.ply with a .json beside it)")
+    p.set_defaults(func=cmd_track)
+    p = sub.add_parser("evaluate", help="marker errors, figures and texture check against ground truth")
+    p.add_argument("result", metavar="RESULT.npz")
+    p.add_argument("--markers", required=True, metavar="MARKERS.npz")
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.add_argument("--scans", nargs="*", metavar="SCAN", help="the tracked scans, for the texture check")
+    p.set_defaults(func=cmd_evaluate)
+    p = sub.add_parser("synth", help="write a synthetic sequence with ground truth")
+    p.add_argument("--kind", default="smile", choices=("neutral", "smile", "brows_up", "jaw_open", "mixed"))
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--period", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, metavar="DIR")
+    p.set_defaults(func=cmd_synth)
+    p = sub.add_parser("bench", help="speed and accuracy with peers; last line JSON")
+    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--kinds", default="smile,brows_up,jaw_open,mixed")
+    p.add_argument("--peer-frames", type=int, default=3)
+    p.add_argument("--no-peers", action="store_true")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except CommandError as exc:
+        print(f"tracker: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,375 @@
+"""The global deformable model: intuitive parameters on face regions.
+
+The model point of coarse node ``i`` is ``s_i = T(q; e)_i = e_i + sum_k
+d_k(q_k)_i``: the rest shape ``e`` plus one displacement per parameter. Each
+parameter acts on a set of regions through a smooth weight ``w_ki``
+(region mask diffused over the mesh, times a compact distance falloff around a
+landmark anchor) and is one of three kinds:
+
+``translate``  ``d = w q u``, ``u`` a direction in the face frame;
+``normal``     ``d = w q n_i``, ``n_i`` the rest normal (cheek puff);
+``rotate``     ``d = w (R(a, q)(e_i - c) - (e_i - c))``, a weighted rotation
+               by ``q`` radians about axis ``a`` through pivot ``c`` (the jaw
+               hinge, the eyelids).
+
+The Jacobian ``J_i = ds_i/dq`` is analytic: ``w u``, ``w n_i`` and
+``w (a x R(a, q)(e_i - c))``. The internal elastic energy is
+``1/2 sum_k kappa_k q_k^2`` (force ``-kappa q``). The face frame (x from the
+right eye to the left, y down towards the mouth, z = x cross y into the face)
+comes from the landmarks of the rest shape, so the same parameters apply to
+any template with landmarks, the generic face or a lab's own.
+
+Following Huang et al. 2004 (Sec. 3) and the deformable-model framework of
+Metaxas; the 20 default parameters (:data:`DEFAULT_PARAMETERS`) extend the
+paper's 17 smile parameters with brows, eyelids and the nose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+
+from tracker.model.mesh import unique_edges, vertex_normals
+from tracker.model.template import FaceTemplate, TemplateError
+
+__all__ = [
+    "ParameterSpec",
+    "DEFAULT_PARAMETERS",
+    "FaceModel",
+    "ModelEvaluation",
+    "build_face_model",
+    "face_frame",
+    "rotation_about_axis",
+]
+
+_KINDS = ("translate", "normal", "rotate")
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """One intuitive control parameter.
+
+    Attributes
+    ----------
+    name : str
+    kind : {"translate", "normal", "rotate"}
+    anchor : tuple of int
+        iBUG-68 numbers whose mean rest position (plus ``offset``) is the
+        centre of the falloff.
+    radius : float, mm
+        Support radius of the falloff ``(1 - r^2)^3``.
+    regions : tuple of str
+        Regions it acts on (empty: everywhere within the radius).
+    direction : (3,) face frame
+        Translation direction (normalized) or rotation axis.
+    offset : (3,) mm, face frame
+    pivot : (3,) mm, face frame, rotation centre relative to the falloff centre
+    stiffness : float
+        Elastic stiffness ``kappa`` (energy ``1/2 kappa q^2``, mm^2 per unit^2).
+    lower, upper : float
+        Plausible range (mm or radians), used to clip the global solution.
+    """
+
+    name: str
+    kind: str
+    anchor: tuple[int, ...]
+    radius: float
+    regions: tuple[str, ...] = ()
+    direction: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    offset: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    pivot: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    stiffness: float = 0.5
+    lower: float = -15.0
+    upper: float = 15.0
+
+
+def _mouth(side):
+    return ("upper_lip", "lower_lip", f"cheek_{side}", "jaw")
+
+
+DEFAULT_PARAMETERS: tuple[ParameterSpec, ...] = (
+    ParameterSpec("jaw_open", "rotate", (58, 9), 80.0, ("jaw", "lower_lip"), (1.0, 0.0, 0.0),
+                  pivot=(0.0, -62.0, 85.0), stiffness=0.5 * 80.0 ** 2, lower=-0.08, upper=0.45),
+    ParameterSpec("jaw_slide", "translate", (58, 9), 80.0, ("jaw", "lower_lip"), (1.0, 0.0, 0.0), lower=-8, upper=8),
+    ParameterSpec("mouth_corner_raise_right", "translate", (49,), 34.0, _mouth("right"), (0.0, -1.0, 0.35)),
+    ParameterSpec("mouth_corner_raise_left", "translate", (55,), 34.0, _mouth("left"), (0.0, -1.0, 0.35)),
+    ParameterSpec("mouth_corner_stretch_right", "translate", (49,), 34.0, _mouth("right"), (-1.0, 0.0, 0.3)),
+    ParameterSpec("mouth_corner_stretch_left", "translate", (55,), 34.0, _mouth("left"), (1.0, 0.0, 0.3)),
+    ParameterSpec("upper_lip_raise", "translate", (52,), 20.0, ("upper_lip",), (0.0, -1.0, -0.2)),
+    ParameterSpec("lower_lip_depress", "translate", (58,), 20.0, ("lower_lip",), (0.0, 1.0, -0.1)),
+    ParameterSpec("lip_protrude", "translate", (52, 58), 28.0, ("upper_lip", "lower_lip"), (0.0, 0.0, -1.0)),
+    ParameterSpec("cheek_raise_right", "translate", (42, 49), 30.0, ("cheek_right",), (0.0, -1.0, -0.3),
+                  offset=(-6.0, 0.0, 0.0)),
+    ParameterSpec("cheek_raise_left", "translate", (47, 55), 30.0, ("cheek_left",), (0.0, -1.0, -0.3),
+                  offset=(6.0, 0.0, 0.0)),
+    ParameterSpec("cheek_puff_right", "normal", (42, 49), 28.0, ("cheek_right",), offset=(-6.0, 0.0, 0.0),
+                  lower=-8, upper=8),
+    ParameterSpec("cheek_puff_left", "normal", (47, 55), 28.0, ("cheek_left",), offset=(6.0, 0.0, 0.0),
+                  lower=-8, upper=8),
+    ParameterSpec("brow_raise_right", "translate", (18, 19, 20, 21, 22), 32.0, ("brow_right", "forehead"),
+                  (0.0, -1.0, 0.0)),
+    ParameterSpec("brow_raise_left", "translate", (23, 24, 25, 26, 27), 32.0, ("brow_left", "forehead"),
+                  (0.0, -1.0, 0.0)),
+    ParameterSpec("brow_lower", "translate", (22, 23), 22.0, ("brow_right", "brow_left", "nose", "forehead"),
+                  (0.0, 1.0, 0.0)),
+    ParameterSpec("eyelid_close_right", "rotate", (38, 39, 41, 42), 18.0, ("eyelid_right",), (1.0, 0.0, 0.0),
+                  pivot=(0.0, 0.0, 12.0), stiffness=0.5 * 12.0 ** 2, lower=-0.3, upper=0.7),
+    ParameterSpec("eyelid_close_left", "rotate", (44, 45, 47, 48), 18.0, ("eyelid_left",), (1.0, 0.0, 0.0),
+                  pivot=(0.0, 0.0, 12.0), stiffness=0.5 * 12.0 ** 2, lower=-0.3, upper=0.7),
+    ParameterSpec("nose_wrinkle", "translate", (32, 36), 14.0, ("nose",), (0.0, -1.0, 0.0), lower=-6, upper=6),
+    ParameterSpec("upper_lip_protrude", "translate", (52,), 18.0, ("upper_lip",), (0.0, 0.0, -1.0), lower=-8, upper=8),
+)
+
+
+def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
+    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (Rodrigues)."""
+    a = np.asarray(axis, dtype=np.float64)
+    a = a / np.linalg.norm(a)
+    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+
+
+def face_frame(points: dict[int, np.ndarray]) -> np.ndarray:
+    """(3, 3) face frame from landmark positions; columns x (right eye -> left eye), y (down), z (into the face).
+
+    Needs iBUG 37, 40, 43, 46 (eye corners) and 49, 55 (mouth corners).
+    """
+    need = (37, 40, 43, 46, 49, 55)
+    missing = [n for n in need if n not in points]
+    if missing:
+        raise TemplateError(f"landmarks: the face frame needs iBUG landmarks {list(need)}, missing {missing}")
+    right_eye = 0.5 * (points[37] + points[40])
+    left_eye = 0.5 * (points[43] + points[46])
+    ex = left_eye - right_eye
+    ex = ex / np.linalg.norm(ex)
+    down = 0.5 * (points[49] + points[55]) - 0.5 * (right_eye + left_eye)
+    ey = down - (down @ ex) * ex
+    ey = ey / np.linalg.norm(ey)
+    ez = np.cross(ex, ey)
+    return np.stack([ex, ey, ez], axis=1)
+
+
+@dataclass(frozen=True)
+class ModelEvaluation:
+    """The model at one parameter vector.
+
+    Attributes
+    ----------
+    vertices : (Nc, 3) float64, mm, model frame: ``s = T(q; e)``
+    jacobian : (Nc, 3, P) float64: ``ds_i / dq``
+    """
+
+    vertices: np.ndarray
+    jacobian: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class FaceModel:
+    """The deformable face model on a template with a rest shape.
+
+    Attributes
+    ----------
+    template : FaceTemplate
+    rest : (Nc, 3) float64, mm: coarse rest shape ``e`` (model frame)
+    detail : (Nf, 3) float64, mm: fine-mesh offsets, so that the fine rest
+        shape is ``subdivision @ rest + detail`` (zero for the generic face;
+        the subject's fine detail after the first frame)
+    parameters : tuple of ParameterSpec
+    weights : (P, Nc) float64 in [0, 1]
+    frame : (3, 3) face frame (columns x, y, z) in the model frame
+    """
+
+    template: FaceTemplate
+    rest: np.ndarray
+    detail: np.ndarray
+    parameters: tuple[ParameterSpec, ...]
+    weights: np.ndarray
+    frame: np.ndarray
+    _directions: np.ndarray = field(repr=False)  # (P, Nc, 3): translate/normal directions, rotate axis
+    _pivots: np.ndarray = field(repr=False)  # (P, 3)
+    _kinds: np.ndarray = field(repr=False)  # (P,) index into _KINDS
+    _active: tuple = field(repr=False)  # per parameter: indices of nodes with w > 0
+
+    @property
+    def n_parameters(self) -> int:
+        return len(self.parameters)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(p.name for p in self.parameters)
+
+    @property
+    def stiffness(self) -> np.ndarray:
+        """(P,) elastic stiffness kappa."""
+        return np.array([p.stiffness for p in self.parameters], dtype=np.float64)
+
+    @property
+    def lower(self) -> np.ndarray:
+        return np.array([p.lower for p in self.parameters], dtype=np.float64)
+
+    @property
+    def upper(self) -> np.ndarray:
+        return np.array([p.upper for p in self.parameters], dtype=np.float64)
+
+    @property
+    def fine_rest(self) -> np.ndarray:
+        """(Nf, 3) float64, mm: fine rest shape."""
+        return np.asarray(self.template.subdivision @ self.rest) + self.detail
+
+    def _check_q(self, q) -> np.ndarray:
+        q = np.asarray(q, dtype=np.float64)
+        if q.shape != (self.n_parameters,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"q: expected {self.n_parameters} finite parameters, got shape {q.shape}")
+        return q
+
+    def evaluate(self, q, with_jacobian: bool = True) -> ModelEvaluation:
+        """Model points and Jacobian at parameters ``q``.
+
+        Parameters
+        ----------
+        q : (P,) float
+        with_jacobian : bool
+            When False, ``jacobian`` is an empty (Nc, 3, 0) array.
+
+        Returns
+        -------
+        ModelEvaluation
+        """
+        q = self._check_q(q)
+        s = self.rest.copy()
+        n_p = self.n_parameters if with_jacobian else 0
+        jac = np.zeros((self.rest.shape[0], 3, n_p))
+        for k in range(self.n_parameters):
+            idx = self._active[k]
+            if idx.size == 0:
+                continue
+            w = self.weights[k, idx][:, None]
+            kind = _KINDS[self._kinds[k]]
+            if kind in ("translate", "normal"):
+                col = w * self._directions[k, idx]
+                s[idx] += q[k] * col
+            else:
+                axis = self._directions[k, 0]
+                rel = self.rest[idx] - self._pivots[k]
+                rot = rotation_about_axis(axis, q[k])
+                rotated = rel @ rot.T
+                s[idx] += w * (rotated - rel)
+                col = w * np.cross(axis, rotated)
+            if with_jacobian:
+                jac[idx, :, k] = col
+        return ModelEvaluation(vertices=s, jacobian=jac)
+
+    def coarse(self, q) -> np.ndarray:
+        """(Nc, 3) float64: coarse model vertices at ``q`` (model frame)."""
+        return self.evaluate(q, with_jacobian=False).vertices
+
+    def fine(self, q) -> np.ndarray:
+        """(Nf, 3) float64: fine model vertices at ``q``, ``subdivision @ s(q) + detail``."""
+        return np.asarray(self.template.subdivision @ self.coarse(q)) + self.detail
+
+    def with_rest(self, rest: np.ndarray, detail: np.ndarray | None = None) -> "FaceModel":
+        """The same parameters rebuilt on a new rest shape (e.g. the subject's, after the first frame)."""
+        return build_face_model(self.template, self.parameters, rest=rest, detail=detail)
+
+
+def _neighbour_average(faces: np.ndarray, n: int) -> sp.csr_matrix:
+    edges, _ = unique_edges(faces)
+    a = sp.coo_matrix((np.ones(2 * len(edges)), (np.r_[edges[:, 0], edges[:, 1]], np.r_[edges[:, 1], edges[:, 0]])),
+                      shape=(n, n)).tocsr()
+    a = a + sp.identity(n, format="csr")
+    deg = np.asarray(a.sum(axis=1)).ravel()
+    return sp.diags(1.0 / deg) @ a
+
+
+def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest: np.ndarray | None = None,
+                     detail: np.ndarray | None = None, mask_smoothing: int = 3) -> FaceModel:
+    """Build the deformable model on a template.
+
+    Parameters
+    ----------
+    template : FaceTemplate
+    parameters : sequence of ParameterSpec
+    rest : (Nc, 3) float, mm, optional
+        Coarse rest shape; the template's coarse vertices by default.
+    detail : (Nf, 3) float, mm, optional
+        Fine offsets added after subdivision; zeros by default.
+    mask_smoothing : int
+        Neighbour-averaging passes that soften the region masks' borders.
+
+    Returns
+    -------
+    FaceModel
+
+    Raises
+    ------
+    TemplateError
+        When a parameter's anchor landmark or the face frame's landmarks are
+        missing from the template, or a parameter names a region the template
+        lacks.
+    """
+    params = tuple(parameters)
+    nc, nf = template.n_coarse, template.n_fine
+    e = template.coarse_vertices if rest is None else np.asarray(rest, dtype=np.float64)
+    if e.shape != (nc, 3) or not np.all(np.isfinite(e)):
+        raise ValueError(f"rest: expected finite ({nc}, 3) coarse vertices, got shape {e.shape}")
+    d = np.zeros((nf, 3)) if detail is None else np.asarray(detail, dtype=np.float64)
+    if d.shape != (nf, 3) or not np.all(np.isfinite(d)):
+        raise ValueError(f"detail: expected finite ({nf}, 3) fine offsets, got shape {d.shape}")
+    for p in params:
+        if p.kind not in _KINDS:
+            raise ValueError(f"parameters: {p.name!r} has kind {p.kind!r}, expected one of {_KINDS}")
+    needed = sorted({n for p in params for n in p.anchor} | {37, 40, 43, 46, 49, 55})
+    missing = [n for n in needed if n not in template.landmarks]
+    if missing:
+        raise TemplateError(f"template {template.name!r}: the parameters need iBUG landmarks {needed}, "
+                            f"missing {missing}")
+    fine = np.asarray(template.subdivision @ e) + d
+    points = {n: fine[i] for n, i in template.landmarks.items()}
+    frame = face_frame(points)
+    normals = vertex_normals(e, template.coarse_faces)
+    smooth = _neighbour_average(template.coarse_faces, nc)
+    region_index = {name: i for i, name in enumerate(template.region_names)}
+    has_regions = len(template.region_names) > 1
+
+    n_p = len(params)
+    weights = np.zeros((n_p, nc))
+    directions = np.zeros((n_p, nc, 3))
+    pivots = np.zeros((n_p, 3))
+    kinds = np.zeros(n_p, dtype=np.int64)
+    active = []
+    for k, p in enumerate(params):
+        centre = np.mean([points[n] for n in p.anchor], axis=0) + frame @ np.asarray(p.offset, dtype=np.float64)
+        r = np.linalg.norm(e - centre, axis=1) / p.radius
+        falloff = np.where(r < 1.0, (1.0 - np.minimum(r, 1.0) ** 2) ** 3, 0.0)
+        if p.regions and has_regions:
+            unknown = [g for g in p.regions if g not in region_index]
+            if unknown:
+                raise TemplateError(f"template {template.name!r}: parameter {p.name!r} acts on regions {unknown} "
+                                    f"that the template lacks (it has {list(template.region_names)})")
+            mask = np.isin(template.region_labels, [region_index[g] for g in p.regions]).astype(np.float64)
+            for _ in range(mask_smoothing):
+                mask = smooth @ mask
+        else:
+            mask = np.ones(nc)
+        weights[k] = mask * falloff
+        kinds[k] = _KINDS.index(p.kind)
+        if p.kind == "normal":
+            directions[k] = normals
+        else:
+            v = frame @ np.asarray(p.direction, dtype=np.float64)
+            norm = np.linalg.norm(v)
+            if norm == 0:
+                raise ValueError(f"parameters: {p.name!r} needs a non-zero direction")
+            directions[k] = v / norm
+        pivots[k] = centre + frame @ np.asarray(p.pivot, dtype=np.float64)
+        active.append(np.flatnonzero(weights[k] > 1e-6))
+    for arr in (weights, directions, pivots, kinds, frame):
+        arr.setflags(write=False)
+    e = e.copy()
+    d = d.copy()
+    e.setflags(write=False)
+    d.setflags(write=False)
+    return FaceModel(template=template, rest=e, detail=d, parameters=params, weights=weights, frame=frame,
+                     _directions=directions, _pivots=pivots, _kinds=kinds, _active=tuple(active))

@@ -1,0 +1,149 @@
+"""Global deformable tracking on the coarse mesh (Huang et al. 2004, Sec. 3).
+
+The model point is ``p_i = R s_i(q) + t`` with ``s = T(q; e)`` the
+parametrized coarse face (:class:`tracker.model.FaceModel`), evaluated at the
+fine-mesh images of the coarse nodes (so the data term sees the same surface
+the fine mesh will have). Each model point feels the 3D force of its closest
+scan point, ``f_i = n_i n_i^T (c_i - p_i)`` (the closest-point displacement
+projected on the scan normal, point-to-plane; robust Huber weights, border and
+far pairs rejected). The generalized force is ``f_g = sum_i J_i^T f_i`` with
+``J_i = dp_i/d(omega, tau, q)`` (the rigid pose is part of the generalized
+coordinates, as in Metaxas' deformable models), the internal elastic force is
+``-kappa q``, and
+
+    q_dot = M^-1 (f_g + F_internal),    q <- q + lambda q_dot
+
+runs until ``|q_dot|`` is about zero. ``M`` is the damping (mass) matrix;
+we take the Gauss-Newton matrix ``sum J^T W J + kappa`` (plus a small
+Levenberg term), which makes ``lambda = 1`` stable and the iteration converge
+in a handful of steps instead of hundreds of plain gradient steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from tracker.model.deformation import FaceModel
+from tracker.registration.rigid import huber_weights, rotation_from_vector
+from tracker.registration.surface import ScanSurface, closest_points
+
+__all__ = ["GlobalResult", "fit_global"]
+
+
+@dataclass(frozen=True)
+class GlobalResult:
+    """Result of :func:`fit_global`.
+
+    Attributes
+    ----------
+    parameters : (P,) float64, the model parameters q
+    rotation : (3, 3), translation : (3,) mm, rigid pose (model -> camera)
+    coarse_vertices : (Nc, 3) float64, mm, model frame, ``T(q; e)``
+    rms : float, mm, point-to-plane RMS of the inliers
+    inlier_fraction : float
+    n_iter : int
+    converged : bool, ``|q_dot|`` fell below the tolerance
+    """
+
+    parameters: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    coarse_vertices: np.ndarray
+    rms: float
+    inlier_fraction: float
+    n_iter: int
+    converged: bool
+
+
+def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, rotation: np.ndarray,
+               translation: np.ndarray, site_matrix: sp.csr_matrix, site_detail: np.ndarray,
+               site_weights: np.ndarray | None = None, site_normals: np.ndarray | None = None,
+               max_iter: int = 15, step: float = 1.0, max_distance: float = 8.0, huber_mm: float = 1.0,
+               tol: float = 1e-3, rigid: bool = True, levenberg: float = 1e-3, exact: bool = False) -> GlobalResult:
+    """Track the global parameters (and rigid pose) of the face model onto a scan.
+
+    Parameters
+    ----------
+    model : FaceModel
+    surface : ScanSurface
+    parameters : (P,) float, initial q (the previous frame's)
+    rotation, translation : initial rigid pose (from the rigid ICP stage)
+    site_matrix : (K, Nc) sparse, the rows of the subdivision matrix of the
+        sites where model points are taken
+    site_detail : (K, 3) float, the fine detail offsets at those sites
+    site_weights : (K,) float, optional prior weight per site
+    site_normals : (K, 3) float, optional model normals (model frame) for
+        the normal-compatibility rejection
+    max_iter : int, Euler steps at most
+    step : float, lambda
+    max_distance : float, mm, farther pairs are rejected
+    huber_mm : float
+    tol : float, convergence when ``|q_dot|`` (mm or rad, rigid part in
+        mm at 100 mm lever) is below it
+    rigid : bool, also update the rigid pose
+    levenberg : float, relative diagonal damping
+    exact : bool, closest points by the k-d tree (see :func:`closest_points`)
+
+    Returns
+    -------
+    GlobalResult
+    """
+    q = np.asarray(parameters, dtype=np.float64).copy()
+    r = np.asarray(rotation, dtype=np.float64).copy()
+    t = np.asarray(translation, dtype=np.float64).copy()
+    n_p = model.n_parameters
+    kappa = model.stiffness
+    lower, upper = model.lower, model.upper
+    k_sites = site_matrix.shape[0]
+    prior = np.ones(k_sites) if site_weights is None else np.asarray(site_weights, dtype=np.float64)
+    n_rigid = 6 if rigid else 0
+    converged = False
+    rms, inlier_fraction = np.inf, 0.0
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):
+        ev = model.evaluate(q)
+        s = np.asarray(site_matrix @ ev.vertices) + site_detail
+        js = np.asarray(site_matrix @ ev.jacobian.reshape(ev.jacobian.shape[0], -1)).reshape(k_sites, 3, n_p)
+        x = s @ r.T + t
+        xn = None if site_normals is None else site_normals @ r.T
+        c = closest_points(surface, x, xn, max_distance=max_distance, exact=exact)
+        ok = c.valid
+        if ok.sum() < n_p + 6:
+            break
+        res = -c.signed_distance
+        w = prior * huber_weights(res, huber_mm) * ok
+        n = c.normals
+        jx = np.einsum("ij,kjp->kip", r, js)  # d x / d q in the camera frame
+        cols = [np.einsum("ki,kip->kp", n, jx)]
+        if rigid:
+            centroid = (w[:, None] * x).sum(0) / w.sum()
+            cols = [np.cross(x - centroid, n), n] + cols
+        a = np.concatenate(cols, axis=1)
+        aw = a * w[:, None]
+        h = aw.T @ a
+        damping = np.zeros(n_rigid + n_p)
+        damping[n_rigid:] = kappa
+        # Generalized force (sum J^T f) plus the internal elastic force.
+        force = aw.T @ res
+        force[n_rigid:] -= kappa * q
+        m = h + np.diag(damping + levenberg * np.diag(h).mean() * 1e-2 + 1e-9)
+        q_dot = np.linalg.solve(m, force)
+        q = np.clip(q + step * q_dot[n_rigid:], lower, upper)
+        if rigid:
+            dr = rotation_from_vector(step * q_dot[:3])
+            r = dr @ r
+            t = dr @ (t - centroid) + centroid + step * q_dot[3:6]
+        rms = float(np.sqrt((w * res ** 2).sum() / max(w.sum(), 1e-12)))
+        inlier_fraction = float(ok.sum() / k_sites)
+        speed = np.abs(q_dot[n_rigid:]).max() if n_p else 0.0
+        if rigid:
+            speed = max(speed, np.linalg.norm(q_dot[:3]) * 100.0, np.linalg.norm(q_dot[3:6]))
+        if speed < tol:
+            converged = True
+            break
+    coarse = model.coarse(q)
+    return GlobalResult(parameters=q, rotation=r, translation=t, coarse_vertices=coarse, rms=rms,
+                        inlier_fraction=inlier_fraction, n_iter=n_iter, converged=converged)

@@ -1,0 +1,471 @@
+"""The per-frame hierarchy: rigid ICP -> global model -> subdivision -> local FFD.
+
+First frame (:meth:`Tracker.initialize`): the landmarks give a similarity
+(Umeyama, with scale) of the template onto the scan; rigid ICP and the global
+model refine it; the fine mesh is registered by the multilevel B-spline FFD
+with the landmark correspondences as very stiff feature constraints. The
+registered fine mesh becomes the subject's rest shape: its least-squares
+coarse mesh ``e`` (``subdivision @ e`` closest to it) carries the global
+parameters, and what the coarse mesh can't hold is kept as fine detail.
+
+Every later frame (:meth:`Tracker.track`): robust rigid ICP of the previous
+frame's model; global tracking of the parameters and pose; the coarse result,
+subdivided, initializes the fine mesh; the local FFD registers it. Each frame
+starts from the model (parameters and pose) of the last good frame, not from
+the previous local deformation, so local errors don't accumulate.
+
+A frame whose residual is far above its neighbours' (or with too few
+inliers) is re-run from the rigid stage with a wider search from the neutral
+parameters; if that doesn't bring it back it is flagged ``failed``, its
+vertices are NaN, and the next frame starts from the last good one.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Mapping, Sequence
+
+import numpy as np
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
+
+from tracker.model.deformation import DEFAULT_PARAMETERS, FaceModel, build_face_model
+from tracker.model.mesh import subdivide, vertex_normals
+from tracker.model.template import FaceTemplate, generic_face
+from tracker.registration.ffd import local_registration
+from tracker.registration.global_fit import fit_global
+from tracker.registration.rigid import rigid_icp, umeyama
+from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
+
+__all__ = ["TrackerConfig", "FrameResult", "Tracker", "LandmarkError", "track_sequence", "TrackingResult"]
+
+
+class LandmarkError(ValueError):
+    """First-frame landmarks that can't initialise tracking."""
+
+
+class TrackerConfig(BaseModel):
+    """Settings of the hierarchical tracker (mm unless said otherwise)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    scan_stride: PositiveInt = Field(2, description="keep every n-th scan pixel (2: ~1 mm from the rig's 0.5 mm)")
+    roi_margin_mm: PositiveFloat = Field(25.0, description="scan points kept around the predicted face")
+    rigid_iterations: PositiveInt = 20
+    rigid_max_distance_mm: PositiveFloat = 10.0
+    rigid_trim: float = Field(0.85, gt=0.0, le=1.0)
+    global_iterations: PositiveInt = 10
+    global_max_distance_mm: PositiveFloat = 8.0
+    global_tol: PositiveFloat = 2e-3
+    local_spacings_mm: tuple[PositiveFloat, ...] = (16.0, 8.0, 4.0)
+    local_iterations: tuple[PositiveInt, ...] = (2, 2, 2)
+    local_band_mm: tuple[PositiveFloat, ...] = (5.0, 3.0, 2.0)
+    local_alpha: float = Field(0.05, ge=0.0)
+    init_spacings_mm: tuple[PositiveFloat, ...] = (40.0, 20.0, 10.0, 5.0, 2.5)
+    init_iterations: tuple[PositiveInt, ...] = (4, 4, 4, 4, 4)
+    init_band_mm: tuple[PositiveFloat, ...] = (25.0, 12.0, 6.0, 3.0, 2.0)
+    feature_beta: PositiveFloat = Field(30.0, description="weight of a landmark against one data sample")
+    landmark_max_distance_mm: PositiveFloat = Field(5.0, description="a landmark farther from the scan is rejected")
+    min_landmarks: PositiveInt = 6
+    failure_factor: PositiveFloat = Field(2.0, description="fail when the residual exceeds this many times the median")
+    failure_excess_mm: PositiveFloat = Field(0.15, description="... and exceeds the median by at least this")
+    failure_abs_mm: PositiveFloat = Field(1.5, description="fail above this residual whatever the history")
+    failure_min_inliers: float = Field(0.5, gt=0.0, le=1.0)
+    failure_inlier_ratio: float = Field(0.85, gt=0.0, le=1.0, description="fail below this share of the median inliers")
+    failure_motion_mm: PositiveFloat = Field(15.0, description="fail when the mesh jumps farther in one frame")
+    failure_window: PositiveInt = 10
+    global_rigid: bool = Field(False, description="refine the rigid pose with the global parameters")
+    mobile_weight: float = Field(0.0, ge=0.0, le=1.0, description="rigid-ICP weight of mouth, jaw, cheeks, brows")
+
+
+@dataclass(frozen=True, eq=False)
+class FrameResult:
+    """The tracker's result for one frame.
+
+    Attributes
+    ----------
+    index : int, frame number
+    fine_vertices : (Nf, 3) float32, mm, camera frame (NaN when ``failed``)
+    coarse_vertices : (Nc, 3) float32, mm, camera frame, the global model's
+    parameters : (P,) float64, the global parameters q
+    rotation : (3, 3), translation : (3,) mm, rigid pose (model -> camera)
+    residual_rms_mm : float, RMS point-to-plane distance of the fine mesh's
+        samples to the scan (in the narrow band)
+    inlier_fraction : float, samples with a valid correspondence
+    timing_ms : Mapping[str, float], per stage: scan, rigid, global, fine,
+        local, total
+    converged : Mapping[str, bool], per stage
+    recovered : bool, the frame failed the check and a re-run fixed it
+    failed : bool, the frame could not be tracked (see ``message``)
+    message : str
+    """
+
+    index: int
+    fine_vertices: np.ndarray
+    coarse_vertices: np.ndarray
+    parameters: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    residual_rms_mm: float
+    inlier_fraction: float
+    timing_ms: Mapping[str, float]
+    converged: Mapping[str, bool]
+    recovered: bool = False
+    failed: bool = False
+    message: str = ""
+
+
+@dataclass(frozen=True, eq=False)
+class TrackingResult:
+    """A tracked sequence: ``frames`` and the fine mesh's ``faces`` (F, 3) int64."""
+
+    frames: tuple[FrameResult, ...]
+    faces: np.ndarray
+    parameter_names: tuple[str, ...] = ()
+
+    @property
+    def vertices(self) -> np.ndarray:
+        """(T, Nf, 3) float32, mm, camera frame (NaN rows for failed frames)."""
+        return np.stack([f.fine_vertices for f in self.frames])
+
+
+@dataclass
+class _State:
+    q: np.ndarray
+    rotation: np.ndarray
+    translation: np.ndarray
+    fine: np.ndarray  # camera frame, last good
+    history: deque = field(default_factory=lambda: deque(maxlen=10))
+    inliers: deque = field(default_factory=lambda: deque(maxlen=10))
+
+
+def _check_landmarks(landmarks, template: FaceTemplate, min_landmarks: int) -> dict[int, np.ndarray]:
+    if landmarks is None or len(landmarks) == 0:
+        raise LandmarkError("landmarks: expected the first frame's iBUG-68 landmarks (number -> [x, y, z] mm), "
+                            "got none")
+    out = {}
+    for key, value in landmarks.items():
+        try:
+            number = int(key)
+        except (TypeError, ValueError) as exc:
+            raise LandmarkError(f"landmarks: expected iBUG numbers 1..68 as keys, got {key!r}") from exc
+        if not 1 <= number <= 68:
+            raise LandmarkError(f"landmarks: expected iBUG numbers 1..68, got {number}")
+        p = np.asarray(value, dtype=np.float64)
+        if p.shape != (3,) or not np.all(np.isfinite(p)):
+            raise LandmarkError(f"landmarks: landmark {number}: expected finite [x, y, z] in mm, got {value!r}")
+        if number in template.landmarks:
+            out[number] = p
+    if len(out) < min_landmarks:
+        raise LandmarkError(f"landmarks: expected at least {min_landmarks} landmarks the template "
+                            f"{template.name!r} has, got {len(out)} ({sorted(out)})")
+    return out
+
+
+class Tracker:
+    """The hierarchical face tracker.
+
+    Parameters
+    ----------
+    template : FaceTemplate, optional (the generic face)
+    config : TrackerConfig, optional
+    parameters : sequence of ParameterSpec, optional
+
+    Examples
+    --------
+    >>> tracker = Tracker()                                  # doctest: +SKIP
+    >>> first = tracker.initialize(xyz0, landmarks)          # doctest: +SKIP
+    >>> results = [tracker.track(xyz) for xyz in scans[1:]]  # doctest: +SKIP
+    """
+
+    def __init__(self, template: FaceTemplate | None = None, config: TrackerConfig | None = None,
+                 parameters=DEFAULT_PARAMETERS) -> None:
+        self.template = generic_face() if template is None else template
+        self.config = TrackerConfig() if config is None else config
+        self._parameters = tuple(parameters)
+        self.model: FaceModel = build_face_model(self.template, self._parameters)
+        nc = self.template.n_coarse
+        s = self.template.subdivision
+        self._site_matrix = s[:nc].tocsr()
+        self._n_level1 = subdivide(self.template.coarse_faces, nc, 1).matrix.shape[0] if s.shape[0] > nc else nc
+        names = self.template.region_names
+        mobile = {"upper_lip", "lower_lip", "jaw", "cheek_right", "cheek_left", "brow_right", "brow_left",
+                  "eyelid_right", "eyelid_left"}
+        mob = np.array([names[k] in mobile for k in self.template.region_labels])
+        self._rigid_weights = np.where(mob, self.config.mobile_weight, 1.0)
+        self._state: _State | None = None
+        self._frame = 0
+
+    # -- helpers ---------------------------------------------------------------------------------------------
+    @property
+    def initialized(self) -> bool:
+        return self._state is not None
+
+    def _prepare(self, xyz, texture, roi) -> ScanSurface:
+        return prepare_scan(xyz, texture, stride=self.config.scan_stride, roi=roi)
+
+    def _roi(self, vertices: np.ndarray):
+        m = self.config.roi_margin_mm
+        return vertices.min(axis=0) - m, vertices.max(axis=0) + m
+
+    def _sites(self, model: FaceModel, q: np.ndarray):
+        ev = model.evaluate(q, with_jacobian=False)
+        nc = self.template.n_coarse
+        s = np.asarray(self._site_matrix @ ev.vertices) + model.detail[:nc]
+        return s
+
+    def _site_normals(self, model: FaceModel, q: np.ndarray) -> np.ndarray:
+        fine = model.fine(q)
+        return vertex_normals(fine, self.template.fine_faces)[: self.template.n_coarse]
+
+    def _residual(self, surface: ScanSurface, fine_cam: np.ndarray):
+        idx = np.arange(self._n_level1)
+        c = closest_points(surface, fine_cam[idx], max_distance=3.0)
+        ok = c.valid & (np.abs(c.signed_distance) < 2.0)
+        rms = float(np.sqrt(np.mean(c.signed_distance[ok] ** 2))) if ok.any() else np.inf
+        return rms, float(ok.mean())
+
+    # -- first frame ------------------------------------------------------------------------------------------
+    def initialize(self, xyz, landmarks: Mapping, texture=None) -> FrameResult:
+        """Register the template to the first scan and make it the subject's rest shape.
+
+        Parameters
+        ----------
+        xyz : (H, W, 3) organized scan or (N, 3) points, mm, camera frame
+        landmarks : mapping iBUG number (int or str, 1-based) -> [x, y, z] mm
+            on the first scan; numbers the template lacks are ignored.
+        texture : optional scan texture
+
+        Returns
+        -------
+        FrameResult (index 0)
+
+        Raises
+        ------
+        LandmarkError
+            Too few usable landmarks, or landmarks off the scan's surface.
+        ScanError
+            An empty or tiny scan.
+        """
+        cfg = self.config
+        t_start = time.perf_counter()
+        lm = _check_landmarks(landmarks, self.template, cfg.min_landmarks)
+        numbers = sorted(lm)
+        targets = np.stack([lm[n] for n in numbers])
+        margin = 70.0
+        surface = self._prepare(xyz, texture, (targets.min(0) - margin, targets.max(0) + margin))
+        d = closest_points(surface, targets, max_distance=np.inf, exact=True).distance
+        off = [n for n, dd in zip(numbers, d) if dd > cfg.landmark_max_distance_mm]
+        if off:
+            raise LandmarkError(f"landmarks: expected points on the scan's surface (within "
+                                f"{cfg.landmark_max_distance_mm} mm), landmarks {off} are "
+                                f"{np.round(d[[numbers.index(n) for n in off]], 1).tolist()} mm away")
+        t_scan = time.perf_counter()
+        fine_idx = self.template.landmark_indices(numbers)
+        generic_fine = self.model.fine_rest
+        try:
+            sim = umeyama(generic_fine[fine_idx], targets, with_scale=True)
+        except ValueError as exc:
+            raise LandmarkError(f"landmarks: {exc}") from exc
+        if not 0.6 < sim.scale < 1.6:
+            raise LandmarkError(f"landmarks: the template fits them only at scale {sim.scale:.2f} (expected about 1): "
+                                "are the numbers right and in mm?")
+        # The scaled template is the starting rest shape.
+        model = build_face_model(self.template, self._parameters, rest=self.template.coarse_vertices * sim.scale)
+        q = np.zeros(model.n_parameters)
+        sites = self._sites(model, q)
+        icp = rigid_icp(surface, sites, rotation=sim.rotation, translation=sim.translation,
+                        max_iter=20, max_distance=25.0, trim=0.8, exact=True)
+        t_rigid = time.perf_counter()
+        nc = self.template.n_coarse
+        glob = fit_global(model, surface, q, icp.rotation, icp.translation, self._site_matrix,
+                          model.detail[:nc], max_iter=20, max_distance=15.0, tol=cfg.global_tol, exact=True)
+        t_global = time.perf_counter()
+        fine_model = np.asarray(self.template.subdivision @ glob.coarse_vertices) + model.detail
+        fine_cam = fine_model @ glob.rotation.T + glob.translation
+        t_fine = time.perf_counter()
+        local = local_registration(surface, fine_cam, None, cfg.init_spacings_mm, cfg.init_iterations,
+                                   cfg.local_alpha, cfg.init_band_mm, feature_index=fine_idx,
+                                   feature_targets=targets, beta=cfg.feature_beta, exact=True)
+        local = local_registration(surface, local.vertices, None, (4.0, 2.0), (3, 3), cfg.local_alpha,
+                                   (2.0, 1.5), feature_index=fine_idx, feature_targets=targets,
+                                   beta=cfg.feature_beta)
+        t_local = time.perf_counter()
+        # The subject's rest shape in the model frame.
+        rot, tr = glob.rotation, glob.translation
+        fine_rest = (local.vertices - tr) @ rot
+        s = self.template.subdivision
+        sts = (s.T @ s).tocsc() + sp.identity(nc, format="csc") * 1e-8
+        coarse_rest = spla.splu(sts).solve(np.asarray(s.T @ fine_rest))
+        detail = fine_rest - np.asarray(s @ coarse_rest)
+        self.model = build_face_model(self.template, self._parameters, rest=coarse_rest, detail=detail)
+        q0 = np.zeros(self.model.n_parameters)
+        rms, inl = self._residual(surface, local.vertices)
+        self._state = _State(q=q0, rotation=rot, translation=tr, fine=local.vertices.copy())
+        self._state.history = deque([rms], maxlen=cfg.failure_window)
+        self._state.inliers = deque([inl], maxlen=cfg.failure_window)
+        self._frame = 1
+        t_end = time.perf_counter()
+        timing = {"scan": t_scan - t_start, "rigid": t_rigid - t_scan, "global": t_global - t_rigid,
+                  "fine": t_fine - t_global, "local": t_local - t_fine, "total": t_end - t_start}
+        coarse_cam = coarse_rest @ rot.T + tr
+        return FrameResult(index=0, fine_vertices=local.vertices.astype(np.float32),
+                           coarse_vertices=coarse_cam.astype(np.float32), parameters=q0, rotation=rot,
+                           translation=tr, residual_rms_mm=rms, inlier_fraction=inl,
+                           timing_ms=MappingProxyType({k: 1e3 * v for k, v in timing.items()}),
+                           converged=MappingProxyType({"rigid": icp.converged, "global": glob.converged,
+                                                       "local": local.converged}))
+
+    # -- later frames -----------------------------------------------------------------------------------------
+    def _attempt(self, surface: ScanSurface, q, rotation, translation, wide: bool, stages=("rigid", "global", "local")):
+        cfg = self.config
+        model = self.model
+        nc = self.template.n_coarse
+        t0 = time.perf_counter()
+        converged = {}
+        if "rigid" in stages:
+            sites = self._sites(model, q)
+            icp = rigid_icp(surface, sites, rotation=rotation, translation=translation, weights=self._rigid_weights,
+                            max_iter=cfg.rigid_iterations * (3 if wide else 1),
+                            max_distance=cfg.rigid_max_distance_mm * (2.5 if wide else 1.0), trim=cfg.rigid_trim)
+            rotation, translation = icp.rotation, icp.translation
+            converged["rigid"] = icp.converged
+        t1 = time.perf_counter()
+        if "global" in stages:
+            glob = fit_global(model, surface, q, rotation, translation, self._site_matrix, model.detail[:nc],
+                              max_iter=cfg.global_iterations * (2 if wide else 1),
+                              max_distance=cfg.global_max_distance_mm * (2.0 if wide else 1.0), tol=cfg.global_tol,
+                              rigid=cfg.global_rigid)
+            q, rotation, translation = glob.parameters, glob.rotation, glob.translation
+            converged["global"] = glob.converged
+        t2 = time.perf_counter()
+        coarse = model.coarse(q)
+        fine_model = np.asarray(self.template.subdivision @ coarse) + model.detail
+        fine_cam = fine_model @ rotation.T + translation
+        t3 = time.perf_counter()
+        if "local" in stages:
+            local = local_registration(surface, fine_cam, np.arange(self._n_level1), cfg.local_spacings_mm,
+                                       cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm)
+            fine_cam = local.vertices
+            converged["local"] = local.converged
+        t4 = time.perf_counter()
+        rms, inl = self._residual(surface, fine_cam)
+        t5 = time.perf_counter()
+        timing = {"rigid": t1 - t0, "global": t2 - t1, "fine": t3 - t2, "local": t4 - t3, "residual": t5 - t4}
+        return dict(q=q, rotation=rotation, translation=translation, coarse=coarse @ rotation.T + translation,
+                    fine=fine_cam, rms=rms, inliers=inl, timing=timing, converged=converged)
+
+    def _is_bad(self, rms: float, inliers: float, fine: np.ndarray | None = None) -> bool:
+        cfg = self.config
+        st = self._state
+        if not np.isfinite(rms) or rms > cfg.failure_abs_mm or inliers < cfg.failure_min_inliers:
+            return True
+        if fine is not None and np.linalg.norm(fine.mean(axis=0) - st.fine.mean(axis=0)) > cfg.failure_motion_mm:
+            return True
+        med = float(np.median(st.history))
+        med_in = float(np.median(st.inliers))
+        return ((rms > cfg.failure_factor * med and rms > med + cfg.failure_excess_mm)
+                or inliers < cfg.failure_inlier_ratio * med_in)
+
+    def track(self, xyz, texture=None, stages: Sequence[str] = ("rigid", "global", "local")) -> FrameResult:
+        """Track one scan (the frame after the previous call).
+
+        Parameters
+        ----------
+        xyz : (H, W, 3) organized scan or (N, 3) points, mm, camera frame
+        texture : optional
+        stages : the stages to run, a subset of ("rigid", "global", "local")
+            (for ablations: ("rigid", "global") is "global only",
+            ("rigid", "local") is "local only")
+
+        Returns
+        -------
+        FrameResult
+            ``failed`` (with NaN vertices and a ``message``) for a scan that
+            can't be used or a fit that the recovery couldn't bring back.
+        """
+        if self._state is None:
+            raise RuntimeError("track: call initialize() with the first frame and its landmarks first")
+        unknown = set(stages) - {"rigid", "global", "local"}
+        if unknown:
+            raise ValueError(f"stages: expected a subset of ('rigid', 'global', 'local'), got {sorted(unknown)}")
+        st = self._state
+        index = self._frame
+        self._frame += 1
+        t_start = time.perf_counter()
+        nan_fine = np.full((self.template.n_fine, 3), np.nan, dtype=np.float32)
+        nan_coarse = np.full((self.template.n_coarse, 3), np.nan, dtype=np.float32)
+        try:
+            surface = self._prepare(xyz, texture, self._roi(st.fine))
+        except ScanError as exc:
+            return FrameResult(index=index, fine_vertices=nan_fine, coarse_vertices=nan_coarse,
+                               parameters=st.q.copy(), rotation=st.rotation, translation=st.translation,
+                               residual_rms_mm=np.inf, inlier_fraction=0.0,
+                               timing_ms=MappingProxyType({"total": 1e3 * (time.perf_counter() - t_start)}),
+                               converged=MappingProxyType({}), failed=True, message=f"scan rejected: {exc}")
+        t_scan = time.perf_counter() - t_start
+        res = self._attempt(surface, st.q, st.rotation, st.translation, wide=False, stages=stages)
+        recovered = failed = False
+        message = ""
+        if self._is_bad(res["rms"], res["inliers"], res["fine"]):
+            first = res
+            retry = self._attempt(surface, np.zeros_like(st.q), st.rotation, st.translation, wide=True,
+                                  stages=tuple(stages))
+            res = retry if retry["rms"] < first["rms"] or not np.isfinite(first["rms"]) else first
+            for k, v in first["timing"].items():
+                res["timing"][k] = res["timing"][k] + v if res is retry else v
+            if self._is_bad(res["rms"], res["inliers"], res["fine"]):
+                failed = True
+                message = (f"fit rejected: residual {res['rms']:.2f} mm, inliers {res['inliers']:.2f} "
+                           f"(recent median {np.median(st.history):.2f} mm); re-run from the rigid stage "
+                           "did not recover")
+            else:
+                recovered = True
+                message = f"recovered: first fit's residual was {first['rms']:.2f} mm"
+        timing = {"scan": t_scan, **res["timing"]}
+        timing["total"] = time.perf_counter() - t_start
+        if not failed:
+            st.q, st.rotation, st.translation = res["q"], res["rotation"], res["translation"]
+            st.fine = res["fine"]
+            st.history.append(res["rms"])
+            st.inliers.append(res["inliers"])
+        fine = nan_fine if failed else res["fine"].astype(np.float32)
+        coarse = nan_coarse if failed else res["coarse"].astype(np.float32)
+        return FrameResult(index=index, fine_vertices=fine, coarse_vertices=coarse, parameters=res["q"].copy(),
+                           rotation=res["rotation"], translation=res["translation"], residual_rms_mm=res["rms"],
+                           inlier_fraction=res["inliers"],
+                           timing_ms=MappingProxyType({k: 1e3 * v for k, v in timing.items()}),
+                           converged=MappingProxyType(dict(res["converged"])), recovered=recovered, failed=failed,
+                           message=message)
+
+
+def track_sequence(scans: Sequence, landmarks: Mapping, template: FaceTemplate | None = None,
+                   config: TrackerConfig | None = None, textures: Sequence | None = None,
+                   stages: Sequence[str] = ("rigid", "global", "local")) -> TrackingResult:
+    """Track a sequence of scans (the first one with its landmarks).
+
+    Parameters
+    ----------
+    scans : sequence of (H, W, 3) organized scans or (N, 3) point clouds, mm
+    landmarks : mapping iBUG number -> [x, y, z] mm on the first scan
+    template, config : optional
+    textures : optional sequence of textures, one per scan
+    stages : stages per later frame (see :meth:`Tracker.track`)
+
+    Returns
+    -------
+    TrackingResult
+    """
+    if len(scans) == 0:
+        raise ValueError("scans: expected at least one scan, got none")
+    tracker = Tracker(template, config)
+    tex = [None] * len(scans) if textures is None else list(textures)
+    frames = [tracker.initialize(scans[0], landmarks, tex[0])]
+    for k in range(1, len(scans)):
+        frames.append(tracker.track(scans[k], tex[k], stages=stages))
+    return TrackingResult(frames=tuple(frames), faces=tracker.template.fine_faces,
+                          parameter_names=tracker.model.names)

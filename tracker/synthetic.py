@@ -1,0 +1,373 @@
+"""Synthetic subjects and scans with ground truth, for tests and benchmarks.
+
+Subjects are the parametric faces of :mod:`rig.sim.face` (other shapes than the
+tracker's generic face: identity variation), performing expression sequences
+(smile, raised brows, jaw open and mixtures; :func:`rig.sim.face.expression_displacement`,
+displacement fields that the tracker's own parameters can't reproduce exactly)
+under rigid head motion (up to +-10 degrees and +-20 mm). Markers are points
+on the skin (``SurfacePoints``, triangle + barycentric) with their true
+trajectories.
+
+Scans come two ways:
+
+- :meth:`SyntheticSequence.scan`: fast direct sampling. The rig camera's
+  rays (pinhole of the default calibration: 640x480, f = 1600 px, so 0.5 mm per
+  pixel at 800 mm; lens distortion left out, it only moves the samples) are
+  cast on the mesh; a hit gets Gaussian noise of 0.2 mm along the ray;
+  grazing surfaces (incidence beyond 78 degrees), a few random holes and the
+  image border drop points as in a real scan. Seeded per frame.
+- :meth:`SyntheticSequence.fringe_scan`: the full simulated rig (render the three fringe images,
+  decode them with :mod:`rig.decode`), when those modules are available.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+
+import numba
+import numpy as np
+
+from rig.sim.face import FaceIdentity, FaceMesh, SurfacePoints, expression_displacement, face_mesh
+
+__all__ = [
+    "SyntheticScan",
+    "SyntheticSequence",
+    "EXPRESSION_KINDS",
+    "MARKER_NAMES",
+    "make_sequence",
+    "sample_scan",
+    "default_camera_matrix",
+]
+
+EXPRESSION_KINDS = ("neutral", "smile", "brows_up", "jaw_open", "mixed")
+
+#: Skin markers: the paper's (mouth corner, upper mouth, cheek, nose tip) and more.
+MARKER_NAMES = ("mouth_corner_left", "mouth_corner_right", "upper_mouth", "lower_lip", "cheek_left",
+                "cheek_right", "nose_tip", "chin", "brow_left", "forehead", "nose_bridge")
+
+#: Head-frame point placed on the optical axis at the working distance.
+_FACE_CENTRE = np.array([0.0, 5.0, 0.0])
+WORKING_DISTANCE_MM = 800.0
+
+
+def default_camera_matrix() -> np.ndarray:
+    """(3, 3) the simulated rig's camera matrix (f = 1600 px, 640x480)."""
+    return np.array([[1600.0, 0.0, 322.5], [0.0, 1600.0, 237.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticScan:
+    """An organized scan with what produced it.
+
+    Attributes
+    ----------
+    xyz : (H, W, 3) float32, mm, camera frame, NaN where invalid
+    texture : (H, W) float32 in [0, 1], NaN where nothing was hit
+    triangle : (H, W) int32, hit triangle, -1 where none
+    """
+
+    xyz: np.ndarray
+    texture: np.ndarray
+    triangle: np.ndarray
+
+
+@numba.njit(cache=True)
+def _raycast(vertices, faces, fx, fy, cx, cy, width, height, depth, tri_id, bary):
+    for f in range(faces.shape[0]):
+        a = vertices[faces[f, 0]]
+        b = vertices[faces[f, 1]]
+        c = vertices[faces[f, 2]]
+        if a[2] <= 1.0 or b[2] <= 1.0 or c[2] <= 1.0:
+            continue
+        ua, va = fx * a[0] / a[2] + cx, fy * a[1] / a[2] + cy
+        ub, vb = fx * b[0] / b[2] + cx, fy * b[1] / b[2] + cy
+        uc, vc = fx * c[0] / c[2] + cx, fy * c[1] / c[2] + cy
+        u0 = max(int(np.ceil(min(ua, ub, uc))), 0)
+        u1 = min(int(np.floor(max(ua, ub, uc))), width - 1)
+        v0 = max(int(np.ceil(min(va, vb, vc))), 0)
+        v1 = min(int(np.floor(max(va, vb, vc))), height - 1)
+        if u0 > u1 or v0 > v1:
+            continue
+        e1 = b - a
+        e2 = c - a
+        for v in range(v0, v1 + 1):
+            for u in range(u0, u1 + 1):
+                dx = (u - cx) / fx
+                dy = (v - cy) / fy
+                # Moller-Trumbore with ray origin 0, direction (dx, dy, 1)
+                px = dy * e2[2] - 1.0 * e2[1]
+                py = 1.0 * e2[0] - dx * e2[2]
+                pz = dx * e2[1] - dy * e2[0]
+                det = e1[0] * px + e1[1] * py + e1[2] * pz
+                if abs(det) < 1e-12:
+                    continue
+                inv = 1.0 / det
+                tx, ty, tz = -a[0], -a[1], -a[2]
+                bu = (tx * px + ty * py + tz * pz) * inv
+                if bu < 0.0 or bu > 1.0:
+                    continue
+                qx = ty * e1[2] - tz * e1[1]
+                qy = tz * e1[0] - tx * e1[2]
+                qz = tx * e1[1] - ty * e1[0]
+                bv = (dx * qx + dy * qy + 1.0 * qz) * inv
+                if bv < 0.0 or bu + bv > 1.0:
+                    continue
+                t = (e2[0] * qx + e2[1] * qy + e2[2] * qz) * inv
+                if t > 0.0 and t < depth[v, u]:
+                    depth[v, u] = t
+                    tri_id[v, u] = f
+                    bary[v, u, 0] = 1.0 - bu - bv
+                    bary[v, u, 1] = bu
+                    bary[v, u, 2] = bv
+
+
+def sample_scan(vertices: np.ndarray, faces: np.ndarray, albedo: np.ndarray | None = None, rng=None,
+                camera_matrix: np.ndarray | None = None, image_size: tuple[int, int] = (640, 480),
+                depth_noise_mm: float = 0.2, n_holes: int = 2, max_incidence_deg: float = 78.0) -> SyntheticScan:
+    """Scan a mesh by casting the camera's rays (fast direct sampling).
+
+    Parameters
+    ----------
+    vertices : (V, 3) float, mm, camera frame (in front of the camera, z > 0)
+    faces : (F, 3) int, outward normals ``cross(v1 - v0, v2 - v0)``
+    albedo : (V,) float in [0, 1], optional (0.6 everywhere by default)
+    rng : seed or numpy Generator (noise and holes)
+    camera_matrix : (3, 3), default :func:`default_camera_matrix`
+    image_size : (width, height) pixels
+    depth_noise_mm : float, standard deviation of the noise along the ray
+    n_holes : int, random holes (3-10 px radius) in the face area
+    max_incidence_deg : float, points seen more obliquely are dropped
+
+    Returns
+    -------
+    SyntheticScan
+    """
+    rng = np.random.default_rng(rng)
+    v = np.ascontiguousarray(vertices, dtype=np.float64)
+    f = np.ascontiguousarray(faces, dtype=np.int64)
+    k = default_camera_matrix() if camera_matrix is None else np.asarray(camera_matrix, dtype=np.float64)
+    w, h = image_size
+    depth = np.full((h, w), np.inf)
+    tri = np.full((h, w), -1, dtype=np.int64)
+    bary = np.zeros((h, w, 3))
+    _raycast(v, f, k[0, 0], k[1, 1], k[0, 2], k[1, 2], w, h, depth, tri, bary)
+    hit = tri >= 0
+    uu, vv = np.meshgrid(np.arange(w), np.arange(h))
+    ray = np.stack([(uu - k[0, 2]) / k[0, 0], (vv - k[1, 2]) / k[1, 1], np.ones_like(uu, dtype=np.float64)], axis=2)
+    tri_safe = np.where(hit, tri, 0)
+    fa = f[tri_safe]
+    n = np.cross(v[fa[..., 1]] - v[fa[..., 0]], v[fa[..., 2]] - v[fa[..., 0]])
+    n /= np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-12)
+    ray_unit = ray / np.linalg.norm(ray, axis=2, keepdims=True)
+    cos_inc = -np.einsum("hwk,hwk->hw", n, ray_unit)
+    valid = hit & (cos_inc > np.cos(np.deg2rad(max_incidence_deg)))
+    noise = rng.normal(0.0, depth_noise_mm, size=(h, w)) if depth_noise_mm > 0 else np.zeros((h, w))
+    xyz = ray * np.where(valid, depth + noise, np.nan)[..., None]
+    if n_holes > 0 and valid.any():
+        rows, cols = np.nonzero(valid)
+        for _ in range(int(n_holes)):
+            j = rng.integers(len(rows))
+            radius = rng.uniform(3.0, 10.0)
+            hole = (uu - cols[j]) ** 2 + (vv - rows[j]) ** 2 < radius ** 2
+            xyz[hole] = np.nan
+            valid &= ~hole
+    alb = np.full(len(v), 0.6) if albedo is None else np.asarray(albedo, dtype=np.float64)
+    a = np.einsum("hwk,hwk->hw", alb[fa], bary)
+    texture = np.where(hit, a * np.clip(cos_inc, 0.0, 1.0), np.nan)
+    return SyntheticScan(xyz=xyz.astype(np.float32), texture=texture.astype(np.float32),
+                         triangle=np.where(valid, tri, -1).astype(np.int32))
+
+
+def _euler(yaw, pitch, roll) -> np.ndarray:
+    cy, sy = np.cos(yaw), np.sin(yaw)
+    cp, sp = np.cos(pitch), np.sin(pitch)
+    cr, sr = np.cos(roll), np.sin(roll)
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rx = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
+    rz = np.array([[cr, -sr, 0], [sr, cr, 0], [0, 0, 1]])
+    return ry @ rx @ rz
+
+
+def _smooth_path(n_frames: int, rng, amplitude: float, dims: int) -> np.ndarray:
+    """(n_frames, dims) smooth random path, each component within [-amplitude, amplitude], 0 at frame 0."""
+    t = np.arange(n_frames, dtype=np.float64)
+    out = np.zeros((n_frames, dims))
+    for d in range(dims):
+        for _ in range(2):
+            period = rng.uniform(60.0, 160.0)
+            phase = rng.uniform(0, 2 * np.pi)
+            out[:, d] += np.sin(2 * np.pi * t / period + phase) - np.sin(phase)
+        peak = np.abs(out[:, d]).max()
+        if peak > 0:
+            out[:, d] *= amplitude * rng.uniform(0.6, 1.0) / max(peak, 1.0)
+    return out
+
+
+def _expression_weights(kind: str, n_frames: int, period: int) -> list[dict[str, float]]:
+    if kind not in EXPRESSION_KINDS:
+        raise ValueError(f"kind: expected one of {EXPRESSION_KINDS}, got {kind!r}")
+    t = np.arange(n_frames, dtype=np.float64)
+    ramp = 0.5 * (1.0 - np.cos(2 * np.pi * t / period))
+    ramp2 = 0.5 * (1.0 - np.cos(2 * np.pi * t / period + np.pi / 2)) * (t > period / 4)
+    out = []
+    for k in range(n_frames):
+        if kind == "neutral":
+            out.append({})
+        elif kind == "mixed":
+            out.append({"smile": float(ramp[k]), "brows_up": float(ramp2[k]), "jaw_open": float(0.6 * ramp2[k])})
+        else:
+            out.append({kind: float(ramp[k])})
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class SyntheticSequence:
+    """A subject performing an expression sequence under head motion, with ground truth.
+
+    Attributes
+    ----------
+    face : FaceMesh, the neutral subject (head frame)
+    kind : str, one of :data:`EXPRESSION_KINDS`
+    weights : tuple of dict, expression weights per frame
+    rotations : (T, 3, 3), translations : (T, 3) mm
+        Head pose per frame: ``X_cam = R (X_head - head_center) + head_center + t``
+    marker_names : tuple of str
+    marker_points : SurfacePoints, the markers on the subject's mesh
+    seed : int, base seed of the scans' noise
+    """
+
+    face: FaceMesh
+    kind: str
+    weights: tuple
+    rotations: np.ndarray
+    translations: np.ndarray
+    marker_names: tuple
+    marker_points: SurfacePoints
+    seed: int
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.weights)
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def vertices(self, t: int) -> np.ndarray:
+        """(V, 3) float64, mm, camera frame: the subject at frame ``t``."""
+        if not 0 <= t < self.n_frames:
+            raise IndexError(f"t: expected a frame in [0, {self.n_frames - 1}], got {t}")
+        v = self.face.vertices
+        if self.weights[t]:
+            v = v + expression_displacement(self.face, self.weights[t])
+        c = self.face.head_center
+        return (v - c) @ self.rotations[t].T + c + self.translations[t]
+
+    @cached_property
+    def markers(self) -> np.ndarray:
+        """(T, M, 3) float64, mm, camera frame: the true marker trajectories."""
+        return np.stack([self.marker_points.positions(self.vertices(t), self.face.faces)
+                         for t in range(self.n_frames)])
+
+    def landmarks(self, t: int = 0, numbers=None, noise_mm: float = 0.0, rng=None) -> dict[int, list[float]]:
+        """True iBUG-68 landmarks at frame ``t`` (camera frame, mm), optionally with Gaussian noise."""
+        rng = np.random.default_rng(rng)
+        pts = self.face.landmark_array(self.vertices(t))
+        numbers = tuple(range(18, 69)) if numbers is None else tuple(numbers)
+        out = {}
+        for n in numbers:
+            p = pts[self.face.landmark_ids.index(n)]
+            if noise_mm > 0:
+                p = p + rng.normal(0.0, noise_mm, 3)
+            out[int(n)] = [float(c) for c in p]
+        return out
+
+    def scan(self, t: int, depth_noise_mm: float = 0.2, n_holes: int = 2) -> SyntheticScan:
+        """Direct-sampled scan of frame ``t`` (seeded by the sequence seed and ``t``)."""
+        return sample_scan(self.vertices(t), self.face.faces, self.face.albedo, rng=(self.seed, t),
+                           depth_noise_mm=depth_noise_mm, n_holes=n_holes)
+
+    def fringe_scan(self, t: int):
+        """Scan of frame ``t`` by the full simulated rig: render the fringes, decode them.
+
+        Returns
+        -------
+        SyntheticScan (``triangle`` all -1: the decoder doesn't know it)
+
+        Raises
+        ------
+        RuntimeError
+            When the simulated rig's renderer or the decoder isn't available.
+        """
+        try:
+            from rig.sim import render, scenes  # noqa: F401
+            from rig import scan  # noqa: F401
+        except ImportError as exc:
+            raise RuntimeError(f"fringe_scan: the simulated rig (rig.sim.render, rig.sim.scenes, rig.scan) is not "
+                               f"available: {exc}") from exc
+        raise RuntimeError("fringe_scan: the simulated rig exists but is not wired into tracker.synthetic yet; "
+                           "use scan() (direct sampling)")
+
+
+def _marker_xy(face: FaceMesh) -> np.ndarray:
+    lm = face.landmarks
+    xy = {
+        "mouth_corner_left": lm[55][:2],
+        "mouth_corner_right": lm[49][:2],
+        "upper_mouth": lm[52][:2],
+        "lower_lip": lm[58][:2],
+        "cheek_left": (lm[46][0], lm[46][1] + 24.0),
+        "cheek_right": (lm[37][0], lm[37][1] + 24.0),
+        "nose_tip": lm[31][:2],
+        "chin": (lm[9][0], lm[9][1] - 10.0),
+        "brow_left": lm[25][:2],
+        "forehead": (0.0, lm[28][1] - 35.0),
+        "nose_bridge": lm[28][:2],
+    }
+    return np.array([xy[n] for n in MARKER_NAMES], dtype=np.float64)
+
+
+def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: FaceIdentity | None = None,
+                  resolution_mm: float = 1.0, head_motion: bool = True, max_rotation_deg: float = 10.0,
+                  max_translation_mm: float = 20.0, period_frames: int = 60) -> SyntheticSequence:
+    """A synthetic subject performing an expression sequence.
+
+    Parameters
+    ----------
+    kind : one of :data:`EXPRESSION_KINDS`; the expression goes from neutral
+        to full and back every ``period_frames`` frames ("mixed": a smile with
+        raised brows and a half-open jaw out of phase).
+    n_frames : int
+    rng : seed or Generator: the identity (when not given), the head path and
+        the scans' noise
+    identity : FaceIdentity, optional (random by default)
+    resolution_mm : float, the subject mesh's resolution
+    head_motion : bool
+    max_rotation_deg, max_translation_mm : float, amplitude of the head motion
+    period_frames : int
+
+    Returns
+    -------
+    SyntheticSequence
+    """
+    if n_frames < 1:
+        raise ValueError(f"n_frames: expected at least 1, got {n_frames}")
+    rng = np.random.default_rng(rng)
+    idt = FaceIdentity.random(rng) if identity is None else identity
+    face = face_mesh(idt, resolution_mm)
+    weights = _expression_weights(kind, n_frames, period_frames)
+    if head_motion:
+        angles = np.deg2rad(_smooth_path(n_frames, rng, max_rotation_deg, 3))
+        shifts = _smooth_path(n_frames, rng, max_translation_mm, 3)
+    else:
+        angles = np.zeros((n_frames, 3))
+        shifts = np.zeros((n_frames, 3))
+    rotations = np.stack([_euler(*a) for a in angles])
+    place = np.array([0.0, 0.0, WORKING_DISTANCE_MM]) - _FACE_CENTRE
+    translations = shifts + place
+    # X_cam = R (X - c) + c + t: at frame 0 the face centre lands on the axis.
+    markers = face.surface_points(_marker_xy(face))
+    return SyntheticSequence(face=face, kind=kind, weights=tuple(weights), rotations=rotations,
+                             translations=translations, marker_names=MARKER_NAMES, marker_points=markers,
+                             seed=int(rng.integers(2 ** 31)))
