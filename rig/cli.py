@@ -3,6 +3,7 @@
 ``rig patterns``  write the projector images of one phase-shift set
 ``rig decode``    decode one set of camera images into a scan
 ``rig demo``      capture a simulated face, decode it, write the scan, print what it measured
+``rig devices``   list the rig's USB devices and their permissions
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 """
 
@@ -119,6 +120,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     p.add_argument("--seed", type=int, default=0, help="seed of the simulated camera noise")
     p.set_defaults(func=cmd_demo)
+
+    from rig.hardware.usb import add_devices_arguments, devices_command
+
+    p = sub.add_parser("devices", help="list the rig's USB devices and their permissions; reset a stuck projector")
+    add_devices_arguments(p)
+    p.set_defaults(func=devices_command)
 
     p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
     p.add_argument("what", choices=["decode"])
