@@ -69,6 +69,8 @@ def cmd_decode(args) -> int:
         raise CommandError(f"--out {out}: expected a .ply or .npz file name")
     images = np.stack(_checked_images([Path(p) for p in args.images]))
     scan = Decoder(calibration, spec).decode(images)
+    if not scan.status.ok:
+        raise CommandError("; ".join(scan.status.warnings) or "the images decode to no points")
     scan.save(out)
     print(scan.summary())
     return 0
@@ -136,12 +138,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from rig.calibration import CalibrationError
+    from rig.decode import DecodeError
     from rig.patterns import PatternSpecError
+    from rig.scan import ScanFileError
 
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (CommandError, CalibrationError, PatternSpecError) as exc:
+    except (CommandError, CalibrationError, PatternSpecError, DecodeError, ScanFileError) as exc:
         print(f"rig {args.command}: {exc}", file=sys.stderr)
         return 2
 

@@ -71,7 +71,8 @@ class MarkerSpec(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    center: tuple[float, float] = Field((456.0, 570.0), description="projector pixel (u, v) of the cross centre")
+    center: tuple[float, float] = Field((456.0, 570.0), description=(
+        "projector pixel (u, v) of the cross centre; in a PatternSpec it defaults to the projector's centre"))
     arm_length: Annotated[int, Field(ge=5, le=201, description="length of each bar, projector pixels (odd)")] = 33
     arm_width: Annotated[int, Field(ge=1, le=51, description="width of each bar, projector pixels (odd)")] = 5
     contrast: Annotated[float, Field(gt=0.1, lt=0.95, description="modulation inside the marker / outside")] = 0.5
@@ -93,6 +94,21 @@ class PatternSpec(BaseModel):
     offset: Annotated[float, Field(ge=0.0, le=1.0, description="average level, fraction of full scale")] = 0.5
     modulation: Annotated[float, Field(gt=0.0, le=0.5, description="fringe amplitude, fraction of full scale")] = 0.5
     marker: MarkerSpec | None = Field(default_factory=MarkerSpec)
+
+    @model_validator(mode="before")
+    @classmethod
+    def _centre_marker(cls, data):
+        """A marker without a centre sits at the projector's centre pixel."""
+        if not isinstance(data, dict):
+            return data
+        width = data.get("width", cls.model_fields["width"].default)
+        height = data.get("height", cls.model_fields["height"].default)
+        if not (isinstance(width, int) and isinstance(height, int)):
+            return data
+        marker = data.get("marker", {})
+        if isinstance(marker, dict) and "center" not in marker:
+            data = {**data, "marker": {**marker, "center": (float(width // 2), float(height // 2))}}
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> "PatternSpec":
@@ -160,7 +176,9 @@ def load_spec(path: str | Path | None) -> PatternSpec:
     try:
         return PatternSpec.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(f"{'.'.join(map(str, e['loc'])) or 'spec'}: {e['msg']}" for e in exc.errors())
+        problems = "; ".join(
+            (f"{'.'.join(map(str, e['loc']))}: " if e["loc"] else "") + e["msg"].removeprefix("Value error, ")
+            for e in exc.errors())
         raise PatternSpecError(f"pattern specification {path}: {problems}") from exc
 
 

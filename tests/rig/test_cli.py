@@ -1,0 +1,106 @@
+"""The ``rig`` command as a user runs it: patterns, decode, demo."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from rig.calibration import save_calibration
+from rig.cli import main
+from rig.decode import Decoder
+from rig.patterns import PatternSpec, fringe_patterns, unpack_dlpc350
+from rig.scan import load_scan
+from rig.sim.devices import SimulatedRig
+from rig.sim.scenes import plane_scene
+
+
+def test_patterns_writes_the_set_in_projection_order(tmp_path, capsys):
+    spec_file = tmp_path / "spec.yaml"
+    spec_file.write_text("pitch: 18\norientation: horizontal\nwidth: 640\nheight: 400\n")
+    assert main(["patterns", "--out", str(tmp_path / "p"), "--spec", str(spec_file),
+                 "--dlpc350", str(tmp_path / "frame.png")]) == 0
+    expected = fringe_patterns(PatternSpec(pitch=18, orientation="horizontal", width=640, height=400))
+    written = [cv2.imread(str(tmp_path / "p" / f"{k:02d}.png"), cv2.IMREAD_UNCHANGED) for k in range(3)]
+    assert sorted(p.name for p in (tmp_path / "p").iterdir()) == ["00.png", "01.png", "02.png"]
+    for k in range(3):
+        assert written[k].dtype == np.uint8 and written[k].shape == (400, 640)
+        np.testing.assert_array_equal(written[k], expected[k])
+    frame = cv2.imread(str(tmp_path / "frame.png"), cv2.IMREAD_COLOR)[..., ::-1]  # BGR on disk -> RGB
+    np.testing.assert_array_equal(unpack_dlpc350(np.ascontiguousarray(frame)), expected)
+    assert "3 patterns of 640x400" in capsys.readouterr().out
+
+
+def test_patterns_bad_spec_is_a_clear_error(tmp_path, capsys):
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text('{"pitch": -3}')
+    assert main(["patterns", "--out", str(tmp_path), "--spec", str(spec_file)]) == 2
+    assert "pitch" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def captured_plane(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("plane")
+    rig = SimulatedRig(plane_scene(distance=820.0, tilt_deg=(10.0, -15.0)), rng=3)
+    captured = rig.capture_set()
+    paths = []
+    for k, image in enumerate(captured.images):
+        paths.append(folder / f"cam_{k}.png")
+        cv2.imwrite(str(paths[-1]), image)
+    save_calibration(rig.calibration, folder / "cal.yaml")
+    return folder, paths, captured, rig.calibration
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".ply"])
+def test_decode_writes_what_the_decoder_measured(captured_plane, suffix, capsys):
+    folder, paths, captured, calibration = captured_plane
+    out = folder / f"scan{suffix}"
+    assert main(["decode", "--calibration", str(folder / "cal.yaml"), *map(str, paths), "--out", str(out)]) == 0
+    expected = Decoder(calibration, PatternSpec()).decode(captured.images)
+    loaded = load_scan(out)
+    if suffix == ".npz":
+        with np.load(out) as npz:
+            assert npz["xyz"].shape == (480, 640, 3) and npz["xyz"].dtype == np.float32
+            assert npz["texture"].shape == (480, 640) and npz["quality"].shape == (480, 640)
+            np.testing.assert_array_equal(np.isnan(npz["xyz"][..., 2]), ~expected.mask)
+    np.testing.assert_allclose(loaded.points, expected.points, atol=1e-4)
+    # The plane is where the simulator put it.
+    truth = captured.truth.xyz[expected.mask]
+    assert np.sqrt(np.mean(np.sum((loaded.points - truth) ** 2, axis=1))) < 0.2
+    assert "points" in capsys.readouterr().out
+
+
+def test_decode_bad_inputs_name_the_problem(captured_plane, tmp_path, capsys):
+    folder, paths, _, _ = captured_plane
+    cal = str(folder / "cal.yaml")
+    assert main(["decode", "--calibration", cal, *map(str, paths[:2]), "--out", str(tmp_path / "a.ply")]) == 2
+    assert "3" in capsys.readouterr().err
+    small = tmp_path / "small.png"
+    cv2.imwrite(str(small), np.zeros((10, 10), np.uint8))
+    assert main(["decode", "--calibration", cal, str(paths[0]), str(paths[1]), str(small),
+                 "--out", str(tmp_path / "b.ply")]) == 2
+    assert "same shape" in capsys.readouterr().err
+    assert main(["decode", "--calibration", cal, *map(str, paths), "--out", str(tmp_path / "c.txt")]) == 2
+    assert ".ply or .npz" in capsys.readouterr().err
+    assert main(["decode", "--calibration", str(tmp_path / "none.yaml"), *map(str, paths),
+                 "--out", str(tmp_path / "d.ply")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    dark = [tmp_path / f"dark{k}.png" for k in range(3)]
+    for p in dark:
+        cv2.imwrite(str(p), np.zeros((480, 640), np.uint8))
+    assert main(["decode", "--calibration", cal, *map(str, dark), "--out", str(tmp_path / "e.ply")]) == 2
+    assert "no usable fringes" in capsys.readouterr().err
+    assert not (tmp_path / "e.ply").exists()
+
+
+@pytest.mark.slow
+def test_demo_writes_a_sound_scan_of_the_face(tmp_path, capsys):
+    assert main(["demo", "--out", str(tmp_path)]) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["wrong_fringe_orders"] == 0
+    assert report["depth_rms_mm"] < 0.3
+    scan = load_scan(tmp_path / "scan.npz")
+    assert scan.mask.sum() == report["n_points"] > 50_000
+    for name in ("camera_00.png", "calibration.yaml", "spec.json", "scan.ply", "texture.png", "depth.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    assert "wrong fringe orders: 0" in capsys.readouterr().out
