@@ -32,13 +32,13 @@ ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "glo
              "local only": ("rigid", "local")}
 
 
-def _track(scans, landmarks, stages, config=None):
+def _track(scans, textures, landmarks, stages, config=None):
     tracker = Tracker(config=config)
     t0 = time.perf_counter()
-    frames = [tracker.initialize(scans[0], landmarks)]
+    frames = [tracker.initialize(scans[0], landmarks, textures[0])]
     init_ms = 1e3 * (time.perf_counter() - t0)
-    for s in scans[1:]:
-        frames.append(tracker.track(s, stages=stages))
+    for s, tex in zip(scans[1:], textures[1:]):
+        frames.append(tracker.track(s, tex, stages=stages))
     return tracker, frames, init_ms
 
 
@@ -88,16 +88,18 @@ def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed
     config = TrackerConfig()
     results = {"sequences": {}, "ablations": {}, "peers": {}}
     all_ms, all_err = [], []
-    abl = {k: {"ms": [], "err": []} for k in ABLATIONS if k != "full"}
+    abl = {k: {"ms": [], "err": [], "failed": 0} for k in ABLATIONS if k != "full"}
     first_seq = None
     for i, kind in enumerate(kinds):
         seq = make_sequence(kind, n_frames, rng=seed + i, period_frames=min(n_frames, 40))
-        scans = [seq.scan(t).xyz for t in range(n_frames)]
+        made = [seq.scan(t) for t in range(n_frames)]
+        scans = [m.xyz for m in made]
+        textures = [m.texture for m in made]
         landmarks = seq.landmarks(0)
         if first_seq is None:
             first_seq = (seq, scans, landmarks)
         for name, stages in ABLATIONS.items():
-            tracker, frames, init_ms = _track(scans, landmarks, stages, config)
+            tracker, frames, init_ms = _track(scans, textures, landmarks, stages, config)
             v = np.stack([f.fine_vertices for f in frames])
             err = marker_errors(v, tracker.template.fine_faces, seq.markers, seq.marker_names)
             ms = _stage_ms(frames)
@@ -118,12 +120,16 @@ def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed
             else:
                 abl[name]["ms"].append(ms["total"])
                 abl[name]["err"].append(err.error[1:])
-                log(f"{kind:9s} {name}: marker RMS {err.rms:.3f} mm, {ms['total']:.1f} ms/frame")
+                n_failed = int(sum(f.failed for f in frames))
+                abl[name]["failed"] += n_failed
+                log(f"{kind:9s} {name}: marker RMS {err.rms:.3f} mm, {ms['total']:.1f} ms/frame, "
+                    f"{n_failed} failed frames (left out of the RMS)")
     results["ms_per_frame"] = float(np.median(all_ms))
     results["marker_rms_mm"] = float(np.sqrt(np.nanmean(np.concatenate(all_err) ** 2)))
     for name, d in abl.items():
         results["peers"][name] = {"ms_per_frame": float(np.median(d["ms"])),
-                                  "marker_rms_mm": float(np.sqrt(np.nanmean(np.concatenate(d["err"]) ** 2)))}
+                                  "marker_rms_mm": float(np.sqrt(np.nanmean(np.concatenate(d["err"]) ** 2))),
+                                  "failed_frames": d["failed"]}
         results["ablations"][name] = results["peers"][name]
     if peers and peer_frames > 0:
         seq, scans, landmarks = first_seq

@@ -36,6 +36,7 @@ __all__ = [
     "EXPRESSION_KINDS",
     "MARKER_NAMES",
     "make_sequence",
+    "skin_albedo",
     "sample_scan",
     "default_camera_matrix",
 ]
@@ -209,7 +210,8 @@ def _expression_weights(kind: str, n_frames: int, period: int) -> list[dict[str,
         raise ValueError(f"kind: expected one of {EXPRESSION_KINDS}, got {kind!r}")
     t = np.arange(n_frames, dtype=np.float64)
     ramp = 0.5 * (1.0 - np.cos(2 * np.pi * t / period))
-    ramp2 = 0.5 * (1.0 - np.cos(2 * np.pi * t / period + np.pi / 2)) * (t > period / 4)
+    # the second ramp starts a quarter period later, from zero (a face doesn't jump)
+    ramp2 = 0.5 * (1.0 - np.cos(2 * np.pi * (t - period / 4) / period)) * (t > period / 4)
     out = []
     for k in range(n_frames):
         if kind == "neutral":
@@ -235,6 +237,9 @@ class SyntheticSequence:
     marker_names : tuple of str
     marker_points : SurfacePoints, the markers on the subject's mesh
     seed : int, base seed of the scans' noise
+    albedo : (V,) float64 in [0, 1] or None, the skin's albedo on the
+        subject's vertices (``face.albedo`` with fine skin texture, see
+        :func:`skin_albedo`; None: ``face.albedo``)
     """
 
     face: FaceMesh
@@ -245,7 +250,13 @@ class SyntheticSequence:
     marker_names: tuple
     marker_points: SurfacePoints
     seed: int
+    albedo: np.ndarray | None = None
     _cache: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def skin_albedo(self) -> np.ndarray:
+        """(V,) float64 in [0, 1], the albedo the scans see."""
+        return self.face.albedo if self.albedo is None else self.albedo
 
     @property
     def n_frames(self) -> int:
@@ -285,7 +296,7 @@ class SyntheticSequence:
 
     def scan(self, t: int, depth_noise_mm: float = 0.2, n_holes: int = 2) -> SyntheticScan:
         """Direct-sampled scan of frame ``t`` (seeded by the sequence seed and ``t``)."""
-        return sample_scan(self.vertices(t), self.face.faces, self.face.albedo, rng=(self.seed, t),
+        return sample_scan(self.vertices(t), self.face.faces, self.skin_albedo, rng=(self.seed, t),
                            depth_noise_mm=depth_noise_mm, n_holes=n_holes)
 
     def fringe_scan(self, t: int):
@@ -328,9 +339,41 @@ def _marker_xy(face: FaceMesh) -> np.ndarray:
     return np.array([xy[n] for n in MARKER_NAMES], dtype=np.float64)
 
 
+def skin_albedo(face: FaceMesh, contrast: float = 0.1, feature_mm: float = 1.2, rng=None) -> np.ndarray:
+    """The face's albedo with fine skin texture (freckles, pores: band-limited noise).
+
+    Real skin is not uniform: the synthetic face's albedo (brows, lips, eyes
+    and a slow variation) gets a multiplicative random pattern, Gaussian
+    noise on the mesh's vertex grid low-passed to ``feature_mm``, so the
+    scans' texture has detail everywhere on the skin, as a real one has.
+
+    Parameters
+    ----------
+    face : FaceMesh
+    contrast : float, relative standard deviation of the pattern (0: none)
+    feature_mm : float, mm, standard deviation of the low-pass (the grid is about 1 mm)
+    rng : seed or numpy Generator
+
+    Returns
+    -------
+    (V,) float64 in [0, 1]
+    """
+    from scipy.ndimage import gaussian_filter
+
+    if contrast < 0 or feature_mm <= 0:
+        raise ValueError(f"contrast, feature_mm: expected contrast >= 0 and feature_mm > 0, got {contrast}, "
+                         f"{feature_mm}")
+    rng = np.random.default_rng(rng)
+    rows, cols = face.grid_shape
+    noise = gaussian_filter(rng.normal(size=(rows, cols)), sigma=feature_mm, mode="wrap")
+    noise /= max(float(noise.std()), 1e-12)
+    return np.clip(face.albedo * (1.0 + contrast * noise.reshape(-1)), 0.0, 1.0)
+
+
 def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: FaceIdentity | None = None,
                   resolution_mm: float = 1.0, head_motion: bool = True, max_rotation_deg: float = 10.0,
-                  max_translation_mm: float = 20.0, period_frames: int = 60) -> SyntheticSequence:
+                  max_translation_mm: float = 20.0, period_frames: int = 60,
+                  skin_texture: float = 0.1) -> SyntheticSequence:
     """A synthetic subject performing an expression sequence.
 
     Parameters
@@ -346,6 +389,8 @@ def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: Face
     head_motion : bool
     max_rotation_deg, max_translation_mm : float, amplitude of the head motion
     period_frames : int
+    skin_texture : float, contrast of the fine skin texture added to the
+        face's albedo (:func:`skin_albedo`; 0: the face's own albedo only)
 
     Returns
     -------
@@ -368,6 +413,8 @@ def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: Face
     translations = shifts + place
     # X_cam = R (X - c) + c + t: at frame 0 the face centre lands on the axis.
     markers = face.surface_points(_marker_xy(face))
+    seed = int(rng.integers(2 ** 31))
+    albedo = skin_albedo(face, skin_texture, rng=(seed, 1)) if skin_texture > 0 else None
     return SyntheticSequence(face=face, kind=kind, weights=tuple(weights), rotations=rotations,
                              translations=translations, marker_names=MARKER_NAMES, marker_points=markers,
-                             seed=int(rng.integers(2 ** 31)))
+                             seed=seed, albedo=albedo)

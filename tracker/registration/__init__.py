@@ -21,10 +21,12 @@ from tracker.registration.surface import (
     closest_points,
     prepare_scan,
 )
+from tracker.registration.texture import TexturePyramid, TextureTerm, texture_pyramid, vertex_pixels
 
 __all__ = [
     "ControlLattice", "Correspondences", "FrameResult", "GlobalResult", "IcpResult", "LandmarkError",
     "LocalResult", "ScanError", "ScanSurface", "SimilarityTransform", "Tracker", "TrackerConfig",
     "TrackingResult", "closest_points", "control_lattice", "fit_global", "lattice_weights", "local_registration",
     "prepare_scan", "rigid_icp", "rotation_from_vector", "track_sequence", "umeyama",
+    "TexturePyramid", "TextureTerm", "texture_pyramid", "vertex_pixels",
 ]

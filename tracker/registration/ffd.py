@@ -41,6 +41,7 @@ import numba
 import numpy as np
 
 from tracker.registration.surface import ScanSurface, closest_points
+from tracker.registration.texture import TextureTerm, sample_texture, vertex_pixels
 
 __all__ = ["ControlLattice", "LatticeWeights", "LocalResult", "control_lattice", "lattice_weights",
            "evaluate_ffd", "local_registration"]
@@ -164,6 +165,67 @@ def _accumulate(base, w, target, omega, num, den):
                     den[bx + a, by + b, bz + c] += w2
 
 
+@numba.njit(cache=True, nogil=True)
+def _accumulate_texture(base, w, grad, rhs, gamma, num, mat):
+    """Photometric samples: ``mat += gamma w^2 g g^T`` (upper triangle, 6 entries xx xy xz yy yz zz) and
+    ``num += gamma w^2 (w / sum w^2) g rhs``."""
+    n = base.shape[0]
+    ww = np.empty(64)
+    for i in range(n):
+        if gamma[i] <= 0.0:
+            continue
+        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
+        s2 = 0.0
+        k = 0
+        for a in range(4):
+            for b in range(4):
+                wab = w[i, 0, a] * w[i, 1, b]
+                for c in range(4):
+                    wabc = wab * w[i, 2, c]
+                    ww[k] = wabc
+                    s2 += wabc * wabc
+                    k += 1
+        g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
+        q00, q01, q02, q11, q12, q22 = g0 * g0, g0 * g1, g0 * g2, g1 * g1, g1 * g2, g2 * g2
+        gr = gamma[i] * rhs[i] / s2
+        k = 0
+        for a in range(4):
+            for b in range(4):
+                for c in range(4):
+                    wabc = ww[k]
+                    k += 1
+                    w2 = gamma[i] * wabc * wabc
+                    f = wabc * wabc * wabc * gr
+                    ia, ib, ic = bx + a, by + b, bz + c
+                    num[ia, ib, ic, 0] += f * g0
+                    num[ia, ib, ic, 1] += f * g1
+                    num[ia, ib, ic, 2] += f * g2
+                    mat[ia, ib, ic, 0] += w2 * q00
+                    mat[ia, ib, ic, 1] += w2 * q01
+                    mat[ia, ib, ic, 2] += w2 * q02
+                    mat[ia, ib, ic, 3] += w2 * q11
+                    mat[ia, ib, ic, 4] += w2 * q12
+                    mat[ia, ib, ic, 5] += w2 * q22
+
+
+def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, level: int, n_use: int):
+    """Per texture vertex: tangential 3D texture gradient (per mm), ``-residual`` and weight."""
+    lev = min(level, term.pyramid.n_levels - 1)
+    vp = vertex_pixels(surface, x, window=1)
+    smp = sample_texture(term.pyramid, lev, vp.pixels)
+    carried = term.carried[min(lev, term.carried.shape[0] - 1), :n_use]
+    ok = vp.visible & smp.valid & np.isfinite(carried)
+    r = np.where(ok, smp.value - np.where(ok, carried, 0.0), 0.0)
+    g = np.einsum("nk,nkj->nj", smp.grad, vp.jacobian)
+    n = vp.normals
+    g -= np.einsum("ij,ij->i", g, n)[:, None] * n
+    g2 = np.einsum("ij,ij->i", g, g)
+    ok &= g2 > 0
+    mean_g2 = float(g2[ok].mean()) if ok.any() else 1.0
+    gamma = np.where(ok, 1.0 / (1.0 + (r / term.robust) ** 2), 0.0) / mean_g2
+    return g, -r, gamma, ok
+
+
 def evaluate_ffd(weights: LatticeWeights, theta: np.ndarray) -> np.ndarray:
     """(N, 3) displacements ``sum_j B_j(x) Theta_j`` of the points behind ``weights``."""
     out = np.zeros((weights.base.shape[0], 3))
@@ -182,7 +244,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
                        band=(6.0, 3.0, 2.0), feature_index: np.ndarray | None = None,
                        feature_targets: np.ndarray | None = None, beta: float = 20.0,
                        vertex_normals: np.ndarray | None = None, max_angle_deg: float = 60.0,
-                       tol: float = 0.02, exact: bool = False) -> LocalResult:
+                       tol: float = 0.02, exact: bool = False, texture: TextureTerm | None = None) -> LocalResult:
     """Register vertices to a scan by a multilevel cubic B-spline FFD.
 
     Parameters
@@ -205,6 +267,13 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     max_angle_deg : float
     tol : float, mm
     exact : bool, closest points by the k-d tree (see :func:`closest_points`)
+    texture : TextureTerm, optional
+        The photometric term: the vertices ``texture.index`` carry their
+        first-frame texture; on level ``k`` each pulls along its (tangential)
+        texture gradient by the linearised brightness-constancy residual of
+        pyramid level ``k`` (normal flow). The control points gather those
+        pulls in a 3x3 system (Lucas-Kanade), so that many gradient
+        directions fix the tangential motion the distance function can't see.
 
     Returns
     -------
@@ -230,6 +299,15 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     else:
         pts = x0[sample]
     n_s = len(sample)
+    n_f = len(pts) - n_s
+    texture_counts = None
+    if texture is not None:
+        tidx = np.asarray(texture.index, dtype=np.int64)
+        if texture.carried.ndim != 2 or texture.carried.shape[1] != len(tidx):
+            raise ValueError(f"texture: expected carried values of shape (levels, {len(tidx)}), got "
+                             f"{texture.carried.shape}")
+        pts = np.concatenate([pts, x0[tidx]])
+        texture_counts = texture.counts
     lo = x0.min(axis=0) - 1.0
     hi = x0.max(axis=0) + 1.0
     disp_pts = np.zeros((len(pts), 3))
@@ -237,7 +315,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     n_iter = 0
     rms, inlier_fraction, moved = np.inf, 0.0, np.inf
     sample_normals = None if vertex_normals is None else np.asarray(vertex_normals)[sample]
-    for spacing, n_it, half_band in zip(spacings, iterations, band):
+    for level, (spacing, n_it, half_band) in enumerate(zip(spacings, iterations, band)):
         lattice = control_lattice(lo, hi, spacing)
         wts = lattice_weights(pts, lattice)
         theta = np.zeros(lattice.shape + (3,))
@@ -251,16 +329,40 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
             target = -phi[:, None] * c.normals
             omega = ok.astype(np.float64)
             if has_features:
-                ftar = ftarget - (pts[n_s:] + disp_pts[n_s:])
+                ftar = ftarget - (pts[n_s:n_s + n_f] + disp_pts[n_s:n_s + n_f])
                 target = np.concatenate([target, ftar])
                 omega = np.concatenate([omega, np.full(len(fidx), beta)])
+            n_t = len(pts) - len(omega)
+            if n_t:
+                target = np.concatenate([target, np.zeros((n_t, 3))])
+                omega = np.concatenate([omega, np.zeros(n_t)])
             target = np.where(omega[:, None] > 0, target, 0.0)
             num = np.zeros_like(theta)
             den = np.zeros(lattice.shape)
             _accumulate(wts.base, wts.weights, target, omega, num, den)
             reg = alpha * max(float(den.max()), 1e-9)
             step = num / (den[..., None] + reg)
-            new_theta = (den[..., None] * (theta + step) + reg * _neighbour_mean(theta)) / (den[..., None] + reg)
+            rhs = den[..., None] * (theta + step) + reg * _neighbour_mean(theta)
+            new_theta = rhs / (den[..., None] + reg)
+            if texture is not None:
+                # texture samples: a prefix of the texture vertices, denser on finer levels
+                n_use = n_t if texture_counts is None else min(n_t, texture_counts[level])
+                lo_t = len(pts) - n_t
+                xt = pts[lo_t:lo_t + n_use] + disp_pts[lo_t:lo_t + n_use]
+                g, rt, gamma, _ = _texture_forces(texture, surface, xt, level, n_use)
+                gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
+                num_t = np.zeros_like(theta)
+                mat = np.zeros(lattice.shape + (6,))
+                _accumulate_texture(wts.base[lo_t:lo_t + n_use], wts.weights[lo_t:lo_t + n_use], g, rt, gamma,
+                                    num_t, mat)
+                live = np.flatnonzero((mat[..., 0] + mat[..., 3] + mat[..., 5]).ravel() > 0)
+                mv = mat.reshape(-1, 6)[live]
+                m = mv[:, [0, 1, 2, 1, 3, 4, 2, 4, 5]].reshape(-1, 3, 3)
+                th = theta.reshape(-1, 3)[live]
+                r_live = rhs.reshape(-1, 3)[live] + num_t.reshape(-1, 3)[live] + np.einsum("nij,nj->ni", m, th)
+                m = m + (den.ravel()[live] + reg)[:, None, None] * np.eye(3)
+                nt = new_theta.reshape(-1, 3)
+                nt[live] = np.linalg.solve(m, r_live[..., None])[..., 0]
             delta = new_theta - theta
             theta = new_theta
             d_pts = evaluate_ffd(wts, delta)

@@ -40,6 +40,7 @@ from tracker.registration.ffd import local_registration
 from tracker.registration.global_fit import fit_global
 from tracker.registration.rigid import rigid_icp, umeyama
 from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
+from tracker.registration.texture import TextureTerm, sample_texture, texture_pyramid, vertex_pixels
 
 __all__ = ["TrackerConfig", "FrameResult", "Tracker", "LandmarkError", "track_sequence", "TrackingResult"]
 
@@ -80,6 +81,14 @@ class TrackerConfig(BaseModel):
     failure_window: PositiveInt = 10
     global_rigid: bool = Field(False, description="refine the rigid pose with the global parameters")
     mobile_weight: float = Field(0.0, ge=0.0, le=1.0, description="rigid-ICP weight of mouth, jaw, cheeks, brows")
+    texture_weight: float = Field(1.0, ge=0.0, description="photometric term against the data term (0: off)")
+    texture_sigmas_px: tuple[PositiveFloat, ...] = Field((4.0, 2.0, 1.0), description="texture smoothing per "
+                                                         "local level, camera pixels")
+    texture_shading_px: PositiveFloat = Field(5.0, description="low-pass the texture is divided by (shading)")
+    texture_robust: PositiveFloat = Field(0.1, description="residual scale of the photometric term's Cauchy weights")
+    offset_memory: float = Field(0.9, ge=0.0, le=1.0, description="share of the last frame's local correction "
+                                 "the next frame starts from (texture tracking; < 1 forgets what the texture "
+                                 "doesn't keep confirming, so it can't drift)")
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,6 +148,8 @@ class _State:
     rotation: np.ndarray
     translation: np.ndarray
     fine: np.ndarray  # camera frame, last good
+    offset: np.ndarray | None = None  # model frame, last good local correction (texture tracking)
+    stages: tuple = ("rigid", "global", "local")  # the stages behind ``history``
     history: deque = field(default_factory=lambda: deque(maxlen=10))
     inliers: deque = field(default_factory=lambda: deque(maxlen=10))
 
@@ -199,6 +210,12 @@ class Tracker:
         self._rigid_weights = np.where(mob, self.config.mobile_weight, 1.0)
         self._state: _State | None = None
         self._frame = 0
+        self._carried: np.ndarray | None = None
+        # texture vertices per local level: the fine mesh's vertices are ordered coarse nodes, then the
+        # first subdivision's new ones, then the second's, so a prefix is a uniform subset
+        n_levels = len(self.config.local_spacings_mm)
+        prefix = (nc, self._n_level1, self.template.n_fine)
+        self._texture_counts = tuple(prefix[max(0, min(2, 2 - (n_levels - 1 - k)))] for k in range(n_levels))
 
     # -- helpers ---------------------------------------------------------------------------------------------
     @property
@@ -207,6 +224,26 @@ class Tracker:
 
     def _prepare(self, xyz, texture, roi) -> ScanSurface:
         return prepare_scan(xyz, texture, stride=self.config.scan_stride, roi=roi)
+
+    def _pyramid(self, xyz, texture):
+        """The texture pyramid of an organized scan's texture, or None (no texture, point cloud, term off)."""
+        cfg = self.config
+        if texture is None or cfg.texture_weight <= 0 or np.asarray(xyz).ndim != 3:
+            return None
+        return texture_pyramid(texture, cfg.texture_sigmas_px, cfg.texture_shading_px,
+                               valid=np.isfinite(np.asarray(xyz)[..., 2]))
+
+    def _carry_texture(self, surface: ScanSurface, fine_cam: np.ndarray, pyramid) -> np.ndarray | None:
+        """(L, Nf) first-frame texture of each fine vertex per pyramid level (NaN where none)."""
+        if pyramid is None or surface.grid is None:
+            return None
+        vp = vertex_pixels(surface, fine_cam)
+        out = np.full((pyramid.n_levels, len(fine_cam)), np.nan)
+        for lev in range(pyramid.n_levels):
+            smp = sample_texture(pyramid, lev, vp.pixels)
+            ok = smp.valid & vp.visible
+            out[lev, ok] = smp.value[ok]
+        return out
 
     def _roi(self, vertices: np.ndarray):
         m = self.config.roi_margin_mm
@@ -305,6 +342,7 @@ class Tracker:
         self.model = build_face_model(self.template, self._parameters, rest=coarse_rest, detail=detail)
         q0 = np.zeros(self.model.n_parameters)
         rms, inl = self._residual(surface, local.vertices)
+        self._carried = self._carry_texture(surface, local.vertices, self._pyramid(xyz, texture))
         self._state = _State(q=q0, rotation=rot, translation=tr, fine=local.vertices.copy())
         self._state.history = deque([rms], maxlen=cfg.failure_window)
         self._state.inliers = deque([inl], maxlen=cfg.failure_window)
@@ -321,7 +359,8 @@ class Tracker:
                                                        "local": local.converged}))
 
     # -- later frames -----------------------------------------------------------------------------------------
-    def _attempt(self, surface: ScanSurface, q, rotation, translation, wide: bool, stages=("rigid", "global", "local")):
+    def _attempt(self, surface: ScanSurface, q, rotation, translation, wide: bool, stages=("rigid", "global", "local"),
+                 pyramid=None, offset=None):
         cfg = self.config
         model = self.model
         nc = self.template.n_coarse
@@ -345,19 +384,34 @@ class Tracker:
         t2 = time.perf_counter()
         coarse = model.coarse(q)
         fine_model = np.asarray(self.template.subdivision @ coarse) + model.detail
+        term = None
+        if "local" in stages and pyramid is not None and self._carried is not None and surface.grid is not None:
+            # texture anchors the local stage to the first frame, so the last frame's local correction
+            # (where the skin slid) is a safe start: it can't drift
+            term = True
+            if offset is not None:
+                fine_model = fine_model + offset
         fine_cam = fine_model @ rotation.T + translation
         t3 = time.perf_counter()
+        new_offset = None
         if "local" in stages:
+            if term is not None:
+                term = TextureTerm(pyramid=pyramid, index=np.arange(len(fine_cam)), carried=self._carried,
+                                   weight=cfg.texture_weight, robust=cfg.texture_robust,
+                                   counts=self._texture_counts)
             local = local_registration(surface, fine_cam, np.arange(self._n_level1), cfg.local_spacings_mm,
-                                       cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm)
+                                       cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm, texture=term)
             fine_cam = local.vertices
             converged["local"] = local.converged
+            if term is not None:
+                new_offset = cfg.offset_memory * ((fine_cam - translation) @ rotation
+                                                  - (fine_model - (0.0 if offset is None else offset)))
         t4 = time.perf_counter()
         rms, inl = self._residual(surface, fine_cam)
         t5 = time.perf_counter()
         timing = {"rigid": t1 - t0, "global": t2 - t1, "fine": t3 - t2, "local": t4 - t3, "residual": t5 - t4}
         return dict(q=q, rotation=rotation, translation=translation, coarse=coarse @ rotation.T + translation,
-                    fine=fine_cam, rms=rms, inliers=inl, timing=timing, converged=converged)
+                    fine=fine_cam, rms=rms, inliers=inl, timing=timing, converged=converged, offset=new_offset)
 
     def _is_bad(self, rms: float, inliers: float, fine: np.ndarray | None = None) -> bool:
         cfg = self.config
@@ -366,6 +420,8 @@ class Tracker:
             return True
         if fine is not None and np.linalg.norm(fine.mean(axis=0) - st.fine.mean(axis=0)) > cfg.failure_motion_mm:
             return True
+        if not st.history:
+            return False
         med = float(np.median(st.history))
         med_in = float(np.median(st.inliers))
         return ((rms > cfg.failure_factor * med and rms > med + cfg.failure_excess_mm)
@@ -394,6 +450,11 @@ class Tracker:
         if unknown:
             raise ValueError(f"stages: expected a subset of ('rigid', 'global', 'local'), got {sorted(unknown)}")
         st = self._state
+        if tuple(stages) != st.stages:
+            # residuals of other stages (an ablation) aren't comparable: start a new history
+            st.history.clear()
+            st.inliers.clear()
+            st.stages = tuple(stages)
         index = self._frame
         self._frame += 1
         t_start = time.perf_counter()
@@ -407,22 +468,24 @@ class Tracker:
                                residual_rms_mm=np.inf, inlier_fraction=0.0,
                                timing_ms=MappingProxyType({"total": 1e3 * (time.perf_counter() - t_start)}),
                                converged=MappingProxyType({}), failed=True, message=f"scan rejected: {exc}")
+        pyramid = self._pyramid(xyz, texture)
         t_scan = time.perf_counter() - t_start
-        res = self._attempt(surface, st.q, st.rotation, st.translation, wide=False, stages=stages)
+        res = self._attempt(surface, st.q, st.rotation, st.translation, wide=False, stages=stages, pyramid=pyramid,
+                            offset=st.offset)
         recovered = failed = False
         message = ""
         if self._is_bad(res["rms"], res["inliers"], res["fine"]):
             first = res
             retry = self._attempt(surface, np.zeros_like(st.q), st.rotation, st.translation, wide=True,
-                                  stages=tuple(stages))
+                                  stages=tuple(stages), pyramid=pyramid)
             res = retry if retry["rms"] < first["rms"] or not np.isfinite(first["rms"]) else first
             for k, v in first["timing"].items():
                 res["timing"][k] = res["timing"][k] + v if res is retry else v
             if self._is_bad(res["rms"], res["inliers"], res["fine"]):
                 failed = True
                 message = (f"fit rejected: residual {res['rms']:.2f} mm, inliers {res['inliers']:.2f} "
-                           f"(recent median {np.median(st.history):.2f} mm); re-run from the rigid stage "
-                           "did not recover")
+                           f"(recent median {np.median(st.history) if st.history else np.nan:.2f} mm); "
+                           "re-run from the rigid stage did not recover")
             else:
                 recovered = True
                 message = f"recovered: first fit's residual was {first['rms']:.2f} mm"
@@ -431,6 +494,7 @@ class Tracker:
         if not failed:
             st.q, st.rotation, st.translation = res["q"], res["rotation"], res["translation"]
             st.fine = res["fine"]
+            st.offset = res["offset"]
             st.history.append(res["rms"])
             st.inliers.append(res["inliers"])
         fine = nan_fine if failed else res["fine"].astype(np.float32)

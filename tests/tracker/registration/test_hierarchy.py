@@ -11,12 +11,14 @@ from tracker.synthetic import make_sequence
 MARKER_RMS_MM = 0.5
 
 
-def _track(seq, n=None, stages=("rigid", "global", "local")):
+def _track(seq, n=None, stages=("rigid", "global", "local"), texture=True):
     n = seq.n_frames if n is None else n
     tracker = Tracker()
-    frames = [tracker.initialize(seq.scan(0).xyz, seq.landmarks(0))]
+    scan = seq.scan(0)
+    frames = [tracker.initialize(scan.xyz, seq.landmarks(0), scan.texture if texture else None)]
     for t in range(1, n):
-        frames.append(tracker.track(seq.scan(t).xyz, stages=stages))
+        scan = seq.scan(t)
+        frames.append(tracker.track(scan.xyz, scan.texture if texture else None, stages=stages))
     return tracker, frames
 
 
@@ -39,13 +41,31 @@ def test_head_motion_is_tracked_within_half_a_millimetre():
     assert {"rigid", "global", "local", "total"} <= set(f.timing_ms)
 
 
-@pytest.mark.xfail(strict=True, reason="expressions: the geometry-only tracker slides tangentially "
-                   "(mouth corners 1-5 mm, brows ~1 mm); no texture term yet")
-@pytest.mark.parametrize("kind", ["smile", "brows_up", "jaw_open", "mixed"])
+@pytest.mark.parametrize("kind", ["smile", "brows_up", pytest.param("jaw_open", marks=pytest.mark.xfail(
+    strict=True, reason="jaw_open measured 0.58 mm: the mouth corner (1.6 mm) sinks into the 15 mm mouth-line "
+    "groove, where the scan has no points and the texture isn't seen")), "mixed"])
 def test_expression_markers_within_half_a_millimetre(kind):
     seq = make_sequence(kind, 12, rng=12, period_frames=24)
     tracker, frames = _track(seq)
     assert _errors(tracker, frames, seq).rms <= MARKER_RMS_MM
+
+
+def test_the_texture_term_recovers_what_geometry_alone_cannot():
+    # the skin slides along the surface in a smile: only the texture shows where to
+    seq = make_sequence("smile", 12, rng=12, period_frames=24)
+    with_texture = _errors(*_track(seq), seq)
+    geometry_only = _errors(*_track(seq, texture=False), seq)
+    corners = [seq.marker_names.index(n) for n in ("mouth_corner_left", "mouth_corner_right")]
+    assert with_texture.rms <= MARKER_RMS_MM
+    assert np.all(with_texture.rms_per_marker[corners] < 0.5 * geometry_only.rms_per_marker[corners])
+
+
+def test_the_local_stage_never_makes_the_markers_worse_than_the_global_stage():
+    for kind in ("smile", "mixed"):
+        seq = make_sequence(kind, 10, rng=22, period_frames=20)
+        full, glob = (_track(seq, stages=stages) for stages in (("rigid", "global", "local"), ("rigid", "global")))
+        assert not any(f.failed for f in full[1] + glob[1]), kind  # an ablation's frames all count
+        assert _errors(*full, seq).rms < _errors(*glob, seq).rms, kind
 
 
 def test_each_stage_earns_its_place_on_an_expression():

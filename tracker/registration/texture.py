@@ -1,0 +1,232 @@
+"""The scan's texture for the photometric (optical-flow-like) term of the local stage.
+
+Geometry alone can't tell where skin slid along the surface; its texture
+can. The first frame's texture is carried by the mesh (each fine vertex
+keeps the value it had there) and compared with each later frame's texture
+at the vertex's image position: brightness constancy, linearised, gives
+a displacement along the image gradient (the normal flow); the FFD lattice
+gathers many of them, which resolves the aperture problem like Lucas-Kanade.
+
+The texture is first made shading-free: divided by its own low-pass
+(normalized convolution over the valid pixels), which removes the slowly
+varying irradiance (``albedo * cos(incidence)`` changes with the head pose)
+and keeps the albedo's detail (skin, brows, lips). It is then smoothed at
+one scale per lattice level (coarse to fine: a wide basin first, detail
+last), with its gradients.
+
+Vertex -> pixel: the fitted pinhole of the organized scan, corrected by the
+offset between the pinhole and the true pixel of the nearest kept scan
+point (so lens distortion, which the fit leaves out, drops out locally). A
+vertex whose nearest scan point is far (occluded, off the scan) has no
+texture sample.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+from tracker.registration.surface import ScanSurface, _projective_nearest
+
+__all__ = ["TexturePyramid", "TextureSamples", "TextureTerm", "VertexPixels", "texture_pyramid", "sample_texture",
+           "vertex_pixels"]
+
+
+@dataclass(frozen=True, eq=False)
+class TexturePyramid:
+    """A shading-normalized texture smoothed at several scales.
+
+    Attributes
+    ----------
+    images : tuple of (H, W) float32, normalized texture (about 1 on skin)
+        per scale, NaN where invalid
+    grad_x, grad_y : tuple of (H, W) float32, its derivatives along the
+        columns and rows (per pixel)
+    sigmas_px : tuple of float, the smoothing of each scale (pixels)
+    """
+
+    images: tuple
+    grad_x: tuple
+    grad_y: tuple
+    sigmas_px: tuple
+
+    @property
+    def n_levels(self) -> int:
+        return len(self.images)
+
+
+@dataclass(frozen=True)
+class TextureSamples:
+    """Texture at points: ``value`` (N,), ``grad`` (N, 2) (d/dcol, d/drow per pixel), ``valid`` (N,) bool."""
+
+    value: np.ndarray
+    grad: np.ndarray
+    valid: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class TextureTerm:
+    """The photometric term of :func:`tracker.registration.local_registration`.
+
+    Attributes
+    ----------
+    pyramid : TexturePyramid of the current scan's texture
+    index : (K,) int64, the vertices that carry texture
+    carried : (L, K) float64, their first-frame texture per pyramid level
+        (NaN where they had none)
+    weight : float, the whole term's weight against the data term (1: as
+        much as all data samples together, for an average texture gradient)
+    robust : float, residual scale of the Cauchy weights (normalized texture units)
+    counts : tuple of int or None, per lattice level how many of the first
+        texture vertices take part (coarse levels need fewer; None: all)
+    """
+
+    pyramid: TexturePyramid
+    index: np.ndarray
+    carried: np.ndarray
+    weight: float = 1.0
+    robust: float = 0.1
+    counts: tuple | None = None
+
+
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    if sigma <= 0:
+        return img.copy()
+    k = int(2 * np.ceil(3 * sigma) + 1)
+    return cv2.GaussianBlur(img, (k, k), sigma, borderType=cv2.BORDER_REPLICATE)
+
+
+def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigma_px: float = 10.0,
+                    valid: np.ndarray | None = None) -> TexturePyramid:
+    """Prepare a scan texture for the photometric term.
+
+    Parameters
+    ----------
+    texture : (H, W) float, the scan's texture (any scale), NaN where none
+    sigmas_px : sequence of float, pixels, smoothing per level (coarse to fine)
+    shading_sigma_px : float, pixels, the low-pass the texture is divided by
+    valid : (H, W) bool, optional, pixels to use (finite texture by default)
+
+    Returns
+    -------
+    TexturePyramid
+    """
+    tex = np.asarray(texture, dtype=np.float32)
+    if tex.ndim != 2:
+        raise ValueError(f"texture: expected an (H, W) image, got shape {tex.shape}")
+    ok = np.isfinite(tex) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(tex))
+    ok &= tex > 0
+    m = ok.astype(np.float32)
+    t0 = np.where(ok, tex, 0.0).astype(np.float32)
+    low = _blur(t0, shading_sigma_px) / np.maximum(_blur(m, shading_sigma_px), 1e-6)
+    norm = np.where(ok, t0 / np.maximum(low, 1e-6), 0.0).astype(np.float32)
+    images, gxs, gys = [], [], []
+    for sigma in sigmas_px:
+        sigma = float(sigma)
+        wsum = _blur(m, sigma)
+        img = _blur(norm, sigma) / np.maximum(wsum, 1e-6)
+        good = ok & (wsum > 0.98)
+        # one more pixel of margin so that the gradient never reaches across the border
+        good = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
+        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
+        images.append(np.where(good, img, np.nan).astype(np.float32))
+        gxs.append(gx)
+        gys.append(gy)
+    return TexturePyramid(images=tuple(images), grad_x=tuple(gxs), grad_y=tuple(gys),
+                          sigmas_px=tuple(float(s) for s in sigmas_px))
+
+
+@numba.njit(cache=True, nogil=True)
+def _bilinear(img, gx, gy, pix, value, grad, valid):
+    h, w = img.shape
+    for i in range(pix.shape[0]):
+        c = pix[i, 0]
+        r = pix[i, 1]
+        if not (c >= 0.0 and r >= 0.0 and c < w - 1 and r < h - 1):
+            valid[i] = False
+            continue
+        c0 = int(c)
+        r0 = int(r)
+        fc = c - c0
+        fr = r - r0
+        w00 = (1 - fc) * (1 - fr)
+        w01 = fc * (1 - fr)
+        w10 = (1 - fc) * fr
+        w11 = fc * fr
+        v = w00 * img[r0, c0] + w01 * img[r0, c0 + 1] + w10 * img[r0 + 1, c0] + w11 * img[r0 + 1, c0 + 1]
+        if not np.isfinite(v):
+            valid[i] = False
+            continue
+        value[i] = v
+        grad[i, 0] = w00 * gx[r0, c0] + w01 * gx[r0, c0 + 1] + w10 * gx[r0 + 1, c0] + w11 * gx[r0 + 1, c0 + 1]
+        grad[i, 1] = w00 * gy[r0, c0] + w01 * gy[r0, c0 + 1] + w10 * gy[r0 + 1, c0] + w11 * gy[r0 + 1, c0 + 1]
+        valid[i] = True
+
+
+def sample_texture(pyramid: TexturePyramid, level: int, pixels: np.ndarray) -> TextureSamples:
+    """Bilinear texture and gradient of one level at sub-pixel ``pixels`` (N, 2) (col, row)."""
+    pix = np.ascontiguousarray(pixels, dtype=np.float64)
+    n = len(pix)
+    value = np.zeros(n)
+    grad = np.zeros((n, 2))
+    valid = np.zeros(n, dtype=np.bool_)
+    _bilinear(pyramid.images[level], pyramid.grad_x[level], pyramid.grad_y[level], pix, value, grad, valid)
+    return TextureSamples(value=value, grad=grad, valid=valid)
+
+
+@dataclass(frozen=True)
+class VertexPixels:
+    """Image positions of 3D points: ``pixels`` (N, 2) (col, row), ``jacobian`` (N, 2, 3) d pixel / d x (per mm),
+    ``visible`` (N,) bool (a scan point within the visibility distance), ``normals`` (N, 3) the scan normal
+    there."""
+
+    pixels: np.ndarray
+    jacobian: np.ndarray
+    visible: np.ndarray
+    normals: np.ndarray
+
+
+def vertex_pixels(surface: ScanSurface, points: np.ndarray, max_distance: float = 2.0,
+                  window: int | None = None) -> VertexPixels:
+    """Image positions of 3D points in the organized scan behind ``surface``.
+
+    Parameters
+    ----------
+    surface : ScanSurface of an organized scan (``grid`` and ``pixels`` set)
+    points : (N, 3) float, mm, camera frame
+    max_distance : float, mm, a point farther than this from every scan
+        point is not visible (occluded or off the scan)
+    window : int, optional, half width (cells) of the search for the nearest
+        scan point around the pinhole's pixel (the surface's by default)
+
+    Returns
+    -------
+    VertexPixels
+    """
+    if surface.grid is None or surface.pixels is None:
+        raise ValueError("surface: expected an organized scan (a texture needs the pixel grid), got a point cloud")
+    x = np.ascontiguousarray(points, dtype=np.float64)
+    fx, fy, cx, cy = surface.projection
+    win = surface.window if window is None else int(window)
+    idx, dist = _projective_nearest(x, surface.points, surface.grid, fx, fy, cx, cy, surface.stride,
+                                    win, max_distance)
+    visible = np.isfinite(dist)
+    z = x[:, 2]
+    col = fx * x[:, 0] / z + cx
+    row = fy * x[:, 1] / z + cy
+    near = surface.points[idx]
+    # offset of the pinhole fit from the true pixel at the nearest scan point (lens distortion, locally)
+    dcol = surface.pixels[idx, 1] - (fx * near[:, 0] / near[:, 2] + cx)
+    drow = surface.pixels[idx, 0] - (fy * near[:, 1] / near[:, 2] + cy)
+    pix = np.stack([col + np.where(visible, dcol, 0.0), row + np.where(visible, drow, 0.0)], axis=1)
+    jac = np.zeros((len(x), 2, 3))
+    jac[:, 0, 0] = fx / z
+    jac[:, 0, 2] = -fx * x[:, 0] / z ** 2
+    jac[:, 1, 1] = fy / z
+    jac[:, 1, 2] = -fy * x[:, 1] / z ** 2
+    visible &= ~surface.border[idx]
+    return VertexPixels(pixels=pix, jacobian=jac, visible=visible, normals=surface.normals[idx])
