@@ -205,28 +205,42 @@ def surface_points_frontal(vertices: np.ndarray, faces: np.ndarray, xy: np.ndarr
     ------
     ValueError if a ray misses the mesh.
     """
+    from scipy.spatial import cKDTree
+
     v = np.asarray(vertices, dtype=np.float64)
     f = np.asarray(faces, dtype=np.int64)
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     lo = np.minimum(np.minimum(a[:, :2], b[:, :2]), c[:, :2])
     hi = np.maximum(np.maximum(a[:, :2], b[:, :2]), c[:, :2])
+    tree = cKDTree((lo + hi) / 2)
+    _, near = tree.query(xy, k=min(64, len(f)))
+    near = np.atleast_2d(near)
     tris = np.empty(len(xy), dtype=np.int64)
     barys = np.empty((len(xy), 3))
     for k, p in enumerate(xy):
-        cand = np.nonzero(np.all((lo <= p + 1e-9) & (hi >= p - 1e-9), axis=1))[0]
-        best, best_z, best_w = -1, np.inf, None
-        for t in cand:
-            w = _barycentric_2d(p, a[t, :2], b[t, :2], c[t, :2])
-            if w is None or w.min() < -1e-9:
-                continue
-            z = w @ np.array([a[t, 2], b[t, 2], c[t, 2]])
-            if z < best_z:
-                best, best_z, best_w = t, z, np.clip(w, 0.0, None) / np.clip(w, 0.0, None).sum()
-        if best < 0:
+        found = _first_hit(p, near[k], a, b, c, lo, hi)
+        if found is None:  # a large triangle far from the nearest centres: test them all
+            found = _first_hit(p, np.arange(len(f)), a, b, c, lo, hi)
+        if found is None:
             raise ValueError(f"xy: the frontal ray through {p.tolist()} misses the mesh")
-        tris[k], barys[k] = best, best_w
+        tris[k], barys[k] = found
     return SurfacePoints(tris, barys)
+
+
+def _first_hit(p, candidates, a, b, c, lo, hi):
+    """Among candidate triangles, the nearest (smallest z) whose frontal projection holds p."""
+    cand = candidates[np.all((lo[candidates] <= p + 1e-9) & (hi[candidates] >= p - 1e-9), axis=1)]
+    best, best_z, best_w = -1, np.inf, None
+    for t in cand:
+        w = _barycentric_2d(p, a[t, :2], b[t, :2], c[t, :2])
+        if w is None or w.min() < -1e-9:
+            continue
+        z = w @ np.array([a[t, 2], b[t, 2], c[t, 2]])
+        if z < best_z:
+            w = np.clip(w, 0.0, None)
+            best, best_z, best_w = t, z, w / w.sum()
+    return None if best < 0 else (best, best_w)
 
 
 def _barycentric_2d(p, a, b, c):

@@ -12,10 +12,11 @@ For each camera pixel (centre at integer coordinates, OpenCV convention):
 2. **Visibility from the projector.** The mesh is rasterized again in the
    projector's ideal plane (a shadow map with the first triangle per texel,
    at the projector's pixel pitch). A camera-visible point is in shadow when
-   one of the first triangles of the 3x3 texels round its projector ray,
-   other than its own or a neighbour (sharing a vertex), is crossed by that
-   exact ray more than ``shadow_bias_mm`` in front of it, or when all nine
-   texels hold such nearer triangles (deep inside a shadow). The
+   one of the first triangles of the 3x3 texels round its projector ray, or
+   a triangle sharing a corner with one of them, other than its own or a
+   neighbour (sharing a vertex), is crossed by that exact ray more than
+   ``shadow_bias_mm`` in front of it, or when all nine texels hold such
+   nearer triangles (deep inside a shadow). The
    projector's distortion gives the point's projector pixel ``(u, v)``;
    points outside the projector frame (``-0.5 <= u <= width - 0.5``, same for
    ``v``) get no projector light.
@@ -269,6 +270,24 @@ def _rasterize(verts, faces, ray_x, ray_y, col_start, col_end, row_start, row_en
 
 
 @njit(cache=True)
+def _vertex_triangles(faces, n_vertices):
+    """CSR lists of the triangles round each vertex: those of vertex v are vt_tris[vt_start[v]:vt_start[v + 1]]."""
+    counts = np.zeros(n_vertices + 1, dtype=np.int64)
+    for t in range(faces.shape[0]):
+        for k in range(3):
+            counts[faces[t, k] + 1] += 1
+    start = np.cumsum(counts)
+    fill = start[:-1].copy()
+    tris = np.empty(3 * faces.shape[0], dtype=np.int64)
+    for t in range(faces.shape[0]):
+        for k in range(3):
+            v = faces[t, k]
+            tris[fill[v]] = t
+            fill[v] += 1
+    return start, tris
+
+
+@njit(cache=True)
 def _vertex_normals(vertices, faces):
     """(V, 3) area-weighted vertex normals (unnormalized: the shader normalizes)."""
     out = np.zeros_like(vertices)
@@ -311,7 +330,26 @@ def _ray_hits(verts_proj, c0, c1, c2, xn, yn, z_max):
 
 
 @njit(cache=True)
-def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vertex_normals, albedo_v, verts_proj,
+def _ray_plane_depth(verts_proj, c0, c1, c2, xn, yn):
+    """Depth at which the projector ray (xn, yn, 1) meets the plane of triangle (c0, c1, c2); inf if parallel."""
+    e1x = verts_proj[c1, 0] - verts_proj[c0, 0]
+    e1y = verts_proj[c1, 1] - verts_proj[c0, 1]
+    e1z = verts_proj[c1, 2] - verts_proj[c0, 2]
+    e2x = verts_proj[c2, 0] - verts_proj[c0, 0]
+    e2y = verts_proj[c2, 1] - verts_proj[c0, 1]
+    e2z = verts_proj[c2, 2] - verts_proj[c0, 2]
+    mx = e1y * e2z - e1z * e2y
+    my = e1z * e2x - e1x * e2z
+    mz = e1x * e2y - e1y * e2x
+    den = mx * xn + my * yn + mz
+    if den == 0.0:
+        return math.inf
+    z = (mx * verts_proj[c0, 0] + my * verts_proj[c0, 1] + mz * verts_proj[c0, 2]) / den
+    return z if z > 0.0 else math.inf
+
+
+@njit(cache=True)
+def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vt_start, vt_tris, vertex_normals, albedo_v, verts_proj,
                     rot, trans, proj_center, kp, dp, proj_w, proj_h,
                     smap_tri, smap_depth, sx0, sy0, sdx, sdy, near, bias, ref_dist,
                     xyz, normal, uv, in_frame, lit, albedo, irradiance):
@@ -370,6 +408,7 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vertex_normals, albed
             si = int(math.floor((yn - sy0) / sdy + 0.5))
             shadowed = False
             covered = True
+            occluder_gap = max(bias, 1.0)
             for di in range(-1, 2):
                 for dj in range(-1, 2):
                     ii, jj = si + di, sj + dj
@@ -387,8 +426,29 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vertex_normals, albed
                         continue
                     if smap_depth[ii, jj] >= pz - bias:
                         covered = False
+                        continue
                     if _ray_hits(verts_proj, c0, c1, c2, xn, yn, pz - bias):
                         shadowed = True
+                        break
+                    # the ray may cross a neighbour of the stored triangle instead (small or
+                    # steep triangles): if the stored triangle's plane lies well in front of the
+                    # point along the ray (an occluding surface, not the point's own surface
+                    # seen beside it), test the triangles round its corners
+                    if _ray_plane_depth(verts_proj, c0, c1, c2, xn, yn) >= pz - occluder_gap:
+                        continue
+                    for c in (c0, c1, c2):
+                        for q in range(vt_start[c], vt_start[c + 1]):
+                            o2 = vt_tris[q]
+                            d0, d1, d2 = faces[o2, 0], faces[o2, 1], faces[o2, 2]
+                            if (d0 == a0 or d0 == a1 or d0 == a2 or d1 == a0 or d1 == a1 or d1 == a2
+                                    or d2 == a0 or d2 == a1 or d2 == a2):
+                                continue
+                            if _ray_hits(verts_proj, d0, d1, d2, xn, yn, pz - bias):
+                                shadowed = True
+                                break
+                        if shadowed:
+                            break
+                    if shadowed:
                         break
                 if shadowed:
                     break
@@ -400,23 +460,51 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vertex_normals, albed
 
 
 @njit(cache=True)
-def _sample_patterns(emitted, u, v, out):
-    """Bilinear samples of emitted (N, Hp, Wp) at (u, v) pixel coordinates (centres at integers), edges clamped."""
+def _shade_images(lit, uv, irradiance, albedo, emitted, mixing, k_ambient, k_projector, out):
+    """out[m] = k_ambient * albedo + k_projector * irradiance * sum_k mixing[m, k] * E_k(u, v), E_k sampled
+    bilinearly (centres at integers, edges clamped) at each lit pixel's projector coordinates."""
     n, hp, wp = emitted.shape
-    m = u.shape[0]
-    for q in range(m):
-        uu = min(max(u[q], 0.0), wp - 1.0)
-        vv = min(max(v[q], 0.0), hp - 1.0)
-        j0 = int(math.floor(uu))
-        i0 = int(math.floor(vv))
-        j1 = min(j0 + 1, wp - 1)
-        i1 = min(i0 + 1, hp - 1)
-        fu = uu - j0
-        fv = vv - i0
-        for k in range(n):
-            top = emitted[k, i0, j0] * (1.0 - fu) + emitted[k, i0, j1] * fu
-            bot = emitted[k, i1, j0] * (1.0 - fu) + emitted[k, i1, j1] * fu
-            out[k, q] = top * (1.0 - fv) + bot * fv
+    n_out = mixing.shape[0]
+    h, w = lit.shape
+    sample = np.empty(n)
+    for i in range(h):
+        for j in range(w):
+            base = k_ambient * albedo[i, j]
+            if not lit[i, j]:
+                for m in range(n_out):
+                    out[m, i, j] = base
+                continue
+            uu = min(max(uv[i, j, 0], 0.0), wp - 1.0)
+            vv = min(max(uv[i, j, 1], 0.0), hp - 1.0)
+            j0 = int(math.floor(uu))
+            i0 = int(math.floor(vv))
+            j1 = min(j0 + 1, wp - 1)
+            i1 = min(i0 + 1, hp - 1)
+            fu = uu - j0
+            fv = vv - i0
+            for k in range(n):
+                top = emitted[k, i0, j0] * (1.0 - fu) + emitted[k, i0, j1] * fu
+                bot = emitted[k, i1, j0] * (1.0 - fu) + emitted[k, i1, j1] * fu
+                sample[k] = top * (1.0 - fv) + bot * fv
+            light = k_projector * irradiance[i, j]
+            for m in range(n_out):
+                acc = 0.0
+                for k in range(n):
+                    acc += mixing[m, k] * sample[k]
+                out[m, i, j] = base + light * acc
+
+
+@njit(cache=True)
+def _add_noise(signal, z, read_var, shot_per_dn, out):
+    """out = clip(rint(signal + sqrt(read_var + shot_per_dn * max(signal, 0)) * z), 0, 255) as uint8."""
+    flat_s = signal.reshape(-1)
+    flat_z = z.reshape(-1)
+    flat_o = out.reshape(-1)
+    for q in range(flat_s.shape[0]):
+        sg = flat_s[q]
+        sd = math.sqrt(read_var + shot_per_dn * max(sg, 0.0))
+        v = np.rint(sg + sd * flat_z[q])
+        flat_o[q] = np.uint8(min(max(v, 0.0), 255.0))
 
 
 # --------------------------------------------------------------------------- rays
@@ -614,7 +702,8 @@ class Renderer:
         irradiance = np.zeros((h, w))
         pw, ph = cal.projector_size
         x0, y0, sdx, sdy = self._smap
-        _shade_geometry(self._camera_grid.ray_x, self._camera_grid.ray_y, depth, tri, bary, faces, vn, mesh.albedo, verts_proj,
+        vt_start, vt_tris = _vertex_triangles(faces, len(verts))
+        _shade_geometry(self._camera_grid.ray_x, self._camera_grid.ray_y, depth, tri, bary, faces, vt_start, vt_tris, vn, mesh.albedo, verts_proj,
                         rot, trans, np.ascontiguousarray(cal.projector_center), np.ascontiguousarray(cal.projector_matrix),
                         np.ascontiguousarray(cal.projector_distortion), float(pw), float(ph),
                         s_tri, s_depth, x0, y0, sdx, sdy, self.near_mm, st.shadow_bias_mm,
@@ -666,16 +755,7 @@ class Renderer:
         gain : camera analog gain (multiplies the signal).
         """
         emitted = self._check_emitted(emitted)
-        samples, sel = self._projector_samples(geometry, emitted)
-        h, w = self.image_shape
-        k = self._scale(exposure_us, gain)
-        st = self.settings
-        out = np.empty((len(emitted), h, w), dtype=np.float32)
-        out[:] = ((k * st.ambient_dn) * geometry.albedo).astype(np.float32)[None]
-        if sel.size:
-            light = (k * st.projector_brightness_dn) * geometry.irradiance.ravel()[sel]
-            out.reshape(len(emitted), -1)[:, sel] += (samples * light[None]).astype(np.float32)
-        return out
+        return self._shade(geometry, emitted, np.eye(len(emitted)), exposure_us, gain)
 
     def exposure_image(self, geometry: PixelGeometry, emitted: np.ndarray, weights, exposure_us: float | None = None,
                        gain: float = 1.0) -> np.ndarray:
@@ -689,15 +769,18 @@ class Renderer:
         weights = np.asarray(weights, dtype=np.float64).reshape(-1)
         if weights.shape != (len(emitted),) or np.any(weights < 0):
             raise ValueError(f"weights: expected {len(emitted)} non-negative fractions, got {weights.tolist()}")
+        return self._shade(geometry, emitted, weights[None, :], exposure_us, gain)[0]
+
+    def _shade(self, geometry: PixelGeometry, emitted: np.ndarray, mixing: np.ndarray, exposure_us, gain):
         k = self._scale(exposure_us, gain)
         st = self.settings
-        out = ((k * st.ambient_dn) * geometry.albedo).astype(np.float32)
-        if len(emitted) and np.any(weights > 0):
-            samples, sel = self._projector_samples(geometry, emitted)
-            if sel.size:
-                light = (k * st.projector_brightness_dn) * geometry.irradiance.ravel()[sel]
-                mixed = (weights[:, None] * samples).sum(axis=0)  # no BLAS: see rigid_points
-                out.reshape(-1)[sel] += (mixed * light).astype(np.float32)
+        h, w = self.image_shape
+        out = np.empty((len(mixing), h, w), dtype=np.float32)
+        if len(emitted) == 0:
+            emitted, mixing = np.zeros((1, 1, 1), np.float32), np.zeros((len(mixing), 1))
+        _shade_images(geometry.lit, geometry.projector_uv, geometry.irradiance, geometry.albedo, emitted,
+                      np.ascontiguousarray(mixing, dtype=np.float64), k * st.ambient_dn,
+                      k * st.projector_brightness_dn, out)
         return out
 
     def _check_emitted(self, emitted) -> np.ndarray:
@@ -708,15 +791,6 @@ class Renderer:
         if emitted.ndim != 3 or emitted.shape[1:] != (ph, pw):
             raise ValueError(f"emitted: expected (N, {ph}, {pw}) emitted images, got {emitted.shape}")
         return np.ascontiguousarray(emitted)
-
-    def _projector_samples(self, geometry: PixelGeometry, emitted: np.ndarray):
-        """Bilinear samples (N, M) of the emitted images at the M lit pixels, and those pixels' flat indices."""
-        sel = np.flatnonzero(geometry.lit.ravel())
-        samples = np.empty((len(emitted), sel.size))
-        if sel.size:
-            uv = geometry.projector_uv.reshape(-1, 2)[sel]
-            _sample_patterns(emitted, np.ascontiguousarray(uv[:, 0]), np.ascontiguousarray(uv[:, 1]), samples)
-        return samples, sel
 
     def _scale(self, exposure_us, gain) -> float:
         st = self.settings
@@ -742,10 +816,12 @@ class Renderer:
     def expose(self, signal: np.ndarray, rng=None, gain: float = 1.0) -> np.ndarray:
         """uint8 images from noiseless ``signal`` (DN): Gaussian read and shot noise, rounding, clipping at 0 and 255."""
         rng = np.random.default_rng(rng)
-        signal = np.asarray(signal, dtype=np.float32)
-        sd = self.noise_std(signal, gain, quantization=False)
-        noisy = signal + sd * rng.standard_normal(signal.shape, dtype=np.float32)
-        return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        signal = np.ascontiguousarray(signal, dtype=np.float32)
+        st = self.settings
+        z = rng.standard_normal(signal.shape, dtype=np.float32)
+        out = np.empty(signal.shape, dtype=np.uint8)
+        _add_noise(signal, z, (gain * st.read_noise_dn) ** 2, gain / st.electrons_per_dn, out)
+        return out
 
     # ---- one set
 

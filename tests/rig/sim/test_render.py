@@ -1,7 +1,5 @@
 """The renderer against geometry and radiometry worked out independently."""
 
-import math
-
 import cv2
 import numpy as np
 import pytest
@@ -10,7 +8,6 @@ from rig.patterns import PatternSpec, fringe_patterns, marker_mask
 from rig.sim.calibration import simulated_calibration
 from rig.sim.render import Renderer, RenderSettings
 from rig.sim.scenes import (
-    Mesh,
     MeshScene,
     face_scene,
     merge_meshes,
@@ -291,3 +288,51 @@ def test_bad_inputs_are_refused(cal, renderer):
                           exposure_us=-1.0)
     with pytest.raises(TypeError, match="mesh"):
         renderer.geometry("plane")
+
+
+def _occluded_exactly(mesh, point, own_triangle, projector_center, bias=0.1):
+    """Brute force: does the segment from ``point`` to the projector cross a triangle (not touching
+    the point's own) more than ``bias`` from the point? (Moller-Trumbore over all triangles.)"""
+    v, f = mesh.vertices, mesh.faces.astype(np.int64)
+    a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
+    e1, e2 = b - a, c - a
+    d = projector_center - point
+    length = np.linalg.norm(d)
+    d = d / length
+    p = np.cross(d, e2)
+    det = np.einsum("ij,ij->i", e1, p)
+    ok = np.abs(det) > 1e-12
+    inv = np.where(ok, 1.0 / np.where(ok, det, 1.0), 0.0)
+    s = point - a
+    u = np.einsum("ij,ij->i", s, p) * inv
+    q = np.cross(s, e1)
+    w = (q @ d) * inv
+    t = np.einsum("ij,ij->i", e2, q) * inv
+    hit = ok & (u >= 0) & (w >= 0) & (u + w <= 1) & (t > bias) & (t < length)
+    touching = np.isin(f, f[own_triangle]).any(axis=1)
+    return bool((hit & ~touching).any())
+
+
+def test_the_nose_shadow_agrees_with_exact_ray_casting(cal, renderer):
+    """On a turned face, pixels in the nose's projector shadow and lit pixels along the shadow's
+    edge are classified as brute-force ray casting says."""
+    from scipy.ndimage import binary_dilation
+
+    from rig.sim.scenes import head_pose
+
+    sc = face_scene(pose=head_pose(yaw_deg=-20), resolution_mm=1.5)
+    mesh = sc.mesh_at(0.0)
+    g = renderer.geometry(mesh)
+    facing = g.seen & g.in_frame
+    to_proj = cal.projector_center - g.xyz
+    cos_i = np.einsum("...k,...k->...", g.normal, to_proj) / np.linalg.norm(to_proj, axis=-1)
+    shadow = facing & ~g.lit & (cos_i > 0.1)
+    edge = binary_dilation(shadow, iterations=3) & g.lit
+    assert shadow.sum() > 150 and edge.sum() > 300
+    rng = np.random.default_rng(5)
+    pc = cal.projector_center
+    for mask, expected, min_agree in ((shadow, True, 0.98), (edge, False, 0.97)):
+        idx = np.argwhere(mask)
+        idx = idx[rng.choice(len(idx), 120, replace=False)]
+        agree = [(_occluded_exactly(mesh, g.xyz[i, j], g.triangle[i, j], pc) == expected) for i, j in idx]
+        assert np.mean(agree) >= min_agree

@@ -1,0 +1,31 @@
+"""Decoding phase-shifted fringe images into organized point clouds.
+
+- :mod:`rig.decode.fringe`: wrapped phase, average intensity, modulation, texture
+- :mod:`rig.decode.unwrap`: spatial phase unwrapping into components
+- :mod:`rig.decode.marker`: the absolute-phase marker
+- :mod:`rig.decode.triangulate`: camera rays against the projector's surfaces of equal phase
+- :mod:`rig.decode.decoder`: :class:`Decoder`, all of it for one calibrated rig
+"""
+
+from rig.decode.decoder import CalibrationMismatchError, Decoder
+from rig.decode.errors import DecodeError, MarkerNotFoundError
+from rig.decode.fringe import FringeAnalysis, analyze_fringes
+from rig.decode.marker import MarkerResult
+from rig.decode.triangulate import PhaseToDepth, phase_to_depth_table, triangulate
+from rig.decode.unwrap import UnwrapResult, UnwrapSettings, unwrap_phase
+
+__all__ = [
+    "Decoder",
+    "DecodeError",
+    "MarkerNotFoundError",
+    "CalibrationMismatchError",
+    "FringeAnalysis",
+    "analyze_fringes",
+    "UnwrapResult",
+    "UnwrapSettings",
+    "unwrap_phase",
+    "MarkerResult",
+    "PhaseToDepth",
+    "phase_to_depth_table",
+    "triangulate",
+]

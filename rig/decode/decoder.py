@@ -1,0 +1,296 @@
+"""The decoder: camera images of one phase-shift set -> :class:`rig.scan.Scan`.
+
+:class:`Decoder` precomputes everything that depends only on the calibration
+and the pattern specification (the pseudo-inverse of the shift matrix, the
+per-pixel depth-versus-phase curves with the projector's lens distortion, the
+marker's epipolar curve, the ordering sign of the rig). :meth:`Decoder.decode`
+then runs, on one core:
+
+1. the fringe kernel: wrapped phase, ``A``, ``B``, texture, usable pixels
+   (:mod:`rig.decode.fringe`);
+2. the unwrapping into components (:mod:`rig.decode.unwrap`);
+3. the marker search, which anchors one component
+   (:mod:`rig.decode.marker`); the others can't be anchored and are dropped,
+   with the number of pixels lost in the status;
+4. one fused kernel: absolute phase, projector coordinate, depth and the
+   organized point cloud (:mod:`rig.decode.triangulate`).
+
+Content problems (all-dark or saturated images, no marker) give a Scan whose
+status says so (``status.ok`` False, no points) unless ``strict=True``, where
+they raise :class:`~rig.decode.errors.DecodeError`. Malformed input (wrong
+number of images, shapes, dtypes, a calibration of another camera size)
+always raises.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numba
+import numpy as np
+
+from rig.calibration import Calibration, CalibrationError
+from rig.decode._workspace import Workspace
+from rig.decode.errors import DecodeError, MarkerNotFoundError
+from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
+from rig.decode.marker import MarkerResult, find_marker, marker_search
+from rig.decode.triangulate import ordering_sign, phase_to_depth_table
+from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
+from rig.patterns import PatternSpec
+from rig.scan import Scan, ScanStatus
+
+__all__ = ["Decoder", "CalibrationMismatchError", "FACE_UNWRAP"]
+
+
+class CalibrationMismatchError(DecodeError, CalibrationError):
+    """Images that do not come from the calibrated camera (another size)."""
+
+
+#: Unwrapping settings of the decoder for faces: shading steps above 20 % (and 8 DN) cut, which
+#: separates the neck behind the jaw line (a discontinuity whose phase jump is often close to a
+#: whole fringe, invisible in the phase) while keeping most of the eyes, lips and nostrils.
+#: Checked on ten simulated face poses: no fringe-order error. The stricter defaults of
+#: UnwrapSettings() (12 %, 4 DN, dropping 2 px around phase cuts) were needed on real data with
+#: mixed pixels at silhouettes (shared/data/cpsd/bust) and cost about 5 % of the face.
+FACE_UNWRAP = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, cut_drop_radius=1)
+
+
+@numba.njit(fastmath=True, cache=True, nogil=True)
+def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table, pitch, row_lo, row_hi,
+                  xyz, absolute, wrapped, quality, mask):
+    """Absolute phase, depth and xyz of the anchored component; NaN / 0 elsewhere.
+
+    ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel.
+    Returns (n_points, n_other): points made, unwrapped pixels of the other components."""
+    h, w = wrapped.shape
+    nan = np.float32(np.nan)
+    two_pi = np.float32(2 * math.pi)
+    c_scale = np.float32(pitch / (2 * math.pi))
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    u1 = np.uint64(1)
+    n = 0
+    n_other = 0
+    for i in range(h):
+        i1 = i + 1
+        phr = phi_pad[i1]
+        wr = wrapped[i]
+        for j in range(w):
+            wr[j] = phr[j + 1]
+        xr = xyz[i].ravel()
+        for j in range(3 * w):
+            xr[j] = nan
+        ar = absolute[i]
+        qr = quality[i]
+        mr = mask[i]
+        for j in range(w):
+            ar[j] = nan
+            qr[j] = zero
+            mr[j] = False
+        ja = np.uint64(max(row_lo[i1] - 1, 0))
+        jb = np.uint64(max(min(row_hi[i1], w), 0))
+        cr = comp_pad[i1]
+        orr = ord_pad[i1]
+        mdr = mod_pad[i1]
+        tab = table[i]
+        for j in range(ja, jb):  # unsigned: no negative-index checks
+            c = cr[j + u1]
+            if c <= 0:
+                continue
+            if c != component:
+                n_other += 1
+                continue
+            phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + offset)
+            cs = tab[j, 6]
+            t = (phase * c_scale - tab[j, 5]) * cs
+            z = (one + tab[j, 4] * t) / (tab[j, 0] + t * (tab[j, 1] + t * (tab[j, 2] + t * tab[j, 3])))
+            if cs != zero and abs(t) <= one and z > zero:
+                xr[3 * j] = z * tab[j, 7]
+                xr[3 * j + 1] = z * tab[j, 8]
+                xr[3 * j + 2] = z
+                ar[j] = phase
+                qr[j] = mdr[j + u1]
+                mr[j] = True
+                n += 1
+    return n, n_other
+
+
+class Decoder:
+    """Decode phase-shift sets of one calibrated rig into scans.
+
+    Parameters
+    ----------
+    calibration : Calibration of the rig
+    spec : PatternSpec the images were captured with (default: ``PatternSpec()``)
+    depth_range : (z_min, z_max), mm, camera z; points outside are invalid and the
+        marker is searched only there
+    min_modulation : float, DN; pixels with a smaller fringe modulation ``B`` are not used
+    saturation_level : float or None, DN at which the camera clips (default by dtype:
+        255 for uint8, 65535 for uint16, none for floats); saturated pixels are not used
+    unwrap : UnwrapSettings of the unwrapping (default :data:`FACE_UNWRAP`; the decoder passes the
+        average intensity, so the texture test is on)
+    strict : bool; True raises DecodeError (MarkerNotFoundError for the marker) where
+        False returns a flagged Scan without points (all-dark or saturated images, no marker)
+
+    Raises
+    ------
+    DecodeError
+        The specification has no marker, the depth range is invalid, or no pixel of the
+        calibration can be triangulated (fringes parallel to the baseline).
+
+    Examples
+    --------
+    >>> from rig.sim.calibration import simulated_calibration
+    >>> decoder = Decoder(simulated_calibration())          # doctest: +SKIP
+    >>> scan = decoder.decode(images)                        # doctest: +SKIP
+    >>> scan.status.ok, scan.xyz.shape                       # doctest: +SKIP
+    (True, (480, 640, 3))
+    """
+
+    def __init__(self, calibration: Calibration, spec: PatternSpec | None = None, *,
+                 depth_range: tuple[float, float] = (400.0, 1600.0), min_modulation: float = 8.0,
+                 saturation_level: float | None = None, unwrap: UnwrapSettings = FACE_UNWRAP,
+                 strict: bool = False):
+        if not isinstance(calibration, Calibration):
+            raise DecodeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
+        spec = PatternSpec() if spec is None else spec
+        if not isinstance(spec, PatternSpec):
+            raise DecodeError(f"spec: expected a PatternSpec, got {type(spec).__name__}")
+        if not (min_modulation > 0 and math.isfinite(min_modulation)):
+            raise DecodeError(f"min_modulation: expected a positive value (DN), got {min_modulation}")
+        if saturation_level is not None and not saturation_level > 0:
+            raise DecodeError(f"saturation_level: expected a positive value (DN) or None, got {saturation_level}")
+        _check_settings(unwrap)
+        self.calibration = calibration
+        self.spec = spec
+        self.min_modulation = float(min_modulation)
+        self.saturation_level = saturation_level
+        self.unwrap_settings = unwrap
+        self.strict = bool(strict)
+        self.pseudo_inverse = shift_pseudo_inverse(spec.shifts)
+        self.phase_to_depth = phase_to_depth_table(calibration, spec, depth_range)
+        self.depth_range = self.phase_to_depth.depth_range
+        self.marker = marker_search(calibration, spec, self.depth_range)
+        self.ordering = ordering_sign(calibration, spec, self.depth_range)
+        self._table = np.ascontiguousarray(self.phase_to_depth.table)
+        w, h = calibration.camera_size
+        self._workspace = Workspace(h, w)
+        self._lock = threading.Lock()
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        """(H, W) of the camera images this decoder takes."""
+        w, h = self.calibration.camera_size
+        return (h, w)
+
+    def _fail(self, status: ScanStatus, texture: np.ndarray, wrapped: np.ndarray, error: type[DecodeError],
+              message: str) -> Scan:
+        if self.strict:
+            raise error(message)
+        h, w = self.image_shape
+        return Scan(xyz=np.full((h, w, 3), np.nan, np.float32), texture=texture,
+                    quality=np.zeros((h, w), np.float32), mask=np.zeros((h, w), bool), wrapped_phase=wrapped,
+                    absolute_phase=np.full((h, w), np.nan, np.float32), status=status)
+
+    def decode(self, images) -> Scan:
+        """Decode the camera images of one set, in projection order.
+
+        Parameters
+        ----------
+        images : (N, H, W) array or sequence of N (H, W) arrays of one dtype (uint8, uint16,
+            float32 or float64), DN; N = the number of phase shifts of the specification,
+            (H, W) = the calibrated camera's image size
+
+        Returns
+        -------
+        Scan (see :class:`rig.scan.Scan`); check ``scan.status.ok``.
+
+        Raises
+        ------
+        DecodeError
+            Wrong number of images, mismatched shapes or dtypes, an unsupported dtype;
+            CalibrationMismatchError for images of another size than the calibration's;
+            with ``strict``: all-dark or saturated images, no marker.
+        """
+        stack = as_image_stack(images, n_images=self.spec.n_patterns)
+        h, w = self.image_shape
+        if stack.shape[1:] != (h, w):
+            raise CalibrationMismatchError(
+                f"images: the calibration is for a {w}x{h} camera, got images of {stack.shape[2]}x{stack.shape[1]}")
+        sat = default_saturation_level(stack.dtype) if self.saturation_level is None else float(self.saturation_level)
+        with self._lock:
+            return self._decode(stack, sat)
+
+    def decode_timed(self, images) -> tuple[Scan, dict[str, float]]:
+        """:meth:`decode`, and the seconds spent in each stage (for benchmarks)."""
+        timings: dict[str, float] = {}
+        t0 = time.perf_counter()
+        stack = as_image_stack(images, n_images=self.spec.n_patterns)
+        h, w = self.image_shape
+        if stack.shape[1:] != (h, w):
+            raise CalibrationMismatchError(
+                f"images: the calibration is for a {w}x{h} camera, got images of {stack.shape[2]}x{stack.shape[1]}")
+        sat = default_saturation_level(stack.dtype) if self.saturation_level is None else float(self.saturation_level)
+        timings["validate"] = time.perf_counter() - t0
+        with self._lock:
+            return self._decode(stack, sat, timings), timings
+
+    def _decode(self, stack: np.ndarray, sat: float, timings: dict[str, float] | None = None) -> Scan:
+        h, w = self.image_shape
+        clock = time.perf_counter
+        t0 = clock()
+        f = _padded_fringes(stack, self.pseudo_inverse, self.min_modulation, sat, self._workspace)
+        t1 = clock()
+        warnings: list[str] = []
+        n_pix = h * w
+        if f.n_saturated:
+            warnings.append(f"{f.n_saturated} pixels ({100 * f.n_saturated / n_pix:.1f}%) reach the saturation "
+                            f"level {sat:g} DN in some image and are left out: lower the exposure")
+        if f.n_valid < self.unwrap_settings.min_component:
+            wrapped = f.phi_pad[1:-1, 1:-1].copy()
+            if f.n_saturated > 0.2 * n_pix:
+                msg = (f"images: saturated: {100 * f.n_saturated / n_pix:.0f}% of the pixels reach {sat:g} DN and "
+                       f"only {f.n_valid} pixels have usable fringes")
+            else:
+                msg = (f"images: no usable fringes: {f.n_valid} pixels have a modulation B >= {self.min_modulation:g} DN "
+                       f"(largest B {float(f.mod_pad.max()):.1f} DN, brightest pixel {float(stack.max()):g} DN): "
+                       "all-dark images, or the projector off")
+            status = ScanStatus(ok=False, n_usable=f.n_valid, n_saturated=f.n_saturated, warnings=tuple(warnings + [msg]))
+            return self._fail(status, f.texture, wrapped, DecodeError, msg)
+        reg = _unwrap_regions(self._workspace, self._workspace.avg_pad, None, self.ordering, self.unwrap_settings,
+                              spans_ready=True)
+        t2 = clock()
+        found = find_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad,
+                            reg.ord_pad, reg.comp_of, reg.total_off) if reg.n_components else MarkerResult(
+            False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
+        t3 = clock()
+        xyz = np.empty((h, w, 3), np.float32)
+        absolute = np.empty((h, w), np.float32)
+        wrapped = np.empty((h, w), np.float32)
+        quality = np.empty((h, w), np.float32)
+        mask = np.empty((h, w), np.bool_)
+        component = found.component if found.found else 0
+        n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, reg.lab_pad, reg.ord_pad, component,
+                                          found.fringe_offset, self._table, float(self.spec.pitch),
+                                          reg.row_lo, reg.row_hi, xyz, absolute, wrapped, quality, mask)
+        if timings is not None:
+            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, triangulate=clock() - t3)
+        dropped_components = max(reg.n_components - (1 if found.found else 0), 0)
+        pixels_dropped = n_other
+        if found.found:
+            if dropped_components:
+                warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) can't be anchored "
+                                "by the marker and are left out")
+        else:
+            warnings.append(found.reason)
+        status = ScanStatus(ok=found.found and n_points > 0, marker_found=found.found, marker_pixel=found.pixel,
+                            marker_score=found.score, fringe_offset=found.fringe_offset, n_points=n_points,
+                            n_usable=f.n_valid, n_saturated=f.n_saturated, n_components=reg.n_components,
+                            n_components_dropped=dropped_components, pixels_dropped=pixels_dropped,
+                            n_rejected=reg.n_rejected, warnings=tuple(warnings))
+        if not found.found:
+            return self._fail(status, f.texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
+        return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
+                    absolute_phase=absolute, status=status)

@@ -1,0 +1,833 @@
+"""Spatial phase unwrapping that refuses doubtful pixels rather than guessing.
+
+The wrapped phase ``phi`` is unwrapped into ``phi + 2 pi n`` with an integer
+fringe order ``n`` per pixel, in three stages of one or two passes each:
+
+1. **Reliability and edges.** Each usable pixel gets a reliability measure
+   from the wrapped second differences along the row, the column and both
+   diagonals (Herraez et al., Applied Optics 41, 2002),
+   ``D = sqrt(H^2 + V^2 + D1^2 + D2^2)`` with
+   ``H = wrap(phi[i, j+1] - phi[i, j]) - wrap(phi[i, j] - phi[i, j-1])``: it
+   grows with noise (low modulation) and with phase curvature (discontinuities,
+   the steep sides of the nose, aliased fringes). Pixels with
+   ``D > max_curvature`` are not unwrapped. The edge between two 4-neighbours
+   is *reliable* when
+
+   * its wrapped step is at most ``max_jump``: a step near pi is as likely
+     ``d`` as ``d -+ 2 pi``;
+   * (``ordering``) along image rows it does not step against the order of
+     the projector coordinate: on any surface that both devices see, the
+     projector coordinate is monotonic along the epipolar lines (the rows, for a
+     horizontal baseline), so a step the wrong way is a mixed pixel or an
+     occlusion, where the true jump is unknown;
+   * (``average`` given) the average intensity changes by less than
+     ``texture_step`` (and ``texture_min_dn``): a depth discontinuity whose
+     phase jump happens to be a whole number of fringes is invisible in the
+     phase, but the two surfaces are shaded differently (the jaw line over the
+     neck, a bust's silhouette against the wall). This test also cuts at albedo
+     edges and folds (irises, nostrils, the mouth), which costs coverage there.
+
+   The two pixels of an unreliable edge are *cut* pixels: phase cuts (jump,
+   ordering) sit on a discontinuity, texture cuts on a shading step.
+2. **Core regions.** Usable pixels farther than ``cut_margin`` (Manhattan
+   distance) from every cut pixel are joined, in one raster pass, into
+   regions by a union-find that carries the fringe-order offsets between
+   provisional labels. A pixel whose upper and left neighbours imply
+   different orders (a residue of the phase field) is rejected. The margin
+   closes short gaps in the cut lines along a discontinuity, so that a few
+   reliable-looking edges across a silhouette don't bridge two surfaces.
+3. **Growth.** The pixels left out (near cuts, rejected) are added in order
+   of reliability (a bucket queue), at most ``max_growth`` steps from a core
+   region, each accepted only when all its unwrapped neighbours across
+   reliable edges agree on its region and order. Regions are never merged:
+   two regions that touch after the growth meet across a discontinuity or
+   through a gap in one, and the relation of their orders would be a guess.
+   Where they touch, the contact pixels and the grown pixels within
+   ``cut_margin + 1`` of the contact are dropped; so are the pixels within
+   ``cut_drop_radius`` of a phase cut (at a real silhouette they see both
+   surfaces). Regions smaller than ``min_component`` are dropped.
+
+Every reliable edge inside a component is consistent by construction. The
+fringe orders of a component are relative to an arbitrary start: each
+component is anchored separately (by the marker). What this cannot see: a
+discontinuity whose jump is a whole number of fringes, with the same shading
+on both sides, along a line without any other cut (the unwrapping then joins
+the two surfaces with a wrong relative order); the tests show where the
+safeguards above close that gap on the simulated face and on real data.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numba
+import numpy as np
+
+from rig.decode._kernels import PI, TWO_PI
+from rig.decode._workspace import Workspace
+from rig.decode.errors import DecodeError
+
+__all__ = ["UnwrapResult", "UnwrapSettings", "unwrap_phase", "infer_ordering", "N_BINS"]
+
+#: Number of reliability buckets of the growth queue.
+N_BINS = 64
+_INVALID = 255
+_UNREL = 100  # kr / kd code of an unreliable edge
+_PHASE_CUT = np.uint8(1)  # cut flag bits: the phase itself is discontinuous (jump, ordering)
+_TEXTURE_CUT = np.uint8(2)  # only the shading steps
+
+
+class UnwrapSettings(NamedTuple):
+    """Thresholds of :func:`unwrap_phase`.
+
+    Attributes
+    ----------
+    max_jump : float, rad; largest wrapped-phase step between neighbours that is crossed
+    max_curvature : float, rad; pixels with a larger reliability measure ``D`` are not unwrapped
+    ordering_min_step : float, rad; tolerance of the ordering test (a step against the order
+        by more than this is unreliable)
+    ordering_noise_dn : float, DN; with ``modulation`` given, the tolerance is at least 4 sigma
+        of the step noise ``sqrt(2/3) noise / B`` of both pixels
+    texture_step : float; relative change ``|A1 - A2| / max(A1, A2)`` that cuts an edge (with ``average``)
+    texture_min_dn : float, DN; smallest step of ``A`` that cuts (noise in dark regions stays below it)
+    texture_vertical_only : bool; apply the texture test to vertical edges only (where the ordering
+        test can't help: a discontinuity along the rows, such as the jaw line), so that albedo
+        features (eyes, lips) stay connected through their sides
+    cut_margin : int, pixels; core pixels keep at least this Manhattan distance from cut pixels
+    max_growth : int, pixels; the growth stage adds pixels at most this many steps from a core
+    min_component : int, pixels; smaller components are dropped
+    cut_drop_radius : int, pixels; pixels within this Manhattan distance of a cut pixel are left out
+        (at a silhouette they see both surfaces); -1 keeps them all
+    """
+
+    max_jump: float = 2.0
+    max_curvature: float = 1.2
+    ordering_min_step: float = 0.1
+    ordering_noise_dn: float = 2.0
+    texture_step: float = 0.12
+    texture_min_dn: float = 4.0
+    texture_vertical_only: bool = False
+    cut_margin: int = 3
+    max_growth: int = 4
+    min_component: int = 200
+    cut_drop_radius: int = 2
+
+
+class UnwrapResult(NamedTuple):
+    """Fringe orders and components of an unwrapped phase map.
+
+    Attributes
+    ----------
+    fringe_order : (H, W) int32, the 2 pi multiple of each pixel, relative to its
+        component; 0 where ``labels == 0``
+    labels : (H, W) int32, component of each pixel, 1 for the largest, 2, ...;
+        0 where not unwrapped
+    component_sizes : (n_components + 1,) int64, pixels per label (index 0: 0)
+    n_rejected : int, pixels rejected because their neighbours disagreed on their order or region
+    n_dropped : int, pixels dropped: small components, and growth and contact pixels where
+        two components touch
+    """
+
+    fringe_order: np.ndarray
+    labels: np.ndarray
+    component_sizes: np.ndarray
+    n_rejected: int
+    n_dropped: int
+
+    def unwrapped_phase(self, wrapped_phase: np.ndarray) -> np.ndarray:
+        """(H, W) float32, rad: ``wrapped + 2 pi * fringe_order``, NaN where not unwrapped."""
+        out = np.asarray(wrapped_phase, np.float32) + np.float32(2 * np.pi) * self.fringe_order
+        return np.where(self.labels > 0, out, np.float32(np.nan)).astype(np.float32)
+
+
+# --------------------------------------------------------------------------- stage 1
+
+
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _wr(d):
+    """Wrap a difference of two wrapped phases (in [-2 pi, 2 pi]) to [-pi, pi]."""
+    return d - TWO_PI if d > PI else (d + TWO_PI if d < -PI else d)
+
+
+@numba.njit(cache=True, nogil=True)
+def _row_spans(valid_pad, lo, hi):
+    """First and last usable column of each row (lo > hi for an empty row)."""
+    hp, wp = valid_pad.shape
+    uw = np.uint64(wp)
+    one = np.uint64(1)
+    for i in range(hp):
+        row = valid_pad[i]
+        a = np.uint64(0)
+        while a < uw and row[a] == 0:  # unsigned indices: no negative-index checks
+            a += one
+        b = uw
+        while b > a and row[b - one] == 0:
+            b -= one
+        lo[i] = np.int64(a)
+        hi[i] = np.int64(b) - 1
+
+
+@numba.njit(fastmath=True, cache=True, nogil=True)
+def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, ordering, ordering_c,
+                  ordering_min, scale, max_jump, texture_step, texture_min, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi):
+    """qbin (reliability bucket, 255: not unwrapped), kr / kd (order step to the right / below,
+    _UNREL: unreliable) and cut flags, in one pass of branch-free row loops over the span of
+    usable pixels of each row (lo, hi from _row_spans).
+    kr_pad / kd_pad must come filled with _UNREL, qbin_pad with _INVALID, cut_pad with 0."""
+    hp, wp = phi_pad.shape
+    nb = N_BINS
+    jump = np.float32(max_jump)
+    tex = np.float32(texture_step)
+    tmin = np.float32(texture_min)
+    oc = np.float32(ordering_c)
+    omin = np.float32(ordering_min)
+    sgn = np.float32(ordering)
+    sc2 = np.float32(scale * scale * 4.0)
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    u1 = np.uint64(1)
+    u2 = np.uint64(2)
+    half = np.float32(0.5)
+    wh = np.zeros(wp, np.float32)
+    wv_prev = np.zeros(wp, np.float32)
+    wv_cur = np.zeros(wp, np.float32)
+    w1_prev = np.zeros(wp, np.float32)
+    w1_cur = np.zeros(wp, np.float32)
+    w2_prev = np.zeros(wp, np.float32)
+    w2_cur = np.zeros(wp, np.float32)
+    fu = np.zeros(wp, np.float32)
+    fr = np.zeros(wp, np.float32)
+    fd = np.zeros(wp, np.float32)
+    bins = np.zeros(wp, np.float32)
+    ok_h = np.zeros(wp, np.float32)
+    ok_v = np.zeros(wp, np.float32)
+    tx_h = np.ones(wp, np.float32)
+    tx_v = np.ones(wp, np.float32)
+    us_prev = np.zeros(wp, np.float32)
+    us_cur = np.zeros(wp, np.float32)
+    bh_prev = np.zeros(wp, np.uint8)
+    bh_cur = np.zeros(wp, np.uint8)
+    bv_prev = np.zeros(wp, np.uint8)
+    bv_cur = np.zeros(wp, np.uint8)
+    for j in range(wp):
+        fr[j] = np.float32(valid_pad[0, j])
+        fd[j] = np.float32(valid_pad[1, j])
+    for i in range(1, hp - 1):
+        phr = phi_pad[i]
+        phd = phi_pad[i + 1]
+        phu = phi_pad[i - 1]
+        fu, fr, fd = fr, fd, fu
+        vd = valid_pad[i + 1]
+        for j in range(wp):
+            fd[j] = np.float32(vd[j])
+        # columns [a, b] hold every usable pixel of rows i - 1 .. i + 1; outside, the buffers of
+        # this row are zero (usable and cut flags) or multiplied by zero validity
+        # (unsigned column indices: numba then needs no negative-index checks and vectorizes)
+        ja = np.uint64(max(1, min(lo[i - 1], min(lo[i], lo[i + 1])) - 1))
+        jb = np.uint64(max(0, min(wp - 2, max(hi[i - 1], max(hi[i], hi[i + 1])) + 1)))
+        for j in range(wp):
+            us_cur[j] = zero
+            bh_cur[j] = 0
+            bv_cur[j] = 0
+        for j in range(ja - u1, jb + u1):
+            wh[j] = _wr(phr[j + u1] - phr[j])
+        for j in range(ja - u1, jb + u2):
+            wv_cur[j] = _wr(phd[j] - phr[j])
+        for j in range(ja - u1, jb + u1):
+            w1_cur[j] = _wr(phd[j + u1] - phr[j])
+        for j in range(ja, jb + u2):
+            w2_cur[j] = _wr(phd[j - u1] - phr[j])
+        # reliability buckets of row i: second differences along the row, column and diagonals
+        for j in range(ja, jb + u1):
+            hh = wh[j] - wh[j - u1]
+            vv = wv_cur[j] - wv_prev[j]
+            d1 = w1_cur[j] - w1_prev[j - u1]
+            d2 = w2_cur[j] - w2_prev[j + u1]
+            oh = fr[j - u1] * fr[j + u1]
+            ov = fu[j] * fd[j]
+            o1 = fu[j - u1] * fd[j + u1]
+            o2 = fu[j + u1] * fd[j - u1]
+            n_ok = oh + ov + o1 + o2
+            s = hh * hh * oh + vv * vv * ov + d1 * d1 * o1 + d2 * d2 * o2
+            b = np.sqrt(s * sc2 / max(n_ok, one))
+            b = max(b, np.float32(nb // 2)) if n_ok < np.float32(3.5) else b  # borders come last
+            b = np.float32(nb - 1) if n_ok < half else b
+            usable = (b < np.float32(nb)) and fr[j] != zero
+            us_cur[j] = one if usable else zero
+            bins[j] = b if usable else np.float32(_INVALID)
+        qr = qbin_pad[i]
+        for j in range(ja, jb + u1):
+            qr[j] = np.uint8(bins[j])
+        jb2 = min(jb, np.uint64(wp - 3))
+        # horizontal edges of row i
+        for j in range(ja, jb2 + u1):
+            ok_h[j] = one if abs(wh[j]) <= jump else zero
+        if ordering != 0:
+            if use_mod:
+                for j in range(ja, jb2 + u1):
+                    b1 = max(mod_pad[i, j], np.float32(1e-3))
+                    b2 = max(mod_pad[i, j + u1], np.float32(1e-3))
+                    tol = max(omin, oc * np.sqrt(one / (b1 * b1) + one / (b2 * b2)))
+                    ok_h[j] = ok_h[j] if wh[j] * sgn >= -tol else zero
+            else:
+                for j in range(ja, jb2 + u1):
+                    ok_h[j] = ok_h[j] if wh[j] * sgn >= -omin else zero
+        for j in range(ja, jb2 + u1):
+            tx_h[j] = one
+        if use_texture >= 2:
+            ar = avg_pad[i]
+            for j in range(ja, jb2 + u1):
+                tx_h[j] = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
+        kr = kr_pad[i]
+        for j in range(ja, jb2 + u1):
+            both = us_cur[j] * us_cur[j + u1]
+            d = phr[j + u1] - phr[j]
+            st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
+            good = both * ok_h[j] * tx_h[j] > half
+            kr[j] = st if good else np.int8(_UNREL)
+            code = _PHASE_CUT if ok_h[j] < half else _TEXTURE_CUT
+            bh_cur[j] = code if (both > half and not good) else np.uint8(0)
+        # vertical edges between rows i - 1 and i
+        for j in range(ja, jb + u1):
+            ok_v[j] = one if abs(wv_prev[j]) <= jump else zero
+        for j in range(ja, jb + u1):
+            tx_v[j] = one
+        if use_texture >= 1:
+            ar = avg_pad[i]
+            au = avg_pad[i - 1]
+            for j in range(ja, jb + u1):
+                tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
+        kd = kd_pad[i - 1]
+        for j in range(ja, jb + u1):
+            both = us_prev[j] * us_cur[j]
+            d = phr[j] - phu[j]
+            st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
+            good = both * ok_v[j] * tx_v[j] > half
+            kd[j] = st if good else np.int8(_UNREL)
+            code = _PHASE_CUT if ok_v[j] < half else _TEXTURE_CUT
+            bv_cur[j] = code if (both > half and not good) else np.uint8(0)
+        # the cut flags of row i - 1 are complete now
+        cu = cut_pad[i - 1]
+        for j in range(1, wp - 1):
+            cu[j] = bh_prev[j] | bh_prev[j - 1] | bv_prev[j] | bv_cur[j]
+        wv_prev, wv_cur = wv_cur, wv_prev
+        w1_prev, w1_cur = w1_cur, w1_prev
+        w2_prev, w2_cur = w2_cur, w2_prev
+        us_prev, us_cur = us_cur, us_prev
+        bh_prev, bh_cur = bh_cur, bh_prev
+        bv_prev, bv_cur = bv_cur, bv_prev
+    cu = cut_pad[hp - 2]
+    for j in range(1, wp - 1):
+        cu[j] = bh_prev[j] | bh_prev[j - 1] | bv_prev[j]
+
+
+# --------------------------------------------------------------------------- stage 2
+
+
+@numba.njit(inline="always", cache=True)
+def _find(parent, offs, x):
+    """Root of label x and the order offset from x's frame to the root's (path compression)."""
+    r = x
+    tot = 0
+    while parent[r] != r:
+        tot += offs[r]
+        r = parent[r]
+    c = x
+    acc = tot
+    while c != r:
+        nx = parent[c]
+        oc = offs[c]
+        parent[c] = r
+        offs[c] = acc
+        acc -= oc
+        c = nx
+    return r, tot
+
+
+@numba.njit(cache=True, nogil=True)
+def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, offs, label_size, rest, lo, hi):
+    """Raster union-find of the core pixels (usable, not near a cut).
+
+    lab / ord get the provisional label and the order in its frame; parent / offs the label
+    forest; label_size the pixels per label; rest the usable pixels left out.
+    Returns (n_labels, n_rejected, n_rest)."""
+    hp, wp = qbin_pad.shape
+    qbin = qbin_pad.ravel()
+    near = near_pad.ravel()
+    kr = kr_pad.ravel()
+    kd = kd_pad.ravel()
+    lab = lab_pad.ravel()
+    order = ord_pad.ravel()
+    nl = 0
+    n_rej = 0
+    n_rest = 0
+    one = np.uint64(1)
+    uwp = np.uint64(wp)
+    for i in range(1, hp - 1):
+        row = np.uint64(i * wp)
+        start = row + np.uint64(max(lo[i], 1))
+        stop = row + np.uint64(max(min(hi[i], wp - 2) + 1, 1))
+        for p in range(start, stop):  # unsigned: no negative-index checks
+            if qbin[p] == _INVALID:
+                continue
+            if near[p] != 0:
+                rest[n_rest] = p
+                n_rest += 1
+                continue
+            ll = lab[p - one]
+            kl = kr[p - one]
+            lu = lab[p - uwp]
+            ku = kd[p - uwp]
+            has_l = ll > 0 and kl != _UNREL
+            has_u = lu > 0 and ku != _UNREL
+            if has_l:
+                op = order[p - one] + kl
+                if has_u:
+                    ou = order[p - uwp] + ku
+                    if lu == ll:
+                        if ou != op:
+                            n_rej += 1
+                            rest[n_rest] = p
+                            n_rest += 1
+                            continue
+                    else:
+                        ru, du = _find(parent, offs, lu)
+                        rl, dl = _find(parent, offs, ll)
+                        if ru == rl:
+                            if ou + du != op + dl:
+                                n_rej += 1
+                                rest[n_rest] = p
+                                n_rest += 1
+                                continue
+                        else:
+                            parent[ru] = rl
+                            offs[ru] = op + dl - ou - du
+                lab[p] = ll
+                order[p] = op
+                label_size[ll] += 1
+            elif has_u:
+                lab[p] = lu
+                order[p] = order[p - uwp] + ku
+                label_size[lu] += 1
+            else:
+                nl += 1
+                parent[nl] = nl
+                offs[nl] = 0
+                label_size[nl] = 1
+                lab[p] = nl
+                order[p] = 0
+    return nl, n_rej, n_rest
+
+
+@numba.njit(cache=True, nogil=True)
+def _flatten(parent, offs, n_labels, label_size, root_of, off_of, root_size):
+    """Every provisional label's root and offset to it; pixels per root."""
+    root_of[0] = 0
+    off_of[0] = 0
+    for lbl in range(1, n_labels + 1):
+        r, d = _find(parent, offs, lbl)
+        root_of[lbl] = r
+        off_of[lbl] = d
+        root_size[r] += label_size[lbl]
+
+
+# --------------------------------------------------------------------------- stage 3
+
+
+@numba.njit(cache=True, nogil=True)
+def _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, grown_pad, max_depth,
+          rest, n_rest, c_p, c_q, depth, queued, nxt):
+    """Quality-guided, depth-limited growth of the core regions into the left-out pixels.
+
+    Grown pixels get their root's label and the order in the root's frame (lab = -1 marks a
+    rejected pixel). Contacts between different roots are recorded as pixel pairs (c_p, c_q).
+    Returns (n_rejected, n_contacts)."""
+    hp, wp = qbin_pad.shape
+    qbin = qbin_pad.ravel()
+    kr = kr_pad.ravel()
+    kd = kd_pad.ravel()
+    lab = lab_pad.ravel()
+    order = ord_pad.ravel()
+    grown = grown_pad.ravel()
+    nb = N_BINS
+    head = np.full(nb, -1, np.int32)
+    cur = nb
+    cap = c_p.size
+    m = 0
+    for t in range(n_rest):
+        p = rest[t]
+        if ((kr[p] != _UNREL and lab[p + 1] > 0) or (kr[p - 1] != _UNREL and lab[p - 1] > 0)
+                or (kd[p] != _UNREL and lab[p + wp] > 0) or (kd[p - wp] != _UNREL and lab[p - wp] > 0)):
+            b = qbin[p]
+            nxt[p] = head[b]
+            head[b] = p
+            queued[p] = 1
+            if b < cur:
+                cur = b
+    n_rej = 0
+    while True:
+        while cur < nb and head[cur] == -1:
+            cur += 1
+        if cur >= nb:
+            break
+        p = head[cur]
+        head[cur] = nxt[p]
+        queued[p] = 0
+        r0 = -1
+        o0 = 0
+        d0 = max_depth + 1
+        q0 = -1
+        bad = False
+        for t in range(4):
+            if t == 0:
+                q = p + 1
+                k = kr[p]
+                s = -1
+            elif t == 1:
+                q = p - 1
+                k = kr[p - 1]
+                s = 1
+            elif t == 2:
+                q = p + wp
+                k = kd[p]
+                s = -1
+            else:
+                q = p - wp
+                k = kd[p - wp]
+                s = 1
+            lq = lab[q]
+            if k == _UNREL or lq <= 0:
+                continue
+            rq = root_of[lq]
+            oq = order[q] + off_of[lq] + s * k
+            dq = np.int32(depth[q]) + 1
+            if dq < d0:
+                d0 = dq
+            if r0 < 0:
+                r0 = rq
+                o0 = oq
+                q0 = q
+            elif rq != r0:
+                bad = True
+                if m < cap:  # two regions meet through p
+                    c_p[m] = q0
+                    c_q[m] = q
+                    m += 1
+            elif oq != o0:
+                bad = True
+        if bad or r0 < 0:
+            n_rej += 1
+            lab[p] = -1
+            continue
+        if d0 > max_depth:
+            continue  # too far from the core for now; a closer neighbour may queue it again
+        lab[p] = r0
+        order[p] = o0
+        depth[p] = d0
+        grown[p] = 1
+        root_size[r0] += 1
+        for t in range(4):
+            if t == 0:
+                q = p + 1
+                k = kr[p]
+                s = 1
+            elif t == 1:
+                q = p - 1
+                k = kr[p - 1]
+                s = -1
+            elif t == 2:
+                q = p + wp
+                k = kd[p]
+                s = 1
+            else:
+                q = p - wp
+                k = kd[p - wp]
+                s = -1
+            lq = lab[q]
+            if lq > 0:
+                rq = root_of[lq]
+                if rq != r0 and m < cap:
+                    c_p[m] = p
+                    c_q[m] = q
+                    m += 1
+            elif lq == 0 and k != _UNREL and queued[q] == 0 and qbin[q] != _INVALID:
+                b = qbin[q]
+                nxt[q] = head[b]
+                head[b] = q
+                queued[q] = 1
+                if b < cur:
+                    cur = b
+    return n_rej, m
+
+
+@numba.njit(cache=True, nogil=True)
+def _drop_at_contacts(lab_pad, grown_pad, comp_of, c_p, c_q, n_contacts, radius):
+    """Where two different final components touch: drop both contact pixels and the grown
+    pixels within ``radius`` (Manhattan) of them. Returns the number of pixels dropped."""
+    hp, wp = lab_pad.shape
+    lab = lab_pad.ravel()
+    grown = grown_pad.ravel()
+    dropped = 0
+    for t in range(n_contacts):
+        p = c_p[t]
+        q = c_q[t]
+        lp = lab[p]
+        lq = lab[q]
+        if lp <= 0 or lq <= 0:
+            continue
+        cp = comp_of[lp]
+        cq = comp_of[lq]
+        if cp == cq or cp == 0 or cq == 0:
+            continue
+        for c in (p, q):
+            ci = c // wp
+            cj = c - ci * wp
+            for di in range(-radius, radius + 1):
+                ii = ci + di
+                if ii < 1 or ii >= hp - 1:
+                    continue
+                span = radius - abs(di)
+                for dj in range(-span, span + 1):
+                    jj = cj + dj
+                    if jj < 1 or jj >= wp - 1:
+                        continue
+                    x = ii * wp + jj
+                    if lab[x] > 0 and (grown[x] != 0 or x == p or x == q):
+                        lab[x] = 0
+                        dropped += 1
+    return dropped
+
+
+@numba.njit(cache=True, nogil=True)
+def _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, total_off, comp_pad, lo, hi):
+    """Per pixel: the final component (comp_pad, 0: none) and the order in its frame (ord_pad);
+    pixels flagged in drop_pad (near phase cuts: they may see both surfaces) are left out.
+    Returns the number of pixels dropped."""
+    hp, wp = lab_pad.shape
+    comp_pad.fill(0)
+    n = 0
+    for i in range(1, hp - 1):
+        lr = lab_pad[i]
+        orr = ord_pad[i]
+        dr = drop_pad[i]
+        cr = comp_pad[i]
+        for j in range(np.uint64(max(lo[i], 0)), np.uint64(max(hi[i] + 1, 0))):  # labelled pixels are usable
+            lp = lr[j]
+            if lp > 0:
+                c = comp_of[lp]
+                if c > 0 and use_drop and dr[j] != 0:
+                    c = 0
+                    n += 1
+                if c > 0:
+                    orr[j] += total_off[lp]
+                    cr[j] = c
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _resolve(comp_pad, ord_pad, order_out, comp_out, sizes):
+    """Unpadded component and fringe order of every pixel; the pixels per component."""
+    hp, wp = comp_pad.shape
+    for i in range(1, hp - 1):
+        for j in range(1, wp - 1):
+            c = comp_pad[i, j]
+            if c <= 0:
+                continue
+            comp_out[i - 1, j - 1] = c
+            order_out[i - 1, j - 1] = ord_pad[i, j]
+            sizes[c] += 1
+
+
+# --------------------------------------------------------------------------- driver
+
+
+class _Regions(NamedTuple):
+    """The unwrapping on padded arrays. ``lab_pad`` holds the final component of each pixel
+    (``comp_of`` is the identity and ``total_off`` zero then: the kernels that take provisional
+    labels and their tables take these as well)."""
+
+    lab_pad: np.ndarray  # (H+2, W+2) int32, component (<= 0: none)
+    ord_pad: np.ndarray  # (H+2, W+2) int32, fringe order in the component's frame
+    comp_of: np.ndarray  # (n_components + 1,) int32, identity
+    total_off: np.ndarray  # (n_components + 1,) int32, zeros
+    n_components: int
+    n_rejected: int
+    n_dropped: int
+    row_lo: np.ndarray  # (H+2,) first usable column of each padded row
+    row_hi: np.ndarray  # (H+2,) last usable column (< row_lo: none)
+
+
+def _diamond(r: int) -> np.ndarray:
+    """(2r+1, 2r+1) uint8 structuring element of the pixels within Manhattan distance r."""
+    i, j = np.mgrid[-r:r + 1, -r:r + 1]
+    return (np.abs(i) + np.abs(j) <= r).astype(np.uint8)
+
+
+def _check_settings(settings: UnwrapSettings) -> None:
+    if not (0 < settings.max_jump < np.pi):
+        raise DecodeError(f"max_jump: expected a value in (0, pi) rad, got {settings.max_jump}")
+    if not settings.max_curvature > 0:
+        raise DecodeError(f"max_curvature: expected a positive value (rad), got {settings.max_curvature}")
+    if settings.ordering_min_step < 0 or settings.ordering_noise_dn < 0:
+        raise DecodeError(f"ordering_min_step, ordering_noise_dn: expected >= 0, got "
+                          f"{settings.ordering_min_step}, {settings.ordering_noise_dn}")
+    if not settings.texture_step > 0:
+        raise DecodeError(f"texture_step: expected a positive relative step, got {settings.texture_step}")
+    if settings.cut_drop_radius < -1:
+        raise DecodeError(f"cut_drop_radius: expected >= -1 pixels, got {settings.cut_drop_radius}")
+    if settings.cut_margin < 0 or settings.max_growth < 0:
+        raise DecodeError(f"cut_margin, max_growth: expected >= 0 pixels, got "
+                          f"{settings.cut_margin}, {settings.max_growth}")
+    if settings.min_component < 1:
+        raise DecodeError(f"min_component: expected at least 1 pixel, got {settings.min_component}")
+
+
+def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarray | None, ordering: int,
+                    settings: UnwrapSettings, spans_ready: bool = False) -> _Regions:
+    """Stages 1-3 on the workspace's padded phi_pad / valid_pad (1-pixel invalid border); the
+    row spans of valid pixels are computed unless ``spans_ready`` (the fringe kernel gives them)."""
+    phi_pad, valid_pad = ws.phi_pad, ws.valid_pad
+    scale = N_BINS / settings.max_curvature
+    qbin_pad, kr_pad, kd_pad, cut_pad = ws.qbin_pad, ws.kr_pad, ws.kd_pad, ws.cut_pad
+    qbin_pad.fill(_INVALID)
+    kr_pad.fill(_UNREL)
+    kd_pad.fill(_UNREL)
+    cut_pad.fill(0)
+    oc = 4.0 * np.sqrt(2.0 / 3.0) * settings.ordering_noise_dn
+    lo, hi = ws.row_lo, ws.row_hi
+    if not spans_ready:
+        _row_spans(valid_pad, lo, hi)
+    texture_code = 0 if avg_pad is None else (1 if settings.texture_vertical_only else 2)
+    _edges_kernel(phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code,
+                  phi_pad if mod_pad is None else mod_pad, mod_pad is not None, int(ordering), oc,
+                  settings.ordering_min_step, scale, settings.max_jump, settings.texture_step,
+                  settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi)
+    r = settings.cut_margin
+    if r > 0:
+        near_pad = cv2.dilate(cut_pad, _diamond(r), dst=ws.near_pad)
+    else:
+        near_pad = cut_pad
+    lab_pad, ord_pad = ws.lab_pad, ws.ord_pad
+    lab_pad.fill(0)
+    n_labels, n_rej, n_rest = _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, ws.parent,
+                                            ws.offs, ws.label_size, ws.rest, lo, hi)
+    root_of = np.empty(n_labels + 1, np.int32)
+    off_of = np.empty(n_labels + 1, np.int32)
+    root_size = np.zeros(n_labels + 1, np.int64)
+    _flatten(ws.parent, ws.offs, n_labels, ws.label_size, root_of, off_of, root_size)
+    grown_pad = ws.grown_pad
+    grown_pad.fill(0)
+    ws.depth.fill(0)
+    ws.queued.fill(0)
+    g_rej, m = _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, grown_pad,
+                     settings.max_growth, ws.rest, n_rest, ws.c_p, ws.c_q, ws.depth, ws.queued, ws.nxt)
+    # components by size; the small ones are dropped
+    keep = np.flatnonzero(root_size >= settings.min_component)
+    keep = keep[np.argsort(-root_size[keep], kind="stable")]
+    comp_of_root = np.zeros(n_labels + 1, np.int32)
+    comp_of_root[keep] = np.arange(1, keep.size + 1, dtype=np.int32)
+    comp_of = comp_of_root[root_of]
+    comp_of[0] = 0
+    n_dropped = int(root_size.sum() - root_size[keep].sum())
+    if m and keep.size > 1:
+        n_dropped += _drop_at_contacts(lab_pad, grown_pad, comp_of, ws.c_p, ws.c_q, m, r + 1)
+    use_drop = settings.cut_drop_radius >= 0
+    drop_pad = np.bitwise_and(cut_pad, _PHASE_CUT, out=ws.drop_pad)  # texture cuts sit on real surface
+    if settings.cut_drop_radius > 0:
+        drop_pad = cv2.dilate(drop_pad, _diamond(settings.cut_drop_radius), dst=ws.near_pad)
+    n_dropped += _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, off_of, ws.comp_pad, lo, hi)
+    n_comp = int(keep.size)
+    return _Regions(ws.comp_pad, ord_pad, np.arange(n_comp + 1, dtype=np.int32), np.zeros(n_comp + 1, np.int32),
+                    n_comp, int(n_rej + g_rej), n_dropped, lo, hi)
+
+
+def infer_ordering(wrapped_phase: np.ndarray, valid: np.ndarray) -> int:
+    """+1 or -1 when the wrapped phase clearly increases or decreases along image rows, else 0.
+
+    On any surface seen by both devices of a rig with a horizontal baseline and
+    vertical fringes, the projector column is monotonic along the camera's rows
+    (the epipolar lines); 0 when fewer than 97% of the clear steps agree.
+    """
+    phi = np.asarray(wrapped_phase, np.float32)
+    valid = np.asarray(valid, bool)
+    ok = valid[:, 1:] & valid[:, :-1]
+    d = phi[:, 1:] - phi[:, :-1]
+    d = np.where(d > np.pi, d - 2 * np.pi, np.where(d < -np.pi, d + 2 * np.pi, d))[ok]
+    d = d[np.abs(d) > 0.05]
+    if d.size < 100:
+        return 0
+    pos = float(np.mean(d > 0))
+    if pos >= 0.97:
+        return 1
+    if pos <= 0.03:
+        return -1
+    return 0
+
+
+def unwrap_phase(wrapped_phase, valid=None, *, average=None, modulation=None, ordering="auto",
+                 settings: UnwrapSettings = UnwrapSettings()) -> UnwrapResult:
+    """Unwrap a wrapped phase map (see the module docstring for the method).
+
+    Parameters
+    ----------
+    wrapped_phase : (H, W) float, rad
+    valid : (H, W) bool or None; pixels that may be unwrapped (default: the finite ones)
+    average : (H, W) float or None, DN; the average intensity ``A``. With it, steps of the
+        shading (``settings.texture_step``) also cut: safer at silhouettes, but it cuts at
+        albedo edges too.
+    modulation : (H, W) float or None, DN; the modulation ``B``, for a noise-adaptive
+        tolerance of the ordering test
+    ordering : +1, -1, 0, None or "auto"; the sign of the wrapped phase's steps along image
+        rows on every surface both devices see (vertical fringes, horizontal baseline);
+        0 or None: no ordering test; "auto": :func:`infer_ordering`.
+    settings : UnwrapSettings
+
+    Returns
+    -------
+    UnwrapResult; the unwrapped phase is ``result.unwrapped_phase(wrapped_phase)``.
+    """
+    phi = np.asarray(wrapped_phase)
+    if phi.ndim != 2 or phi.dtype.kind != "f":
+        raise DecodeError(f"wrapped_phase: expected an (H, W) float array, got {phi.dtype} of shape {phi.shape}")
+    h, w = phi.shape
+    finite = np.isfinite(phi)
+    if valid is None:
+        valid = finite
+    else:
+        valid = np.asarray(valid)
+        if valid.shape != phi.shape:
+            raise DecodeError(f"valid: expected shape {phi.shape} like wrapped_phase, got {valid.shape}")
+        valid = valid.astype(bool) & finite
+    _check_settings(settings)
+
+    def padded(name, arr, dtype):
+        if arr is None:
+            return None
+        arr = np.asarray(arr, dtype)
+        if arr.shape != phi.shape:
+            raise DecodeError(f"{name}: expected shape {phi.shape} like wrapped_phase, got {arr.shape}")
+        out = np.zeros((h + 2, w + 2), dtype)
+        out[1:-1, 1:-1] = np.where(np.isfinite(arr), arr, 0) if dtype == np.float32 else arr
+        return out
+
+    ws = Workspace(h, w)
+    ws.phi_pad[1:-1, 1:-1] = np.where(finite, phi, 0.0)
+    ws.valid_pad[1:-1, 1:-1] = valid
+    avg_pad = padded("average", average, np.float32)
+    mod_pad = padded("modulation", modulation, np.float32)
+    if ordering is None:
+        ordering = 0
+    elif isinstance(ordering, str):
+        if ordering != "auto":
+            raise DecodeError(f"ordering: expected +1, -1, 0, None or 'auto', got {ordering!r}")
+        ordering = infer_ordering(phi, valid)
+    elif ordering not in (-1, 0, 1):
+        raise DecodeError(f"ordering: expected +1, -1, 0, None or 'auto', got {ordering!r}")
+    reg = _unwrap_regions(ws, avg_pad, mod_pad, int(ordering), settings)
+    order = np.zeros((h, w), np.int32)
+    comp = np.zeros((h, w), np.int32)
+    sizes = np.zeros(reg.n_components + 1, np.int64)
+    _resolve(reg.lab_pad, reg.ord_pad, order, comp, sizes)
+    return UnwrapResult(fringe_order=order, labels=comp, component_sizes=sizes, n_rejected=reg.n_rejected,
+                        n_dropped=reg.n_dropped)

@@ -1,0 +1,108 @@
+"""The decoder on the simulated rig's renderings (rig.sim), against its ground truth.
+
+The issue's accuracy figures at the default rig settings: phase noise within 10 % of the
+three-step floor sqrt(2/3) sigma / B, depth error <= 0.2 mm RMS on the plane and the sphere,
+coverage of the lit pixels, the marker found at every pose, and no wrong fringe order on the face.
+"""
+
+import numpy as np
+import pytest
+
+from rig.patterns import fringe_patterns
+from rig.sim.face import face_mesh
+from rig.sim.render import Renderer
+from rig.sim.scenes import face_scene, head_pose, plane_scene, sphere_scene
+
+TIMES = [0.0, 1 / 120, 2 / 120]
+
+
+@pytest.fixture(scope="module")
+def renderer(calibration):
+    return Renderer(calibration)
+
+
+def _true_phase(truth, spec):
+    return 2 * np.pi * truth.projector_uv[..., 0].astype(np.float64) / spec.pitch
+
+
+def _modulation(images):
+    """Three equal steps: B from the noiseless images, by the textbook formula (not the decoder's)."""
+    i1, i2, i3 = images.astype(np.float64)
+    return np.sqrt(3 * (i1 - i3) ** 2 + (2 * i2 - i1 - i3) ** 2) / 3
+
+
+@pytest.fixture(scope="module", params=["plane", "plane tilted", "sphere"])
+def scene_pair(request, renderer, spec):
+    scene = {"plane": plane_scene(), "plane tilted": plane_scene(tilt_deg=(20.0, 10.0)),
+             "sphere": sphere_scene()}[request.param]
+    patterns = fringe_patterns(spec)
+    return (request.param, renderer.render_set(scene, patterns, TIMES, rng=1),
+            renderer.render_set(scene, patterns, TIMES, rng=2))
+
+
+def test_phase_noise_is_within_10_percent_of_the_floor(scene_pair, decoder):
+    """Noise from two captures of the same scene (half the variance of their difference), so a
+    systematic error of the simulation would not hide in it."""
+    name, a, b = scene_pair
+    sa, sb = decoder.decode(a.images), decoder.decode(b.images)
+    m = sa.mask & sb.mask
+    diff = np.angle(np.exp(1j * (sa.wrapped_phase[m].astype(np.float64) - sb.wrapped_phase[m])))
+    noise = np.sqrt(np.mean(diff ** 2) / 2)
+    floor = np.sqrt(2 / 3) * a.truth.noise_std_rms[m] / _modulation(a.truth.images)[m]
+    ratio = noise / np.sqrt(np.mean(floor ** 2))
+    assert 0.9 < ratio < 1.1, (name, ratio)
+
+
+def test_depth_error_is_within_0_2_mm_rms(scene_pair, decoder):
+    name, a, _ = scene_pair
+    scan = decoder.decode(a.images)
+    m = scan.mask
+    err = np.linalg.norm(scan.xyz[m].astype(np.float64) - a.truth.xyz[m], axis=1)
+    assert np.sqrt(np.mean(err ** 2)) <= 0.2, name
+
+
+def test_the_points_cover_the_lit_pixels_without_wrong_orders(scene_pair, decoder, spec):
+    name, a, _ = scene_pair
+    scan = decoder.decode(a.images)
+    lit = a.truth.lit
+    assert scan.status.marker_found, scan.status.warnings
+    assert (scan.mask & lit).sum() >= 0.95 * lit.sum(), name
+    assert not (scan.mask & ~lit).any()
+    err = scan.absolute_phase[scan.mask] - _true_phase(a.truth, spec)[scan.mask]
+    assert np.abs(err).max() < np.pi
+
+
+@pytest.fixture(scope="module")
+def face():
+    return face_mesh()
+
+
+FACE_POSES = {
+    "frontal": {}, "yaw +20": {"yaw_deg": 20}, "yaw -20": {"yaw_deg": -20}, "pitch +10": {"pitch_deg": 10},
+    "pitch -10": {"pitch_deg": -10}, "at 700 mm": {"distance_mm": 700}, "at 950 mm": {"distance_mm": 950},
+    "yaw +10 roll +8": {"yaw_deg": 10, "roll_deg": 8}, "yaw -30": {"yaw_deg": -30}, "yaw +30": {"yaw_deg": 30},
+}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("pose", list(FACE_POSES))
+def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, spec):
+    scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, **FACE_POSES[pose]))
+    captured = renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=list(FACE_POSES).index(pose) + 1)
+    scan = decoder.decode(captured.images)
+    truth = captured.truth
+    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    m = scan.mask
+    assert not (m & ~truth.lit).any()
+    err = scan.absolute_phase[m] - _true_phase(truth, spec)[m]
+    assert np.abs(err).max() < np.pi, f"{int((np.abs(err) >= np.pi).sum())} pixels with a wrong fringe order"
+    depth = np.linalg.norm(scan.xyz[m].astype(np.float64) - truth.xyz[m], axis=1)
+    assert np.sqrt(np.mean(depth ** 2)) < 0.5
+    # coverage of the face itself: the neck behind the jaw line is another surface, which the
+    # marker on the face can't anchor (it is anchored only where it joins the face smoothly)
+    geometry = renderer.geometry(scene.mesh_at(TIMES[1]))
+    seen = geometry.triangle >= 0
+    neck = np.zeros(seen.shape, bool)
+    neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
+    face_lit = truth.lit & ~neck
+    assert (m & face_lit).sum() >= 0.88 * face_lit.sum()
