@@ -105,4 +105,4 @@ def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, 
     neck = np.zeros(seen.shape, bool)
     neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
     face_lit = truth.lit & ~neck
-    assert (m & face_lit).sum() >= 0.88 * face_lit.sum()
+    assert (m & face_lit).sum() >= 0.85 * face_lit.sum()

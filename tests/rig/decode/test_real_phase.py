@@ -1,4 +1,6 @@
-"""The decoder on real captured fringe images (shared/data, README there).
+"""The wrapped phase of real captured fringe images (shared/data, README there).
+
+Unwrapping the same captures: tests/rig/decode/test_real_data.py.
 
 Skipped, with the reason, when FACETRACK_DATA does not name the data folder.
 """
@@ -11,7 +13,6 @@ import numpy as np
 import pytest
 
 from rig.decode.fringe import analyze_fringes
-from rig.decode.unwrap import unwrap_phase
 
 pytestmark = pytest.mark.realdata
 
@@ -68,21 +69,6 @@ def test_cpsd_three_step_phase_matches_twelve_step_within_the_gamma_error(bust):
     fringes_b = analyze_fringes(steps[[1, 5, 9]], shifts + np.pi / 6)
     rms_b = np.sqrt(np.mean(_wrap(fringes_b.wrapped_phase - _twelve_step_phase(steps))[modulated] ** 2))
     assert 0.08 < rms_b < 0.15, rms_b
-
-
-def test_cpsd_bust_unwraps_without_fringe_order_errors(bust):
-    steps, reference, mask = bust
-    shifts = 2 * np.pi * np.array([0, 4, 8]) / 12
-    fringes = analyze_fringes(steps[[0, 4, 8]], shifts, min_modulation=20)
-    result = unwrap_phase(fringes.wrapped_phase, fringes.valid)
-    unwrapped = result.unwrapped_phase(fringes.wrapped_phase)
-    # The reference is the authors' phase + pi (their arctangent convention).
-    order_offset = np.rint((reference - np.pi - unwrapped) / (2 * np.pi))
-    checked = mask & (result.labels > 0)
-    for label in np.unique(result.labels[checked]):
-        offsets, counts = np.unique(order_offset[checked & (result.labels == label)], return_counts=True)
-        assert len(offsets) == 1, f"component {label}: fringe orders off by {dict(zip(offsets, counts))}"
-    assert checked.sum() / mask.sum() > 0.90
 
 
 def test_bsc_hand_pi_over_two_steps_decode(data):
