@@ -7,7 +7,7 @@
 - :mod:`rig.decode.decoder`: :class:`Decoder`, all of it for one calibrated rig
 """
 
-from rig.decode.decoder import CalibrationMismatchError, Decoder
+from rig.decode.decoder import FACE_UNWRAP, CalibrationMismatchError, Decoder
 from rig.decode.errors import DecodeError, MarkerNotFoundError
 from rig.decode.fringe import FringeAnalysis, analyze_fringes
 from rig.decode.marker import MarkerResult
@@ -16,6 +16,7 @@ from rig.decode.unwrap import UnwrapResult, UnwrapSettings, unwrap_phase
 
 __all__ = [
     "Decoder",
+    "FACE_UNWRAP",
     "DecodeError",
     "MarkerNotFoundError",
     "CalibrationMismatchError",

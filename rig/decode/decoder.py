@@ -51,9 +51,10 @@ class CalibrationMismatchError(DecodeError, CalibrationError):
 #: Unwrapping settings of the decoder for faces: shading steps above 20 % (and 8 DN) cut, which
 #: separates the neck behind the jaw line (a discontinuity whose phase jump is often close to a
 #: whole fringe, invisible in the phase) while keeping most of the eyes, lips and nostrils.
-#: Checked on ten simulated face poses: no fringe-order error. The stricter defaults of
-#: UnwrapSettings() (12 %, 4 DN, dropping 2 px around phase cuts) were needed on real data with
-#: mixed pixels at silhouettes (shared/data/cpsd/bust) and cost about 5 % of the face.
+#: Checked on ten simulated head poses and 20 frames of a moving synthetic subject: no fringe-order
+#: error (at 25 % or 30 % the neck was joined to the face with a wrong order in some frames). The
+#: stricter defaults of UnwrapSettings() (12 %, 4 DN, 2 px dropped around phase cuts) were needed on
+#: real data with mixed pixels at silhouettes (shared/data/cpsd/bust) and cost more of the face.
 FACE_UNWRAP = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, cut_drop_radius=1)
 
 
@@ -139,6 +140,12 @@ class Decoder:
     DecodeError
         The specification has no marker, the depth range is invalid, or no pixel of the
         calibration can be triangulated (fringes parallel to the baseline).
+
+    Notes
+    -----
+    A decoder keeps its scratch arrays between sets (fresh multi-megabyte arrays cost page
+    faults on every set), so its decodes run one at a time (a lock); decode in parallel with
+    one decoder per thread. Building one takes about 1.5 s (the depth curves of every pixel).
 
     Examples
     --------

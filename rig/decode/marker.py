@@ -8,12 +8,12 @@ ray through ``(u_m, v_m)``, whose image in the camera is the *epipolar curve*
 of the marker (a curve: the camera lens distorts it). The search:
 
 1. **Candidates.** Along the epipolar curve (sampled every half pixel over
-   the decoder's depth range), the wrapped phase crosses the marker's phase
-   ``phi_m`` once per fringe period. At each crossing on an unwrapped
-   component, the fringe-order offset ``k`` that makes the absolute phase there
-   equal ``phi_m`` is a hypothesis: the component's absolute phase would be
-   ``unwrapped + 2 pi k``. The wrapped phase agrees with the marker's known
-   phase by construction at the crossing.
+   the decoder's depth range), each unwrapped pixel proposes the fringe-order
+   offset ``k`` that brings its absolute phase ``unwrapped + 2 pi k`` nearest
+   to the marker's ``phi_m``: one hypothesis per fringe period along the curve,
+   each placed where its absolute phase is nearest to ``phi_m`` (so the
+   wrapped phase there agrees with the marker's known phase; when the cross's
+   centre is in a shadow, at the nearest visible part of its arm).
 2. **Shape test.** For each hypothesis, every pixel of the component in a
    window around the crossing is triangulated with it and projected into the
    projector (with its distortion), which gives the projector pixel it sees:
@@ -37,7 +37,6 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration
-from rig.decode._kernels import TWO_PI
 from rig.decode.errors import DecodeError
 from rig.decode.triangulate import PhaseToDepth, pixel_to_normalized, undistort_normalized
 from rig.patterns import Orientation, PatternSpec
@@ -170,48 +169,45 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
 @numba.njit(cache=True, nogil=True)
 def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, marker_phase, out_pos, out_comp, out_k,
                       out_sample):
-    """Crossings of the marker phase along the curve: (sub-pixel position, component, offset k)."""
+    """Hypotheses (component, offset k) from the unwrapped pixels along the curve.
+
+    Every unwrapped pixel on the curve proposes the k that brings its absolute phase nearest
+    to the marker's; each (component, k) is kept once, at the sample where that absolute phase
+    is nearest (the cross centre, or the nearest visible part of its arm when the centre itself
+    is in a shadow). Returns the number of hypotheses."""
     hp, wp = phi_pad.shape
     n = curve.shape[0]
-    phm = marker_phase - TWO_PI * math.floor(marker_phase / TWO_PI + 0.5)
+    two_pi = 2 * math.pi
     m = 0
-    prev_d = 0.0
-    prev_ok = False
-    prev_p = -1
+    best = np.full(out_comp.size, np.inf)
     for s in range(n):
         x = int(math.floor(curve[s, 0] + 0.5)) + 1
         y = int(math.floor(curve[s, 1] + 0.5)) + 1
-        ok = False
-        d = 0.0
-        if 1 <= x < wp - 1 and 1 <= y < hp - 1:
-            lp = lab_pad[y, x]
-            if lp > 0 and comp_of[lp] > 0:
-                dd = phi_pad[y, x] - phm
-                d = dd - 2 * math.pi * math.floor(dd / (2 * math.pi) + 0.5)
-                ok = True
-        if ok and prev_ok and abs(d - prev_d) < math.pi and ((prev_d <= 0 < d) or (d <= 0 < prev_d)):
-            t = prev_d / (prev_d - d)
-            p = prev_p if abs(prev_d) <= abs(d) else y * wp + x
-            py, px = p // wp, p % wp
-            lp = lab_pad[py, px]
-            c = comp_of[lp]
-            order_rel = ord_pad[py, px] + total_off[lp]
-            phase_rel = phi_pad[py, px] + 2 * math.pi * order_rel
-            k = int(math.floor((marker_phase - phase_rel) / (2 * math.pi) + 0.5))
-            dup = False
-            for q in range(m):
-                if out_comp[q] == c and out_k[q] == k:
-                    dup = True
-            if not dup and m < out_comp.size:
-                out_pos[m, 0] = curve[s - 1, 0] + t * (curve[s, 0] - curve[s - 1, 0])
-                out_pos[m, 1] = curve[s - 1, 1] + t * (curve[s, 1] - curve[s - 1, 1])
-                out_comp[m] = c
-                out_k[m] = k
-                out_sample[m] = s
-                m += 1
-        prev_ok = ok
-        prev_d = d
-        prev_p = y * wp + x
+        if not (1 <= x < wp - 1 and 1 <= y < hp - 1):
+            continue
+        lp = lab_pad[y, x]
+        if lp <= 0:
+            continue
+        c = comp_of[lp]
+        if c <= 0:
+            continue
+        phase_rel = phi_pad[y, x] + two_pi * (ord_pad[y, x] + total_off[lp])
+        k = int(math.floor((marker_phase - phase_rel) / two_pi + 0.5))
+        residual = abs(marker_phase - (phase_rel + two_pi * k))
+        q = 0
+        while q < m and not (out_comp[q] == c and out_k[q] == k):
+            q += 1
+        if q == m:
+            if m >= out_comp.size:
+                continue
+            m += 1
+            out_comp[q] = c
+            out_k[q] = k
+        if residual < best[q]:
+            best[q] = residual
+            out_pos[q, 0] = curve[s, 0]
+            out_pos[q, 1] = curve[s, 1]
+            out_sample[q] = s
     return m
 
 

@@ -99,6 +99,8 @@ class UnwrapSettings(NamedTuple):
     min_component : int, pixels; smaller components are dropped
     cut_drop_radius : int, pixels; pixels within this Manhattan distance of a cut pixel are left out
         (at a silhouette they see both surfaces); -1 keeps them all
+    erode_open_borders : bool; leave out the pixels of a component next to a usable pixel that is
+        not in it (where a region stops without a visible reason)
     """
 
     max_jump: float = 2.0
@@ -112,6 +114,7 @@ class UnwrapSettings(NamedTuple):
     max_growth: int = 4
     min_component: int = 200
     cut_drop_radius: int = 2
+    erode_open_borders: bool = True
 
 
 class UnwrapResult(NamedTuple):
@@ -626,6 +629,45 @@ def _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, total_off, comp_pad
 
 
 @numba.njit(cache=True, nogil=True)
+def _erode_open_borders(comp_pad, qbin_pad, lo, hi, marks):
+    """Drop the pixels of a component next to a usable pixel outside it (a pixel that the
+    unwrapping left out or gave to another component): the border of a region that stops without
+    a visible reason is where a missed discontinuity would put its first wrong pixel.
+    Returns the number of pixels dropped."""
+    hp, wp = comp_pad.shape
+    one = np.uint64(1)
+    uwp = np.uint64(wp)
+    cf = comp_pad.ravel()
+    qf = qbin_pad.ravel()
+    mf = marks.ravel()
+    n = 0
+    for i in range(1, hp - 1):
+        row = np.uint64(i * wp)
+        start = row + np.uint64(max(lo[i], 1))
+        stop = row + np.uint64(max(min(hi[i], wp - 2) + 1, 1))
+        for p in range(start, stop):
+            c = cf[p]
+            mf[p] = 0
+            if c <= 0:
+                continue
+            bad = False
+            for q in (p - one, p + one, p - uwp, p + uwp):
+                if qf[q] != _INVALID and cf[q] != c:
+                    bad = True
+            if bad:
+                mf[p] = 1
+    for i in range(1, hp - 1):
+        row = np.uint64(i * wp)
+        start = row + np.uint64(max(lo[i], 1))
+        stop = row + np.uint64(max(min(hi[i], wp - 2) + 1, 1))
+        for p in range(start, stop):
+            if mf[p] != 0:
+                cf[p] = 0
+                n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
 def _resolve(comp_pad, ord_pad, order_out, comp_out, sizes):
     """Unpadded component and fringe order of every pixel; the pixels per component."""
     hp, wp = comp_pad.shape
@@ -737,6 +779,8 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     if settings.cut_drop_radius > 0:
         drop_pad = cv2.dilate(drop_pad, _diamond(settings.cut_drop_radius), dst=ws.near_pad)
     n_dropped += _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, off_of, ws.comp_pad, lo, hi)
+    if settings.erode_open_borders:
+        n_dropped += _erode_open_borders(ws.comp_pad, qbin_pad, lo, hi, ws.grown_pad)
     n_comp = int(keep.size)
     return _Regions(ws.comp_pad, ord_pad, np.arange(n_comp + 1, dtype=np.int32), np.zeros(n_comp + 1, np.int32),
                     n_comp, int(n_rej + g_rej), n_dropped, lo, hi)
