@@ -3,7 +3,8 @@
 All methods run in the same process on the same synthetic sequences (direct
 sampled scans of :mod:`tracker.synthetic`: 0.5 mm lateral sampling, 0.2 mm
 depth noise, rigid head motion, expressions the model can't express
-exactly). Scans are made before timing starts. The per-frame time of the
+exactly; or, with ``scans="fringe"``, scans of the full simulated rig:
+fringe images rendered and decoded). Scans are made before timing starts. The per-frame time of the
 hierarchy is the median over the frames after the first (the first frame's
 registration from the landmarks is reported apart). Marker errors are RMS over
 the frames after the first and all markers.
@@ -24,7 +25,7 @@ import numpy as np
 from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import Tracker, TrackerConfig
 from tracker.registration.rigid import umeyama
-from tracker.synthetic import make_sequence
+from tracker.synthetic import landmarks_on_scan, make_sequence
 
 __all__ = ["run_bench"]
 
@@ -83,8 +84,16 @@ def _peer(name, seq, scans, landmarks, n_frames, stride=3):
 
 
 def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed"), peer_frames: int = 3,
-              seed: int = 7, peers: bool = True, log=print) -> dict:
-    """Run the benchmark; returns the figures (the command prints them as JSON on its last line)."""
+              seed: int = 7, peers: bool = True, log=print, scans: str = "direct") -> dict:
+    """Run the benchmark; returns the figures (the command prints them as JSON on its last line).
+
+    ``scans``: "direct" (:meth:`SyntheticSequence.scan`, direct sampling) or
+    "fringe" (:meth:`SyntheticSequence.fringe_scan`, the full simulated rig:
+    fringe images rendered and decoded).
+    """
+    if scans not in ("direct", "fringe"):
+        raise ValueError(f"scans: expected 'direct' or 'fringe', got {scans!r}")
+    scan_kind = scans
     config = TrackerConfig()
     results = {"sequences": {}, "ablations": {}, "peers": {}}
     all_ms, all_err = [], []
@@ -92,10 +101,14 @@ def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed
     first_seq = None
     for i, kind in enumerate(kinds):
         seq = make_sequence(kind, n_frames, rng=seed + i, period_frames=min(n_frames, 40))
-        made = [seq.scan(t) for t in range(n_frames)]
+        make = seq.fringe_scan if scan_kind == "fringe" else seq.scan
+        made = [make(t) for t in range(n_frames)]
         scans = [m.xyz for m in made]
         textures = [m.texture for m in made]
         landmarks = seq.landmarks(0)
+        if scan_kind == "fringe":
+            # the projector's shadows leave some landmarks without a scan point: a detector wouldn't give them
+            landmarks = landmarks_on_scan(landmarks, scans[0])
         if first_seq is None:
             first_seq = (seq, scans, landmarks)
         for name, stages in ABLATIONS.items():
@@ -141,4 +154,5 @@ def run_bench(n_frames: int = 30, kinds=("smile", "brows_up", "jaw_open", "mixed
             except ImportError as exc:
                 results["peers"][name] = {"ms_per_frame": None, "marker_rms_mm": None, "error": str(exc)}
     results["frames_per_sequence"] = n_frames
+    results["scans"] = scan_kind
     return results

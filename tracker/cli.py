@@ -16,8 +16,10 @@
 ``tracker synth --kind KIND --frames N --out DIR``
     write a synthetic sequence: scans ``DIR/scan_0000.npz``..., ``landmarks.json``,
     ``markers.npz``.
-``tracker bench``
+``tracker bench [--frames N] [--kinds K,...] [--scans direct|fringe] [--no-peers]``
     speed and accuracy side by side with the peers; the last line is JSON.
+    ``--scans fringe`` makes every scan by the full simulated rig (fringes
+    rendered and decoded) instead of direct sampling.
 """
 
 from __future__ import annotations
@@ -190,7 +192,8 @@ def cmd_bench(args) -> int:
     from tracker.bench import run_bench
 
     kinds = tuple(args.kinds.split(","))
-    results = run_bench(n_frames=args.frames, kinds=kinds, peer_frames=args.peer_frames, peers=not args.no_peers)
+    results = run_bench(n_frames=args.frames, kinds=kinds, peer_frames=args.peer_frames, peers=not args.no_peers,
+                        scans=args.scans)
     print(json.dumps(results))
     return 0
 
@@ -222,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--kinds", default="smile,brows_up,jaw_open,mixed")
     p.add_argument("--peer-frames", type=int, default=3)
     p.add_argument("--no-peers", action="store_true")
+    p.add_argument("--scans", default="direct", choices=("direct", "fringe"),
+                   help="direct sampling (fast) or the full simulated rig: fringe images rendered and decoded "
+                        "(~2 s per frame to make)")
     p.set_defaults(func=cmd_bench)
     return parser
 

@@ -16,8 +16,9 @@ Scans come two ways:
   cast on the mesh; a hit gets Gaussian noise of 0.2 mm along the ray;
   grazing surfaces (incidence beyond 78 degrees), a few random holes and the
   image border drop points as in a real scan. Seeded per frame.
-- :meth:`SyntheticSequence.fringe_scan`: the full simulated rig (render the three fringe images,
-  decode them with :mod:`rig.decode`), when those modules are available.
+- :meth:`SyntheticSequence.fringe_scan`: the full simulated rig (render the three fringe images
+  through the simulated projector and camera, with lens distortion, shadows and sensor noise, and
+  decode them with :mod:`rig.decode`).
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ __all__ = [
     "skin_albedo",
     "sample_scan",
     "default_camera_matrix",
+    "landmarks_on_scan",
 ]
 
 EXPRESSION_KINDS = ("neutral", "smile", "brows_up", "jaw_open", "mixed")
@@ -66,11 +68,16 @@ class SyntheticScan:
     xyz : (H, W, 3) float32, mm, camera frame, NaN where invalid
     texture : (H, W) float32 in [0, 1], NaN where nothing was hit
     triangle : (H, W) int32, hit triangle, -1 where none
+    decoded : bool, False when the fringe decode failed (then ``xyz`` is
+        all NaN, as the decoder gives it; direct sampling: always True)
+    message : str, the decoder's warnings (fringe scans)
     """
 
     xyz: np.ndarray
     texture: np.ndarray
     triangle: np.ndarray
+    decoded: bool = True
+    message: str = ""
 
 
 @numba.njit(cache=True)
@@ -190,15 +197,19 @@ def _euler(yaw, pitch, roll) -> np.ndarray:
     return ry @ rx @ rz
 
 
-def _smooth_path(n_frames: int, rng, amplitude: float, dims: int) -> np.ndarray:
-    """(n_frames, dims) smooth random path, each component within [-amplitude, amplitude], 0 at frame 0."""
+def _smooth_path(n_frames: int, rng, amplitude: float, dims: int, period: int | None = None) -> np.ndarray:
+    """(n_frames, dims) smooth random path, each component within [-amplitude, amplitude], 0 at frame 0.
+
+    Each component is a sum of two sinusoids of random phase: of random periods (60 to 160 frames), or,
+    when ``period`` is given, of ``period`` and ``period / 2`` frames, so the path repeats every ``period``.
+    """
     t = np.arange(n_frames, dtype=np.float64)
     out = np.zeros((n_frames, dims))
     for d in range(dims):
-        for _ in range(2):
-            period = rng.uniform(60.0, 160.0)
+        for k in range(2):
+            p = rng.uniform(60.0, 160.0) if period is None else period / (k + 1)
             phase = rng.uniform(0, 2 * np.pi)
-            out[:, d] += np.sin(2 * np.pi * t / period + phase) - np.sin(phase)
+            out[:, d] += np.sin(2 * np.pi * t / p + phase) - np.sin(phase)
         peak = np.abs(out[:, d]).max()
         if peak > 0:
             out[:, d] *= amplitude * rng.uniform(0.6, 1.0) / max(peak, 1.0)
@@ -299,26 +310,86 @@ class SyntheticSequence:
         return sample_scan(self.vertices(t), self.face.faces, self.skin_albedo, rng=(self.seed, t),
                            depth_noise_mm=depth_noise_mm, n_holes=n_holes)
 
-    def fringe_scan(self, t: int):
+    def fringe_scan(self, t: int, calibration=None, spec=None) -> SyntheticScan:
         """Scan of frame ``t`` by the full simulated rig: render the fringes, decode them.
+
+        The subject's mesh at frame ``t`` (camera frame, with its skin albedo)
+        is a static :class:`rig.sim.scenes.MeshScene`; :class:`rig.sim.devices.SimulatedRig`
+        captures one phase-shift set of it (projector, camera, lens distortion,
+        shadows, sensor noise seeded by the sequence seed and ``t``) and
+        :class:`rig.decode.Decoder` decodes it.
+
+        Parameters
+        ----------
+        t : int, frame
+        calibration : rig.calibration.Calibration, optional (the simulated rig's default)
+        spec : rig.patterns.PatternSpec, optional (the default pattern set)
 
         Returns
         -------
-        SyntheticScan (``triangle`` all -1: the decoder doesn't know it)
+        SyntheticScan
+            ``xyz`` (H, W, 3) float32 mm, camera frame, NaN where the decoder
+            gave no point (all NaN when the decode failed, e.g. the projector's
+            marker wasn't found: ``decoded`` False, the tracker then flags the
+            frame); ``texture`` (H, W) float32, the decoded texture scaled to
+            [0, 1] (NaN where invalid); ``triangle`` all -1 (the decoder doesn't
+            know it); ``message`` the decoder's warnings.
 
         Raises
         ------
         RuntimeError
-            When the simulated rig's renderer or the decoder isn't available.
+            When the simulated rig or the decoder isn't available.
         """
         try:
-            from rig.sim import render, scenes  # noqa: F401
-            from rig import scan  # noqa: F401
+            from rig.decode import Decoder
+            from rig.patterns import PatternSpec
+            from rig.sim.devices import SimulatedRig
+            from rig.sim.scenes import Mesh, MeshScene
         except ImportError as exc:
-            raise RuntimeError(f"fringe_scan: the simulated rig (rig.sim.render, rig.sim.scenes, rig.scan) is not "
-                               f"available: {exc}") from exc
-        raise RuntimeError("fringe_scan: the simulated rig exists but is not wired into tracker.synthetic yet; "
-                           "use scan() (direct sampling)")
+            raise RuntimeError(f"fringe_scan: the simulated rig (rig.sim, rig.decode) is not available: {exc}") from exc
+        spec = PatternSpec() if spec is None else spec
+        mesh = Mesh(vertices=self.vertices(t), faces=self.face.faces, albedo=self.skin_albedo)
+        rig = SimulatedRig(MeshScene(mesh), calibration=calibration, rng=(self.seed, t, 7))
+        captured = rig.capture_set(spec=spec)
+        key = ("decoder", id(rig.calibration) if calibration is not None else None, spec.model_dump_json())
+        decoder = self._cache.get(key)
+        if decoder is None:
+            decoder = self._cache[key] = Decoder(rig.calibration, spec)
+        scan = decoder.decode(captured.images)
+        xyz = np.where(scan.mask[..., None], scan.xyz, np.nan).astype(np.float32)
+        tex = np.asarray(scan.texture, dtype=np.float32)
+        peak = float(np.nanmax(np.where(scan.mask, tex, np.nan))) if scan.mask.any() else 1.0
+        texture = np.where(scan.mask, tex / max(peak, 1e-6), np.nan).astype(np.float32)
+        return SyntheticScan(xyz=xyz, texture=texture, triangle=np.full(scan.mask.shape, -1, dtype=np.int32),
+                             decoded=bool(scan.status.ok), message="; ".join(scan.status.warnings))
+
+
+def landmarks_on_scan(landmarks, xyz, max_distance_mm: float = 2.0) -> dict[int, list[float]]:
+    """The landmarks the scan has points at (as a landmark detector on the scan would give them).
+
+    A fringe scan has holes where the projector's light doesn't reach (the
+    shadow of the nose, for a projector beside the camera): landmarks there
+    have no scan point to sit on.
+
+    Parameters
+    ----------
+    landmarks : mapping iBUG number -> [x, y, z] mm
+    xyz : (H, W, 3) or (N, 3) float, mm, the scan, NaN where invalid
+    max_distance_mm : float, mm, a landmark farther from every scan point is left out
+
+    Returns
+    -------
+    dict iBUG number -> [x, y, z] mm
+    """
+    from scipy.spatial import cKDTree
+
+    pts = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) == 0 or not landmarks:
+        return {}
+    numbers = list(landmarks)
+    d, _ = cKDTree(pts).query(np.array([landmarks[n] for n in numbers], dtype=np.float64))
+    return {int(n): [float(c) for c in landmarks[n]] for n, dd in zip(numbers, d) if dd <= max_distance_mm}
 
 
 def _marker_xy(face: FaceMesh) -> np.ndarray:
@@ -373,7 +444,7 @@ def skin_albedo(face: FaceMesh, contrast: float = 0.1, feature_mm: float = 1.2, 
 def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: FaceIdentity | None = None,
                   resolution_mm: float = 1.0, head_motion: bool = True, max_rotation_deg: float = 10.0,
                   max_translation_mm: float = 20.0, period_frames: int = 60,
-                  skin_texture: float = 0.1) -> SyntheticSequence:
+                  skin_texture: float = 0.1, head_period_frames: int | None = None) -> SyntheticSequence:
     """A synthetic subject performing an expression sequence.
 
     Parameters
@@ -391,6 +462,11 @@ def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: Face
     period_frames : int
     skin_texture : float, contrast of the fine skin texture added to the
         face's albedo (:func:`skin_albedo`; 0: the face's own albedo only)
+    head_period_frames : int, optional
+        Make the head path repeat with this period (frames): with
+        ``head_period_frames == period_frames`` every period has the same
+        poses and expressions, so that marker errors of different periods
+        compare like for like (drift). By default the path is aperiodic.
 
     Returns
     -------
@@ -398,13 +474,15 @@ def make_sequence(kind: str = "smile", n_frames: int = 60, rng=0, identity: Face
     """
     if n_frames < 1:
         raise ValueError(f"n_frames: expected at least 1, got {n_frames}")
+    if head_period_frames is not None and head_period_frames < 2:
+        raise ValueError(f"head_period_frames: expected None or at least 2 frames, got {head_period_frames}")
     rng = np.random.default_rng(rng)
     idt = FaceIdentity.random(rng) if identity is None else identity
     face = face_mesh(idt, resolution_mm)
     weights = _expression_weights(kind, n_frames, period_frames)
     if head_motion:
-        angles = np.deg2rad(_smooth_path(n_frames, rng, max_rotation_deg, 3))
-        shifts = _smooth_path(n_frames, rng, max_translation_mm, 3)
+        angles = np.deg2rad(_smooth_path(n_frames, rng, max_rotation_deg, 3, head_period_frames))
+        shifts = _smooth_path(n_frames, rng, max_translation_mm, 3, head_period_frames)
     else:
         angles = np.zeros((n_frames, 3))
         shifts = np.zeros((n_frames, 3))

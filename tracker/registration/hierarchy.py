@@ -59,6 +59,8 @@ class TrackerConfig(BaseModel):
     rigid_iterations: PositiveInt = 20
     rigid_max_distance_mm: PositiveFloat = 10.0
     rigid_trim: float = Field(0.85, gt=0.0, le=1.0)
+    rigid_tol: PositiveFloat = Field(1e-4, description="rigid ICP stops when an update moves the face less than "
+                                     "about 10 x this (mm at 100 mm lever)")
     global_iterations: PositiveInt = 10
     global_max_distance_mm: PositiveFloat = 8.0
     global_tol: PositiveFloat = 2e-3
@@ -370,7 +372,8 @@ class Tracker:
             sites = self._sites(model, q)
             icp = rigid_icp(surface, sites, rotation=rotation, translation=translation, weights=self._rigid_weights,
                             max_iter=cfg.rigid_iterations * (3 if wide else 1),
-                            max_distance=cfg.rigid_max_distance_mm * (2.5 if wide else 1.0), trim=cfg.rigid_trim)
+                            max_distance=cfg.rigid_max_distance_mm * (2.5 if wide else 1.0), trim=cfg.rigid_trim,
+                            tol=cfg.rigid_tol)
             rotation, translation = icp.rotation, icp.translation
             converged["rigid"] = icp.converged
         t1 = time.perf_counter()

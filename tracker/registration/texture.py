@@ -46,12 +46,16 @@ class TexturePyramid:
     grad_x, grad_y : tuple of (H, W) float32, its derivatives along the
         columns and rows (per pixel)
     sigmas_px : tuple of float, the smoothing of each scale (pixels)
+    origin : (int, int), (column, row) of the images' first pixel in the
+        scan's image (the images cover the valid pixels' bounding box with
+        a margin; outside it nothing is valid)
     """
 
     images: tuple
     grad_x: tuple
     grad_y: tuple
     sigmas_px: tuple
+    origin: tuple = (0, 0)
 
     @property
     def n_levels(self) -> int:
@@ -119,6 +123,18 @@ def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigm
         raise ValueError(f"texture: expected an (H, W) image, got shape {tex.shape}")
     ok = np.isfinite(tex) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(tex))
     ok &= tex > 0
+    # work on the valid pixels' bounding box with a margin wider than every filter, which gives the
+    # same images as the whole frame (outside the box there is nothing valid) for less work
+    margin = int(np.ceil(3 * max([float(shading_sigma_px), *[float(x) for x in sigmas_px]]))) + 4
+    rows_ok = np.flatnonzero(ok.any(axis=1))
+    cols_ok = np.flatnonzero(ok.any(axis=0))
+    if rows_ok.size:
+        r0, r1 = max(int(rows_ok[0]) - margin, 0), min(int(rows_ok[-1]) + margin + 1, tex.shape[0])
+        c0, c1 = max(int(cols_ok[0]) - margin, 0), min(int(cols_ok[-1]) + margin + 1, tex.shape[1])
+    else:
+        r0, r1, c0, c1 = 0, tex.shape[0], 0, tex.shape[1]
+    tex = tex[r0:r1, c0:c1]
+    ok = ok[r0:r1, c0:c1]
     m = ok.astype(np.float32)
     t0 = np.where(ok, tex, 0.0).astype(np.float32)
     low = _blur(t0, shading_sigma_px) / np.maximum(_blur(m, shading_sigma_px), 1e-6)
@@ -137,7 +153,7 @@ def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigm
         gxs.append(gx)
         gys.append(gy)
     return TexturePyramid(images=tuple(images), grad_x=tuple(gxs), grad_y=tuple(gys),
-                          sigmas_px=tuple(float(s) for s in sigmas_px))
+                          sigmas_px=tuple(float(s) for s in sigmas_px), origin=(c0, r0))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -169,7 +185,8 @@ def _bilinear(img, gx, gy, pix, value, grad, valid):
 
 def sample_texture(pyramid: TexturePyramid, level: int, pixels: np.ndarray) -> TextureSamples:
     """Bilinear texture and gradient of one level at sub-pixel ``pixels`` (N, 2) (col, row)."""
-    pix = np.ascontiguousarray(pixels, dtype=np.float64)
+    pix = np.asarray(pixels, dtype=np.float64) - np.asarray(pyramid.origin, dtype=np.float64)
+    pix = np.ascontiguousarray(pix.reshape(-1, 2))
     n = len(pix)
     value = np.zeros(n)
     grad = np.zeros((n, 2))
