@@ -39,6 +39,7 @@ __all__ = [
     "Frame",
     "DeviceError",
     "DeviceTimeout",
+    "Device",
     "Projector",
     "Camera",
     "ContextDevice",
@@ -126,8 +127,8 @@ class ContextDevice:
 
 
 @runtime_checkable
-class Projector(Protocol):
-    """A pattern projector with a trigger output (one pulse at the start of each pattern)."""
+class Device(Protocol):
+    """What every device has: its image size, and a connection opened and closed as a context manager."""
 
     @property
     def size(self) -> tuple[int, int]:
@@ -141,9 +142,14 @@ class Projector(Protocol):
 
     def close(self) -> None: ...
 
-    def __enter__(self) -> "Projector": ...
+    def __enter__(self) -> "Device": ...
 
     def __exit__(self, exc_type, exc, tb) -> None: ...
+
+
+@runtime_checkable
+class Projector(Device, Protocol):
+    """A pattern projector with a trigger output (one pulse at the start of each pattern)."""
 
     def configure(self, patterns: np.ndarray, sequence: PatternSequence) -> None:
         """Load ``patterns`` ((N, height, width) uint8, in order) and the sequence timing."""
@@ -161,24 +167,8 @@ class Projector(Protocol):
 
 
 @runtime_checkable
-class Camera(Protocol):
+class Camera(Device, Protocol):
     """A triggered camera delivering :class:`Frame` objects in order."""
-
-    @property
-    def size(self) -> tuple[int, int]:
-        """(width, height) in pixels."""
-        ...
-
-    @property
-    def is_connected(self) -> bool: ...
-
-    def connect(self) -> None: ...
-
-    def close(self) -> None: ...
-
-    def __enter__(self) -> "Camera": ...
-
-    def __exit__(self, exc_type, exc, tb) -> None: ...
 
     def configure(self, settings: CameraSettings) -> None: ...
 
