@@ -41,7 +41,7 @@ import numba
 import numpy as np
 
 from tracker.registration.surface import ScanSurface, closest_points
-from tracker.registration.texture import TextureTerm
+from tracker.registration.texture import TextureTerm, bilinear_at
 
 __all__ = ["ControlLattice", "LatticeWeights", "LocalResult", "control_lattice", "lattice_weights",
            "evaluate_ffd", "local_registration"]
@@ -160,6 +160,22 @@ def _evaluate(base, w, theta, out):
 
 
 @numba.njit(cache=True, nogil=True)
+def _tensor_weights(w, i, ww):
+    """The 64 tensor-product B-spline weights of sample ``i`` into ``ww`` (a, b, c order); returns their sum of squares."""
+    s2 = 0.0
+    k = 0
+    for a in range(4):
+        for b in range(4):
+            wab = w[i, 0, a] * w[i, 1, b]
+            for c in range(4):
+                wabc = wab * w[i, 2, c]
+                ww[k] = wabc
+                s2 += wabc * wabc
+                k += 1
+    return s2
+
+
+@numba.njit(cache=True, nogil=True)
 def _accumulate(base, w, target, omega, acc):
     """Data samples into ``acc`` (X, Y, Z, 4): ``[..., :3] += omega w^2 (w / sum w^2) target``,
     ``[..., 3] += omega w^2`` (the B-spline approximation's numerator and denominator)."""
@@ -172,16 +188,7 @@ def _accumulate(base, w, target, omega, acc):
         if om <= 0.0:
             continue
         bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        s2 = 0.0
-        k = 0
-        for a in range(4):
-            for b in range(4):
-                wab = w[i, 0, a] * w[i, 1, b]
-                for c in range(4):
-                    wabc = wab * w[i, 2, c]
-                    ww[k] = wabc
-                    s2 += wabc * wabc
-                    k += 1
+        s2 = _tensor_weights(w, i, ww)
         t0 = target[i, 0] * om / s2
         t1 = target[i, 1] * om / s2
         t2 = target[i, 2] * om / s2
@@ -214,16 +221,7 @@ def _accumulate_texture(base, w, grad, rhs, gamma, acc):
         if gm <= 0.0:
             continue
         bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        s2 = 0.0
-        k = 0
-        for a in range(4):
-            for b in range(4):
-                wab = w[i, 0, a] * w[i, 1, b]
-                for c in range(4):
-                    wabc = wab * w[i, 2, c]
-                    ww[k] = wabc
-                    s2 += wabc * wabc
-                    k += 1
+        s2 = _tensor_weights(w, i, ww)
         g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
         q00, q01, q02, q11, q12, q22 = g0 * g0, g0 * g1, g0 * g2, g1 * g1, g1 * g2, g2 * g2
         gr = gm * rhs[i] / s2
@@ -271,7 +269,6 @@ def _texture_kernel(x, points, grid, pixels, normals, border, fx, fy, cx, cy, st
     texture there (bilinear, as :func:`sample_texture`), the residual against ``carried`` and the texture
     gradient in 3D (per mm) projected on the scan's tangent plane."""
     hs, ws = grid.shape
-    h, w = img.shape
     md2 = max_distance * max_distance
     for i in range(x.shape[0]):
         ok[i] = False
@@ -303,21 +300,9 @@ def _texture_kernel(x, points, grid, pixels, normals, border, fx, fy, cx, cy, st
         nx_, ny_, nz_ = points[bi, 0], points[bi, 1], points[bi, 2]
         col = fx * px / pz + cx + (pixels[bi, 1] - (fx * nx_ / nz_ + cx)) - col0
         row = fy * py / pz + cy + (pixels[bi, 0] - (fy * ny_ / nz_ + cy)) - row0
-        if not (col >= 0.0 and row >= 0.0 and col < w - 1 and row < h - 1):
+        sampled, v, dcol, drow = bilinear_at(img, gx, gy, col, row)
+        if not sampled:
             continue
-        c0 = int(col)
-        r0 = int(row)
-        fc = col - c0
-        fr = row - r0
-        w00 = (1 - fc) * (1 - fr)
-        w01 = fc * (1 - fr)
-        w10 = (1 - fc) * fr
-        w11 = fc * fr
-        v = w00 * img[r0, c0] + w01 * img[r0, c0 + 1] + w10 * img[r0 + 1, c0] + w11 * img[r0 + 1, c0 + 1]
-        if not np.isfinite(v):
-            continue
-        dcol = w00 * gx[r0, c0] + w01 * gx[r0, c0 + 1] + w10 * gx[r0 + 1, c0] + w11 * gx[r0 + 1, c0 + 1]
-        drow = w00 * gy[r0, c0] + w01 * gy[r0, c0 + 1] + w10 * gy[r0 + 1, c0] + w11 * gy[r0 + 1, c0 + 1]
         # d pixel / d x of the pinhole, times the image gradient
         g0 = dcol * fx / pz
         g1 = drow * fy / pz

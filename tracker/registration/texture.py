@@ -157,30 +157,37 @@ def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigm
 
 
 @numba.njit(cache=True, nogil=True)
-def _bilinear(img, gx, gy, pix, value, grad, valid):
+def bilinear_at(img, gx, gy, col, row):
+    """Bilinear texture and gradient at sub-pixel (col, row): ``(ok, value, d/dcol, d/drow)``;
+    ``ok`` is False outside the image or where the texture is not finite."""
     h, w = img.shape
+    if not (col >= 0.0 and row >= 0.0 and col < w - 1 and row < h - 1):
+        return False, 0.0, 0.0, 0.0
+    c0 = int(col)
+    r0 = int(row)
+    fc = col - c0
+    fr = row - r0
+    w00 = (1 - fc) * (1 - fr)
+    w01 = fc * (1 - fr)
+    w10 = (1 - fc) * fr
+    w11 = fc * fr
+    v = w00 * img[r0, c0] + w01 * img[r0, c0 + 1] + w10 * img[r0 + 1, c0] + w11 * img[r0 + 1, c0 + 1]
+    if not np.isfinite(v):
+        return False, 0.0, 0.0, 0.0
+    dcol = w00 * gx[r0, c0] + w01 * gx[r0, c0 + 1] + w10 * gx[r0 + 1, c0] + w11 * gx[r0 + 1, c0 + 1]
+    drow = w00 * gy[r0, c0] + w01 * gy[r0, c0 + 1] + w10 * gy[r0 + 1, c0] + w11 * gy[r0 + 1, c0 + 1]
+    return True, v, dcol, drow
+
+
+@numba.njit(cache=True, nogil=True)
+def _bilinear(img, gx, gy, pix, value, grad, valid):
     for i in range(pix.shape[0]):
-        c = pix[i, 0]
-        r = pix[i, 1]
-        if not (c >= 0.0 and r >= 0.0 and c < w - 1 and r < h - 1):
-            valid[i] = False
-            continue
-        c0 = int(c)
-        r0 = int(r)
-        fc = c - c0
-        fr = r - r0
-        w00 = (1 - fc) * (1 - fr)
-        w01 = fc * (1 - fr)
-        w10 = (1 - fc) * fr
-        w11 = fc * fr
-        v = w00 * img[r0, c0] + w01 * img[r0, c0 + 1] + w10 * img[r0 + 1, c0] + w11 * img[r0 + 1, c0 + 1]
-        if not np.isfinite(v):
-            valid[i] = False
-            continue
-        value[i] = v
-        grad[i, 0] = w00 * gx[r0, c0] + w01 * gx[r0, c0 + 1] + w10 * gx[r0 + 1, c0] + w11 * gx[r0 + 1, c0 + 1]
-        grad[i, 1] = w00 * gy[r0, c0] + w01 * gy[r0, c0 + 1] + w10 * gy[r0 + 1, c0] + w11 * gy[r0 + 1, c0 + 1]
-        valid[i] = True
+        ok, v, dcol, drow = bilinear_at(img, gx, gy, pix[i, 0], pix[i, 1])
+        valid[i] = ok
+        if ok:
+            value[i] = v
+            grad[i, 0] = dcol
+            grad[i, 1] = drow
 
 
 def sample_texture(pyramid: TexturePyramid, level: int, pixels: np.ndarray) -> TextureSamples:
