@@ -26,6 +26,7 @@ any it had to drop, so a gap in the indices is a lost frame.
 from __future__ import annotations
 
 import enum
+import math
 from dataclasses import dataclass
 from typing import Annotated, Protocol, runtime_checkable
 
@@ -43,6 +44,7 @@ __all__ = [
     "Projector",
     "Camera",
     "ContextDevice",
+    "CameraBase",
 ]
 
 
@@ -124,6 +126,62 @@ class ContextDevice:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
+
+
+class CameraBase(ContextDevice):
+    """Mixin of the state checks every camera backend makes, with the same messages everywhere.
+
+    A subclass provides ``is_connected``, ``is_acquiring`` (started and not
+    stopped) and keeps its settings in ``self._settings`` (None until
+    :meth:`configure`).
+    """
+
+    _settings: CameraSettings | None = None
+
+    @property
+    def is_acquiring(self) -> bool:
+        raise NotImplementedError
+
+    def _require(self, what: str) -> None:
+        if not self.is_connected:
+            raise DeviceError(f"camera: {what} needs a connected camera, call connect() first")
+
+    def _checked_settings(self, settings: CameraSettings | None,
+                          default: CameraSettings | None = None) -> CameraSettings:
+        """The checks of ``configure(settings)``: the settings to apply (``default`` or CameraSettings() for None)."""
+        self._require("configure()")
+        if self.is_acquiring:
+            raise DeviceError("camera: configure() while acquiring, call stop() first")
+        if settings is None:
+            settings = CameraSettings() if default is None else default
+        if not isinstance(settings, CameraSettings):
+            raise TypeError(f"settings: expected CameraSettings, got {type(settings).__name__}")
+        return settings
+
+    def _check_start(self) -> None:
+        self._require("start()")
+        if self._settings is None:
+            raise DeviceError("camera: start() before configure()")
+        if self.is_acquiring:
+            raise DeviceError("camera: start() while already acquiring")
+
+    def _check_trigger(self) -> None:
+        self._require("trigger()")
+        if not self.is_acquiring:
+            raise DeviceError("camera: trigger() needs a started camera")
+        if self._settings.trigger_mode is not TriggerMode.software:
+            raise DeviceError(f"camera: trigger() in {self._settings.trigger_mode.value} mode, "
+                              "configure trigger_mode=software")
+
+    def _checked_timeout(self, timeout_s: float, acquiring: bool | None = None) -> float:
+        """The checks of ``read(timeout_s)``: the timeout as a float (``acquiring`` overrides ``is_acquiring``)."""
+        self._require("read()")
+        timeout_s = float(timeout_s)
+        if not (timeout_s >= 0 and math.isfinite(timeout_s)):
+            raise ValueError(f"timeout_s: expected a finite timeout >= 0, got {timeout_s}")
+        if not (self.is_acquiring if acquiring is None else acquiring):
+            raise DeviceError("camera: read() needs a started camera")
+        return timeout_s
 
 
 @runtime_checkable

@@ -22,12 +22,11 @@ a folder (:attr:`BaslerCamera.emulator_images`).
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from typing import Callable
 
-from rig.devices import CameraSettings, ContextDevice, DeviceError, DeviceTimeout, Frame, TriggerMode
+from rig.devices import CameraBase, CameraSettings, DeviceError, DeviceTimeout, Frame
 from rig.hardware.errors import UDEV_HINT, DeviceNotFound, DevicePermissionError, MissingBackend
 from rig.hardware.sfnc import PIXEL_FORMATS, FrameCounter, PylonFeatures, apply_sfnc, to_uint8
 
@@ -46,7 +45,7 @@ def import_pylon():
     return pylon
 
 
-class BaslerCamera(ContextDevice):
+class BaslerCamera(CameraBase):
     """A Basler camera as a :class:`rig.devices.Camera`.
 
     Parameters
@@ -94,7 +93,7 @@ class BaslerCamera(ContextDevice):
         return self._camera is not None and self._camera.IsOpen()
 
     @property
-    def is_grabbing(self) -> bool:
+    def is_acquiring(self) -> bool:
         return self._camera is not None and self._camera.IsGrabbing()
 
     @property
@@ -108,10 +107,6 @@ class BaslerCamera(ContextDevice):
     @property
     def settings(self) -> CameraSettings | None:
         return self._settings
-
-    def _require(self, what: str) -> None:
-        if not self.is_connected:
-            raise DeviceError(f"camera: {what} needs a connected camera, call connect() first")
 
     def connect(self) -> None:
         if self.is_connected:
@@ -171,23 +166,14 @@ class BaslerCamera(ContextDevice):
             camera.DestroyDevice()
 
     def configure(self, settings: CameraSettings | None = None) -> None:
-        self._require("configure()")
-        if self.is_grabbing:
-            raise DeviceError("camera: configure() while acquiring, call stop() first")
-        settings = CameraSettings() if settings is None else settings
-        if not isinstance(settings, CameraSettings):
-            raise TypeError(f"settings: expected CameraSettings, got {type(settings).__name__}")
+        settings = self._checked_settings(settings)
         apply_sfnc(PylonFeatures(self._camera.GetNodeMap()), settings, pixel_format=self.pixel_format,
                    trigger_source=self.trigger_source, trigger_activation=self.trigger_activation,
                    who=self.description)
         self._settings = settings
 
     def start(self) -> None:
-        self._require("start()")
-        if self._settings is None:
-            raise DeviceError("camera: start() before configure()")
-        if self.is_grabbing:
-            raise DeviceError("camera: start() while already acquiring")
+        self._check_start()
         self._counter.reset()
         self.lost_frames = 0
         self._camera.StartGrabbing(self._pylon.GrabStrategy_OneByOne)
@@ -199,12 +185,7 @@ class BaslerCamera(ContextDevice):
 
     def trigger(self) -> None:
         """Start an exposure now (software trigger mode)."""
-        self._require("trigger()")
-        if not self.is_grabbing:
-            raise DeviceError("camera: trigger() needs a started camera")
-        if self._settings.trigger_mode is not TriggerMode.software:
-            raise DeviceError(f"camera: trigger() in {self._settings.trigger_mode.value} mode, "
-                              "configure trigger_mode=software")
+        self._check_trigger()
         pylon = self._pylon
         if not self._camera.WaitForFrameTriggerReady(1000, pylon.TimeoutHandling_Return):
             raise DeviceTimeout(f"{self.description}: not ready for a trigger within 1 s (still exposing?)")
@@ -212,12 +193,7 @@ class BaslerCamera(ContextDevice):
 
     def read(self, timeout_s: float = 1.0) -> Frame:
         """The next frame, waiting up to ``timeout_s``; a frame the camera failed to deliver leaves an index gap."""
-        self._require("read()")
-        timeout_s = float(timeout_s)
-        if not (timeout_s >= 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s: expected a finite timeout >= 0, got {timeout_s}")
-        if not self.is_grabbing:
-            raise DeviceError("camera: read() needs a started camera")
+        timeout_s = self._checked_timeout(timeout_s)
         pylon = self._pylon
         deadline = self._clock() + timeout_s
         lost = 0

@@ -14,13 +14,12 @@ one, otherwise the host's monotonic clock at arrival minus the exposure.
 
 from __future__ import annotations
 
-import math
 import os
 import time
 from pathlib import Path
 from typing import Callable
 
-from rig.devices import CameraSettings, ContextDevice, DeviceError, DeviceTimeout, Frame, TriggerMode
+from rig.devices import CameraBase, CameraSettings, DeviceError, DeviceTimeout, Frame
 from rig.hardware.errors import UDEV_HINT, DeviceNotFound, DevicePermissionError, MissingBackend
 from rig.hardware.sfnc import PIXEL_FORMATS, FrameCounter, GenApiFeatures, apply_sfnc, to_uint8
 
@@ -49,7 +48,7 @@ def _optional(obj, *names):
     return None
 
 
-class GenICamCamera(ContextDevice):
+class GenICamCamera(CameraBase):
     """A GenICam camera as a :class:`rig.devices.Camera`.
 
     Parameters
@@ -87,7 +86,7 @@ class GenICamCamera(ContextDevice):
         return self._ia is not None
 
     @property
-    def is_grabbing(self) -> bool:
+    def is_acquiring(self) -> bool:
         return self._ia is not None and bool(self._ia.is_acquiring())
 
     def _features(self) -> GenApiFeatures:
@@ -100,10 +99,6 @@ class GenICamCamera(ContextDevice):
             return (0, 0)
         f = self._features()
         return int(f.get("Width")), int(f.get("Height"))
-
-    def _require(self, what: str) -> None:
-        if not self.is_connected:
-            raise DeviceError(f"camera: {what} needs a connected camera, call connect() first")
 
     def connect(self) -> None:
         if self.is_connected:
@@ -151,22 +146,13 @@ class GenICamCamera(ContextDevice):
                 h.reset()
 
     def configure(self, settings: CameraSettings | None = None) -> None:
-        self._require("configure()")
-        if self.is_grabbing:
-            raise DeviceError("camera: configure() while acquiring, call stop() first")
-        settings = CameraSettings() if settings is None else settings
-        if not isinstance(settings, CameraSettings):
-            raise TypeError(f"settings: expected CameraSettings, got {type(settings).__name__}")
+        settings = self._checked_settings(settings)
         apply_sfnc(self._features(), settings, pixel_format=self.pixel_format, trigger_source=self.trigger_source,
                    trigger_activation=self.trigger_activation, who=self.description)
         self._settings = settings
 
     def start(self) -> None:
-        self._require("start()")
-        if self._settings is None:
-            raise DeviceError("camera: start() before configure()")
-        if self.is_grabbing:
-            raise DeviceError("camera: start() while already acquiring")
+        self._check_start()
         self._counter.reset()
         self._ia.start()
 
@@ -177,21 +163,11 @@ class GenICamCamera(ContextDevice):
 
     def trigger(self) -> None:
         """Start an exposure now (software trigger mode): SFNC ``TriggerSoftware``."""
-        self._require("trigger()")
-        if not self.is_grabbing:
-            raise DeviceError("camera: trigger() needs a started camera")
-        if self._settings.trigger_mode is not TriggerMode.software:
-            raise DeviceError(f"camera: trigger() in {self._settings.trigger_mode.value} mode, "
-                              "configure trigger_mode=software")
+        self._check_trigger()
         self._features().execute("TriggerSoftware")
 
     def read(self, timeout_s: float = 1.0) -> Frame:
-        self._require("read()")
-        timeout_s = float(timeout_s)
-        if not (timeout_s >= 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s: expected a finite timeout >= 0, got {timeout_s}")
-        if not self.is_grabbing:
-            raise DeviceError("camera: read() needs a started camera")
+        timeout_s = self._checked_timeout(timeout_s)
         buffer = self._ia.try_fetch(timeout=timeout_s)
         if buffer is None:
             raise DeviceTimeout(f"{self.description}: no frame within {timeout_s:g} s "

@@ -33,13 +33,13 @@ from typing import Callable
 
 import numpy as np
 
-from rig.devices import CameraSettings, ContextDevice, DeviceError, DeviceTimeout, Frame, TriggerMode
+from rig.devices import CameraBase, CameraSettings, DeviceError, DeviceTimeout, Frame, TriggerMode
 from rig.hardware.errors import DeviceNotFound, DevicePermissionError
 
 __all__ = ["UVCCamera"]
 
 
-class UVCCamera(ContextDevice):
+class UVCCamera(CameraBase):
     """A UVC camera as a :class:`rig.devices.Camera` (internal or software-synchronized mode only).
 
     Parameters
@@ -90,9 +90,9 @@ class UVCCamera(ContextDevice):
 
         return int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
 
-    def _require(self, what: str) -> None:
-        if self._cap is None:
-            raise DeviceError(f"camera: {what} needs a connected camera, call connect() first")
+    @property
+    def is_acquiring(self) -> bool:
+        return self._running
 
     def _node(self) -> str | None:
         if isinstance(self.device, int):
@@ -136,12 +136,7 @@ class UVCCamera(ContextDevice):
 
     def configure(self, settings: CameraSettings | None = None) -> None:
         """Exposure (V4L2 units of 100 µs, manual mode) and frame rate; external triggers are refused."""
-        self._require("configure()")
-        if self._running:
-            raise DeviceError("camera: configure() while acquiring, call stop() first")
-        settings = CameraSettings(trigger_mode=TriggerMode.internal) if settings is None else settings
-        if not isinstance(settings, CameraSettings):
-            raise TypeError(f"settings: expected CameraSettings, got {type(settings).__name__}")
+        settings = self._checked_settings(settings, default=CameraSettings(trigger_mode=TriggerMode.internal))
         if settings.trigger_mode is TriggerMode.external:
             raise DeviceError(f"{self.description}: a UVC camera has no trigger input, so it can't follow the "
                               "projector's trigger output; use trigger mode software with a projector driven as a "
@@ -159,11 +154,7 @@ class UVCCamera(ContextDevice):
         self._settings = settings
 
     def start(self) -> None:
-        self._require("start()")
-        if self._settings is None:
-            raise DeviceError("camera: start() before configure()")
-        if self._running:
-            raise DeviceError("camera: start() while already acquiring")
+        self._check_start()
         self._running = True
         self._armed_at = None
         self._t0 = None
@@ -176,12 +167,7 @@ class UVCCamera(ContextDevice):
 
     def trigger(self) -> None:
         """Software mode: frames count from now + ``settle_s`` (the pattern was just sent to the display)."""
-        self._require("trigger()")
-        if not self._running:
-            raise DeviceError("camera: trigger() needs a started camera")
-        if self._settings.trigger_mode is not TriggerMode.software:
-            raise DeviceError(f"camera: trigger() in {self._settings.trigger_mode.value} mode, "
-                              "configure trigger_mode=software")
+        self._check_trigger()
         self._armed_at = self._clock() + self.settle_s
 
     def _grab(self):
@@ -202,12 +188,7 @@ class UVCCamera(ContextDevice):
 
     def read(self, timeout_s: float = 1.0) -> Frame:
         """The next frame (software mode: the first whose exposure began after the trigger plus ``settle_s``)."""
-        self._require("read()")
-        timeout_s = float(timeout_s)
-        if not (timeout_s >= 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s: expected a finite timeout >= 0, got {timeout_s}")
-        if not self._running:
-            raise DeviceError("camera: read() needs a started camera")
+        timeout_s = self._checked_timeout(timeout_s)
         software = self._settings.trigger_mode is TriggerMode.software
         if software and self._armed_at is None:
             raise DeviceError("camera: read() in software mode needs a trigger() first")
