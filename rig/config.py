@@ -15,14 +15,13 @@ The backends are chosen here and made in one place,
 from __future__ import annotations
 
 import enum
-import json
 from pathlib import Path
 from typing import Annotated, Literal
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from rig.devices import CameraSettings, PatternSequence, TriggerMode
+from rig.settings_file import read_mapping, validation_problems
 
 __all__ = [
     "RigConfigError",
@@ -213,19 +212,6 @@ def _resolve(data: dict, base: Path) -> dict:
     return data
 
 
-def _problems(exc: ValidationError) -> str:
-    out = []
-    for e in exc.errors():
-        loc = ".".join(str(x) for x in e["loc"])
-        msg = e["msg"]
-        if msg.startswith("Value error, "):
-            msg = msg[len("Value error, "):]
-        if "input" in e and e["type"] not in ("value_error", "missing") and not isinstance(e["input"], dict):
-            msg = f"{msg}, got {e['input']!r}"
-        out.append(f"{loc}: {msg}" if loc else msg)
-    return "; ".join(out)
-
-
 def parse_rig_config(data, source: str = "rig configuration", base: Path | None = None) -> RigConfig:
     """Validate an already-read mapping; ``source`` names it in errors, ``base`` anchors relative paths."""
     if data is None:
@@ -237,7 +223,7 @@ def parse_rig_config(data, source: str = "rig configuration", base: Path | None 
     try:
         return RigConfig.model_validate(data)
     except ValidationError as exc:
-        raise RigConfigError(f"{source}: {_problems(exc)}") from exc
+        raise RigConfigError(f"{source}: {validation_problems(exc)}") from exc
 
 
 def load_rig_config(path: str | Path, check_files: bool = True) -> RigConfig:
@@ -247,14 +233,7 @@ def load_rig_config(path: str | Path, check_files: bool = True) -> RigConfig:
     producer it names must exist.
     """
     path = Path(path)
-    if not path.is_file():
-        raise RigConfigError(f"rig configuration {path}: no such file")
-    text = path.read_text()
-    try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise RigConfigError(f"rig configuration {path}: not valid {'JSON' if path.suffix == '.json' else 'YAML'} "
-                             f"({exc})") from exc
+    data = read_mapping(path, "rig configuration", RigConfigError)
     config = parse_rig_config(data, f"rig configuration {path}", base=path.parent.resolve())
     if check_files:
         missing = config.missing_files()

@@ -33,14 +33,14 @@ The specification is a JSON or YAML file whose keys are the fields of
 from __future__ import annotations
 
 import enum
-import json
 import math
 from pathlib import Path
 from typing import Annotated
 
 import numpy as np
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from rig.settings_file import read_mapping, validation_problems
 
 __all__ = [
     "Orientation",
@@ -161,25 +161,11 @@ def load_spec(path: str | Path | None) -> PatternSpec:
     """Read a pattern specification (JSON or YAML); ``None`` gives the default."""
     if path is None:
         return PatternSpec()
-    path = Path(path)
-    if not path.is_file():
-        raise PatternSpecError(f"pattern specification {path}: no such file")
-    text = path.read_text()
-    try:
-        data = json.loads(text) if path.suffix.lower() == ".json" else yaml.safe_load(text)
-    except (json.JSONDecodeError, yaml.YAMLError) as exc:
-        raise PatternSpecError(f"pattern specification {path}: not valid JSON/YAML ({exc})") from exc
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        raise PatternSpecError(f"pattern specification {path}: expected a mapping of fields, got {type(data).__name__}")
+    data = read_mapping(Path(path), "pattern specification", PatternSpecError)
     try:
         return PatternSpec.model_validate(data)
     except ValidationError as exc:
-        problems = "; ".join(
-            (f"{'.'.join(map(str, e['loc']))}: " if e["loc"] else "") + e["msg"].removeprefix("Value error, ")
-            for e in exc.errors())
-        raise PatternSpecError(f"pattern specification {path}: {problems}") from exc
+        raise PatternSpecError(f"pattern specification {path}: {validation_problems(exc)}") from exc
 
 
 def marker_mask(spec: PatternSpec) -> np.ndarray:

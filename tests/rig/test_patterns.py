@@ -97,7 +97,7 @@ def test_spec_files_json_and_yaml(tmp_path):
         ('{"marker": {"center": [5000, 10]}}', "marker.center"),
         ('{"pich": 24}', "pich"),
         ('[1, 2]', "expected a mapping"),
-        ('{"pitch": ', "not valid JSON/YAML"),
+        ('{"pitch": ', r"spec\.json: not valid JSON"),
     ],
 )
 def test_bad_spec_files_name_the_field(tmp_path, content, message):
