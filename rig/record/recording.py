@@ -1,0 +1,689 @@
+"""Recordings of the raw fringe stream: HDF5 files written by :class:`Recorder`, read by :class:`Recording`.
+
+Layout (format ``facetrack-recording``, version 1)
+--------------------------------------------------
+One HDF5 file (HDF5 1.10+ format, written in SWMR mode) holding every camera
+frame, in the order the camera delivered them::
+
+    /frames          (T, H, W) uint8 (or uint16), DN; chunks of one frame, no compression
+    /trigger_index   (T,) int64, the camera's trigger count (rig.devices.Frame.trigger_index)
+    /timestamp       (T,) float64, s, exposure start on the device's clock
+    /host_time       (T,) float64, s, time.time() when the frame reached the host (NaN: imported)
+    /pattern_index   (T,) int64, pattern shown, as the backend reported it (-1: unknown)
+    /exposure_us     (T,) float64, µs
+
+and, as attributes of the root group::
+
+    format           "facetrack-recording"
+    format_version   1
+    pattern_spec     JSON of rig.patterns.PatternSpec
+    calibration      the calibration file's text (OpenCV FileStorage YAML, shared/DESIGN.md)
+    rig_settings     JSON object: the projector's PatternSequence, the CameraSettings, device
+                     names, capture mode, and whatever else the recorder was given
+    created          ISO 8601 UTC time the recording was opened
+    closed           ISO 8601 UTC time it was closed (blank until then)
+    complete         False until Recorder.close(); stays False if the writer died or failed
+    n_frames         frames in the file at close (-1 until then)
+
+Frames are grouped into phase-shift sets by ``trigger_index`` (pattern
+``trigger_index % n_patterns``, see :mod:`rig.capture.assembler`), not by
+their row in the file; a gap in ``trigger_index`` is a frame the camera lost.
+
+Crash safety: the recorder writes frames in blocks and flushes the file after
+each block (every ``flush_every`` frames, and at least every
+``flush_interval_s``). A recorder killed at any moment, SIGKILL included,
+leaves a file that opens with every frame up to its last flush. Such a file
+still carries HDF5's "open for writing" flag: :meth:`Recording.open` reads it
+(in SWMR mode), as does ``h5py.File(path, "r", swmr=True)``;
+:func:`clear_write_flag` (``rig recording repair FILE``, like ``h5clear -s``)
+clears the flag for other tools. The file only appears under its name once
+its header is written; before that it lives as ``.NAME.PID.partial``.
+
+A full disk never reaches HDF5 in the middle of a write: space for each block
+is reserved (``posix_fallocate``) before it is written, and when it can't be,
+the recorder closes the file with what was flushed (``complete`` False) and
+raises :class:`RecordingError`. The reserve left beyond the data is trimmed
+at close.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import errno
+import json
+import math
+import os
+import struct
+import tempfile
+import time
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+
+from rig.calibration import Calibration, CalibrationError, load_calibration, save_calibration
+from rig.devices import Frame
+from rig.patterns import PatternSpec
+
+__all__ = [
+    "FORMAT",
+    "FORMAT_VERSION",
+    "RecordingError",
+    "RecordingFormatError",
+    "Recorder",
+    "Recording",
+    "calibration_text",
+    "calibration_from_text",
+    "clear_write_flag",
+]
+
+FORMAT = "facetrack-recording"
+FORMAT_VERSION = 1
+
+_PER_FRAME = (("trigger_index", np.int64), ("timestamp", np.float64), ("host_time", np.float64),
+              ("pattern_index", np.int64), ("exposure_us", np.float64))
+_FULL_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+_RESERVE_MARGIN = 1 << 20  # bytes kept free beyond the next block: the metadata of a flush and of close
+
+
+class RecordingError(RuntimeError):
+    """A recording that can't be written or read; the message names the file."""
+
+
+class RecordingFormatError(RecordingError, ValueError):
+    """A file that isn't a facetrack recording, or of a version this code doesn't read."""
+
+
+def _utc_now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="milliseconds")
+
+
+def calibration_text(calibration: Calibration) -> str:
+    """The calibration file (OpenCV FileStorage YAML) as text."""
+    if not isinstance(calibration, Calibration):
+        raise TypeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calibration.yaml"
+        save_calibration(calibration, path)
+        return path.read_text()
+
+
+def calibration_from_text(text: str) -> Calibration:
+    """Inverse of :func:`calibration_text`."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calibration.yaml"
+        path.write_text(text)
+        return load_calibration(path)
+
+
+def _superblock_eoa(fd: int) -> int | None:
+    """End-of-allocation address of an HDF5 file (superblock version 2 or 3), from its last flush."""
+    head = os.pread(fd, 36, 0)
+    if len(head) < 36 or head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3) or head[9] != 8:
+        return None
+    base, _, eoa = struct.unpack_from("<3Q", head, 12)
+    return base + eoa
+
+
+class Recorder:
+    """Write the raw fringe stream to an HDF5 recording (layout in the module docstring).
+
+    Parameters
+    ----------
+    path : file to write; its folder must exist. An existing file is an error unless ``overwrite``.
+    calibration : Calibration of the rig; frames must be of its camera size.
+    spec : PatternSpec the projector shows.
+    settings : dict, JSON-ready, the rig's settings (``CaptureLoop.settings()``, anything else).
+    flush_every : int >= 1, frames per block: each block is written and flushed at once.
+    flush_interval_s : float or None, s; a block is also flushed once its first frame is this old.
+    overwrite : replace an existing file.
+    dtype : uint8 (default) or uint16, the frames' dtype.
+
+    Raises
+    ------
+    RecordingError
+        The file can't be created (no such folder, not writable, a folder of that name, exists)
+        or the disk has no room for its header and first block.
+
+    Notes
+    -----
+    One thread writes. :meth:`write` copies the frame into the current block; writing and
+    flushing the block (about 5 ms for 30 frames of 640x480) happens in the :meth:`write`
+    that fills it.
+    """
+
+    def __init__(self, path: str | os.PathLike, calibration: Calibration, spec: PatternSpec,
+                 settings: dict | None = None, flush_every: int = 30, *, flush_interval_s: float | None = 1.0,
+                 overwrite: bool = False, dtype=np.uint8):
+        path = Path(path)
+        if not isinstance(calibration, Calibration):
+            raise TypeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
+        if not isinstance(spec, PatternSpec):
+            raise TypeError(f"spec: expected a PatternSpec, got {type(spec).__name__}")
+        if isinstance(flush_every, bool) or not isinstance(flush_every, int) or flush_every < 1:
+            raise ValueError(f"flush_every: expected an integer >= 1 (frames), got {flush_every!r}")
+        if flush_interval_s is not None and not (flush_interval_s > 0 and math.isfinite(flush_interval_s)):
+            raise ValueError(f"flush_interval_s: expected a positive time (s) or None, got {flush_interval_s}")
+        dtype = np.dtype(dtype)
+        if dtype not in (np.dtype(np.uint8), np.dtype(np.uint16)):
+            raise ValueError(f"dtype: expected uint8 or uint16, got {dtype}")
+        try:
+            settings_json = json.dumps({} if settings is None else settings)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"settings: expected JSON-ready data, got {exc}") from exc
+        if not path.parent.is_dir():
+            raise RecordingError(f"recording {path}: can't be written, the folder {path.parent} does not exist")
+        if path.is_dir():
+            raise RecordingError(f"recording {path}: can't be written, it is a folder")
+        if path.exists() and not overwrite:
+            raise RecordingError(f"recording {path}: already exists (pass overwrite to replace it)")
+        if not os.access(path.parent, os.W_OK):
+            raise RecordingError(f"recording {path}: can't be written, no write permission in {path.parent}")
+        self.path = path
+        self.calibration = calibration
+        self.spec = spec
+        w, h = calibration.camera_size
+        self.image_shape = (h, w)
+        self.dtype = dtype
+        self.flush_every = flush_every
+        self.flush_interval_s = flush_interval_s
+        self._frame_bytes = h * w * dtype.itemsize
+        self._block = np.empty((flush_every, h, w), dtype)
+        self._meta = {name: np.empty(flush_every, dt) for name, dt in _PER_FRAME}
+        self._n_buffered = 0
+        self._buffer_since = 0.0
+        self.n_flushed = 0
+        self.frames_lost = 0
+        self._closed = False
+        self._error: str | None = None
+        self._fd = -1
+        self._reserved = 0
+        self._eoa = 0
+        tmp = path.parent / f".{path.name}.{os.getpid()}.partial"
+        try:
+            self._file = h5py.File(tmp, "w", libver="latest")
+        except (OSError, RuntimeError) as exc:
+            _remove(tmp)
+            raise RecordingError(f"recording {path}: can't be written ({_reason(exc)})") from exc
+        try:
+            self._create(settings_json)
+            self._file.swmr_mode = True
+            self._file.flush()
+            self._fd = os.open(tmp, os.O_RDWR)
+            self._eoa = _superblock_eoa(self._fd) or os.fstat(self._fd).st_size
+            self._reserve(self._frame_bytes * flush_every)
+            os.replace(tmp, path)
+        except BaseException as exc:
+            self._abandon()
+            _remove(tmp)
+            if isinstance(exc, RecordingError):
+                raise
+            if isinstance(exc, (OSError, RuntimeError)):
+                raise RecordingError(f"recording {path}: can't be written ({_reason(exc)})") from exc
+            raise
+
+    def _create(self, settings_json: str) -> None:
+        f = self._file
+        h, w = self.image_shape
+        self._frames_ds = f.create_dataset("frames", shape=(0, h, w), maxshape=(None, h, w), dtype=self.dtype,
+                                           chunks=(1, h, w))
+        self._meta_ds = {name: f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt, chunks=(4096,))
+                         for name, dt in _PER_FRAME}
+        a = f.attrs
+        a["format"] = FORMAT
+        a["format_version"] = FORMAT_VERSION
+        a["pattern_spec"] = self.spec.model_dump_json()
+        a["calibration"] = calibration_text(self.calibration)
+        a["rig_settings"] = settings_json
+        a["created"] = _utc_now()
+        a["closed"] = " " * 40  # fixed room for the close time (attributes can't grow in SWMR mode)
+        a["complete"] = False
+        a["n_frames"] = np.int64(-1)
+
+    # -- state
+
+    @property
+    def n_frames(self) -> int:
+        """Frames written so far (flushed or in the current block)."""
+        return self.n_flushed + self._n_buffered
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "Recorder":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if self._closed:
+            return
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+
+    # -- writing
+
+    def write(self, frame: Frame, host_time: float | None = None) -> None:
+        """Add one frame (``host_time``: ``time.time()`` at arrival; default now).
+
+        Raises
+        ------
+        ValueError
+            An image of another size or dtype than the recording's.
+        RecordingError
+            The recorder is closed, or the disk became full (the file then holds every frame up
+            to the last flush and is closed).
+        """
+        if self._closed:
+            raise RecordingError(f"recording {self.path}: write() after close()"
+                                 + (f" (it failed: {self._error})" if self._error else ""))
+        if not isinstance(frame, Frame):
+            raise TypeError(f"frame: expected a rig.devices.Frame, got {type(frame).__name__}")
+        image = frame.image
+        if not isinstance(image, np.ndarray) or image.shape != self.image_shape or image.dtype != self.dtype:
+            raise ValueError(f"frame.image: expected {self.image_shape} {self.dtype} (the calibrated camera), got "
+                             f"{getattr(image, 'shape', None)} {getattr(image, 'dtype', type(image).__name__)}")
+        k = self._n_buffered
+        if k == 0:
+            self._buffer_since = time.monotonic()
+        self._block[k] = image
+        m = self._meta
+        m["trigger_index"][k] = frame.trigger_index
+        m["timestamp"][k] = frame.timestamp
+        m["host_time"][k] = time.time() if host_time is None else host_time
+        m["pattern_index"][k] = frame.pattern_index
+        m["exposure_us"][k] = frame.exposure_us
+        self._n_buffered = k + 1
+        if self._n_buffered == self.flush_every or (
+                self.flush_interval_s is not None
+                and time.monotonic() - self._buffer_since >= self.flush_interval_s):
+            self.flush()
+
+    def flush(self) -> None:
+        """Write the current block and flush the file: a crash after this keeps every frame so far."""
+        if self._closed:
+            raise RecordingError(f"recording {self.path}: flush() after close()")
+        b = self._n_buffered
+        if b == 0:
+            return
+        try:
+            self._reserve(b * self._frame_bytes)
+        except RecordingError:
+            self.frames_lost += b
+            self._n_buffered = 0
+            self._fail()
+            raise
+        a, z = self.n_flushed, self.n_flushed + b
+        frames = self._frames_ds
+        try:
+            frames.resize(z, axis=0)
+            for k in range(b):  # one chunk per frame, uncompressed: straight to the file
+                frames.id.write_direct_chunk((a + k, 0, 0), self._block[k])
+            for name, ds in self._meta_ds.items():
+                ds.resize(z, axis=0)
+                ds[a:z] = self._meta[name][:b]
+            self._file.flush()
+        except (OSError, RuntimeError) as exc:
+            self.frames_lost += b
+            self._n_buffered = 0
+            self._fail(_reason(exc))
+            raise RecordingError(f"recording {self.path}: writing failed ({_reason(exc)}); the file keeps the "
+                                 f"{self.n_flushed} frames flushed before") from exc
+        self.n_flushed = z
+        self._n_buffered = 0
+        self._eoa = _superblock_eoa(self._fd) or self._eoa + b * self._frame_bytes
+
+    def _reserve(self, block_bytes: int) -> None:
+        """Make sure the disk holds the next block and the metadata after it, before HDF5 writes them."""
+        need = self._eoa + block_bytes + _RESERVE_MARGIN
+        if need <= self._reserved:
+            return
+        target = self._eoa + 2 * self._frame_bytes * self.flush_every + _RESERVE_MARGIN
+        target = max(target, need)
+        try:
+            os.posix_fallocate(self._fd, 0, target)
+        except OSError as exc:
+            if exc.errno in _FULL_ERRNOS:
+                what = ("the file reached the size limit" if exc.errno == errno.EFBIG else
+                        f"the disk is full ({_mb(_free_bytes(self.path.parent))} free")
+                what += (", " if exc.errno != errno.EFBIG else " (") + f"the next block needs {_mb(need - self._eoa)})"
+                raise RecordingError(f"recording {self.path}: {what}; the file keeps the {self.n_flushed} frames "
+                                     f"flushed before ({exc.strerror})") from exc
+            if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                raise RecordingError(f"recording {self.path}: can't reserve disk space ({exc.strerror})") from exc
+            if _free_bytes(self.path.parent) < need - self._eoa:  # no fallocate on this filesystem: check
+                raise RecordingError(f"recording {self.path}: the disk is full; the file keeps the "
+                                     f"{self.n_flushed} frames flushed before") from exc
+            return
+        self._reserved = target
+
+    def _fail(self, reason: str = "the disk is full") -> None:
+        """Close after an error: the file keeps what was flushed, marked incomplete."""
+        self._error = reason
+        self._closed = True
+        try:
+            self._file.close()
+        except (OSError, RuntimeError):
+            pass  # what was flushed is on disk; the file stays marked incomplete
+        self._trim()
+
+    def _abandon(self) -> None:
+        try:
+            self._file.close()
+        except (OSError, RuntimeError):
+            pass
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+    def _trim(self) -> None:
+        """Give back the reserve beyond HDF5's end of allocation and close the descriptor."""
+        if self._fd < 0:
+            return
+        try:
+            eoa = _superblock_eoa(self._fd)
+            if eoa is not None and os.fstat(self._fd).st_size > eoa:
+                os.ftruncate(self._fd, eoa)
+        except OSError:
+            pass  # a file longer than its data is still a good file
+        finally:
+            os.close(self._fd)
+            self._fd = -1
+
+    def abort(self) -> None:
+        """Write the last block and close the file without marking it complete (a failed capture)."""
+        if self._closed:
+            return
+        try:
+            self.flush()
+        except RecordingError:
+            return  # already closed by the failure
+        try:
+            self._file.attrs["n_frames"] = np.int64(self.n_flushed)
+            self._file.close()
+        except (OSError, RuntimeError) as exc:
+            self._fail(_reason(exc))
+            return
+        self._closed = True
+        self._trim()
+
+    def close(self) -> None:
+        """Write the last block, mark the recording complete, close the file."""
+        if self._closed:
+            return
+        self.flush()
+        a = self._file.attrs
+        try:
+            a["complete"] = True
+            a["n_frames"] = np.int64(self.n_flushed)
+            a.modify("closed", _utc_now().ljust(40))
+            self._file.flush()
+            self._file.close()
+        except (OSError, RuntimeError) as exc:
+            self._fail(_reason(exc))
+            raise RecordingError(f"recording {self.path}: closing failed ({_reason(exc)}); the file keeps "
+                                 f"the {self.n_flushed} frames flushed before") from exc
+        self._closed = True
+        self._trim()
+
+
+_MIX = ((0, 2, 1, 4), (1, 0, 2, 6), (2, 1, 0, 8), (0, 2, 1, 16), (1, 0, 2, 19), (2, 1, 0, 4))
+_FINAL = ((2, 1, 14), (0, 2, 11), (1, 0, 25), (2, 1, 16), (0, 2, 4), (1, 0, 14), (2, 1, 24))
+
+
+def _lookup3(data: bytes, initval: int = 0) -> int:
+    """Bob Jenkins' lookup3 ``hashlittle``: HDF5's metadata checksum (``H5_checksum_lookup3``)."""
+    mask = 0xFFFFFFFF
+
+    def rot(x: int, k: int) -> int:
+        return ((x << k) | (x >> (32 - k))) & mask
+
+    def add(v: list[int], block: bytes) -> None:
+        for i in range(3):
+            v[i] = (v[i] + int.from_bytes(block[4 * i:4 * i + 4], "little")) & mask
+
+    n = len(data)
+    v = [(0xDEADBEEF + n + initval) & mask] * 3  # a, b, c
+    k = 0
+    while n - k > 12:
+        add(v, data[k:k + 12])
+        for x, y, z, r in _MIX:  # v[x] -= v[y]; v[x] ^= rot(v[y], r); v[y] += v[z]
+            v[x] = ((v[x] - v[y]) & mask) ^ rot(v[y], r)
+            v[y] = (v[y] + v[z]) & mask
+        k += 12
+    if n - k == 0:
+        return v[2]
+    add(v, data[k:] + bytes(12 - (n - k)))
+    for x, y, r in _FINAL:  # v[x] ^= v[y]; v[x] -= rot(v[y], r)
+        v[x] = ((v[x] ^ v[y]) - rot(v[y], r)) & mask
+    return v[2]
+
+
+def clear_write_flag(path: str | os.PathLike) -> bool:
+    """Clear the "open for writing" flag a killed recorder leaves, as ``h5clear -s`` does.
+
+    Afterwards any HDF5 tool opens the file (``h5py.File(path, "r")``), with every frame up to the
+    recorder's last flush; ``complete`` stays False. The disk space the recorder had reserved beyond
+    its last flush is given back. Only for a file no process is writing.
+
+    Returns
+    -------
+    bool : True if the flag was set and is now cleared, False if it was clear already.
+
+    Raises
+    ------
+    RecordingError
+        No such file, or not an HDF5 file with a version 2 or 3 superblock (what the recorder writes).
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDWR)
+    except OSError as exc:
+        raise RecordingError(f"recording {path}: can't be opened for repair ({exc.strerror})") from exc
+    try:
+        head = os.pread(fd, 48, 0)
+        if len(head) < 48 or head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3) or head[9] != 8:
+            raise RecordingFormatError(f"recording {path}: not an HDF5 file with a version 2/3 superblock")
+        if struct.unpack_from("<I", head, 44)[0] != _lookup3(head[:44]):
+            raise RecordingFormatError(f"recording {path}: its superblock checksum is wrong; not repairing it")
+        if head[11] == 0:
+            return False
+        fixed = head[:11] + b"\x00" + head[12:44]
+        os.pwrite(fd, fixed + struct.pack("<I", _lookup3(fixed)), 0)
+        eoa = _superblock_eoa(fd)
+        if eoa is not None and os.fstat(fd).st_size > eoa:
+            os.ftruncate(fd, eoa)  # the space the recorder had reserved beyond its last flush
+        os.fsync(fd)
+        return True
+    finally:
+        os.close(fd)
+
+
+class Recording:
+    """A recording opened for reading (:meth:`open`); also a context manager.
+
+    Attributes
+    ----------
+    path : Path
+    n_frames : int, frames readable (all datasets agree up to it)
+    frames : h5py.Dataset (T, H, W), lazy; rows ``>= n_frames`` are not valid
+    trigger_indices, timestamps, host_times, pattern_indices, exposure_us : (n_frames,) arrays
+    spec : PatternSpec
+    calibration : Calibration
+    settings : dict, the rig's settings
+    complete : bool, False when the writer was killed or failed before close()
+    created, closed : str, ISO 8601 UTC ("" closed when it never was)
+    """
+
+    def __init__(self, path: Path, file: h5py.File):
+        self.path = path
+        self._file = file
+        try:
+            a = file.attrs
+            fmt = _attr_str(a.get("format"))
+            if fmt != FORMAT:
+                raise RecordingFormatError(f"recording {path}: not a facetrack recording (format attribute "
+                                           f"{fmt!r}, expected {FORMAT!r})")
+            version = a.get("format_version")
+            version = version.item() if isinstance(version, np.generic) else version
+            if version != FORMAT_VERSION:
+                raise RecordingFormatError(f"recording {path}: format_version {version!r}, this facetrack reads "
+                                           f"version {FORMAT_VERSION}")
+            missing = [n for n in ("frames",) + tuple(n for n, _ in _PER_FRAME) if n not in file]
+            if missing:
+                raise RecordingFormatError(f"recording {path}: missing datasets {', '.join(missing)}")
+            self.spec = PatternSpec.model_validate_json(_attr_str(a["pattern_spec"]))
+            self.calibration = calibration_from_text(_attr_str(a["calibration"]))
+            self.settings = json.loads(_attr_str(a.get("rig_settings", "{}")))
+            self.complete = bool(a.get("complete", False))
+            self.created = _attr_str(a.get("created", ""))
+            self.closed = _attr_str(a.get("closed", "")).strip()
+        except (KeyError, ValueError, CalibrationError) as exc:
+            if isinstance(exc, RecordingFormatError):
+                raise
+            raise RecordingFormatError(f"recording {path}: unreadable header ({exc})") from exc
+        self.frames = file["frames"]
+        self._datasets = {name: file[name] for name, _ in _PER_FRAME}
+        self._load_index()
+
+    def _load_index(self) -> None:
+        ds = self._datasets
+        n = min([self.frames.shape[0]] + [d.shape[0] for d in ds.values()])
+        self.n_frames = int(n)
+        self.trigger_indices = ds["trigger_index"][:n]
+        self.timestamps = ds["timestamp"][:n]
+        self.host_times = ds["host_time"][:n]
+        self.pattern_indices = ds["pattern_index"][:n]
+        self.exposure_us = ds["exposure_us"][:n]
+
+    @classmethod
+    def open(cls, path: str | os.PathLike) -> "Recording":
+        """Open a recording, also one whose writer was killed or is still writing.
+
+        Raises
+        ------
+        RecordingError
+            No such file; RecordingFormatError for a file that isn't a recording of this version.
+        """
+        path = Path(path)
+        if not path.is_file():
+            raise RecordingError(f"recording {path}: no such file")
+        try:
+            file = h5py.File(path, "r", swmr=True)
+        except (OSError, RuntimeError, ValueError):
+            try:  # a file written without SWMR (HDF5 before 1.10 format)
+                file = h5py.File(path, "r")
+            except (OSError, RuntimeError, ValueError) as exc:
+                raise RecordingFormatError(f"recording {path}: not a readable HDF5 file ({_reason(exc)})") from exc
+        try:
+            return cls(path, file)
+        except BaseException:
+            file.close()
+            raise
+
+    def refresh(self) -> int:
+        """Re-read the frame count of a recording still being written; returns ``n_frames``."""
+        if self._file.swmr_mode:
+            for d in (self.frames, *self._datasets.values()):
+                d.refresh()
+        self._load_index()
+        return self.n_frames
+
+    @property
+    def image_shape(self) -> tuple[int, int]:
+        return tuple(self.frames.shape[1:])
+
+    @property
+    def duration_s(self) -> float:
+        """s, from the first frame's exposure start to the last's (0 for fewer than two frames)."""
+        return float(self.timestamps[-1] - self.timestamps[0]) if self.n_frames > 1 else 0.0
+
+    def __len__(self) -> int:
+        return self.n_frames
+
+    def frame(self, i: int) -> Frame:
+        """Frame ``i`` (row of the file, 0 <= i < n_frames)."""
+        if not 0 <= i < self.n_frames:
+            raise IndexError(f"i: expected 0 <= i < {self.n_frames}, got {i}")
+        return self._frame(i, self.frames[i])
+
+    def _frame(self, i: int, image: np.ndarray) -> Frame:
+        image.setflags(write=False)
+        return Frame(image=image, trigger_index=int(self.trigger_indices[i]), timestamp=float(self.timestamps[i]),
+                     exposure_us=float(self.exposure_us[i]), pattern_index=int(self.pattern_indices[i]))
+
+    def iter_frames(self, start: int = 0, stop: int | None = None, block: int = 32) -> Iterator[Frame]:
+        """The frames ``start .. stop - 1`` in file order, read ``block`` at a time."""
+        stop = self.n_frames if stop is None else min(int(stop), self.n_frames)
+        start = int(start)
+        if start < 0:
+            raise ValueError(f"start: expected a row >= 0, got {start}")
+        for a in range(start, stop, block):
+            z = min(a + block, stop)
+            chunk = self.frames[a:z]
+            for k in range(z - a):
+                yield self._frame(a + k, chunk[k].copy())
+
+    def summary(self) -> str:
+        """A few lines for people: size, rate, drops, spec, completeness."""
+        lines = [f"recording {self.path}: {self.n_frames} frames of {self.image_shape[1]}x{self.image_shape[0]}"
+                 f" {self.frames.dtype}, {'complete' if self.complete else 'INCOMPLETE (writer killed or failed)'}"]
+        if self.n_frames > 1:
+            d = self.duration_s
+            span = int(self.trigger_indices.max() - self.trigger_indices.min()) + 1
+            lost = span - len(np.unique(self.trigger_indices))
+            rate = (self.n_frames - 1) / d if d > 0 else float("nan")
+            lines.append(f"  {d:.3f} s at {rate:.1f} frames/s; trigger indices {int(self.trigger_indices.min())}"
+                         f"..{int(self.trigger_indices.max())}, {lost} missing")
+        s = self.spec
+        lines.append(f"  patterns: {s.n_patterns} shifts {[round(x, 4) for x in s.shifts]} rad, pitch {s.pitch:g} px, "
+                     f"{s.width}x{s.height} {s.orientation.value}")
+        lines.append(f"  created {self.created}" + (f", closed {self.closed}" if self.closed else ""))
+        return "\n".join(lines)
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> "Recording":
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        self.close()
+
+
+def _attr_str(value) -> str:
+    if isinstance(value, bytes):
+        return value.decode("utf-8")
+    return "" if value is None else str(value)
+
+
+def _reason(exc: BaseException) -> str:
+    """The operating system's words for a failure (HDF5 buries them in a long message)."""
+    text = str(exc)
+    key = "error message = '"
+    if key in text:
+        return text.split(key, 1)[1].split("'", 1)[0]
+    if isinstance(exc, OSError) and exc.strerror:
+        return exc.strerror.splitlines()[0]
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+def _free_bytes(folder: Path) -> int:
+    try:
+        st = os.statvfs(folder)
+    except OSError:
+        return 0
+    return st.f_bavail * st.f_frsize
+
+
+def _mb(n: int) -> str:
+    return f"{n / 1e6:.1f} MB"
+
+
+def _remove(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
