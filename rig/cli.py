@@ -4,6 +4,10 @@
 ``rig decode``    decode one set of camera images into a scan
 ``rig demo``      capture a simulated face, decode it, write the scan, print what it measured
 ``rig devices``   list the rig's USB devices and their permissions
+``rig record``    record the raw fringe stream of the (simulated or real) rig to HDF5
+``rig import``    turn a folder of camera images (or ../shared/data/bsc-hand) into a recording
+``rig recording`` info, repair and write benchmark of recordings
+``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 """
 
@@ -128,6 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("devices", help="list the rig's USB devices and their permissions; reset a stuck projector")
     add_devices_arguments(p)
     p.set_defaults(func=devices_command)
+
+    from rig.record.cli import add_parser as add_recording_parsers
+    from rig.service.cli import add_parser as add_serve_parser
+
+    add_recording_parsers(sub)
+    add_serve_parser(sub)
 
     p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
     p.add_argument("what", choices=["decode"])

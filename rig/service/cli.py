@@ -1,0 +1,87 @@
+"""``rig serve``: the REST service and the dashboard, under uvicorn.
+
+Wire it into the ``rig`` command with :func:`add_parser`::
+
+    from rig.service.cli import add_parser as add_serve_parser
+    add_serve_parser(sub)        # sub: the rig parser's subparsers
+
+It binds 127.0.0.1:8000 by default; any other address demands a token
+(``--token`` or the environment variable ``FACETRACK_TOKEN``), which every
+request must then carry. The dashboard is at ``http://HOST:PORT/`` (with
+``?token=...`` when a token is set), the API's documentation at ``/docs``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from pathlib import Path
+
+__all__ = ["add_parser", "cmd_serve", "DEFAULT_DATA_DIR"]
+
+DEFAULT_DATA_DIR = "~/.local/share/facetrack"
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``serve`` to the ``rig`` command's subparsers; returns its parser."""
+    p = subparsers.add_parser("serve", help="run the REST service and the web dashboard (uvicorn)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; any other address "
+                   "demands a token)")
+    p.add_argument("--port", type=int, default=8000, help="port (default 8000; 0: any free port)")
+    p.add_argument("--data-dir", default=os.environ.get("FACETRACK_DATA_DIR", DEFAULT_DATA_DIR),
+                   help=f"folder of the sessions and the index (default $FACETRACK_DATA_DIR or {DEFAULT_DATA_DIR})")
+    p.add_argument("--token", default=None, help="token every request must carry (default $FACETRACK_TOKEN); "
+                   "required off loopback")
+    p.add_argument("--rig-config", default=None, help="rig configuration (YAML) of the hardware; default: the "
+                   "simulated rig with a synthetic smiling subject")
+    p.add_argument("--clock", default="realtime", choices=["realtime", "simulated"],
+                   help="simulated rig: 'realtime' paces it like the real one (120 camera frames/s); 'simulated' "
+                   "runs as fast as rendering goes (default realtime)")
+    p.add_argument("--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"])
+    p.set_defaults(func=cmd_serve)
+    return p
+
+
+def cmd_serve(args) -> int:
+    """Run the service until interrupted; 2 with a one-line message when it can't start."""
+    from rig.service.app import ServiceError, create_app
+    from rig.service.server import check_bind, make_server
+
+    token = args.token if args.token is not None else (os.environ.get("FACETRACK_TOKEN") or None)
+    try:
+        check_bind(args.host, token)
+        if not 0 <= args.port <= 65535:
+            raise ServiceError(f"--port: expected 0-65535, got {args.port}")
+        from rig.service.pipeline_controller import default_controller
+
+        controller = default_controller(rig_config=None if args.rig_config is None else Path(args.rig_config),
+                                        clock=args.clock)
+        app = create_app(Path(args.data_dir).expanduser(), token=token, controller=controller)
+        server, sock = make_server(app, args.host, args.port, log_level=args.log_level)
+    except ServiceError as exc:
+        print(f"rig serve: {exc}", file=sys.stderr)
+        return 2
+    host, port = sock.getsockname()[:2]
+    shown = f"[{host}]" if ":" in host else host
+    query = "?token=<token>" if token else ""
+    print(f"rig serve: data in {Path(args.data_dir).expanduser()}; dashboard http://{shown}:{port}/{query}, "
+          f"API documentation http://{shown}:{port}/docs", flush=True)
+    try:
+        server.run(sockets=[sock])
+    finally:
+        sock.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m rig.service.cli serve ...`` (the same as ``rig serve``)."""
+    parser = argparse.ArgumentParser(prog="rig")
+    add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,204 @@
+"""The service's request and response bodies (pydantic), as the OpenAPI schema documents them.
+
+Every endpoint of :mod:`rig.service.app` takes and returns these models, so
+``/openapi.json`` describes each request and response; errors are
+:class:`ErrorBody` (``{"detail": "..."}``) with a 4xx status and a message
+that names what was wrong.
+"""
+
+from __future__ import annotations
+
+import enum
+import re
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+__all__ = [
+    "SESSION_NAME_PATTERN",
+    "check_session_name",
+    "SessionState",
+    "RunKind",
+    "ErrorBody",
+    "SessionCreate",
+    "RecordRequest",
+    "TrackRequest",
+    "ReplayRequest",
+    "RunRecord",
+    "FileInfo",
+    "Session",
+    "SessionList",
+    "Status",
+    "Health",
+]
+
+#: A session name: 1-64 letters, digits, ``.``, ``_`` or ``-``, starting with a letter or a digit;
+#: it names a folder under ``<data_dir>/sessions``, so it can hold no path separator and no ``..``.
+#: (every '.' is followed by a character other than '.', or ends the name; at most 64 characters)
+SESSION_NAME_PATTERN = r"^[A-Za-z0-9](?:[A-Za-z0-9_-]|\.[A-Za-z0-9_-])*\.?$"
+_NAME_RE = re.compile(SESSION_NAME_PATTERN)
+
+
+def check_session_name(name: str) -> str:
+    """Return ``name`` if it is a valid session name, else raise ValueError saying why."""
+    if not isinstance(name, str) or len(name) > 64 or not _NAME_RE.fullmatch(name) or ".." in name:
+        raise ValueError(f"session name: expected 1-64 letters, digits, '.', '_' or '-', starting with a letter "
+                         f"or digit and without '..', got {name!r}")
+    return name
+
+
+class SessionState(str, enum.Enum):
+    """Where a session stands."""
+
+    created = "created"  #: nothing run yet
+    recording = "recording"  #: recording raw fringe frames (without tracking)
+    tracking = "tracking"  #: live capture, tracked (and recorded, when asked)
+    replaying = "replaying"  #: a recording played back through decode -> stream -> track
+    completed = "completed"  #: the last run ended normally
+    failed = "failed"  #: the last run stopped on an error (see ``error``)
+    interrupted = "interrupted"  #: the service stopped (crash, kill) while a run was going on
+
+
+ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying})
+
+
+class RunKind(str, enum.Enum):
+    """What a run does."""
+
+    record = "record"
+    track = "track"
+    replay = "replay"
+
+
+class ErrorBody(BaseModel):
+    """An error: ``detail`` says what was wrong, naming the field or resource."""
+
+    detail: str = Field(description="what was wrong, in words")
+
+
+class SessionCreate(BaseModel):
+    """A new session."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(description="session name: 1-64 letters, digits, '.', '_' or '-', starting with a letter "
+                      "or digit (it names a folder, so no path separator and no '..')",
+                      examples=["smile-01"], max_length=64)
+    description: str = Field("", max_length=1000, description="free text, for people")
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, value: str) -> str:
+        return check_session_name(value)
+
+
+class RecordRequest(BaseModel):
+    """Start recording raw fringe frames from the rig."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    duration_s: float | None = Field(None, gt=0.0, le=3600.0,
+                                     description="stop by itself after this many seconds; null: run until stopped")
+
+
+class TrackRequest(BaseModel):
+    """Start live tracking from the rig."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    record: bool = Field(True, description="also record the raw fringe frames (lossless, never waits on the tracker)")
+    duration_s: float | None = Field(None, gt=0.0, le=3600.0,
+                                     description="stop by itself after this many seconds; null: run until stopped")
+    mode: str = Field("set", pattern=r"^(set|sliding)$",
+                      description="'set': one 3D frame per phase-shift set; 'sliding': one per camera frame")
+
+
+class ReplayRequest(BaseModel):
+    """Replay a recording through decode -> stream -> track, into this session's results."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    source: str | None = Field(None, max_length=64,
+                               description="session whose recording to replay; null: this session's own")
+    realtime: bool = Field(False, description="pace the frames at their recorded timestamps; false: as fast as possible")
+    mode: str = Field("set", pattern=r"^(set|sliding)$", description="as in TrackRequest")
+    overwrite: bool = Field(False, description="replace the session's existing results")
+
+    @field_validator("source")
+    @classmethod
+    def _source(cls, value: str | None) -> str | None:
+        return None if value is None else check_session_name(value)
+
+
+class RunRecord(BaseModel):
+    """One run of a session (recording, live tracking or replay)."""
+
+    kind: RunKind
+    started: float = Field(description="start time, s since the epoch")
+    ended: float | None = Field(None, description="end time, s since the epoch; null while running")
+    outcome: str | None = Field(None, description="'completed', 'stopped', 'failed' or 'interrupted'; null while running")
+    error: str | None = Field(None, description="what went wrong, when the run failed")
+    source: str | None = Field(None, description="replay: the session whose recording was played")
+    final_status: dict[str, float | int | str | bool | None] = Field(
+        default_factory=dict, description="the run's last status figures (see Status)")
+
+
+class FileInfo(BaseModel):
+    """A file of a session, as found on disk."""
+
+    name: str = Field(description="file name inside the session folder")
+    size_bytes: int = Field(ge=0)
+    n_frames: int | None = Field(None, ge=0, description="frames it holds (camera frames of a recording, tracked "
+                                 "frames of results); null when it can't be read")
+    complete: bool | None = Field(None, description="the writer closed it normally (false: killed mid-write)")
+
+
+class Session(BaseModel):
+    """A capture session: its state, its runs and its files."""
+
+    name: str
+    description: str = ""
+    created: float = Field(description="s since the epoch")
+    state: SessionState
+    error: str | None = Field(None, description="why the last run failed or was interrupted")
+    runs: list[RunRecord] = Field(default_factory=list)
+    recording: FileInfo | None = Field(None, description="the raw fringe recording (recording.h5), if any")
+    results: FileInfo | None = Field(None, description="the tracked meshes (results.h5), if any")
+
+
+class SessionList(BaseModel):
+    """All sessions, oldest first."""
+
+    sessions: list[Session]
+
+
+class Status(BaseModel):
+    """Live figures of a session's run (the last run's final figures when nothing runs)."""
+
+    session: str
+    state: SessionState
+    running: bool
+    elapsed_s: float = Field(0.0, ge=0.0, description="time since the run started, s")
+    frames: int = Field(0, ge=0, description="camera frames received")
+    recorded_frames: int = Field(0, ge=0, description="camera frames written to the recording")
+    scans: int = Field(0, ge=0, description="3D frames decoded")
+    tracked: int = Field(0, ge=0, description="3D frames tracked")
+    fps: float = Field(0.0, ge=0.0, description="tracked 3D frames per second (recent)")
+    capture_fps: float = Field(0.0, ge=0.0, description="decoded 3D frames per second (recent)")
+    dropped_frames: int = Field(0, ge=0, description="camera frames lost (gaps in the trigger indices)")
+    dropped_preview: int = Field(0, ge=0, description="preview messages dropped (lossy path, by design)")
+    dropped_lossless: int = Field(0, ge=0, description="scans lost on the lossless tracking path (must be 0)")
+    latency_p50_ms: float | None = Field(None, description="camera frame -> tracked mesh, median, ms")
+    latency_p99_ms: float | None = Field(None, description="camera frame -> tracked mesh, 99th percentile, ms")
+    residual_rms_mm: float | None = Field(None, description="tracker residual of the last tracked frame, mm RMS")
+    inlier_fraction: float | None = Field(None, description="share of the mesh samples with a correspondence")
+    worker_restarts: int = Field(0, ge=0, description="times the tracking worker died and was restarted")
+    error: str | None = None
+
+
+class Health(BaseModel):
+    """The service is up."""
+
+    ok: bool
+    version: str
+    controller: str = Field(description="what drives the rig (e.g. 'pipeline (simulated rig)')")
+    token_required: bool

@@ -1,0 +1,305 @@
+"""The service's controller over :class:`rig.pipeline.Pipeline` (capture/replay -> decode -> stream -> track).
+
+One :class:`PipelineRun` per run: it builds a ``Pipeline`` from the service's
+:class:`~rig.service.controller.Job`, forwards the pipeline's events (previews
+with their subsampled point clouds, tracked meshes) to the service's
+:class:`~rig.service.controller.LiveSink`, maps ``Pipeline.status()`` to
+:class:`~rig.service.controller.RunStatus`, and ends a live run after
+``job.duration_s``. When the pipeline has finished, a run of the simulated
+subject gets its skin markers added to the results file (``/markers``,
+``/marker_truth``, attribute ``marker_names``; see :func:`add_subject_markers`),
+so the session's marker downloads hold the tracked markers and their error.
+
+What the adapter expects of ``rig.pipeline`` (the contract, as of issue 4):
+
+* ``Pipeline(source, *, n_sets, subject, clock, recording_path, results_path, landmarks, mode,
+  realtime, seed, drain)``; ``source`` is ``"simulated"`` or a recording's path; ``start()`` and
+  ``stop()`` return at once; ``wait(timeout)``; ``state`` in created, starting, running,
+  stopping, finished, failed; ``add_listener(fn)`` called from its supervisor thread with
+  ``Event(kind, data)``: ``preview`` (``set_index``, ``texture`` (h, w) uint8, ``points``
+  (h', w', 3) float32 mm or None) and ``result`` (``set_index``, ``vertices`` (N, 3) or None,
+  ``faces`` (F, 3) on the first, ``residual_rms_mm``, ``inlier_fraction``, ``latency_ms``);
+* ``status()``: a dict with ``state``, ``error``, ``elapsed_s``, ``frames_captured``,
+  ``frames_recorded``, ``sets``, ``scans_sent``, ``results``, ``fps``, ``fps_recent``,
+  ``decode_fps``, ``latency_ms`` {p50, p99}, ``residual_rms_mm`` {last}, ``drops``
+  {capture_dropped, lossless, preview, preview_queue}, ``worker`` {restarts} (missing keys read as 0 / None);
+* the results file in the layout of :mod:`rig.pipeline.results` (``/vertices``, ``/faces``,
+  ``/set_time``, ``/parameters`` + ``parameter_names``, ``/residual_rms_mm``, ...), and the
+  recording's ``rig_settings`` attribute holding ``subject`` for a simulated subject.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RunStatus
+
+__all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers"]
+
+_ENDED = ("finished", "failed")
+
+
+def _num(x) -> float | None:
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _subject_of_recording(path: Path) -> dict | None:
+    """The simulated subject a recording was made of (its ``rig_settings`` attribute), or None."""
+    import h5py
+
+    try:
+        with h5py.File(path, "r", locking=False) as f:
+            text = f.attrs.get("rig_settings")
+    except OSError:
+        return None
+    if isinstance(text, bytes):
+        text = text.decode()
+    try:
+        settings = json.loads(text) if isinstance(text, str) else {}
+    except ValueError:
+        return None
+    subject = settings.get("subject") if isinstance(settings, dict) else None
+    return dict(subject) if isinstance(subject, dict) and settings.get("source", "simulated") == "simulated" else None
+
+
+def add_subject_markers(results_path: str | Path, subject: dict) -> int:
+    """Add the simulated subject's skin markers to a results file; returns the frames marked.
+
+    The markers are attached to the tracked mesh in its first good frame (the closest point on its
+    triangles to each true marker, as :mod:`tracker.evaluate` does) and carried by those
+    barycentric coordinates to every frame: ``/markers`` (T, M, 3) float32 mm, NaN for failed
+    frames; ``/marker_truth`` (T, M, 3) float32, the subject's true markers at each set's time
+    (``/set_time``); attribute ``marker_names`` (JSON list).
+    """
+    import h5py
+
+    from rig.pipeline.scene import subject_scene
+    from tracker.evaluate import attach_markers, marker_positions
+
+    with h5py.File(results_path, "a") as f:
+        if "vertices" not in f or "faces" not in f or f["vertices"].shape[0] == 0:
+            return 0
+        vertices = f["vertices"][()]
+        faces = f["faces"][()].astype(np.int64)
+        times = f["set_time"][()] if "set_time" in f else None
+        if times is None:
+            return 0
+        scene = subject_scene(subject)
+        truth = np.stack([scene.markers_at(float(t)) for t in times]).astype(np.float32)
+        good = np.flatnonzero(np.isfinite(vertices).all(axis=(1, 2)))
+        if good.size == 0:
+            return 0
+        attachment = attach_markers(vertices[good[0]].astype(np.float64), faces, truth[good[0]].astype(np.float64))
+        tracked = np.full(truth.shape, np.nan, np.float32)
+        for k in good:
+            tracked[k] = marker_positions(vertices[k], faces, attachment)
+        for name, data in (("markers", tracked), ("marker_truth", truth)):
+            if name in f:
+                del f[name]
+            f.create_dataset(name, data=data)
+        f.attrs["marker_names"] = json.dumps(list(scene.marker_names))
+        return int(len(times))
+
+
+class PipelineRun:
+    """One run of the service on a :class:`rig.pipeline.Pipeline` (the Run protocol)."""
+
+    def __init__(self, job: Job, sink: LiveSink, *, clock: str, subject: dict | None, seed: int,
+                 n_sets: int | None, options: dict):
+        from rig.pipeline import Pipeline, PipelineError
+
+        self.job = job
+        self.sink = sink
+        self._faces_sent = False
+        self._restarts_seen = 0
+        self._inlier_fraction: float | None = None
+        self._finished = threading.Event()
+        self._final: RunStatus | None = None
+        self._note_error: str | None = None
+        self._timer: threading.Timer | None = None
+        self.subject = None
+        if job.kind is JobKind.replay:
+            source = str(job.source_recording)
+            self.subject = _subject_of_recording(job.source_recording)
+            kwargs = dict(results_path=job.results_path, realtime=job.realtime)
+        else:
+            source = "simulated"
+            self.subject = dict(subject or {})
+            kwargs = dict(n_sets=n_sets, subject=self.subject, clock=clock, seed=seed,
+                          recording_path=job.recording_path, results_path=job.results_path,
+                          drain=job.kind is JobKind.track)
+        landmarks = "scene" if job.landmarks is None else dict(job.landmarks)
+        try:
+            self.pipeline = Pipeline(source, landmarks=landmarks, mode=job.mode, **kwargs, **options)
+        except (PipelineError, ValueError, TypeError) as exc:
+            raise ControllerError(str(exc)) from exc
+        self.pipeline.add_listener(self._on_event)
+        self.pipeline.start()
+        if job.duration_s is not None and job.kind is not JobKind.replay:
+            self._timer = threading.Timer(job.duration_s, self.pipeline.stop)
+            self._timer.daemon = True
+            self._timer.start()
+        self._closer = threading.Thread(target=self._close, name=f"run-{job.session}", daemon=True)
+        self._closer.start()
+
+    # ------------------------------------------------------------------ events (supervisor thread)
+
+    def _on_event(self, event) -> None:
+        data = event.data
+        if event.kind == "preview":
+            index = int(data.get("set_index", -1))
+            texture = data.get("texture")
+            if texture is not None:
+                self.sink.preview(index, np.asarray(texture))
+            points = data.get("points")
+            if points is not None and self.sink.wants("cloud"):
+                self.sink.cloud(index, np.asarray(points).reshape(-1, 3))
+        elif event.kind == "result":
+            faces = data.get("faces")
+            if faces is not None and not self._faces_sent:
+                self.sink.topology(np.asarray(faces))
+                self._faces_sent = True
+            vertices = data.get("vertices")
+            if not data.get("failed"):
+                self._inlier_fraction = _num(data.get("inlier_fraction"))
+            if vertices is not None and not data.get("failed"):
+                self.sink.mesh(int(data.get("set_index", -1)), np.asarray(vertices),
+                               _num(data.get("residual_rms_mm")), _num(data.get("inlier_fraction")),
+                               _num(data.get("latency_ms")))
+            elif data.get("failed"):
+                self.sink.message(f"frame {data.get('set_index')}: not tracked ({data.get('message') or 'failed'})")
+        elif event.kind == "status":
+            restarts = int((data.get("worker") or {}).get("restarts", 0))
+            if restarts > self._restarts_seen:
+                self._restarts_seen = restarts
+                self.sink.message(f"the tracking worker stopped answering and was restarted ({restarts} so far)")
+
+    # ------------------------------------------------------------------ ending
+
+    def _close(self) -> None:
+        self.pipeline.wait()
+        if self._timer is not None:
+            self._timer.cancel()
+        try:
+            if self.pipeline.state == "finished" and self.job.results_path is not None and self.subject is not None \
+                    and Path(self.job.results_path).is_file():
+                n = add_subject_markers(self.job.results_path, self.subject)
+                if n:
+                    self.sink.message(f"skin markers of the simulated subject added to the results ({n} frames)")
+        except (OSError, ValueError, KeyError) as exc:
+            self._note_error = f"markers: {exc}"
+            self.sink.message(f"could not add the subject's markers to the results: {exc}")
+        self._final = self._map(self.pipeline.status(), running=False, inlier_fraction=self._inlier_fraction)
+        self._finished.set()
+
+    # ------------------------------------------------------------------ the Run protocol
+
+    def stop(self) -> None:
+        if self._timer is not None:
+            self._timer.cancel()
+        self.pipeline.stop()
+
+    def wait(self, timeout_s: float | None = None) -> bool:
+        return self._finished.wait(timeout_s)
+
+    def done(self) -> bool:
+        return self._finished.is_set()
+
+    def status(self) -> RunStatus:
+        if self._final is not None:
+            return self._final
+        return self._map(self.pipeline.status(), running=self.pipeline.state not in _ENDED,
+                         inlier_fraction=self._inlier_fraction)
+
+    @staticmethod
+    def _map(s: dict, running: bool, inlier_fraction: float | None = None) -> RunStatus:
+        drops = s.get("drops") or {}
+        latency = s.get("latency_ms") or {}
+        residual = s.get("residual_rms_mm") or {}
+        fps = s.get("fps_recent") if running else s.get("fps")
+        return RunStatus(
+            running=running,
+            elapsed_s=max(0.0, _num(s.get("elapsed_s")) or 0.0),
+            frames=int(s.get("frames_captured") or 0),
+            recorded_frames=int(s.get("frames_recorded") or 0),
+            scans=int(s.get("scans_sent") or s.get("sets") or 0),
+            tracked=int(s.get("results") or 0),
+            fps=max(0.0, _num(fps) or 0.0),
+            capture_fps=max(0.0, _num(s.get("decode_fps")) or 0.0),
+            dropped_frames=int(drops.get("capture_dropped") or 0),
+            dropped_preview=int(drops.get("preview") or 0) + int(drops.get("preview_queue") or 0),
+            dropped_lossless=int(drops.get("lossless") or 0),
+            latency_p50_ms=_num(latency.get("p50")),
+            latency_p99_ms=_num(latency.get("p99")),
+            residual_rms_mm=_num(residual.get("last")),
+            inlier_fraction=inlier_fraction,
+            worker_restarts=int((s.get("worker") or {}).get("restarts") or 0),
+            error=s.get("error") if s.get("state") == "failed" else None,
+        )
+
+
+class PipelineController:
+    """The Controller protocol over :class:`rig.pipeline.Pipeline` with the simulated rig.
+
+    Parameters
+    ----------
+    clock : "realtime" (the projector's period: 120 camera frames/s, as the real rig) or
+        "simulated" (as fast as rendering goes)
+    subject : dict, the simulated subject (:func:`rig.pipeline.scene.subject_scene`; default a smile)
+    seed : int, simulated sensor noise
+    n_sets : int or None, live runs end after this many 3D frames (None: on stop or ``duration_s``)
+    options : further keyword arguments of ``Pipeline`` (heartbeat_timeout_s, max_restarts, window, ...)
+    """
+
+    def __init__(self, clock: str = "realtime", subject: dict | None = None, seed: int = 0,
+                 n_sets: int | None = None, **options):
+        if clock not in ("realtime", "simulated"):
+            raise ValueError(f"clock: expected 'realtime' or 'simulated', got {clock!r}")
+        self.clock = clock
+        self.subject = dict(subject or {})
+        self.seed = int(seed)
+        self.n_sets = n_sets
+        self.options = options
+        self.description = f"pipeline (simulated rig, {clock} clock)"
+        self._runs: list[PipelineRun] = []
+        self._lock = threading.Lock()
+
+    def start(self, job: Job, sink: LiveSink) -> PipelineRun:
+        run = PipelineRun(job, sink, clock=self.clock, subject=self.subject, seed=self.seed, n_sets=self.n_sets,
+                          options=self.options)
+        with self._lock:
+            self._runs = [r for r in self._runs if not r.done()] + [run]
+        return run
+
+    def close(self) -> None:
+        with self._lock:
+            runs = list(self._runs)
+        for run in runs:
+            run.stop()
+        deadline = time.monotonic() + 30
+        for run in runs:
+            run.wait(max(0.0, deadline - time.monotonic()))
+
+
+def default_controller(rig_config: Path | None = None, clock: str = "realtime") -> PipelineController:
+    """The controller ``rig serve`` uses: the pipeline on the simulated rig (``clock``: see PipelineController)."""
+    from rig.service.app import ServiceError
+
+    try:
+        from rig.pipeline import Pipeline  # noqa: F401 (the check that it imports)
+    except ImportError as exc:
+        raise ServiceError(f"the pipeline (rig.pipeline) can't be imported: {exc}") from exc
+    if rig_config is not None:
+        raise ServiceError(f"--rig-config {rig_config}: the pipeline drives the simulated rig only so far "
+                           "(rig.pipeline.Pipeline takes source='simulated' or a recording)")
+    return PipelineController(clock=clock)
