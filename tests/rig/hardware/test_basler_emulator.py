@@ -1,5 +1,6 @@
-"""Basler backend on pylon's camera emulator (PYLON_CAMEMU): SFNC settings read back, and a triggered
-sequence captured through the Camera interface with the DLPC350 (emulated) driving the triggers.
+"""Basler backend on pylon's camera emulator (PYLON_CAMEMU): SFNC settings read back, a triggered
+sequence captured through the Camera interface with the DLPC350 (emulated) driving the triggers, and the
+capture loop recording and decoding a face through both.
 
 Skipped, with the reason, when pypylon isn't installed (extra ``basler``).
 """
@@ -114,3 +115,47 @@ def test_triggered_sequence_from_the_projector(emulator_present, images):
         assert f.image.shape == SIZE[::-1] and f.image.dtype == np.uint8 and f.exposure_us == 8000.0
         np.testing.assert_array_equal(f.image, expected[k % 3])
     assert np.all(np.diff([f.timestamp for f in frames]) > 0)
+
+
+def test_capture_loop_records_and_decodes_a_face_through_the_dlpc350_and_the_emulator(emulator_present, tmp_path):
+    """The capture loop with hardware backends: the fake DLPC350 and the pylon emulator.
+
+    The emulator replays one fringe set of the simulated face (rendered beforehand), so the
+    sets the loop assembles must decode exactly like the rendered images do.
+    """
+    from rig.capture import CaptureLoop
+    from rig.decode import Decoder
+    from rig.record import Recorder, Recording
+    from rig.sim.devices import SimulatedRig
+    from rig.sim.scenes import face_scene
+
+    spec = PatternSpec()
+    patterns = fringe_patterns(spec)
+    sim = SimulatedRig(face_scene(), rng=3)
+    rendered = sim.capture_set(patterns).images
+    for k, im in enumerate(rendered):
+        assert cv2.imwrite(str(tmp_path / f"{k:02d}.png"), im)
+    device = EmulatedDLPC350(flash={0: pack_dlpc350(patterns)})
+    projector = DLPC350Projector(FakeHidTransport(device), trigger_in=lambda: device.trigger_in(),
+                                 sleep=lambda s: None)
+    camera = BaslerCamera(emulator_present, device_class=EMU, emulator_images=tmp_path, size=SIZE)
+    loop = CaptureLoop(projector, camera, patterns,
+                       PatternSequence(trigger_mode=TriggerMode.software),
+                       CameraSettings(exposure_us=8000, trigger_mode=TriggerMode.software), spec)
+    with loop, Recorder(tmp_path / "rec.h5", sim.calibration, spec, loop.settings()) as recorder:
+        sets = []
+        for step in loop.steps(9):
+            recorder.write(step.frame, step.host_time)
+            sets.extend(step.sets)
+    assert [s.lut_index for s in device.shown] == [0, 1, 2] * 3
+    assert [s.index for s in sets] == [0, 1, 2] and loop.stats.dropped == 0
+    decoder = Decoder(sim.calibration, spec)
+    expected = decoder.decode(rendered)
+    assert expected.status.ok
+    for s in sets:
+        np.testing.assert_array_equal(s.images, rendered)
+        np.testing.assert_array_equal(decoder.decode(s.images).xyz, expected.xyz)
+    with Recording.open(tmp_path / "rec.h5") as recording:
+        assert recording.complete and recording.n_frames == 9
+        assert recording.trigger_indices.tolist() == list(range(9))
+        np.testing.assert_array_equal(recording.frames[3:6], rendered)
