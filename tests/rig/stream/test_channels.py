@@ -1,0 +1,150 @@
+"""The channels between real processes: backpressure without loss, resend to a new worker, counted drops."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zmq
+
+from rig.stream import EventReceiver, PreviewSubscriber, ScanServer, encode
+
+ROOT = Path(__file__).resolve().parents[3]
+
+
+@pytest.fixture
+def peers():
+    """Start peer processes (``peers(role, *args)``); every one is killed and reaped afterwards."""
+    started = []
+
+    def start(*args):
+        p = subprocess.Popen([sys.executable, "-m", "tests.rig.stream._peer", *map(str, args)], cwd=ROOT,
+                             stdout=subprocess.PIPE, text=True)
+        started.append(p)
+        return p
+
+    yield start
+    for p in started:
+        if p.poll() is None:
+            p.kill()
+        p.wait(timeout=10)
+        p.stdout.close()
+
+
+def _scan(k, h=48, w=64):
+    xyz = np.full((h, w, 3), float(k), np.float32)
+    return ({"set_index": k, "host_time": time.time(), "ok": True},
+            {"xyz": xyz, "texture": np.zeros((h, w), np.float32), "quality": np.zeros((h, w), np.float32)})
+
+
+@pytest.fixture
+def context():
+    ctx = zmq.Context()
+    yield ctx
+    ctx.term()
+
+
+def test_a_slow_worker_slows_the_sender_and_gets_every_scan_in_order(context, peers):
+    n, delay, window = 10, 0.15, 2
+    with ScanServer(context) as server:
+        peer = peers("consume", server.endpoint, n, delay)
+        try:
+            t_send = []
+            t0 = time.monotonic()
+            for k in range(n):
+                meta, arrays = _scan(k)
+                server.send_scan(meta, arrays, init=(k == 0), timeout_s=30)
+                t_send.append(time.monotonic() - t0)
+            assert server.drain(timeout_s=30)
+            out, _ = peer.communicate(timeout=30)
+        finally:
+            peer.kill()
+    lines = [tuple(map(int, line.split())) for line in out.strip().splitlines()]
+    assert lines == [(k, k) for k in range(n)]  # every scan, once, in order
+    # backpressure: scan k can only go once the worker has finished k - window of them
+    for k in range(window, n):
+        assert t_send[k] >= (k - window + 1) * delay * 0.9
+    assert server.stats["sent"] == n and server.stats["acked"] == n and server.unacked == 0
+    assert server.stats["resent"] == 0
+
+
+def test_a_new_worker_gets_the_first_scan_and_every_unacked_scan_again(context, peers):
+    with ScanServer(context) as server:
+        first = peers("hold", server.endpoint, 2)
+        try:
+            for k in range(2):
+                server.send_scan(*_scan(k), init=(k == 0), timeout_s=30)
+            got = [first.stdout.readline().split() for _ in range(2)]
+            assert [int(g[1]) for g in got] == [0, 1]
+            first.send_signal(signal.SIGKILL)
+            first.wait(timeout=10)
+            # the worker died holding scans 0 and 1; the next one gets them, then scan 2
+            second = peers("consume", server.endpoint, 3, 0.0)
+            server.send_scan(*_scan(2), timeout_s=30)
+            assert server.drain(timeout_s=30)
+            out, _ = second.communicate(timeout=30)
+        finally:
+            first.kill()
+    assert [int(line.split()[1]) for line in out.strip().splitlines()] == [0, 1, 2]
+    assert server.stats["workers"] == 2 and server.stats["resent"] == 2 and server.unacked == 0
+
+
+def test_the_init_scan_goes_again_to_a_new_worker_even_when_acked(context, peers):
+    with ScanServer(context) as server:
+        first = peers("consume", server.endpoint, 1, 0.0)
+        server.send_scan(*_scan(0), init=True, timeout_s=30)
+        assert server.drain(timeout_s=30)
+        first.communicate(timeout=30)
+        second = peers("consume", server.endpoint, 2, 0.0)
+        try:
+            server.send_scan(*_scan(1), timeout_s=30)
+            assert server.drain(timeout_s=30)
+            out, _ = second.communicate(timeout=30)
+        finally:
+            second.kill()
+    assert [int(line.split()[1]) for line in out.strip().splitlines()] == [0, 1]
+
+
+def test_preview_drops_are_counted_from_sequence_gaps(context, peers):
+    n = 300
+    with PreviewSubscriber(context, hwm=2) as sub:
+        peer = peers("publish", sub.endpoint, n)
+        try:
+            assert peer.stdout.readline().strip() == "sent"  # the publisher sent everything while nobody read
+            seen = []
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                msg = sub.recv(0.5)
+                if msg is not None:
+                    seen.append(msg.seq)
+                    if msg.meta["set_index"] == n:
+                        break
+        finally:
+            peer.kill()
+    assert seen and seen[-1] == n
+    assert sub.stats["dropped"] > 0  # a slow subscriber loses previews...
+    assert sub.stats["received"] + sub.stats["dropped"] == n + 1  # ...and every loss is counted (seq 0..n)
+    assert seen == sorted(seen)
+
+
+def test_a_malformed_event_is_dropped_and_counted_and_the_next_one_arrives(context):
+    with EventReceiver(context) as rx:
+        push = context.socket(zmq.PUSH)
+        push.setsockopt(zmq.LINGER, 0)
+        push.connect(rx.endpoint)
+        try:
+            push.send_multipart([b"garbage"])
+            push.send_multipart([b"facetrack/heartbeat", b"{not json"])
+            push.send_multipart(encode("heartbeat", 5, {"role": "worker", "pid": os.getpid()}))
+            got = None
+            deadline = time.monotonic() + 10
+            while got is None and time.monotonic() < deadline:
+                got = rx.recv(0.5)
+        finally:
+            push.close(linger=0)
+    assert got is not None and got.kind == "heartbeat" and got.seq == 5
+    assert rx.stats["malformed"] == 2
