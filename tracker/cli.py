@@ -229,6 +229,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="direct sampling (fast) or the full simulated rig: fringe images rendered and decoded "
                         "(~2 s per frame to make)")
     p.set_defaults(func=cmd_bench)
+    from tracker.worker import add_parser as add_worker_parser
+
+    add_worker_parser(sub)
     return parser
 
 

@@ -1,0 +1,15 @@
+"""The live and replay pipeline: capture or replay -> decode -> ZeroMQ stream -> tracking worker -> results.
+
+- :class:`Pipeline` (:mod:`rig.pipeline.pipeline`): the session across OS processes, supervised;
+- :mod:`rig.pipeline.source`: the decoder process;
+- :mod:`rig.pipeline.results`: the results file (tracked meshes, HDF5);
+- :mod:`rig.pipeline.scene`: the simulated moving subject (a synthetic smile played in time);
+- :mod:`rig.pipeline.bench`: ``rig bench pipeline``.
+"""
+
+from rig.pipeline.pipeline import Event, Pipeline, PipelineError, Subscription
+from rig.pipeline.results import ResultsError, ResultsWriter, TrackedResults, load_results
+from rig.pipeline.scene import SequenceScene, subject_scene
+
+__all__ = ["Pipeline", "PipelineError", "Event", "Subscription", "ResultsWriter", "ResultsError", "TrackedResults",
+           "load_results", "SequenceScene", "subject_scene"]

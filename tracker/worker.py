@@ -1,0 +1,251 @@
+"""The tracking worker: an OS process that tracks the scans the decoder streams to it.
+
+``python -m tracker.worker --scans ADDR --results ADDR`` (or ``tracker worker ...``):
+
+- connects to the decoder's lossless scan channel (``--scans``, a
+  :class:`rig.stream.ScanServer`) with a credit window (``--window`` scans
+  may wait for it; the decoder waits for its credit: backpressure);
+- initializes :class:`tracker.registration.hierarchy.Tracker` on the scan
+  that carries the first frame's landmarks (the session's first scan; a
+  restarted worker gets it again first, so tracking resumes), and tracks
+  every later scan;
+- sends one ``result`` per scan (the tracked meshes, parameters, pose,
+  residual, timing; wire format :mod:`rig.stream.wire`) and a ``heartbeat``
+  every ``--heartbeat-s`` from a thread of its own (so it beats while a frame
+  is being tracked) to the service's event channel (``--results``);
+- acks each scan after its result is sent (the decoder keeps unacked scans
+  for the next worker);
+- drops a malformed or foreign message, counts it (``malformed`` in its
+  heartbeats) and goes on;
+- exits on a ``stop`` control message, when its parent process is gone, or
+  after ``--idle-timeout-s`` without a word from the decoder.
+
+The worker speaks the wire format of :mod:`rig.stream`; the numerical core
+(:mod:`tracker.model`, :mod:`tracker.registration`) imports nothing from rig.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+import zlib
+
+import numpy as np
+
+__all__ = ["run_worker", "tracking_texture", "add_parser", "main"]
+
+
+def tracking_texture(xyz: np.ndarray, texture: np.ndarray) -> np.ndarray:
+    """The scan texture as the tracker takes it: scaled to [0, 1] by its peak on valid points, NaN elsewhere.
+
+    Parameters
+    ----------
+    xyz : (H, W, 3) float, mm, NaN where invalid
+    texture : (H, W) float, DN (the decoder's ``A + B``)
+
+    Returns
+    -------
+    (H, W) float32 (the same as :meth:`tracker.synthetic.SyntheticSequence.fringe_scan` gives)
+    """
+    xyz = np.asarray(xyz)
+    tex = np.asarray(texture, dtype=np.float32)
+    if xyz.ndim != 3 or xyz.shape[2] != 3 or tex.shape != xyz.shape[:2]:
+        raise ValueError(f"xyz, texture: expected (H, W, 3) and (H, W), got {xyz.shape} and {tex.shape}")
+    valid = np.isfinite(xyz[..., 2])
+    peak = float(tex[valid].max()) if valid.any() else 1.0
+    return np.where(valid, tex / max(peak, 1e-6), np.nan).astype(np.float32)
+
+
+def _landmarks(meta) -> dict | None:
+    lm = meta.get("landmarks")
+    if not isinstance(lm, dict) or not lm:
+        return None
+    return {int(k): v for k, v in lm.items()}
+
+
+def _load_resume(path) -> dict | None:
+    """The state a restarted worker resumes from (an .npz: parameters, rotation, translation, fine_vertices)."""
+    if path is None:
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        missing = {"parameters", "rotation", "translation", "fine_vertices"} - set(z.files)
+        if missing:
+            raise ValueError(f"resume {path}: missing arrays {sorted(missing)}")
+        return {k: np.array(z[k], dtype=np.float64) for k in ("parameters", "rotation", "translation", "fine_vertices")}
+
+
+def _resume(tracker, state: dict) -> None:
+    """Carry on from the last frame the previous worker tracked (its model, pose and mesh).
+
+    The tracker is initialized on the session's first scan first (that builds the subject's rest
+    shape, the same as before); then its per-frame state is set to the last good frame's, so the
+    next scan is tracked from there rather than from the first frame's pose.
+    """
+    st = tracker._state
+    if state["parameters"].shape != st.q.shape or state["fine_vertices"].shape != st.fine.shape:
+        raise ValueError(f"resume: expected parameters {st.q.shape} and fine_vertices {st.fine.shape}, got "
+                         f"{state['parameters'].shape} and {state['fine_vertices'].shape}")
+    st.q = state["parameters"].copy()
+    st.rotation = state["rotation"].copy()
+    st.translation = state["translation"].copy()
+    st.fine = state["fine_vertices"].copy()
+    st.offset = None
+
+
+def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0.5, generation: int = 0,
+               idle_timeout_s: float | None = None, delay_s: float = 0.0, parent_pid: int | None = None,
+               resume: str | None = None) -> int:
+    """Run the worker until stopped; returns the exit status (0).
+
+    Parameters
+    ----------
+    scans : str, the decoder's scan endpoint (ScanServer)
+    results : str, the service's event endpoint (EventReceiver)
+    window : int, credit window (scans sent ahead)
+    heartbeat_s : float, s, heartbeat period
+    generation : int, how many workers ran before this one in the session (copied into results)
+    idle_timeout_s : float or None, s: exit after this long without a message from the decoder
+    delay_s : float, s, extra time per scan (to make a slow tracker for tests and benchmarks)
+    parent_pid : int or None: exit when this process is gone (default: the parent at start)
+    resume : path of an .npz with the last good frame of a previous worker (``parameters``, ``rotation``,
+        ``translation``, ``fine_vertices``): after initializing on the first scan, carry on from it
+    """
+    import zmq
+
+    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, ScanClient
+    from tracker.registration.hierarchy import LandmarkError, Tracker
+    from tracker.registration.surface import ScanError
+
+    parent = os.getppid() if parent_pid is None else int(parent_pid)
+    resume_state = _load_resume(resume)
+    context = zmq.Context()
+    stats = {"received": 0, "tracked": 0, "failed": 0, "malformed": 0, "generation": int(generation)}
+    beat = HeartbeatThread(context, results, "worker", heartbeat_s, stats=lambda: stats).start()
+    tracker: Tracker | None = None
+    faces_sent = False
+    try:
+        with ScanClient(context, scans, window) as client, EventSender(context, results, timeout_s=60.0) as events:
+            while True:
+                msg = client.recv(0.25)
+                stats["malformed"] = client.stats["malformed"]
+                if not _alive(parent):
+                    break
+                if msg is None:
+                    if idle_timeout_s is not None and time.monotonic() - client.last_seen > idle_timeout_s:
+                        break
+                    continue
+                if msg.kind == "control":
+                    if msg.meta.get("command") == "stop":
+                        break
+                    continue
+                stats["received"] += 1
+                t0 = time.perf_counter()
+                xyz = msg.arrays["xyz"]
+                crc = zlib.crc32(xyz.data) & 0xFFFFFFFF
+                texture = tracking_texture(xyz, msg.arrays["texture"])
+                landmarks = _landmarks(msg.meta)
+                init = landmarks is not None
+                frame = None
+                message = ""
+                try:
+                    if init:
+                        tracker = Tracker()
+                        frame = tracker.initialize(xyz, landmarks, texture)
+                        if resume_state is not None:
+                            _resume(tracker, resume_state)
+                    elif tracker is None:
+                        message = "not initialized: no scan with landmarks came first"
+                    else:
+                        frame = tracker.track(xyz, texture)
+                except (LandmarkError, ScanError) as exc:
+                    message = f"initialization failed: {exc}" if init else str(exc)
+                    if init:
+                        tracker = None
+                if delay_s > 0:
+                    time.sleep(delay_s)
+                meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),
+                        "host_time": float(msg.meta["host_time"]), "generation": int(generation),
+                        "scan_seq": msg.seq, "scan_crc32": crc, "init": init, "scan_ok": bool(msg.meta["ok"]),
+                        "worker_ms": 1e3 * (time.perf_counter() - t0)}
+                if frame is None:
+                    stats["failed"] += 1
+                    meta.update(failed=True, recovered=False, residual_rms_mm=None, inlier_fraction=0.0,
+                                message=message, frame=-1, timing_ms={})
+                    arrays = {"fine_vertices": np.zeros((0, 3), np.float32), "parameters": np.zeros(0)}
+                else:
+                    stats["tracked"] += 1
+                    stats["failed"] += int(frame.failed)
+                    meta.update(failed=bool(frame.failed), recovered=bool(frame.recovered),
+                                residual_rms_mm=float(frame.residual_rms_mm),
+                                inlier_fraction=float(frame.inlier_fraction), message=frame.message,
+                                frame=int(frame.index), timing_ms=dict(frame.timing_ms))
+                    arrays = {"fine_vertices": frame.fine_vertices, "coarse_vertices": frame.coarse_vertices,
+                              "parameters": np.asarray(frame.parameters, np.float64),
+                              "rotation": np.asarray(frame.rotation, np.float64),
+                              "translation": np.asarray(frame.translation, np.float64)}
+                    if not faces_sent:
+                        arrays["faces"] = tracker.template.fine_faces.astype(np.int32)
+                        meta["parameter_names"] = list(tracker.model.names)
+                        faces_sent = True
+                try:
+                    events.send("result", meta, arrays)
+                except ChannelClosed:
+                    break  # the service is gone: the scan stays unacked for the next worker
+                client.ack(msg.seq)
+    finally:
+        beat.stop()
+        context.term()
+    return 0
+
+
+def _alive(pid: int) -> bool:
+    """The process ``pid`` (the worker's parent) still runs."""
+    if pid <= 1:
+        return True
+    if os.getppid() == pid:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scans", required=True, metavar="ADDR", help="the decoder's scan endpoint (tcp://...)")
+    p.add_argument("--results", required=True, metavar="ADDR", help="the service's event endpoint (tcp://...)")
+    p.add_argument("--window", type=int, default=2, help="scans the decoder may send ahead (credit)")
+    p.add_argument("--heartbeat-s", type=float, default=0.5, help="heartbeat period, s")
+    p.add_argument("--generation", type=int, default=0, help="workers that ran before this one")
+    p.add_argument("--idle-timeout-s", type=float, default=None, help="exit after this long without a message")
+    p.add_argument("--delay-s", type=float, default=0.0, help="extra seconds per scan (a slower tracker)")
+    p.add_argument("--parent-pid", type=int, default=None, help="exit when this process is gone")
+    p.add_argument("--resume", default=None, metavar="STATE.npz", help="a previous worker's last good frame")
+
+
+def _command(args) -> int:
+    return run_worker(args.scans, args.results, window=args.window, heartbeat_s=args.heartbeat_s,
+                      generation=args.generation, idle_timeout_s=args.idle_timeout_s, delay_s=args.delay_s,
+                      parent_pid=args.parent_pid, resume=args.resume)
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``tracker worker`` to the ``tracker`` command's subparsers."""
+    p = subparsers.add_parser("worker", help="the tracking worker process (scans in over ZeroMQ, results out)")
+    add_arguments(p)
+    p.set_defaults(func=_command)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m tracker.worker", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return _command(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
