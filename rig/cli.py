@@ -4,11 +4,13 @@
 ``rig decode``    decode one set of camera images into a scan
 ``rig demo``      capture a simulated face, decode it, write the scan, print what it measured
 ``rig devices``   list the rig's USB devices and their permissions
+``rig calibrate`` calibrate the camera and the projector from captures of a ChArUco board
 ``rig record``    record the raw fringe stream of the (simulated or real) rig to HDF5
 ``rig import``    turn a folder of camera images (or ../shared/data/bsc-hand) into a recording
 ``rig recording`` info, repair and write benchmark of recordings
 ``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
+``rig bench pipeline``  live pipeline: 3D frame rate, latency, drops, stream and recording rates
 """
 
 from __future__ import annotations
@@ -99,8 +101,7 @@ def cmd_demo(args) -> int:
 def cmd_bench(args) -> int:
     from rig.bench import decode_benchmark
 
-    if args.what == "decode":
-        decode_benchmark(repeats=args.repeats)
+    decode_benchmark(repeats=args.repeats)
     return 0
 
 
@@ -133,16 +134,22 @@ def build_parser() -> argparse.ArgumentParser:
     add_devices_arguments(p)
     p.set_defaults(func=devices_command)
 
+    from rig.calibrate.cli import add_parser as add_calibrate_parser
     from rig.record.cli import add_parser as add_recording_parsers
     from rig.service.cli import add_parser as add_serve_parser
 
+    add_calibrate_parser(sub)
     add_recording_parsers(sub)
     add_serve_parser(sub)
 
+    from rig.pipeline.bench import add_parser as add_pipeline_bench_parser
+
     p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
-    p.add_argument("what", choices=["decode"])
-    p.add_argument("--repeats", type=int, default=200, help="sets decoded per measurement")
-    p.set_defaults(func=cmd_bench)
+    benches = p.add_subparsers(dest="what", required=True)
+    b = benches.add_parser("decode", help="decoder speed and accuracy, side by side with OpenCV's PSP")
+    b.add_argument("--repeats", type=int, default=200, help="sets decoded per measurement")
+    b.set_defaults(func=cmd_bench)
+    add_pipeline_bench_parser(benches)
     return parser
 
 
