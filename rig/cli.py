@@ -2,7 +2,7 @@
 
 ``rig patterns``  write the projector images of one phase-shift set
 ``rig decode``    decode one set of camera images into a scan
-``rig demo``      capture a simulated face, decode it, write the scan, print what it measured
+``rig demo``      record and track a simulated smile live, report it against the truth
 ``rig devices``   list the rig's USB devices and their permissions
 ``rig calibrate`` calibrate the camera and the projector from captures of a ChArUco board
 ``rig record``    record the raw fringe stream of the (simulated or real) rig to HDF5
@@ -94,7 +94,9 @@ def _checked_images(paths: list[Path]) -> list:
 def cmd_demo(args) -> int:
     from rig.demo import run_demo
 
-    run_demo(Path(args.out), seed=args.seed)
+    if not args.seconds > 0:
+        raise CommandError(f"--seconds: expected a positive duration, got {args.seconds}")
+    run_demo(Path(args.out), seconds=args.seconds, seed=args.seed)
     return 0
 
 
@@ -123,9 +125,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help=".ply (valid points) or .npz (organized xyz, texture, quality)")
     p.set_defaults(func=cmd_decode)
 
-    p = sub.add_parser("demo", help="capture a simulated face, decode it and report what was measured")
+    p = sub.add_parser("demo", help="record and track a simulated smile live; report against the truth")
     p.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the simulated camera noise")
+    p.add_argument("--seconds", type=float, default=2.0, help="seconds of capture at 120 Hz (default 2)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the subject and the simulated camera noise")
     p.set_defaults(func=cmd_demo)
 
     from rig.hardware.usb import add_devices_arguments, devices_command

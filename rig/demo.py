@@ -1,17 +1,23 @@
-"""``rig demo``: capture a simulated face, decode it, write the scan, report against the truth.
+"""``rig demo``: the whole pipeline on the simulated rig, with the truth to check it against.
 
-The main job of the README on the simulated rig: one phase-shift set of the
-default face at 800 mm through the simulated projector and camera, the whole
-decode, and the figures that tell whether the scan is right (coverage of the
-pixels both devices see, depth and phase error, wrong fringe orders).
+The README's main job. The simulated projector and camera capture a synthetic
+subject smiling under rigid head motion at 120 camera frames per second (40 3D
+frames per second); the capture is recorded (HDF5), decoded in its own
+process, streamed over ZeroMQ to the tracking worker, and tracked live. Then
+the demo writes the recording, the tracked meshes and a report: the skin
+markers' errors against their true trajectories (plots like the paper's
+Figures 5-8), the pipeline's figures (frames, drops, rates, latency), and one
+phase-shift set of the same subject decoded against the simulator's truth
+(coverage, depth error, wrong fringe orders).
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -20,11 +26,12 @@ from rig.calibration import save_calibration
 from rig.decode import Decoder
 from rig.patterns import Orientation, PatternSpec
 from rig.scan import Scan
-from rig.sim.devices import SimulatedRig
 from rig.sim.render import GroundTruth
-from rig.sim.scenes import face_scene
 
-__all__ = ["ScanAccuracy", "scan_accuracy", "run_demo"]
+__all__ = ["ScanAccuracy", "scan_accuracy", "DemoReport", "run_demo"]
+
+#: 3D frames per second of the simulated rig (120 Hz camera, three patterns per set)
+SETS_PER_SECOND = 40.0
 
 
 @dataclass(frozen=True)
@@ -83,19 +90,42 @@ def _depth_image(scan: Scan) -> np.ndarray:
     return image
 
 
-def run_demo(out: Path, seed: int = 0) -> ScanAccuracy:
-    """Capture, decode and report one set of the simulated face; write everything under ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    spec = PatternSpec()
-    rig = SimulatedRig(face_scene(), rng=seed)
-    captured = rig.capture_set(spec=spec)
-    decoder = Decoder(rig.calibration, spec)
-    decoder.decode(captured.images)  # first call compiles or loads the numba kernels
-    start = time.perf_counter()
-    scan = decoder.decode(captured.images)
-    decode_ms = (time.perf_counter() - start) * 1e3
-    accuracy = scan_accuracy(scan, captured.truth, spec)
+@dataclass(frozen=True)
+class DemoReport:
+    """What ``rig demo`` measured (also written to ``report.json``).
 
+    Attributes
+    ----------
+    n_sets : 3D frames captured
+    frames_recorded : camera frames in the recording
+    tracked : 3D frames with a tracked mesh; failed: flagged as failed by the tracker
+    marker_rms_mm : RMS over markers and tracked frames of the 3D marker error, mm
+    marker_rms_per_marker_mm : {marker name: RMS, mm}
+    pipeline : the pipeline's final status (rig.pipeline.Pipeline.status())
+    first_set : ScanAccuracy of one set of the subject decoded against the truth
+    wall_s : seconds the whole demo took
+    """
+
+    n_sets: int
+    frames_recorded: int
+    tracked: int
+    failed: int
+    marker_rms_mm: float
+    marker_rms_per_marker_mm: dict
+    pipeline: dict
+    first_set: ScanAccuracy
+    wall_s: float
+
+
+def _first_set(out: Path, subject: dict, seed: int) -> ScanAccuracy:
+    """One set of the subject at t = 0 through the simulated devices, decoded and compared with the truth."""
+    from rig.pipeline.scene import subject_scene
+    from rig.sim.devices import SimulatedRig
+
+    spec = PatternSpec()
+    rig = SimulatedRig(subject_scene(subject), rng=seed)
+    captured = rig.capture_set(spec=spec)
+    scan = Decoder(rig.calibration, spec).decode(captured.images)
     for k, image in enumerate(captured.images):
         cv2.imwrite(str(out / f"camera_{k:02d}.png"), image)
     save_calibration(rig.calibration, out / "calibration.yaml")
@@ -104,18 +134,82 @@ def run_demo(out: Path, seed: int = 0) -> ScanAccuracy:
     scan.save(out / "scan.ply")
     cv2.imwrite(str(out / "texture.png"), np.clip(scan.texture, 0, 255).astype(np.uint8))
     cv2.imwrite(str(out / "depth.png"), _depth_image(scan))
-    report = {"decode_ms": decode_ms, **asdict(accuracy), "status": json.loads(scan.status.to_json())}
-    (out / "report.json").write_text(json.dumps(report, indent=2))
+    return scan_accuracy(scan, captured.truth, spec)
 
-    print(f"simulated face at 800 mm, one set of {spec.n_patterns} fringe images (pitch {spec.pitch:g} px)")
-    print(scan.summary())
-    print(f"points          {accuracy.n_points} ({100 * accuracy.coverage:.1f}% of the {accuracy.n_lit} pixels "
-          "both camera and projector see)")
-    print(f"depth error     {accuracy.depth_rms_mm:.3f} mm RMS against the simulator's truth")
-    print(f"phase error     {accuracy.phase_rms_rad:.4f} rad RMS; wrong fringe orders: {accuracy.wrong_fringe_orders}")
-    print(f"decode time     {decode_ms:.1f} ms")
-    print(f"wrote {out}/: camera_00..{spec.n_patterns - 1:02d}.png, calibration.yaml, spec.json, scan.npz, "
-          "scan.ply, texture.png, depth.png, report.json")
-    print(f"decode them again with: rig decode --calibration {out}/calibration.yaml --spec {out}/spec.json "
-          f"{' '.join(f'{out}/camera_{k:02d}.png' for k in range(spec.n_patterns))} --out {out}/again.ply")
-    return accuracy
+
+def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
+             progress: Callable[[str], None] = print) -> DemoReport:
+    """Record and track ``seconds`` of a simulated smile live; write everything under ``out``.
+
+    Writes ``recording.h5`` (the raw fringe stream), ``results.h5`` (the pipeline's tracked
+    meshes), ``meshes.npz`` (``vertices`` (T, N, 3) float32 mm and ``faces``, as ``tracker
+    track`` writes them), ``report.json``, ``report/*.png`` (marker errors), and the first set's
+    images, calibration, scan and depth map.
+    """
+    from rig.pipeline import Pipeline
+    from rig.pipeline.scene import subject_scene
+    from tracker.evaluate import marker_errors, write_figures
+
+    if not (seconds > 0 and np.isfinite(seconds)):
+        raise ValueError(f"seconds: expected a positive duration, got {seconds}")
+    started = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    n_sets = max(1, int(round(seconds * SETS_PER_SECOND)))
+    subject = {"kind": "smile", "n_frames": n_sets + 1, "seed": int(seed), "period_frames": 40,
+               "frame_rate": SETS_PER_SECOND}
+    for name in ("recording.h5", "results.h5"):
+        (out / name).unlink(missing_ok=True)  # the demo's own outputs of an earlier run
+
+    progress(f"rig demo: {n_sets} 3D frames ({3 * n_sets} camera frames, {seconds:g} s at 120 Hz) of a simulated "
+             "smile: capture + record, decode, stream, track live")
+    pipeline = Pipeline("simulated", n_sets=n_sets, subject=subject, clock="simulated",
+                        recording_path=out / "recording.h5", results_path=out / "results.h5", seed=seed)
+    pipeline.start()
+    last = 0.0
+    while not pipeline.wait(0.5):
+        now = time.perf_counter()
+        if now - last >= 5.0:
+            s = pipeline.status()
+            progress(f"  {s['state']}: {s['frames_recorded']} frames recorded, {s['sets']} sets decoded, "
+                     f"{s['results']} tracked")
+            last = now
+    status = pipeline.status()
+    if status["state"] != "finished":
+        raise RuntimeError(f"rig demo: the pipeline {status['state']}: {status['error']}")
+    results = pipeline.results()
+    np.savez_compressed(out / "meshes.npz", vertices=results.vertices.astype(np.float32), faces=results.faces)
+
+    scene = subject_scene(subject)
+    good = np.flatnonzero(np.isfinite(results.vertices).all(axis=(1, 2)))
+    if good.size:
+        truth = np.stack([scene.markers_at(float(t)) for t in results.set_time[good]])
+        errors = marker_errors(results.vertices[good], results.faces, truth, scene.marker_names)
+        write_figures(out / "report", errors, title="rig demo, live smile")
+        rms, per_marker = errors.rms, dict(zip(errors.names, map(float, errors.rms_per_marker)))
+    else:
+        rms, per_marker = float("nan"), {}
+    first = _first_set(out, subject, seed)
+
+    report = DemoReport(n_sets=n_sets, frames_recorded=int(status["frames_recorded"]), tracked=int(good.size),
+                        failed=int(len(results.frame_index) - good.size), marker_rms_mm=float(rms),
+                        marker_rms_per_marker_mm=per_marker, pipeline=status, first_set=first,
+                        wall_s=time.perf_counter() - started)
+    (out / "report.json").write_text(json.dumps(asdict(report), indent=2, default=float))
+
+    drops = status["drops"]
+    progress(f"recorded        {report.frames_recorded} camera frames ({drops['capture_dropped']} dropped) "
+             f"-> {out / 'recording.h5'}")
+    progress(f"tracked         {report.tracked} of {n_sets} 3D frames ({report.failed} failed), lossless drops "
+             f"{drops['lossless']}, worker restarts {status['worker']['restarts']} -> {out / 'meshes.npz'}")
+    progress(f"rates           capture + decode {status['decode_fps']:.1f} sets/s (bound by rendering the simulated "
+             f"camera), tracking {status['fps']:.1f} frames/s; "
+             f"latency p50 {status['latency_ms']['p50'] or float('nan'):.0f} ms, "
+             f"p99 {status['latency_ms']['p99'] or float('nan'):.0f} ms")
+    progress(f"marker error    {rms:.2f} mm RMS over {len(per_marker)} skin markers against their true paths "
+             f"(worst: {max(per_marker, key=per_marker.get) if per_marker else '-'} "
+             f"{max(per_marker.values()) if per_marker else float('nan'):.2f} mm) -> {out / 'report'}/*.png")
+    progress(f"one set         {100 * first.coverage:.1f}% of the lit pixels decoded, depth error "
+             f"{first.depth_rms_mm:.3f} mm RMS, wrong fringe orders: {first.wrong_fringe_orders}")
+    progress(f"report          {out / 'report.json'} ({report.wall_s:.0f} s in all)")
+    return report

@@ -10,6 +10,7 @@ from rig.calibration import save_calibration
 from rig.cli import main
 from rig.decode import Decoder
 from rig.patterns import PatternSpec, fringe_patterns, unpack_dlpc350
+from rig.record import Recording
 from rig.scan import load_scan
 from rig.sim.devices import SimulatedRig
 from rig.sim.scenes import plane_scene
@@ -94,13 +95,23 @@ def test_decode_bad_inputs_name_the_problem(captured_plane, tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_demo_writes_a_sound_scan_of_the_face(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path)]) == 0
+def test_demo_records_and_tracks_a_smile_live(tmp_path, capsys):
+    """The README's main command, shortened to 10 3D frames: everything it promises is there and sound."""
+    assert main(["demo", "--out", str(tmp_path), "--seconds", "0.25"]) == 0
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["wrong_fringe_orders"] == 0
-    assert report["depth_rms_mm"] < 0.3
+    with Recording.open(tmp_path / "recording.h5") as recording:
+        assert recording.complete and recording.n_frames == 30 == report["frames_recorded"]
+        assert recording.trigger_indices.tolist() == list(range(30))
+    meshes = np.load(tmp_path / "meshes.npz")
+    assert meshes["vertices"].shape[0] == 10 and meshes["faces"].max() < meshes["vertices"].shape[1]
+    assert report["tracked"] == 10 and report["pipeline"]["drops"]["lossless"] == 0
+    assert report["marker_rms_mm"] < 1.5  # the paper's markers: about 1 mm
+    assert len(report["marker_rms_per_marker_mm"]) >= 4
+    assert report["first_set"]["wrong_fringe_orders"] == 0 and report["first_set"]["depth_rms_mm"] < 0.4
     scan = load_scan(tmp_path / "scan.npz")
-    assert scan.mask.sum() == report["n_points"] > 50_000
-    for name in ("camera_00.png", "calibration.yaml", "spec.json", "scan.ply", "texture.png", "depth.png"):
+    assert scan.mask.sum() == report["first_set"]["n_points"] > 50_000
+    for name in ("report/marker_errors.png", "report/markers_mouth_corner_left.png", "camera_00.png",
+                 "calibration.yaml", "spec.json", "scan.ply", "texture.png", "depth.png"):
         assert (tmp_path / name).stat().st_size > 0
-    assert "wrong fringe orders: 0" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "wrong fringe orders: 0" in printed and str(tmp_path / "recording.h5") in printed
