@@ -13,7 +13,12 @@ forward). The projector is modelled as an inverse camera with the same
 pinhole-plus-distortion model.
 
 Optional keys written by other parts of facetrack are carried through:
-``world_to_camera`` (4x4, the rigid transform from an imported world frame).
+``world_to_camera`` (4x4, the rigid transform from an imported world frame);
+``phase_lut`` (1xN, rad: the phase-error look-up table of rig.decode.lut, the
+mean error per bin of the measured wrapped phase), ``phase_lut_shifts`` (1xK,
+rad: the phase shifts it was built for; required with ``phase_lut``) and
+``projector_gamma`` (a real: the projector's response exponent, for the
+texture). Files without them load with None.
 """
 
 from __future__ import annotations
@@ -71,6 +76,34 @@ def _check_intrinsics(name: str, k: np.ndarray) -> None:
         )
 
 
+def _check_phase_lut(c, set_) -> None:
+    if (c.phase_lut is None) != (c.phase_lut_shifts is None):
+        raise CalibrationError("phase_lut, phase_lut_shifts: expected both or neither, got "
+                               f"{'phase_lut' if c.phase_lut is not None else 'phase_lut_shifts'} alone")
+    if c.phase_lut is not None:
+        for name, low in (("phase_lut", 8), ("phase_lut_shifts", 3)):
+            try:
+                arr = np.asarray(getattr(c, name), dtype=np.float64).ravel().copy()
+            except (TypeError, ValueError) as exc:
+                raise CalibrationError(f"{name}: expected a 1xN matrix of numbers, got {getattr(c, name)!r}") from exc
+            if arr.size < low or not np.all(np.isfinite(arr)):
+                raise CalibrationError(f"{name}: expected at least {low} finite values (rad), got {arr.size} values"
+                                       f"{'' if np.all(np.isfinite(arr)) else ' with NaN or infinity'}")
+            arr.setflags(write=False)
+            set_(name, arr)
+        worst = float(np.max(np.abs(c.phase_lut)))
+        if worst > 1.0:
+            raise CalibrationError(f"phase_lut: expected phase errors within +-1 rad, got up to {worst:.3g} rad")
+    if c.projector_gamma is not None:
+        try:
+            gamma = float(c.projector_gamma)
+        except (TypeError, ValueError) as exc:
+            raise CalibrationError(f"projector_gamma: expected a positive number, got {c.projector_gamma!r}") from exc
+        if not (0.1 < gamma <= 10.0):
+            raise CalibrationError(f"projector_gamma: expected a value in (0.1, 10], got {gamma}")
+        set_("projector_gamma", gamma)
+
+
 def _check_rotation(r: np.ndarray) -> None:
     if not np.allclose(r @ r.T, np.eye(3), atol=1e-6) or np.linalg.det(r) < 0:
         raise CalibrationError(f"R: expected a rotation matrix (orthonormal, det +1), got {r.tolist()}")
@@ -89,6 +122,9 @@ class Calibration:
     T : (3,) float64, mm, so that ``X_projector = R @ X_camera + T``
     world_to_camera : (4, 4) float64 or None, optional rigid transform of an
         imported world frame into the camera frame (mm).
+    phase_lut : (N,) float64 or None, rad, phase-error table (N >= 8, entries within +-1 rad)
+    phase_lut_shifts : (K,) float64 or None, rad, the shifts of ``phase_lut`` (given with it)
+    projector_gamma : float or None, the projector's response ``E = level ** gamma``
     """
 
     camera_matrix: np.ndarray
@@ -100,6 +136,9 @@ class Calibration:
     R: np.ndarray
     T: np.ndarray
     world_to_camera: np.ndarray | None = field(default=None)
+    phase_lut: np.ndarray | None = field(default=None)
+    phase_lut_shifts: np.ndarray | None = field(default=None)
+    projector_gamma: float | None = field(default=None)
 
     def __post_init__(self) -> None:
         def set_(name, value):
@@ -115,6 +154,7 @@ class Calibration:
         set_("T", _as_matrix("T", self.T, (3,)))
         if self.world_to_camera is not None:
             set_("world_to_camera", _as_matrix("world_to_camera", self.world_to_camera, (4, 4)))
+        _check_phase_lut(self, set_)
         _check_intrinsics("camera_matrix", self.camera_matrix)
         _check_intrinsics("projector_matrix", self.projector_matrix)
         _check_rotation(self.R)
@@ -180,6 +220,7 @@ def project(xyz: np.ndarray, matrix: np.ndarray, distortion: np.ndarray) -> np.n
 
 _REQUIRED = ("camera_matrix", "camera_distortion", "camera_size", "projector_matrix",
              "projector_distortion", "projector_size", "R", "T")
+_OPTIONAL = ("world_to_camera", "phase_lut", "phase_lut_shifts", "projector_gamma")
 
 
 def _read_node(fs: cv2.FileStorage, key: str):
@@ -190,7 +231,10 @@ def _read_node(fs: cv2.FileStorage, key: str):
         return [node.at(i).real() for i in range(node.size())]
     if node.isReal() or node.isInt():
         return node.real()
-    mat = node.mat()
+    try:
+        mat = node.mat()
+    except cv2.error as exc:  # a string or a mapping where a matrix belongs
+        raise CalibrationError(f"{key}: expected a matrix or a sequence of numbers") from exc
     if mat is None:
         raise CalibrationError(f"{key}: expected a matrix or a sequence of numbers")
     return mat
@@ -208,7 +252,9 @@ def load_calibration(path: str | Path) -> Calibration:
     if not fs.isOpened():
         raise CalibrationError(f"calibration file {path}: could not be opened as OpenCV FileStorage")
     try:
-        values = {key: _read_node(fs, key) for key in _REQUIRED + ("world_to_camera",)}
+        values = {key: _read_node(fs, key) for key in _REQUIRED + _OPTIONAL}
+    except CalibrationError as exc:
+        raise CalibrationError(f"calibration file {path}: {exc}") from exc
     finally:
         fs.release()
     missing = [k for k in _REQUIRED if values[k] is None]
@@ -238,6 +284,11 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
         fs.write("T", c.T.reshape(3, 1))
         if c.world_to_camera is not None:
             fs.write("world_to_camera", c.world_to_camera)
+        if c.phase_lut is not None:
+            fs.write("phase_lut", c.phase_lut.reshape(1, -1))
+            fs.write("phase_lut_shifts", c.phase_lut_shifts.reshape(1, -1))
+        if c.projector_gamma is not None:
+            fs.write("projector_gamma", float(c.projector_gamma))
     finally:
         fs.release()
 

@@ -10,8 +10,11 @@ then runs, on one core:
    (:mod:`rig.decode.fringe`);
 2. the unwrapping into components (:mod:`rig.decode.unwrap`);
 3. the marker search, which anchors one component
-   (:mod:`rig.decode.marker`); the others can't be anchored and are dropped,
-   with the number of pixels lost in the status;
+   (:mod:`rig.decode.marker`); the fringe orders of the others from the
+   projector shadows and albedo edges between them and an anchored one, and
+   the pixels left out inside the anchored surface
+   (:mod:`rig.decode.components`); components that can't be anchored are
+   dropped, with the number of pixels lost in the status;
 4. one fused kernel: absolute phase, projector coordinate, depth and the
    organized point cloud (:mod:`rig.decode.triangulate`).
 
@@ -33,8 +36,11 @@ import numpy as np
 
 from rig.calibration import Calibration, CalibrationError
 from rig.decode._workspace import Workspace
+from rig.decode.components import AnchorSettings, anchor_components, fill_holes, merge_anchored
 from rig.decode.errors import DecodeError, MarkerNotFoundError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
+from rig.decode.geometric import geometric_constraint
+from rig.decode.lut import _correct_kernel, fit_table_scale, phase_error_table_of, texture_gain_table
 from rig.decode.marker import MarkerResult, find_marker, marker_search
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
@@ -118,6 +124,31 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
     return n, n_other
 
 
+def _vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
+                  min_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Per component, the most common ``difference`` (geometric order - unwrapped order) among its
+    ``voters``; anchored when it has at least ``min_share`` of the votes and half the component votes.
+    Returns (offset, anchored), both (n_components + 1,), index 0 unused."""
+    offset = np.zeros(n_components + 1, np.int64)
+    anchored = np.zeros(n_components + 1, bool)
+    vote = voters & (labels > 0)
+    if n_components == 0 or not vote.any():
+        return offset, anchored
+    lab = labels[vote].astype(np.int64)
+    diff = difference[vote].astype(np.int64)
+    lo = int(diff.min())
+    span = int(diff.max()) - lo + 1
+    counts = np.bincount(lab * span + (diff - lo), minlength=(n_components + 1) * span).reshape(-1, span)
+    best = counts.argmax(axis=1)
+    votes = counts.sum(axis=1)
+    sizes = np.bincount(labels[labels > 0].astype(np.int64), minlength=n_components + 1)
+    top = counts[np.arange(n_components + 1), best]
+    anchored = (votes > 0) & (top >= min_share * votes) & (votes >= 0.5 * sizes)
+    anchored[0] = False
+    offset = best + lo
+    return offset, anchored
+
+
 class Decoder:
     """Decode phase-shift sets of one calibrated rig into scans.
 
@@ -134,6 +165,22 @@ class Decoder:
         average intensity, so the texture test is on)
     strict : bool; True raises DecodeError (MarkerNotFoundError for the marker) where
         False returns a flagged Scan without points (all-dark or saturated images, no marker)
+    anchor : AnchorSettings or None; the fringe orders of the components the marker doesn't reach,
+        from the shadows and gaps between them and an anchored one (:mod:`rig.decode.components`);
+        None leaves those components out
+    absolute_phase : "marker" (default), "geometric" or "geometric-unwrapped": the fringe orders
+        from the marker; pixel by pixel from the depth range (:mod:`rig.decode.geometric`, An, Hyun &
+        Zhang 2016; the range must be less than one fringe deep along the rays; no unwrapping, no
+        marker needed; points outside the range are dropped); or the unwrapped components, each
+        anchored by the order most of its pixels get from the range (at least 60 % of its pixels
+        inside the range agree), so a surface that sticks out of the range keeps its other points
+    depth_frame : "camera" (default) or "world"; with "geometric", the frame of ``depth_range``
+        ("world": the calibration's ``world_to_camera`` frame, e.g. an imported data set's)
+    phase_correction : "auto" (default), "off", "table" or "fitted": the calibration's phase-error
+        table (:mod:`rig.decode.lut`) applied as built ("table"), with its amplitude fitted on each
+        set ("fitted", for scenes at another focus than the board), or not at all; "auto" is
+        "table" when the calibration has one and "off" otherwise. With ``projector_gamma`` in the
+        calibration (and a table in use) the texture is corrected for the gamma too.
 
     Raises
     ------
@@ -159,7 +206,9 @@ class Decoder:
     def __init__(self, calibration: Calibration, spec: PatternSpec | None = None, *,
                  depth_range: tuple[float, float] = (400.0, 1600.0), min_modulation: float = 8.0,
                  saturation_level: float | None = None, unwrap: UnwrapSettings = FACE_UNWRAP,
-                 strict: bool = False):
+                 strict: bool = False, anchor: AnchorSettings | None = AnchorSettings(),
+                 absolute_phase: str = "marker", depth_frame: str = "camera",
+                 phase_correction: str = "auto"):
         if not isinstance(calibration, Calibration):
             raise DecodeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
         spec = PatternSpec() if spec is None else spec
@@ -176,15 +225,70 @@ class Decoder:
         self.saturation_level = saturation_level
         self.unwrap_settings = unwrap
         self.strict = bool(strict)
+        if anchor is not None and not isinstance(anchor, AnchorSettings):
+            raise DecodeError(f"anchor: expected AnchorSettings or None, got {type(anchor).__name__}")
+        self.anchor_settings = anchor
+        # shadows fall away from the projector along the rows (image +x: the projector on the right)
+        self.shadow_side = int(np.sign(calibration.projector_center[0]))
         self.pseudo_inverse = shift_pseudo_inverse(spec.shifts)
-        self.phase_to_depth = phase_to_depth_table(calibration, spec, depth_range)
+        self._init_phase_correction(phase_correction)
+        if absolute_phase not in ("marker", "geometric", "geometric-unwrapped"):
+            raise DecodeError(f"absolute_phase: expected 'marker', 'geometric' or 'geometric-unwrapped', got "
+                              f"{absolute_phase!r}")
+        self.absolute_phase = absolute_phase
+        self.geometric = None
+        if absolute_phase != "marker":
+            self.geometric = geometric_constraint(calibration, spec, depth_range, depth_frame)
+            self.phase_to_depth = phase_to_depth_table(calibration, spec, self.geometric.camera_depth_range)
+            self.marker = None
+        else:
+            if depth_frame != "camera":
+                raise DecodeError(f"depth_frame: expected 'camera' with the marker, got {depth_frame!r}")
+            self.phase_to_depth = phase_to_depth_table(calibration, spec, depth_range)
+            self.marker = marker_search(calibration, spec, self.phase_to_depth.depth_range)
         self.depth_range = self.phase_to_depth.depth_range
-        self.marker = marker_search(calibration, spec, self.depth_range)
         self.ordering = ordering_sign(calibration, spec, self.depth_range)
         self._table = np.ascontiguousarray(self.phase_to_depth.table)
         w, h = calibration.camera_size
         self._workspace = Workspace(h, w)
         self._lock = threading.Lock()
+
+    def _init_phase_correction(self, mode: str) -> None:
+        if mode not in ("auto", "off", "table", "fitted"):
+            raise DecodeError(f"phase_correction: expected 'auto', 'off', 'table' or 'fitted', got {mode!r}")
+        table = phase_error_table_of(self.calibration)
+        if mode == "auto":
+            mode = "off" if table is None else "table"
+        if mode != "off":
+            if table is None:
+                raise DecodeError(f"phase_correction: {mode!r} needs a phase-error table (phase_lut) in the "
+                                  "calibration, this one has none")
+            if not table.matches(self.spec.shifts):
+                raise DecodeError(f"phase_correction: the calibration's phase_lut was built for the shifts "
+                                  f"{np.round(table.shifts, 4).tolist()} rad, the specification has "
+                                  f"{np.round(self.spec.shifts, 4).tolist()}")
+        self.phase_correction = mode
+        self.phase_error_table = table if mode != "off" else None
+        gamma = self.calibration.projector_gamma
+        self._texture_gain = None if (self.phase_error_table is None or gamma is None) else \
+            texture_gain_table(gamma, self.spec)
+
+    def _correct(self, f):
+        """The phase-error table on the fringe kernel's phase (in place, in the workspace), and
+        the texture for the projector's gamma."""
+        if self.phase_error_table is None:
+            return f
+        if self.phase_correction == "fitted":
+            scale = fit_table_scale(f.phi_pad[1:-1, 1:-1], f.valid_pad[1:-1, 1:-1].view(bool),
+                                    self.phase_error_table)
+        else:
+            scale = np.ones((1, 1), np.float32)
+        texture = f.texture
+        gain = np.zeros(0, np.float64) if self._texture_gain is None else self._texture_gain
+        ws = self._workspace
+        _correct_kernel(f.phi_pad, f.avg_pad, f.mod_pad, ws.row_lo, ws.row_hi, self.phase_error_table.error,
+                        np.ascontiguousarray(scale, np.float32), gain, texture)
+        return f
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -248,7 +352,7 @@ class Decoder:
         h, w = self.image_shape
         clock = time.perf_counter
         t0 = clock()
-        f = _padded_fringes(stack, self.pseudo_inverse, self.min_modulation, sat, self._workspace)
+        f = self._correct(_padded_fringes(stack, self.pseudo_inverse, self.min_modulation, sat, self._workspace))
         t1 = clock()
         warnings: list[str] = []
         n_pix = h * w
@@ -266,9 +370,13 @@ class Decoder:
                        "all-dark images, or the projector off")
             status = ScanStatus(ok=False, n_usable=f.n_valid, n_saturated=f.n_saturated, warnings=tuple(warnings + [msg]))
             return self._fail(status, f.texture, wrapped, DecodeError, msg)
+        if self.absolute_phase == "geometric":
+            return self._decode_geometric(f, warnings, timings, t0, t1)
         reg = _unwrap_regions(self._workspace, self._workspace.avg_pad, None, self.ordering, self.unwrap_settings,
                               spans_ready=True)
         t2 = clock()
+        if self.geometric is not None:
+            return self._decode_geometric(f, warnings, timings, t0, t1, reg)
         found = find_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad,
                             reg.ord_pad, reg.comp_of, reg.total_off) if reg.n_components else MarkerResult(
             False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
@@ -279,17 +387,40 @@ class Decoder:
         quality = np.empty((h, w), np.float32)
         mask = np.empty((h, w), np.bool_)
         component = found.component if found.found else 0
+        n_anchored = 1 if found.found else 0
+        if found.found and self.anchor_settings is not None:
+            ws = self._workspace
+            anchored = np.zeros(reg.n_components + 1, bool)
+            anchored[component] = True
+            if reg.n_components > 1:
+                anchors = anchor_components(f.phi_pad, f.mod_pad, f.avg_pad, ws.valid_pad, reg.lab_pad, reg.ord_pad,
+                                            reg.n_components, component, found.fringe_offset, self.ordering,
+                                            self.shadow_side, self.anchor_settings, row_lo=reg.row_lo,
+                                            row_hi=reg.row_hi)
+                anchored = anchors.anchored.copy()
+                n_anchored = anchors.n_anchored
+                # islands of the marker's surface join it before the holes are filled (a hole between
+                # them is inside one surface); components behind a shadow stay apart until after
+                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
+                anchored[anchors.via == 0] = False
+            near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
+            fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, near, reg.lab_pad, reg.ord_pad, anchored,
+                       self.ordering, self.unwrap_settings.max_jump, min_dn=self.anchor_settings.shadow_min_dn,
+                       scratch=(ws.nxt, ws.rest, ws.c_p, ws.queued), row_lo=reg.row_lo, row_hi=reg.row_hi)
+            if n_anchored > 1:
+                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=1)
+        t4 = clock()
         n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, reg.lab_pad, reg.ord_pad, component,
                                           found.fringe_offset, self._table, float(self.spec.pitch),
                                           reg.row_lo, reg.row_hi, xyz, absolute, wrapped, quality, mask)
         if timings is not None:
-            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, triangulate=clock() - t3)
-        dropped_components = max(reg.n_components - (1 if found.found else 0), 0)
+            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, anchor=t4 - t3, triangulate=clock() - t4)
+        dropped_components = max(reg.n_components - n_anchored, 0)
         pixels_dropped = n_other
         if found.found:
             if dropped_components:
                 warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) can't be anchored "
-                                "by the marker and are left out")
+                                "by the marker or to an anchored component and are left out")
         else:
             warnings.append(found.reason)
         status = ScanStatus(ok=found.found and n_points > 0, marker_found=found.found, marker_pixel=found.pixel,
@@ -299,5 +430,82 @@ class Decoder:
                             n_rejected=reg.n_rejected, warnings=tuple(warnings))
         if not found.found:
             return self._fail(status, f.texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
+        return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
+                    absolute_phase=absolute, status=status)
+
+    def _decode_geometric(self, f, warnings: list[str], timings, t0: float, t1: float, reg=None) -> Scan:
+        """Fringe orders from the depth range's minimum phase map: pixel by pixel (``reg`` None, no
+        unwrapping), or one per unwrapped component of ``reg``, by the vote of its pixels."""
+        h, w = self.image_shape
+        clock = time.perf_counter
+        g = self.geometric
+        ws = self._workspace
+        phi = f.phi_pad[1:-1, 1:-1]
+        usable = f.valid_pad[1:-1, 1:-1].view(bool) & g.usable
+        with np.errstate(invalid="ignore"):
+            k = np.rint((g.centre_phase - phi) * np.float32(1 / (2 * math.pi)))
+            k = np.where(usable, k, 0).astype(np.int32)
+            phase = phi + np.float32(2 * math.pi) * k
+            inside = usable & (phase >= g.minimum_phase - g.margin) & (phase <= g.maximum_phase + g.margin)
+        n_components = dropped_components = pixels_dropped = 0
+        if reg is None:
+            lab_pad, ord_pad = ws.lab_pad, ws.ord_pad
+            lab_pad.fill(0)
+            ord_pad.fill(0)
+            lab_pad[1:-1, 1:-1] = usable
+            ord_pad[1:-1, 1:-1] = k
+        else:
+            labels = reg.lab_pad[1:-1, 1:-1]
+            orders = reg.ord_pad[1:-1, 1:-1]
+            n_components = reg.n_components
+            offset, anchored = _vote_offsets(labels, k - orders, inside, n_components)
+            keep = (labels > 0) & anchored[np.maximum(labels, 0)]
+            lab_pad = np.zeros((h + 2, w + 2), np.int32)
+            ord_pad = np.zeros((h + 2, w + 2), np.int32)
+            lab_pad[1:-1, 1:-1] = keep
+            ord_pad[1:-1, 1:-1] = np.where(keep, orders + offset[np.maximum(labels, 0)], 0)
+            dropped_components = int(n_components - anchored[1:].sum())
+            pixels_dropped = int(((labels > 0) & ~keep).sum())
+            if dropped_components:
+                warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) have no clear "
+                                f"fringe order from the depth range {g.slab.depth_range} mm and are left out")
+        t2 = clock()
+        xyz = np.empty((h, w, 3), np.float32)
+        absolute = np.empty((h, w), np.float32)
+        wrapped = np.empty((h, w), np.float32)
+        quality = np.empty((h, w), np.float32)
+        mask = np.empty((h, w), np.bool_)
+        n_points, _ = _cloud_kernel(f.phi_pad, f.mod_pad, lab_pad, ord_pad, 1, 0, self._table,
+                                    float(self.spec.pitch), ws.row_lo, ws.row_hi, xyz, absolute, wrapped,
+                                    quality, mask)
+        # pixel by pixel, points outside the depth range: their order can't be right (or they are not in
+        # the volume); a component's points outside it are kept (its order is the one of its other points)
+        with np.errstate(invalid="ignore"):
+            outside = mask & ~((absolute >= g.minimum_phase - g.margin) & (absolute <= g.maximum_phase + g.margin))
+        if reg is not None:
+            outside[...] = False
+        n_outside = int(outside.sum())
+        if n_outside:
+            xyz[outside] = np.nan
+            absolute[outside] = np.nan
+            quality[outside] = 0
+            mask[outside] = False
+            n_points -= n_outside
+            warnings.append(f"{n_outside} pixels ({100 * n_outside / max(int(usable.sum()), 1):.1f}% of the usable) "
+                            f"decode outside the depth range {g.slab.depth_range} mm ({g.slab.frame} frame) and are "
+                            "left out")
+        n_unusable = int((f.valid_pad[1:-1, 1:-1].view(bool) & ~g.usable).sum())
+        if n_unusable:
+            warnings.append(f"{n_unusable} usable pixels see more than one fringe of the depth range along their "
+                            "ray and are left out")
+        if timings is not None:
+            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=0.0, triangulate=clock() - t2)
+        status = ScanStatus(ok=n_points > 0, marker_found=False, n_points=int(n_points), n_usable=f.n_valid,
+                            n_saturated=f.n_saturated, n_components=n_components,
+                            n_components_dropped=dropped_components, pixels_dropped=pixels_dropped,
+                            n_rejected=0 if reg is None else reg.n_rejected, warnings=tuple(warnings))
+        if n_points == 0:
+            return self._fail(status, f.texture, wrapped, DecodeError,
+                              f"images: no pixel decodes inside the depth range {g.slab.depth_range} mm")
         return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
                     absolute_phase=absolute, status=status)

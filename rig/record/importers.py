@@ -137,15 +137,24 @@ def bsc_hand_spec() -> PatternSpec:
                        shifts=tuple(-k * math.pi / 2 for k in range(4)), marker=None)
 
 
+#: The authors' camera matrix maps to 1-based (MATLAB) pixel coordinates; OpenCV's pixel centres are 0-based.
+_ONE_BASED_TO_OPENCV = np.array([[1.0, 0.0, -1.0], [0.0, 1.0, -1.0], [0.0, 0.0, 1.0]])
+
+
 def bsc_hand_calibration(folder: str | os.PathLike) -> Calibration:
-    """The bsc-hand rig from its ``projection_matrices.json`` (camera1, projector; no lens distortion)."""
+    """The bsc-hand rig from its ``projection_matrices.json`` (camera1, projector; no lens distortion).
+
+    The camera's matrix is moved from the authors' 1-based pixel coordinates to OpenCV's 0-based ones;
+    the projector's coordinate is the authors' ``Phi / 2 pi * 1280 / 28.5``, facetrack's ``Phi * pitch / 2 pi``.
+    """
     path = Path(folder) / "projection_matrices.json"
     if not path.is_file():
         raise RecordingError(f"bsc-hand folder {folder}: no projection_matrices.json")
     try:
         m = json.loads(path.read_text())
-        return from_projection_matrices(m["camera1"], m["projector"], BSC_HAND_CAMERA_SIZE, BSC_HAND_PROJECTOR_SIZE)
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
+        camera = _ONE_BASED_TO_OPENCV @ np.asarray(m["camera1"], dtype=np.float64)
+        return from_projection_matrices(camera, m["projector"], BSC_HAND_CAMERA_SIZE, BSC_HAND_PROJECTOR_SIZE)
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise RecordingError(f"{path}: expected a JSON object with 3x4 matrices camera1 and projector ({exc})") from exc
 
 

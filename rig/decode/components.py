@@ -1,0 +1,748 @@
+"""Fringe orders of the unwrapped components that the marker does not reach.
+
+The unwrapping (:mod:`rig.decode.unwrap`) refuses to join regions across a
+doubtful edge, so a face falls into several components: the marker anchors
+one of them (:mod:`rig.decode.marker`), the others (the neck behind the chin's
+shadow, the lips and nostrils behind an albedo edge) have fringe orders
+relative to an unknown start. :func:`anchor_components` finds the order offset
+of such a component relative to an anchored one from what lies between them
+along image rows and columns, and keeps it only when the evidence is
+unanimous; :func:`fill_holes` then unwraps the pixels left out inside one
+anchored component (the rings the texture cuts leave around the eyes).
+
+Evidence, per step from a labelled pixel ``a`` of component ``C_a`` to the
+next labelled pixel ``b`` of another component ``C_b`` on the same row (or
+column), at most ``max_gap`` pixels apart:
+
+* **Projector shadow** (rows only, the epipolar lines). The gap holds one run
+  of at least ``min_shadow_px`` unusable pixels that see a surface
+  (``A >= shadow_min_dn``) without fringes (``B / A`` at most ``shadow_ratio``
+  times that of the run's ends in most of them, twice that in all), and the
+  end on the side away from the projector, where the shadowed surface is, is a
+  sharp edge of the light (``sharp_ratio``). Every projector ray that passes the
+  occluder's edge lands on the shadowed surface at that end, so the projector
+  coordinate, and with it the absolute phase, is the same at both ends of the
+  run. The phase is chained to the last usable pixel on each side and continued
+  by half a pixel with its local slope; ``k_b - k_a`` is the rounded difference.
+  This is the evidence that anchors the neck.
+* **Surface gap** (every pixel between is usable: the unwrapping dropped them
+  at a texture cut). The wrapped phase is chained through them (each step at
+  most ``max_jump``, along rows not against the rig's ordering) and must agree,
+  to ``linear_tolerance``, with a straight continuation of the slopes on both
+  sides. A depth step of a whole fringe passes this test just as an albedo edge
+  does (the jaw line over the neck of the simulated face does, with dozens of
+  unanimous wrong votes), so surface gaps count only between a component and
+  one that encloses it: at least ``min_enclosure`` of its *exits* (the ends of
+  its runs along rows and columns, and what lies within ``max_gap`` beyond)
+  meet the other component. Islands inside the face (lips, nostrils) are
+  enclosed; the neck, which reaches the image border, is not (0.36-0.41 on the
+  simulated poses).
+
+Each step gives an estimate ``e = k_b - k_a`` (a real number); per pair of
+components and kind of evidence, the estimates within ``tolerance`` of an
+integer vote for it. An offset is accepted when the winner has at least
+``min_shadow_votes`` (shadows) or ``min_votes`` (surface gaps) votes, no other
+integer has more than ``max_dissent`` of its votes, and the median distance of
+its estimates from it is at most ``tolerance / 2``; when both kinds of evidence
+exist for an enclosed pair they must agree. Offsets propagate from the marker's
+component through accepted pairs; if two accepted pairs disagree anywhere (a
+loop whose offsets don't add up), none is trusted.
+
+What this cannot see: a component enclosed by the anchored one across a depth
+step of a whole fringe (an object in front of the face seen through a ring of
+it, with no shadow and no cut of the phase between them) would be joined with
+a wrong order; a component with neither a shadow nor enclosure (the neck when
+the chin casts no shadow on it) stays unanchored and is left out.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from rig.decode.errors import DecodeError
+
+__all__ = ["AnchorSettings", "ComponentAnchors", "anchor_components", "pair_links"]
+
+_TWO_PI = 2 * math.pi
+_SURFACE = 0
+_SHADOW = 1
+
+
+class AnchorSettings(NamedTuple):
+    """Thresholds of :func:`anchor_components`.
+
+    Attributes
+    ----------
+    max_gap : int, pixels; longest gap between two components that a path crosses
+    max_jump : float, rad; largest wrapped step chained through a surface gap
+    linear_tolerance : float, rad; largest difference between the chained phase across a surface
+        gap and the straight continuation of the slopes on both sides
+    shadow_min_dn : float, DN; smallest average intensity of a shadow pixel (it sees a surface under
+        the room light; darker pixels may see nothing)
+    shadow_ratio : float; largest ``B / A`` of a shadow pixel, relative to the smaller ``B / A`` of the
+        two ends
+    tolerance : float, fringes; an estimate votes for the nearest integer when it is this close
+    min_votes : int; fewest votes of an accepted offset
+    max_dissent : float; largest votes of any other offset, as a fraction of the winner's
+    use_columns : bool; also cross surface gaps along image columns
+    sharp_ratio : float; at the shadowed surface's end of a shadow, ``B / A`` of the last usable pixel
+        over that two pixels further from the shadow must be at least this (a cast shadow's edge is
+        sharp; the fading edge of grazing light is not)
+    min_shadow_px : int, pixels; shortest shadow (a pixel or two without fringes at an edge are mixed
+        pixels more often than a shadow)
+    min_shadow_votes : int; fewest shadow votes of an offset accepted from shadows alone
+    min_enclosure : float; surface gaps link two components only when one is an island in the other:
+        at least this fraction of its exits (the ends of its runs along rows and columns) meet the other
+        within ``max_gap``
+    """
+
+    max_gap: int = 48
+    max_jump: float = 2.0
+    linear_tolerance: float = 1.0
+    shadow_min_dn: float = 3.0
+    shadow_ratio: float = 0.35
+    tolerance: float = 0.2
+    min_votes: int = 12
+    max_dissent: float = 0.1
+    use_columns: bool = True
+    sharp_ratio: float = 0.75
+    min_shadow_px: int = 3
+    min_shadow_votes: int = 8
+    min_enclosure: float = 0.9
+
+
+class ComponentAnchors(NamedTuple):
+    """Fringe-order offsets of the components.
+
+    Attributes
+    ----------
+    offsets : (n_components + 1,) int32; absolute phase = relative phase + 2 pi * offsets[c]
+    anchored : (n_components + 1,) bool; index 0 (no component) False
+    n_anchored : int, components with an offset (the marker's included)
+    votes : (n_components + 1,) int64, votes of the accepted link that anchored each component
+        (0 for the marker's and unanchored ones)
+    dissent : (n_components + 1,) float64, the runner-up's votes over the winner's on that link
+    residual : (n_components + 1,) float64, fringes, median distance of the winner's estimates from it
+    via : (n_components + 1,) int8, the evidence of that link: 0 a surface gap (the component is an
+        island of the same surface), 1 a projector shadow (another surface); -1 for the marker's
+        component and the unanchored ones
+    """
+
+    offsets: np.ndarray
+    anchored: np.ndarray
+    n_anchored: int
+    votes: np.ndarray
+    dissent: np.ndarray
+    residual: np.ndarray
+    via: np.ndarray
+
+
+@numba.njit(cache=True, nogil=True)
+def _wrap(d):
+    return d - _TWO_PI * math.floor(d / _TWO_PI + 0.5)
+
+
+@numba.njit(cache=True, nogil=True)
+def _chain(phi, valid, lab, i0, j0, di, dj, n, max_jump, ordering):
+    """Sum of the wrapped steps over n steps from (i0, j0) along (di, dj); NaN when a step is
+    too large, against the ordering, or leaves the usable pixels."""
+    s = 0.0
+    i, j = i0, j0
+    for _ in range(n):
+        i2, j2 = i + di, j + dj
+        if valid[i2, j2] == 0:
+            return np.nan
+        d = _wrap(phi[i2, j2] - phi[i, j])
+        if abs(d) > max_jump:
+            return np.nan
+        if ordering != 0 and dj != 0 and d * ordering * dj < -0.1:
+            return np.nan
+        s += d
+        i, j = i2, j2
+    return s
+
+
+@numba.njit(inline="always", cache=True)
+def _r(phi, ordr, i, j):
+    """Relative (unwrapped) phase of a labelled pixel."""
+    return phi[i, j] + _TWO_PI * ordr[i, j]
+
+
+@numba.njit(cache=True, nogil=True)
+def _slope(phi, ordr, lab, i, j, di, dj, c):
+    """Phase slope per pixel into (i, j) from up to 3 pixels of component c behind it (NaN if none)."""
+    n = 0
+    for s in range(1, 4):
+        ii, jj = i - s * di, j - s * dj
+        if lab[ii, jj] != c:
+            break
+        n = s
+    if n == 0:
+        return np.nan
+    return (_r(phi, ordr, i, j) - _r(phi, ordr, i - n * di, j - n * dj)) / n
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
+def _transition(phi, mod, avg, valid, lab, ordr, axis, line, last, t, c, max_gap, max_jump, lin_tol, shadow_min,
+                shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a, out_b, out_e, out_kind, exit_from,
+                exit_to, m, mx):
+    """The exits and the estimate of one step along a line, from the labelled pixel at ``last`` to
+    the one at ``t`` (component ``c``); axis 0: along row ``line``, 1: along column ``line``.
+    Returns the updated counts (m, mx)."""
+    cap = out_a.size
+    cap_x = exit_from.size
+    di = 0 if axis == 0 else 1
+    dj = 1 if axis == 0 else 0
+    i = line if axis == 0 else t
+    j = t if axis == 0 else line
+    if mx + 2 <= cap_x:
+        c_last = 0
+        if last >= 0:
+            c_last = lab[line, last] if axis == 0 else lab[last, line]
+        if c_last != c:
+            near = last >= 0 and t - last - 1 <= max_gap
+            if c_last > 0:
+                exit_from[mx] = c_last
+                exit_to[mx] = c if near else 0
+                mx += 1
+            exit_from[mx] = c
+            exit_to[mx] = c_last if near else 0
+            mx += 1
+    if last >= 0 and t - last > 1 and t - last - 1 <= max_gap:
+        ia = line if axis == 0 else last
+        ja = last if axis == 0 else line
+        ca = lab[ia, ja]
+        if ca != c and m < cap:
+            gap = t - last - 1
+            # the unusable run inside the gap
+            n_bad = 0
+            r0 = -1
+            r1 = -1
+            shadow_like = True
+            for s in range(1, gap + 1):
+                ii = ia + s * di
+                jj = ja + s * dj
+                if valid[ii, jj] == 0:
+                    n_bad += 1
+                    if r0 < 0:
+                        r0 = s
+                    elif s != r1 + 1:
+                        shadow_like = False  # two runs
+                    r1 = s
+                    a_px = avg[ii, jj]
+                    if a_px < shadow_min:
+                        shadow_like = False
+            e = np.nan
+            kind = _SURFACE
+            if n_bad == 0:
+                chain = _chain(phi, valid, lab, ia, ja, di, dj, gap + 1, max_jump, ordering)
+                sa = _slope(phi, ordr, lab, ia, ja, di, dj, ca)
+                sb = _slope(phi, ordr, lab, i, j, -di, -dj, c)
+                if not math.isnan(chain) and not math.isnan(sa) and not math.isnan(sb):
+                    sb = -sb
+                    pred = 0.5 * (sa + sb) * (gap + 1)
+                    if abs(chain - pred) <= lin_tol:
+                        e = (_r(phi, ordr, ia, ja) + chain - _r(phi, ordr, i, j)) / _TWO_PI
+            elif axis == 0 and shadow_like:
+                # ends: the last usable pixels beside the run
+                li, lj = ia + (r0 - 1) * di, ja + (r0 - 1) * dj
+                ri, rj = ia + (r1 + 1) * di, ja + (r1 + 1) * dj
+                ra_l = mod[li, lj] / max(avg[li, lj], 1e-3)
+                ra_r = mod[ri, rj] / max(avg[ri, rj], 1e-3)
+                lim = shadow_ratio * min(ra_l, ra_r)
+                n_dark = 0
+                for s in range(r0, r1 + 1):
+                    ii = ia + s * di
+                    jj = ja + s * dj
+                    if mod[ii, jj] > 2.0 * lim * avg[ii, jj]:
+                        shadow_like = False
+                    if mod[ii, jj] <= lim * avg[ii, jj]:
+                        n_dark += 1
+                if 2 * n_dark < r1 - r0 + 1 or r1 - r0 + 1 < min_run:
+                    shadow_like = False
+                # the shadowed surface's end (away from the projector) is a sharp edge of the
+                # light; the occluder's end may fade out (grazing light)
+                if shadow_side > 0:
+                    ui, uj, ra_s = li - 2 * di, lj - 2 * dj, ra_l
+                else:
+                    ui, uj, ra_s = ri + 2 * di, rj + 2 * dj, ra_r
+                if shadow_side == 0 or valid[ui, uj] == 0 or lab[ui, uj] <= 0:
+                    shadow_like = False
+                elif ra_s < sharp_ratio * mod[ui, uj] / max(avg[ui, uj], 1e-3):
+                    shadow_like = False
+                if shadow_like:
+                    cl = _chain(phi, valid, lab, ia, ja, di, dj, r0 - 1, max_jump, ordering)
+                    cr = _chain(phi, valid, lab, i, j, -di, -dj, gap - r1, max_jump, ordering)
+                    if not math.isnan(cl) and not math.isnan(cr):
+                        pl = _r(phi, ordr, ia, ja) + cl
+                        pr = _r(phi, ordr, i, j) + cr
+                        # half a pixel on to the run's edges, with the local slopes
+                        if valid[li - di, lj - dj] != 0:
+                            pl += 0.5 * _wrap(phi[li, lj] - phi[li - di, lj - dj])
+                        if valid[ri + di, rj + dj] != 0:
+                            pr -= 0.5 * _wrap(phi[ri + di, rj + dj] - phi[ri, rj])
+                        e = (pl - pr) / _TWO_PI
+                        kind = _SHADOW
+            if not math.isnan(e):
+                out_a[m] = ca
+                out_b[m] = c
+                out_e[m] = e
+                out_kind[m] = kind
+                m += 1
+    return m, mx
+
+
+@numba.njit(cache=True, nogil=True)
+def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shadow_min, shadow_ratio, ordering,
+              shadow_side, sharp_ratio, min_run, use_columns, lo, hi, out_a, out_b, out_e, out_kind, exit_from,
+              exit_to):
+    """Estimates of k_b - k_a along rows (surface and shadow gaps) and columns (surface gaps), and
+    the exits of the components: for every end of a component's run along a line, the component
+    met within max_gap pixels beyond it (0: none, or the image border). Padded arrays (1-pixel
+    border of unusable pixels); lo / hi: the first and last usable column of each padded row.
+    One sweep in memory order, rows and columns together. Returns (number of estimates, number of exits)."""
+    hp, wp = phi.shape
+    cap_x = exit_from.size
+    m = 0
+    mx = 0
+    last_col = np.full(wp, -1, np.int64)
+    last_col_c = np.zeros(wp, np.int32)
+    for i in range(1, hp - 1):
+        last = -1
+        last_c = 0
+        row = lab[i]
+        for j in range(max(lo[i], 1), min(hi[i], wp - 2) + 1):
+            c = row[j]
+            if c <= 0:
+                continue
+            if c != last_c or j - last > 1:  # inside a run: nothing to do
+                m, mx = _transition(phi, mod, avg, valid, lab, ordr, 0, i, last, j, c, max_gap, max_jump, lin_tol,
+                                    shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
+                                    out_b, out_e, out_kind, exit_from, exit_to, m, mx)
+            last = j
+            last_c = c
+            if use_columns:
+                if c != last_col_c[j] or i - last_col[j] > 1:
+                    m, mx = _transition(phi, mod, avg, valid, lab, ordr, 1, j, last_col[j], i, c, max_gap, max_jump,
+                                        lin_tol, shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run,
+                                        out_a, out_b, out_e, out_kind, exit_from, exit_to, m, mx)
+                last_col[j] = i
+                last_col_c[j] = c
+        if last >= 0 and mx < cap_x:
+            exit_from[mx] = row[last]
+            exit_to[mx] = 0
+            mx += 1
+    if use_columns:
+        for j in range(wp):
+            if last_col[j] >= 0 and mx < cap_x:
+                exit_from[mx] = lab[last_col[j], j]
+                exit_to[mx] = 0
+                mx += 1
+    return m, mx
+
+
+def _check(settings: AnchorSettings) -> None:
+    if settings.max_gap < 1:
+        raise DecodeError(f"max_gap: expected at least 1 pixel, got {settings.max_gap}")
+    if not 0 < settings.tolerance < 0.5:
+        raise DecodeError(f"tolerance: expected a value in (0, 0.5) fringes, got {settings.tolerance}")
+    if settings.min_votes < 1:
+        raise DecodeError(f"min_votes: expected at least 1, got {settings.min_votes}")
+    if not 0 <= settings.max_dissent < 1:
+        raise DecodeError(f"max_dissent: expected a value in [0, 1), got {settings.max_dissent}")
+
+
+@numba.njit(cache=True, nogil=True)
+def _tally(a, b, e, kind, want, tolerance, out_lo, out_hi, out_k, out_votes, out_runner, out_med, out_n_out):
+    """Votes per unordered component pair among the estimates of one kind (see :func:`pair_links`).
+    Returns the number of pairs."""
+    m = a.size
+    n_pairs = 0
+    used = np.zeros(m, np.uint8)
+    ks = np.empty(m, np.int64)
+    rs = np.empty(m, np.float64)
+    for s in range(m):
+        if used[s] or kind[s] != want:
+            continue
+        lo = min(a[s], b[s])
+        hi = max(a[s], b[s])
+        n = 0
+        n_out = 0
+        for t in range(s, m):
+            if used[t] or kind[t] != want or min(a[t], b[t]) != lo or max(a[t], b[t]) != hi:
+                continue
+            used[t] = 1
+            et = e[t] if a[t] == lo else -e[t]
+            kt = math.floor(et + 0.5)
+            rt = abs(et - kt)
+            if rt <= tolerance:
+                ks[n] = np.int64(kt)
+                rs[n] = rt
+                n += 1
+            else:
+                n_out += 1
+        best_k = 0
+        best = 0
+        runner = 0
+        for u in range(n):
+            seen = False
+            for v in range(u):
+                if ks[v] == ks[u]:
+                    seen = True
+                    break
+            if seen:
+                continue
+            c = 0
+            for v in range(u, n):
+                if ks[v] == ks[u]:
+                    c += 1
+            if c > best:
+                runner = best
+                best = c
+                best_k = ks[u]
+            elif c > runner:
+                runner = c  # a tie with the best counts as the runner-up
+        med = np.nan
+        if best > 0:
+            sel = np.empty(best, np.float64)
+            q = 0
+            for u in range(n):
+                if ks[u] == best_k:
+                    sel[q] = rs[u]
+                    q += 1
+            med = np.median(sel)
+        out_lo[n_pairs] = lo
+        out_hi[n_pairs] = hi
+        out_k[n_pairs] = best_k
+        out_votes[n_pairs] = best
+        out_runner[n_pairs] = runner
+        out_med[n_pairs] = med
+        out_n_out[n_pairs] = n_out
+        n_pairs += 1
+    return n_pairs
+
+
+def pair_links(estimates_a: np.ndarray, estimates_b: np.ndarray, estimates: np.ndarray, settings: AnchorSettings,
+               kinds: np.ndarray | None = None, kind: int = 0) -> dict[tuple[int, int], tuple[int, int, int, float, int]]:
+    """Per unordered component pair (low, high): (offset k_high - k_low, votes, runner-up votes,
+    median residual in fringes, estimates outside the tolerance), for the pairs with any estimate
+    (of the given ``kind`` when ``kinds`` is given)."""
+    a = np.ascontiguousarray(estimates_a, np.int64)
+    b = np.ascontiguousarray(estimates_b, np.int64)
+    e = np.ascontiguousarray(estimates, np.float64)
+    kk = np.zeros(a.size, np.int8) if kinds is None else np.ascontiguousarray(kinds, np.int8)
+    want = 0 if kinds is None else int(kind)
+    m = a.size
+    lo = np.empty(m, np.int64)
+    hi = np.empty(m, np.int64)
+    k = np.empty(m, np.int64)
+    votes = np.empty(m, np.int64)
+    runner = np.empty(m, np.int64)
+    med = np.empty(m, np.float64)
+    n_out = np.empty(m, np.int64)
+    n = _tally(a, b, e, kk, want, float(settings.tolerance), lo, hi, k, votes, runner, med, n_out)
+    return {(int(lo[i]), int(hi[i])): (int(k[i]) if votes[i] else 0, int(votes[i]), int(runner[i]), float(med[i]),
+                                       int(n_out[i])) for i in range(n)}
+
+
+def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndarray, valid_pad: np.ndarray,
+                      comp_pad: np.ndarray, ord_pad: np.ndarray, n_components: int, anchor: int, anchor_offset: int,
+                      ordering: int, shadow_side: int, settings: AnchorSettings = AnchorSettings(), *,
+                      row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None) -> ComponentAnchors:
+    """Fringe-order offsets of the components reachable from the anchored one (see the module docstring).
+
+    Parameters
+    ----------
+    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, wrapped phase (rad), ``B`` and ``A`` (DN), padded
+    valid_pad : (H+2, W+2) uint8, usable pixels (0 on the border)
+    comp_pad : (H+2, W+2) int32, component of each pixel (0: none), 1 .. n_components
+    ord_pad : (H+2, W+2) int32, fringe order of each pixel relative to its component
+    n_components : int
+    anchor : int, the component the marker anchors (1 .. n_components)
+    anchor_offset : int, its offset (absolute = relative + 2 pi * anchor_offset)
+    ordering : +1, -1 or 0, the rig's ordering sign along rows
+    shadow_side : +1 when the projector is on the camera's right (image +x: shadows fall to the left of
+        their occluders), -1 on its left, 0 to use no shadows
+    settings : AnchorSettings
+    row_lo, row_hi : (H+2,) int64 or None, first and last usable column of each padded row (the
+        decoder's; default: every column)
+
+    Returns
+    -------
+    ComponentAnchors
+    """
+    _check(settings)
+    shape = np.shape(comp_pad)
+    for name, arr in (("phi_pad", phi_pad), ("mod_pad", mod_pad), ("avg_pad", avg_pad), ("valid_pad", valid_pad),
+                      ("ord_pad", ord_pad)):
+        if np.shape(arr) != shape or len(shape) != 2:
+            raise DecodeError(f"{name}: expected a 2-D array of the shape of comp_pad {shape}, got {np.shape(arr)}")
+    n = int(n_components)
+    if not 1 <= anchor <= n:
+        raise DecodeError(f"anchor: expected a component in 1..{n}, got {anchor}")
+    offsets = np.zeros(n + 1, np.int32)
+    anchored = np.zeros(n + 1, bool)
+    votes = np.zeros(n + 1, np.int64)
+    dissent = np.zeros(n + 1, np.float64)
+    residual = np.zeros(n + 1, np.float64)
+    via = np.full(n + 1, -1, np.int8)
+    offsets[anchor] = anchor_offset
+    anchored[anchor] = True
+    if n > 1:
+        hp, wp = comp_pad.shape
+        if row_lo is None or row_hi is None:
+            row_lo = np.zeros(hp, np.int64)
+            row_hi = np.full(hp, wp - 1, np.int64)
+        cap = 32768
+        ea = np.empty(cap, np.int32)
+        eb = np.empty(cap, np.int32)
+        ee = np.empty(cap, np.float64)
+        ek = np.empty(cap, np.int8)
+        xf = np.empty(2 * cap, np.int32)
+        xt = np.empty(2 * cap, np.int32)
+        m, mx = _evidence(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, int(settings.max_gap),
+                          float(settings.max_jump), float(settings.linear_tolerance), float(settings.shadow_min_dn),
+                          float(settings.shadow_ratio), int(ordering), int(shadow_side), float(settings.sharp_ratio),
+                          int(settings.min_shadow_px), bool(settings.use_columns), row_lo, row_hi, ea, eb, ee, ek,
+                          xf, xt)
+        ea, eb, ee, ek = ea[:m], eb[:m], ee[:m], ek[:m]
+        exits = np.bincount(xf[:mx].astype(np.int64) * (n + 1) + xt[:mx], minlength=(n + 1) ** 2)
+        exits = exits.reshape(n + 1, n + 1).astype(np.float64)
+        enclosure = exits / np.maximum(exits.sum(axis=1, keepdims=True), 1.0)
+        by_shadow = pair_links(ea, eb, ee, settings, ek, _SHADOW)
+        by_surface = pair_links(ea, eb, ee, settings, ek, _SURFACE)
+
+        def clear(link, min_votes):
+            k, nv, runner, med, _ = link
+            return nv >= min_votes and runner <= settings.max_dissent * nv and med <= settings.tolerance / 2
+
+        accepted = {}
+        for pair in set(by_shadow) | set(by_surface):
+            lo, hi = pair
+            sh = by_shadow.get(pair)
+            su = by_surface.get(pair)
+            enclosed = max(enclosure[lo, hi], enclosure[hi, lo]) >= settings.min_enclosure
+            sh_ok = sh is not None and clear(sh, settings.min_shadow_votes)
+            su_ok = su is not None and enclosed and clear(su, settings.min_votes)
+            if su_ok and sh is not None and sh[1] and sh[0] != su[0]:
+                continue  # the two kinds of evidence disagree
+            if su_ok:
+                accepted[pair] = (su[0], su[1], su[2] / su[1], su[3], _SURFACE)
+            elif sh_ok:
+                accepted[pair] = (sh[0], sh[1], sh[2] / sh[1], sh[3], _SHADOW)
+        # propagate from the anchor (breadth first); conflicts leave the component out
+        neighbours: dict[int, list[tuple[int, int, tuple]]] = {}
+        for (lo, hi), link in accepted.items():
+            neighbours.setdefault(lo, []).append((hi, link[0], link))
+            neighbours.setdefault(hi, []).append((lo, -link[0], link))
+        proposed: dict[int, set[int]] = {anchor: {int(anchor_offset)}}
+        frontier = [anchor]
+        while frontier:
+            nxt = []
+            for c in frontier:
+                for d, dk, link in neighbours.get(c, []):
+                    proposed.setdefault(d, set()).add(int(offsets[c]) + dk)
+                    if not anchored[d]:
+                        offsets[d] = offsets[c] + dk
+                        votes[d], dissent[d], residual[d], via[d] = link[1], link[2], link[3], link[4]
+                        anchored[d] = True
+                        nxt.append(d)
+            frontier = nxt
+        if any(len(ks) > 1 for ks in proposed.values()):
+            # two accepted links disagree somewhere: none of them is trusted
+            anchored[:] = False
+            anchored[anchor] = True
+        votes[~anchored] = 0
+        offsets[~anchored] = 0
+        offsets[anchor] = anchor_offset
+    via[~anchored] = -1
+    return ComponentAnchors(offsets=offsets, anchored=anchored, n_anchored=int(anchored.sum()), votes=votes,
+                            dissent=dissent, residual=residual, via=via)
+
+
+@numba.njit(cache=True, nogil=True)
+def _merge(comp_pad, ord_pad, target, shift, lo, hi):
+    """Relabel every pixel of a component with shift[c] != _NO_SHIFT as ``target`` and add shift[c]
+    to its order (so that it is in the target's frame). Returns the number of pixels moved."""
+    hp, wp = comp_pad.shape
+    n = 0
+    for i in range(1, hp - 1):
+        cr = comp_pad[i]
+        orr = ord_pad[i]
+        for j in range(np.uint64(max(lo[i], 0)), np.uint64(max(hi[i] + 1, 0))):
+            c = cr[j]
+            if c > 0 and c != target and shift[c] != _NO_SHIFT:
+                cr[j] = target
+                orr[j] += shift[c]
+                n += 1
+    return n
+
+
+_NO_SHIFT = np.int32(-(2 ** 31))
+
+
+def merge_anchored(comp_pad: np.ndarray, ord_pad: np.ndarray, anchors: ComponentAnchors, target: int,
+                   row_lo: np.ndarray, row_hi: np.ndarray, only_via: int | None = None) -> int:
+    """Fold the anchored components into component ``target`` in place (decoder work arrays).
+
+    ``comp_pad`` / ``ord_pad`` (H+2, W+2) int32 are the decoder's own scratch arrays (not a caller's);
+    each anchored pixel gets the label ``target`` and its order in the target's frame, so that
+    absolute phase = relative phase + 2 pi * anchors.offsets[target] everywhere. ``row_lo`` /
+    ``row_hi``: the first and last usable column of each padded row. ``only_via``: fold only the
+    components anchored through that kind of evidence (``anchors.via``). Returns the pixels moved.
+    """
+    chosen = anchors.anchored if only_via is None else anchors.anchored & (anchors.via == only_via)
+    shift = np.where(chosen, anchors.offsets - anchors.offsets[target], _NO_SHIFT).astype(np.int32)
+    shift[target] = _NO_SHIFT
+    if not (shift != _NO_SHIFT).any():
+        return 0
+    return int(_merge(comp_pad, ord_pad, int(target), shift, row_lo, row_hi))
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_holes(phi, avg, min_dn, qbin, usable, near, comp, ordr, anchored, max_jump, ordering, max_hole,
+                hole_buf, stack_buf, members_buf, known_buf, lo, hi):
+    """Unwrap the usable pixels left out inside one anchored component (see :func:`fill_holes`).
+    Returns the number of pixels filled."""
+    hp, wp = phi.shape
+    cf = comp.ravel()
+    of = ordr.ravel()
+    qf = qbin.ravel()  # 255: not reliable
+    sf = usable.ravel()
+    nf = near.ravel()
+    af = avg.ravel()
+    pf = phi.ravel()
+    hole = hole_buf
+    for i in range(1, hp - 1):  # usable pixels lie inside the row spans
+        for p in range(i * wp + max(lo[i], 0), i * wp + min(hi[i], wp - 1) + 1):
+            hole[p] = 0
+    stack = stack_buf
+    members = members_buf
+    cap = members.size
+    known = known_buf
+    known[:] = 0
+    two_pi = 2 * math.pi
+    n_filled = 0
+    n_holes = 0
+    for i0 in range(1, hp - 1):
+        for p0 in range(i0 * wp + max(lo[i0], 1), i0 * wp + min(hi[i0], wp - 2) + 1):
+            if cf[p0] != 0 or qf[p0] == 255 or nf[p0] != 0 or hole[p0] != 0:
+                continue
+            # the hole: 4-connected usable pixels outside every component, off the phase cuts
+            n_holes += 1
+            hole[p0] = n_holes
+            top = 0
+            stack[top] = p0
+            top += 1
+            size = 0
+            ok = True
+            target = 0
+            while top > 0:
+                top -= 1
+                p = stack[top]
+                if size < cap:
+                    members[size] = p
+                size += 1
+                for t in range(4):
+                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+                    c = cf[q]
+                    if c > 0:
+                        if target == 0:
+                            target = c
+                        if c != target or anchored[c] == 0:
+                            ok = False  # touches two components, or one without fringe order
+                        continue
+                    if nf[q] != 0 or (qf[q] == 255 and sf[q] != 0) or af[q] < min_dn:
+                        ok = False  # beside a phase cut, an unreliable pixel or nothing: maybe a discontinuity
+                    elif qf[q] != 255 and hole[q] == 0:
+                        hole[q] = n_holes
+                        stack[top] = q
+                        top += 1
+            if not ok or size > max_hole or size > cap or target == 0:
+                continue
+            # breadth-first unwrapping from the target's pixels around it; every usable edge must agree
+            head = 0
+            tail = 0
+            for s in range(size):
+                p = members[s]
+                for t in range(4):
+                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+                    if cf[q] == target and known[p] == 0:
+                        d = pf[p] - pf[q]
+                        d = d - two_pi * math.floor(d / two_pi + 0.5)
+                        sgn = 1 if t == 1 else (-1 if t == 0 else 0)  # +1: p is right of q
+                        if abs(d) <= max_jump and not (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
+                            of[p] = of[q] + int(math.floor((pf[q] + d - pf[p]) / two_pi + 0.5))
+                            known[p] = 1
+                            stack[tail] = p
+                            tail += 1
+            while head < tail:
+                p = stack[head]
+                head += 1
+                for t in range(4):
+                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+                    inside = cf[q] == 0 and qf[q] != 255 and hole[q] == hole[p]
+                    if not inside and cf[q] != target:
+                        continue
+                    d = pf[q] - pf[p]
+                    d = d - two_pi * math.floor(d / two_pi + 0.5)
+                    sgn = 1 if t == 0 else (-1 if t == 1 else 0)  # +1: q is right of p
+                    if abs(d) > max_jump or (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
+                        continue
+                    oq = of[p] + int(math.floor((pf[p] + d - pf[q]) / two_pi + 0.5))
+                    if inside:
+                        if known[q] == 0:
+                            known[q] = 1
+                            of[q] = oq
+                            stack[tail] = q
+                            tail += 1
+                        elif of[q] != oq:
+                            ok = False
+                    elif of[q] != oq:
+                        ok = False
+            for s in range(size):
+                p = members[s]
+                if ok and known[p] != 0:
+                    cf[p] = target
+                    n_filled += 1
+                known[p] = 0
+    return n_filled
+
+
+def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, valid_pad: np.ndarray,
+               near_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, anchored: np.ndarray, ordering: int,
+               max_jump: float = 2.0, max_hole: int = 4000, min_dn: float = 3.0, scratch=None,
+               row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None) -> int:
+    """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component.
+
+    A *hole* is a 4-connected set of reliable pixels (``qbin_pad`` != 255, the unwrapping's
+    reliability buckets: usable and with a small phase curvature) outside every component and away
+    from the phase cuts (``near_pad`` != 0: they may see two surfaces). A hole that touches the
+    pixels of exactly one component, an anchored one (``anchored[c]``), touches no pixel near a
+    phase cut, no usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep or
+    discontinuous phase) and no pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: the hole
+    is on a silhouette), and has at most ``max_hole`` pixels, is unwrapped breadth first from that component's pixels around it over the edges whose
+    wrapped step is at most ``max_jump`` (and, along rows, not against the ``ordering``); it is kept
+    only when every such edge, inside it and to the component, agrees. A hole between two components
+    (the gap along an occlusion, where one side's order would be carried onto the other surface) is
+    left alone. Works in place on the decoder's padded scratch arrays; returns the pixels filled.
+    ``scratch``: None, or (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32,
+    known (N,) uint8) work arrays with N = the padded pixel count (the decoder passes its own).
+    ``row_lo`` / ``row_hi``: first and last usable column of each padded row (default: all).
+    """
+    flags = np.asarray(anchored, np.uint8)
+    n = phi_pad.size
+    if scratch is None:
+        scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32), np.empty(n, np.uint8))
+    hole, stack, members, known = scratch
+    hp, wp = phi_pad.shape
+    if row_lo is None or row_hi is None:
+        row_lo = np.zeros(hp, np.int64)
+        row_hi = np.full(hp, wp - 1, np.int64)
+    return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, near_pad, comp_pad, ord_pad, flags,
+                           float(max_jump), int(ordering), int(max_hole), hole, stack, members, known, row_lo,
+                           row_hi))
