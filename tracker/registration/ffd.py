@@ -40,7 +40,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-from tracker.registration.surface import ScanSurface, closest_points
+from tracker.registration.surface import ScanSurface, closest_points, nearest_in_window
 from tracker.registration.texture import TextureTerm, bilinear_at
 
 __all__ = ["ControlLattice", "LatticeWeights", "LocalResult", "control_lattice", "lattice_weights",
@@ -159,116 +159,188 @@ def _evaluate(base, w, theta, out):
         out[i, 2] += szz
 
 
-@numba.njit(cache=True, nogil=True)
-def _tensor_weights(w, i, ww):
-    """The 64 tensor-product B-spline weights of sample ``i`` into ``ww`` (a, b, c order); returns their sum of squares."""
-    s2 = 0.0
-    k = 0
-    for a in range(4):
-        for b in range(4):
-            wab = w[i, 0, a] * w[i, 1, b]
-            for c in range(4):
-                wabc = wab * w[i, 2, c]
-                ww[k] = wabc
-                s2 += wabc * wabc
-                k += 1
-    return s2
-
-
-@numba.njit(cache=True, nogil=True)
-def _accumulate(base, w, target, omega, acc):
-    """Data samples into ``acc`` (X, Y, Z, 4): ``[..., :3] += omega w^2 (w / sum w^2) target``,
-    ``[..., 3] += omega w^2`` (the B-spline approximation's numerator and denominator)."""
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _evaluate_compact(base, w, cmap, theta, out):
+    """``out[i] += sum_j B_j(x_i) theta_j`` with ``theta`` (K, 3) on the compact lattice ``cmap``."""
     n = base.shape[0]
-    sy, sz = acc.shape[1], acc.shape[2]
-    flat = acc.reshape(-1, 4)
-    ww = np.empty(64)
+    for i in range(n):
+        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
+        sx = 0.0
+        syy = 0.0
+        szz = 0.0
+        for a in range(4):
+            wa = w[i, 0, a]
+            for b in range(4):
+                wab = wa * w[i, 1, b]
+                row = cmap[bx + a, by + b, bz]
+                for c in range(4):
+                    wabc = wab * w[i, 2, c]
+                    j = row + c
+                    sx += wabc * theta[j, 0]
+                    syy += wabc * theta[j, 1]
+                    szz += wabc * theta[j, 2]
+        out[i, 0] += sx
+        out[i, 1] += syy
+        out[i, 2] += szz
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _add4(acc, k, row, c0, c1, c2, c3, v):
+    """``acc[k, row:row + 4] += (c0, c1, c2, c3) * v`` (4 consecutive control points along z)."""
+    acc[k, row] += c0 * v
+    acc[k, row + 1] += c1 * v
+    acc[k, row + 2] += c2 * v
+    acc[k, row + 3] += c3 * v
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True)
+def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
+    """Data/feature and photometric samples in one pass (a row may be both) into ``acc`` (13, K) of the
+    compact lattice ``cmap`` (the B-spline approximation of Lee, Wolberg and Shin):
+
+    - ``[:3] += omega w^2 (w / sum w^2) target`` and ``[3] += omega w^2``, the data and feature terms'
+      numerator and denominator;
+    - ``[4:7] += gamma w^2 (w / sum w^2) g rhs`` and ``[7:] += gamma w^2 g g^T`` (upper triangle:
+      xx xy xz yy yz zz), the photometric term's 3x3 systems.
+
+    One row per quantity, so that the 4 control points along z of a support take one vector operation.
+    """
+    n = base.shape[0]
     for i in range(n):
         om = omega[i]
-        if om <= 0.0:
+        gm = gamma[i]
+        data = om > 0.0
+        photo = gm > 0.0
+        if not (data or photo):
             continue
         bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        s2 = _tensor_weights(w, i, ww)
+        # sum of the 64 tensor weights' squares: the product of the per-axis sums
+        s2 = 1.0
+        for d in range(3):
+            s2 *= w[i, d, 0] * w[i, d, 0] + w[i, d, 1] * w[i, d, 1] + w[i, d, 2] * w[i, d, 2] + w[i, d, 3] * w[i, d, 3]
         t0 = target[i, 0] * om / s2
         t1 = target[i, 1] * om / s2
         t2 = target[i, 2] * om / s2
-        k = 0
-        for a in range(4):
-            for b in range(4):
-                row = ((bx + a) * sy + by + b) * sz + bz
-                for c in range(4):
-                    wabc = ww[k]
-                    k += 1
-                    w2 = wabc * wabc
-                    f = w2 * wabc
-                    j = row + c
-                    flat[j, 0] += f * t0
-                    flat[j, 1] += f * t1
-                    flat[j, 2] += f * t2
-                    flat[j, 3] += om * w2
-
-
-@numba.njit(cache=True, nogil=True)
-def _accumulate_texture(base, w, grad, rhs, gamma, acc):
-    """Photometric samples into ``acc`` (X, Y, Z, 9): ``[..., :3] += gamma w^2 (w / sum w^2) g rhs`` and
-    ``[..., 3:] += gamma w^2 g g^T`` (upper triangle: xx xy xz yy yz zz)."""
-    n = base.shape[0]
-    sy, sz = acc.shape[1], acc.shape[2]
-    flat = acc.reshape(-1, 9)
-    ww = np.empty(64)
-    for i in range(n):
-        gm = gamma[i]
-        if gm <= 0.0:
-            continue
-        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        s2 = _tensor_weights(w, i, ww)
         g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
-        q00, q01, q02, q11, q12, q22 = g0 * g0, g0 * g1, g0 * g2, g1 * g1, g1 * g2, g2 * g2
         gr = gm * rhs[i] / s2
         r0, r1, r2 = gr * g0, gr * g1, gr * g2
-        k = 0
+        q00, q01, q02 = gm * g0 * g0, gm * g0 * g1, gm * g0 * g2
+        q11, q12, q22 = gm * g1 * g1, gm * g1 * g2, gm * g2 * g2
+        z0, z1, z2, z3 = w[i, 2, 0], w[i, 2, 1], w[i, 2, 2], w[i, 2, 3]
         for a in range(4):
             for b in range(4):
-                row = ((bx + a) * sy + by + b) * sz + bz
-                for c in range(4):
-                    wabc = ww[k]
-                    k += 1
-                    w2 = wabc * wabc
-                    f = w2 * wabc
-                    w2 *= gm
-                    j = row + c
-                    flat[j, 0] += f * r0
-                    flat[j, 1] += f * r1
-                    flat[j, 2] += f * r2
-                    flat[j, 3] += w2 * q00
-                    flat[j, 4] += w2 * q01
-                    flat[j, 5] += w2 * q02
-                    flat[j, 6] += w2 * q11
-                    flat[j, 7] += w2 * q12
-                    flat[j, 8] += w2 * q22
+                wab = w[i, 0, a] * w[i, 1, b]
+                row = cmap[bx + a, by + b, bz]
+                e0, e1, e2, e3 = wab * z0, wab * z1, wab * z2, wab * z3  # the tensor weights w
+                p0, p1, p2, p3 = e0 * e0, e1 * e1, e2 * e2, e3 * e3  # w^2
+                c0, c1, c2, c3 = p0 * e0, p1 * e1, p2 * e2, p3 * e3  # w^3
+                if data:
+                    _add4(acc, 0, row, c0, c1, c2, c3, t0)
+                    _add4(acc, 1, row, c0, c1, c2, c3, t1)
+                    _add4(acc, 2, row, c0, c1, c2, c3, t2)
+                    _add4(acc, 3, row, p0, p1, p2, p3, om)
+                if photo:
+                    _add4(acc, 4, row, c0, c1, c2, c3, r0)
+                    _add4(acc, 5, row, c0, c1, c2, c3, r1)
+                    _add4(acc, 6, row, c0, c1, c2, c3, r2)
+                    _add4(acc, 7, row, p0, p1, p2, p3, q00)
+                    _add4(acc, 8, row, p0, p1, p2, p3, q01)
+                    _add4(acc, 9, row, p0, p1, p2, p3, q02)
+                    _add4(acc, 10, row, p0, p1, p2, p3, q11)
+                    _add4(acc, 11, row, p0, p1, p2, p3, q12)
+                    _add4(acc, 12, row, p0, p1, p2, p3, q22)
 
 
-def _gather(base, w, target, omega, shape):
-    """Data/feature samples' B-spline normal equations: ``num`` (shape + (3,)), ``den`` (shape)."""
-    acc = np.zeros(tuple(shape) + (4,))
-    _accumulate(base, w, target, omega, acc)
-    return acc[..., :3], acc[..., 3]
+@dataclass(frozen=True, eq=False)
+class _CompactLattice:
+    """The control points of a lattice that some points' B-splines reach (plus a halo), numbered in C order.
 
+    ``index`` (X, Y, Z) int64: compact number of each control point, -1 where left out; the 4 control points
+    ``(x, y, z..z+3)`` of a point's support are numbered consecutively. ``neighbours`` (K, 6) int64: the
+    compact numbers of the 6 neighbours (+x, -x, +y, -y, +z, -z), the point itself at the lattice's faces
+    (edge replication), -1 for a left-out one (whose value is zero while the halo lasts).
+    """
 
-def _gather_texture(base, w, grad, rhs, gamma, shape):
-    """Texture samples' 3x3 systems per control point: ``num`` (shape + (3,)), ``mat`` (shape + (6,))."""
-    acc = np.zeros(tuple(shape) + (9,))
-    _accumulate_texture(base, w, grad, rhs, gamma, acc)
-    return acc[..., :3], acc[..., 3:]
+    index: np.ndarray
+    neighbours: np.ndarray
+    n: int
 
 
 @numba.njit(cache=True, nogil=True)
-def _texture_kernel(x, points, grid, pixels, normals, border, fx, fy, cx, cy, stride, window, max_distance,
-                    img, gx, gy, col0, row0, carried, g, r, ok):
+def _compact_kernel(bases, nx, ny, nz, halo):
+    cell = np.zeros((nx, ny, nz), np.bool_)
+    for i in range(bases.shape[0]):
+        cell[bases[i, 0], bases[i, 1], bases[i, 2]] = True
+    used = np.zeros((nx, ny, nz), np.bool_)
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                if cell[x, y, z]:
+                    for a in range(4):
+                        for b in range(4):
+                            for c in range(4):
+                                used[x + a, y + b, z + c] = True
+    for _ in range(halo):
+        grown = used.copy()
+        for x in range(nx):
+            for y in range(ny):
+                for z in range(nz):
+                    if used[x, y, z]:
+                        if x > 0:
+                            grown[x - 1, y, z] = True
+                        if x < nx - 1:
+                            grown[x + 1, y, z] = True
+                        if y > 0:
+                            grown[x, y - 1, z] = True
+                        if y < ny - 1:
+                            grown[x, y + 1, z] = True
+                        if z > 0:
+                            grown[x, y, z - 1] = True
+                        if z < nz - 1:
+                            grown[x, y, z + 1] = True
+        used = grown
+    index = np.full((nx, ny, nz), -1, np.int64)
+    n = 0
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                if used[x, y, z]:
+                    index[x, y, z] = n
+                    n += 1
+    nb = np.empty((n, 6), np.int64)
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                j = index[x, y, z]
+                if j < 0:
+                    continue
+                nb[j, 0] = index[x + 1, y, z] if x < nx - 1 else j
+                nb[j, 1] = index[x - 1, y, z] if x > 0 else j
+                nb[j, 2] = index[x, y + 1, z] if y < ny - 1 else j
+                nb[j, 3] = index[x, y - 1, z] if y > 0 else j
+                nb[j, 4] = index[x, y, z + 1] if z < nz - 1 else j
+                nb[j, 5] = index[x, y, z - 1] if z > 0 else j
+    return index, nb, n
+
+
+def _compact_lattice(bases: np.ndarray, shape, halo: int) -> _CompactLattice:
+    """The compact lattice of the supports of points with first control indices ``bases`` (N, 3).
+
+    With ``halo`` rings (6-neighbour dilation) around those supports, ``n`` Jacobi steps of the membrane
+    give the same values on the supports as on the whole lattice as long as ``n <= halo + 2`` (the left-out
+    points are still zero when their values would first be read).
+    """
+    nx, ny, nz = (int(k) for k in shape)
+    index, nb, n = _compact_kernel(np.ascontiguousarray(bases, dtype=np.int64), nx, ny, nz, int(halo))
+    return _CompactLattice(index=index, neighbours=nb, n=int(n))
+
+
+@numba.njit(cache=True, nogil=True)
+def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, fy, cx, cy, stride, window, error_px,
+                    max_distance, img, gx, gy, col0, row0, carried, g, r, ok):
     """Per point: its pixel (pinhole + the offset at the nearest scan point, as :func:`vertex_pixels`), the
     texture there (bilinear, as :func:`sample_texture`), the residual against ``carried`` and the texture
     gradient in 3D (per mm) projected on the scan's tangent plane."""
-    hs, ws = grid.shape
     md2 = max_distance * max_distance
     for i in range(x.shape[0]):
         ok[i] = False
@@ -279,23 +351,11 @@ def _texture_kernel(x, points, grid, pixels, normals, border, fx, fy, cx, cy, st
         px, py, pz = x[i, 0], x[i, 1], x[i, 2]
         if not pz > 0 or not np.isfinite(carried[i]):
             continue
-        gc = int(np.floor((fx * px / pz + cx) / stride + 0.5))
-        gr = int(np.floor((fy * py / pz + cy) / stride + 0.5))
-        best = md2
-        bi = -1
-        for rr in range(max(gr - window, 0), min(gr + window + 1, hs)):
-            for cc in range(max(gc - window, 0), min(gc + window + 1, ws)):
-                j = grid[rr, cc]
-                if j < 0:
-                    continue
-                dx = points[j, 0] - px
-                dy = points[j, 1] - py
-                dz = points[j, 2] - pz
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < best:
-                    best = d2
-                    bi = j
-        if bi < 0 or border[bi]:
+        br, bc, _ = nearest_in_window(px, py, pz, grid_points, fx, fy, cx, cy, stride, window, error_px, md2)
+        if br < 0:
+            continue
+        bi = grid[br, bc]
+        if border[bi]:
             continue
         nx_, ny_, nz_ = points[bi, 0], points[bi, 1], points[bi, 2]
         col = fx * px / pz + cx + (pixels[bi, 1] - (fx * nx_ / nz_ + cx)) - col0
@@ -335,8 +395,9 @@ def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, leve
     ok = np.empty(n, dtype=np.bool_)
     fx, fy, cx, cy = surface.projection
     col0, row0 = term.pyramid.origin
-    _texture_kernel(pts, surface.points, surface.grid, surface.pixels, surface.normals, surface.border,
-                    float(fx), float(fy), float(cx), float(cy), surface.stride, 1, float(max_distance),
+    _texture_kernel(pts, surface.points, surface.grid, surface.grid_points, surface.pixels, surface.normals,
+                    surface.border, float(fx), float(fy), float(cx), float(cy), surface.stride, 1,
+                    float(surface.pinhole_error_px), float(max_distance),
                     term.pyramid.images[lev], term.pyramid.grad_x[lev], term.pyramid.grad_y[lev],
                     float(col0), float(row0), np.ascontiguousarray(carried, dtype=np.float64), g, r, ok)
     g2 = np.einsum("ij,ij->i", g, g)
@@ -358,25 +419,23 @@ def evaluate_ffd(weights: LatticeWeights, theta: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True, nogil=True)
-def _membrane_step(theta, num, den, reg, rhs, new_theta):
-    """The Jacobi step of the data and membrane terms per control point:
+def _membrane_step(theta, num, den, neighbours, reg, rhs, new_theta):
+    """The Jacobi step of the data and membrane terms per control point of a compact lattice:
     ``rhs = den (theta + num / (den + reg)) + reg * mean of the 6 neighbours`` (edge-replicated at the
-    lattice's faces) and ``new_theta = rhs / (den + reg)``."""
-    nx, ny, nz = theta.shape[0], theta.shape[1], theta.shape[2]
-    for i in range(nx):
-        ip, im = min(i + 1, nx - 1), max(i - 1, 0)
-        for j in range(ny):
-            jp, jm = min(j + 1, ny - 1), max(j - 1, 0)
-            for k in range(nz):
-                kp, km = min(k + 1, nz - 1), max(k - 1, 0)
-                d = den[i, j, k]
-                dr = d + reg
-                for c in range(3):
-                    mean = (theta[ip, j, k, c] + theta[im, j, k, c] + theta[i, jp, k, c] + theta[i, jm, k, c]
-                            + theta[i, j, kp, c] + theta[i, j, km, c]) / 6.0
-                    v = d * (theta[i, j, k, c] + num[i, j, k, c] / dr) + reg * mean
-                    rhs[i, j, k, c] = v
-                    new_theta[i, j, k, c] = v / dr
+    lattice's faces, zero for a left-out one) and ``new_theta = rhs / (den + reg)``."""
+    for j in range(theta.shape[0]):
+        d = den[j]
+        dr = d + reg
+        for c in range(3):
+            acc = 0.0
+            for m in range(6):
+                k = neighbours[j, m]
+                if k >= 0:
+                    acc += theta[k, c]
+            mean = acc / 6.0
+            v = d * (theta[j, c] + num[j, c] / dr) + reg * mean
+            rhs[j, c] = v
+            new_theta[j, c] = v / dr
 
 
 def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index: np.ndarray | None = None,
@@ -424,8 +483,13 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     Cost: on each level only the vertices that level samples (data,
     features, its prefix of texture vertices) follow the iterations; the
     others get the level's deformation once, at its end (the same result).
-    The samples are visited in lattice order, so that the kernels walk the
-    control points' memory in order.
+    The lattice is held compact: only the control points that some vertex's
+    B-splines reach, plus a halo of ``iterations - 2`` rings, so that the
+    membrane's Jacobi steps give what they give on the whole box (a control
+    point that no vertex reaches only spreads its neighbours' values, one
+    ring per step). The data, feature and texture samples are gathered in
+    one pass, in lattice order, so that the kernels walk the control points'
+    memory in order; the texture samples are looked up in image order.
     """
     x0 = np.asarray(vertices, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
@@ -490,54 +554,78 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         wts = LatticeWeights(base=wts.base[order], weights=wts.weights[order])
         where = np.full(len(pts), -1, dtype=np.int64)
         where[active] = np.arange(len(active))
-        rows_sf = where[np.concatenate([sample, feature_rows])]
-        order_sf = np.argsort(rows_sf, kind="stable")
-        base_sf, w_sf = wts.base[rows_sf[order_sf]], wts.weights[rows_sf[order_sf]]
-        t_rows = tidx[:n_use][np.argsort(where[tidx[:n_use]], kind="stable")]
-        base_t, w_t = wts.base[where[t_rows]], wts.weights[where[t_rows]]
+        s_pos, f_pos = where[sample], where[feature_rows]
+        t_rows = tidx[:n_use]
         carried_t = None
         if texture is not None and n_use:
             lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
-            carried_t = texture.carried[lev_c, :n_use][np.argsort(where[tidx[:n_use]], kind="stable")]
-        theta = np.zeros(lattice.shape + (3,))
+            carried_t = texture.carried[lev_c, :n_use]
+            if surface.projection is not None:
+                # the texture samples in image order (bands of 8 rows), so that the texture kernel walks the
+                # images and the pixel grid in memory order
+                xt = pts[t_rows] + disp[t_rows]
+                fx, fy, cx, cy = surface.projection
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
+                    col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
+                image_order = np.lexsort((col, band_row))
+                t_rows, carried_t = t_rows[image_order], np.ascontiguousarray(carried_t[image_order])
+        t_pos = where[t_rows]
+        rest = np.flatnonzero(~live_rows[:n_x]) if n_it else np.zeros(0, dtype=np.int64)
+        w_rest = lattice_weights(pts[rest], lattice) if len(rest) else None
+        # the control points that this level's points reach (the rest included: they take the level's
+        # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
+        compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
+                                   lattice.shape, max(0, n_it - 2))
+        theta = np.zeros((compact.n, 3))
+        # per active row (lattice order): the data/feature pull and weight, the photometric terms
+        target = np.zeros((len(active), 3))
+        omega = np.zeros(len(active))
+        grad = np.zeros((len(active), 3))
+        rhs_t = np.zeros(len(active))
+        gamma_a = np.zeros(len(active))
+        xa = pts[active] + disp[active]  # the active rows' positions, moved in place by each step
         for _ in range(n_it):
             n_iter += 1
-            x = pts[sample] + disp[sample]
+            x = xa[s_pos]
             c = closest_points(surface, x, sample_normals, max_distance=half_band + 2.0,
                                max_angle_deg=max_angle_deg, exact=exact)
             phi = c.signed_distance
             ok = c.valid & (np.abs(phi) < half_band)
-            target = np.empty((n_s + n_f, 3))
-            target[:n_s] = np.where(ok[:, None], -phi[:, None] * c.normals, 0.0)
-            omega = np.empty(n_s + n_f)
-            omega[:n_s] = ok
+            target[s_pos] = np.where(ok[:, None], -phi[:, None] * c.normals, 0.0)
+            omega[s_pos] = ok
             if has_features:
-                target[n_s:] = ftarget - (pts[feature_rows] + disp[feature_rows])
-                omega[n_s:] = beta
-            num, den = _gather(base_sf, w_sf, target[order_sf], omega[order_sf], lattice.shape)
+                target[f_pos] = ftarget - xa[f_pos]
+                omega[f_pos] = beta
+            if texture is not None and n_use:
+                # texture samples: a prefix of the texture vertices, denser on finer levels
+                g, rt, gamma, _ = _texture_forces(texture, surface, xa[t_pos], level, carried_t)
+                gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
+                grad[t_pos] = g
+                rhs_t[t_pos] = rt
+                gamma_a[t_pos] = gamma
+            acc = np.zeros((13, compact.n))
+            _accumulate_terms(wts.base, wts.weights, compact.index, target, omega, grad, rhs_t, gamma_a, acc)
+            num, den = np.ascontiguousarray(acc[:3].T), acc[3]
             reg = alpha * max(float(den.max()), 1e-9)
             rhs = np.empty_like(theta)
             new_theta = np.empty_like(theta)
-            _membrane_step(theta, np.ascontiguousarray(num), np.ascontiguousarray(den), reg, rhs, new_theta)
+            _membrane_step(theta, num, den, compact.neighbours, reg, rhs, new_theta)
             if texture is not None and n_use:
-                # texture samples: a prefix of the texture vertices, denser on finer levels
-                xt = pts[t_rows] + disp[t_rows]
-                g, rt, gamma, _ = _texture_forces(texture, surface, xt, level, carried_t)
-                gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
-                num_t, mat = _gather_texture(base_t, w_t, g, rt, gamma, lattice.shape)
-                _solve_texture_cells(mat.reshape(-1, 6), den.ravel() + reg, rhs.reshape(-1, 3),
-                                     num_t.reshape(-1, 3), theta.reshape(-1, 3), new_theta.reshape(-1, 3))
+                _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
+                                     theta, new_theta)
             delta = new_theta - theta
             theta = new_theta
-            d_pts = evaluate_ffd(wts, delta)
-            disp[active] += d_pts
+            _evaluate_compact(wts.base, wts.weights, compact.index, delta, xa)
             if ok.any():
                 rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
             inlier_fraction = float(ok.mean())
-            moved = float(np.sqrt((d_pts[rows_sf[:n_s]] ** 2).sum(1).max())) if n_s else 0.0
-        rest = np.flatnonzero(~live_rows[:n_x])
-        if len(rest) and n_it:
-            disp[rest] += evaluate_ffd(lattice_weights(pts[rest], lattice), theta)
+            moved = float(np.sqrt(((xa[s_pos] - x) ** 2).sum(1).max())) if n_s else 0.0
+        disp[active] = xa - pts[active]
+        if w_rest is not None:
+            d_rest = np.zeros((len(rest), 3))
+            _evaluate_compact(w_rest.base, w_rest.weights, compact.index, theta, d_rest)
+            disp[rest] += d_rest
     out = x0 + disp[:n_x]
     return LocalResult(vertices=out, rms=rms, inlier_fraction=inlier_fraction, n_iter=n_iter,
                        converged=bool(moved < tol))

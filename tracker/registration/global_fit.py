@@ -82,7 +82,8 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     max_distance : float, mm, farther pairs are rejected
     huber_mm : float
     tol : float, convergence when ``|q_dot|`` (mm or rad, rigid part in
-        mm at 100 mm lever) is below it
+        mm at 100 mm lever) is below it; ``q_dot`` as the bounds on q let it
+        through (a parameter held at its bound doesn't move)
     rigid : bool, also update the rigid pose
     levenberg : float, relative diagonal damping
     exact : bool, closest points by the k-d tree (see :func:`closest_points`)
@@ -116,8 +117,8 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
         res = -c.signed_distance
         w = prior * huber_weights(res, huber_mm) * ok
         n = c.normals
-        jx = np.einsum("ij,kjp->kip", r, js)  # d x / d q in the camera frame
-        cols = [np.einsum("ki,kip->kp", n, jx)]
+        # n . (R dp/dq) = (R^T n) . dp/dq: the scan normals rotated into the model frame
+        cols = [np.einsum("ki,kip->kp", n @ r, js)]
         if rigid:
             centroid = (w[:, None] * x).sum(0) / w.sum()
             cols = [np.cross(x - centroid, n), n] + cols
@@ -131,14 +132,18 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
         force[n_rigid:] -= kappa * q
         m = h + np.diag(damping + levenberg * np.diag(h).mean() * 1e-2 + 1e-9)
         q_dot = np.linalg.solve(m, force)
-        q = np.clip(q + step * q_dot[n_rigid:], lower, upper)
+        q_new = np.clip(q + step * q_dot[n_rigid:], lower, upper)
+        # the parameter velocity that the bounds let through: at a bound that pushes on, q (and so the
+        # whole iteration) stays where it is, which is converged
+        q_speed = np.abs(q_new - q).max() / step if n_p else 0.0
+        q = q_new
         if rigid:
             dr = rotation_from_vector(step * q_dot[:3])
             r = dr @ r
             t = dr @ (t - centroid) + centroid + step * q_dot[3:6]
         rms = float(np.sqrt((w * res ** 2).sum() / max(w.sum(), 1e-12)))
         inlier_fraction = float(ok.sum() / k_sites)
-        speed = np.abs(q_dot[n_rigid:]).max() if n_p else 0.0
+        speed = q_speed
         if rigid:
             speed = max(speed, np.linalg.norm(q_dot[:3]) * 100.0, np.linalg.norm(q_dot[3:6]))
         if speed < tol:

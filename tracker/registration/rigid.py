@@ -103,6 +103,24 @@ def huber_weights(residual: np.ndarray, delta: float) -> np.ndarray:
     return np.where(a <= delta, 1.0, delta / np.maximum(a, 1e-12))
 
 
+def _quantile(values: np.ndarray, q: float) -> float:
+    """``np.quantile(values, q)`` (linear interpolation) by one partial sort."""
+    n = len(values)
+    pos = q * (n - 1)
+    k = int(np.floor(pos))
+    if k + 1 >= n:
+        return float(np.max(values))
+    part = np.partition(values, (k, k + 1))
+    return float(part[k] + (pos - k) * (part[k + 1] - part[k]))
+
+
+def _cross(u: np.ndarray, v: np.ndarray, out: np.ndarray) -> None:
+    """Row-wise ``u x v`` of two (N, 3) arrays into ``out[:, :3]``."""
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+
+
 def rigid_icp(surface: ScanSurface, points: np.ndarray, normals: np.ndarray | None = None,
               rotation: np.ndarray | None = None, translation: np.ndarray | None = None,
               weights: np.ndarray | None = None, max_iter: int = 30, max_distance: float = 10.0,
@@ -152,12 +170,14 @@ def rigid_icp(surface: ScanSurface, points: np.ndarray, normals: np.ndarray | No
         if ok.sum() < 6:
             break
         if trim < 1.0:
-            cut = np.quantile(np.abs(res[ok]), trim)
+            cut = _quantile(np.abs(res[ok]), trim)
             ok &= np.abs(res) <= cut
         w = prior * huber_weights(res, huber_mm) * ok
         centroid = (w[:, None] * x).sum(0) / w.sum()
         n = c.normals
-        a = np.concatenate([np.cross(x - centroid, n), n], axis=1)
+        a = np.empty((len(x), 6))
+        _cross(x - centroid, n, a)
+        a[:, 3:] = n
         h = (a * w[:, None]).T @ a + 1e-9 * np.eye(6)
         g = (a * w[:, None]).T @ res
         delta = np.linalg.solve(h, g)

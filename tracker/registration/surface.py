@@ -7,6 +7,13 @@ camera, a flag for points that must not take part in a correspondence (the
 scan's border, the rims of holes and depth discontinuities: a closest point
 there is where the model hangs over missing data) and a k-d tree for
 closest-point queries.
+
+Closest points on an organized scan are searched projectively: the query is
+projected by the pinhole fitted to the scan's pixels and the kept points of
+the grid cells around it are visited ring by ring; a ring is left out once
+no point in it can be closer than the best so far (the distance to the plane
+through the camera centre that bounds its pixels, less the pinhole's worst
+error), so the answer is that of the whole window at a fraction of the cost.
 """
 
 from __future__ import annotations
@@ -18,7 +25,8 @@ import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
-__all__ = ["ScanError", "ScanSurface", "Correspondences", "prepare_scan", "closest_points", "MIN_SCAN_POINTS"]
+__all__ = ["ScanError", "ScanSurface", "Correspondences", "prepare_scan", "closest_points", "projective_nearest",
+           "MIN_SCAN_POINTS"]
 
 #: Fewer valid points than this (after cropping) is not a face scan.
 MIN_SCAN_POINTS = 500
@@ -48,6 +56,11 @@ class ScanSurface:
         the organized scan's pixels, for projective closest-point search
     stride : int
     window : int, half width (cells) of the projective search window
+    grid_points : (Hs, Ws, 3) float64 or None, the kept point of each grid
+        cell (NaN where none): the projective search reads its window here,
+        row by row, instead of through ``grid`` and ``points``
+    pinhole_error_px : float, worst distance (pixels) between a kept point's
+        pixel and its image by ``projection`` (bounds the projective search)
     """
 
     points: np.ndarray
@@ -61,6 +74,8 @@ class ScanSurface:
     projection: np.ndarray | None = field(default=None, repr=False)
     stride: int = 1
     window: int = 3
+    grid_points: np.ndarray | None = field(default=None, repr=False)
+    pinhole_error_px: float = 0.0
 
     @property
     def n_points(self) -> int:
@@ -96,14 +111,26 @@ class Correspondences:
 
 
 @numba.njit(cache=True, nogil=True)
-def _organized_samples(xyz, stride, step, border_width):
+def _count_valid(xyz):
+    """Pixels of an organized scan with a finite depth."""
+    n = 0
+    for r in range(xyz.shape[0]):
+        for c in range(xyz.shape[1]):
+            if np.isfinite(xyz[r, c, 2]):
+                n += 1
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _organized_samples(xyz, stride, step, border_width, lo, hi):
     """Kept pixels of an organized scan with their normals and border flags.
 
-    Every ``stride``-th valid pixel is kept; its normal is the cross product of
-    the central differences ``step`` pixels apart (oriented towards the camera);
-    it is border when an invalid pixel or the image edge lies within
-    ``border_width`` pixels, when a difference is missing, or at a depth
-    discontinuity (a difference over 4 times the typical one).
+    Every ``stride``-th valid pixel inside the box [lo, hi] is kept; its normal
+    is the cross product of the central differences ``step`` pixels apart
+    (oriented towards the camera); it is border when an invalid pixel or the
+    image edge lies within ``border_width`` pixels, when a difference is
+    missing, or at a depth discontinuity (a difference over 4 times the
+    typical one).
     """
     h, w = xyz.shape[0], xyz.shape[1]
     n_max = ((h + stride - 1) // stride) * ((w + stride - 1) // stride)
@@ -116,6 +143,9 @@ def _organized_samples(xyz, stride, step, border_width):
     for r in range(0, h, stride):
         for c in range(0, w, stride):
             if not np.isfinite(xyz[r, c, 2]):
+                continue
+            if not (lo[0] <= xyz[r, c, 0] <= hi[0] and lo[1] <= xyz[r, c, 1] <= hi[1]
+                    and lo[2] <= xyz[r, c, 2] <= hi[2]):
                 continue
             rows[n] = r
             cols[n] = c
@@ -217,21 +247,27 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
     organized = arr.ndim == 3
     if not ((organized and arr.shape[2] == 3) or (arr.ndim == 2 and arr.shape[1] == 3)):
         raise ScanError(f"xyz: expected an organized (H, W, 3) scan or (N, 3) points, got shape {arr.shape}")
-    tex = None if texture is None else np.asarray(texture, dtype=np.float64)
+    tex = None if texture is None else np.asarray(texture)
     if tex is not None and tex.shape != arr.shape[:-1]:
         raise ScanError(f"texture: expected shape {arr.shape[:-1]} to match xyz, got {tex.shape}")
     if organized:
-        valid = np.isfinite(arr[..., 2])
-        n_valid = int(valid.sum())
+        n_valid = _count_valid(arr)
         if n_valid < min_points:
             raise ScanError(f"xyz: expected a scan with at least {min_points} valid points, got {n_valid}")
-        rows, cols, nrm, border, lengths = _organized_samples(np.ascontiguousarray(arr), max(1, stride), max(1, stride), border_width)
+        if roi is None:
+            lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
+        else:
+            lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in roi)
+        rows, cols, nrm, border, lengths = _organized_samples(np.ascontiguousarray(arr), max(1, stride),
+                                                              max(1, stride), border_width, lo, hi)
+        if roi is not None and len(rows) < min_points:
+            raise ScanError(f"xyz: expected at least {min_points} valid points near the face, got {len(rows)}")
         ok_len = lengths[np.isfinite(lengths)]
         typical = float(np.median(ok_len)) if ok_len.size else 1.0
         border = border | ~(lengths < 4.0 * typical)
         pts = arr[rows, cols].astype(np.float64)
         pix = np.stack([rows, cols], axis=1)
-        tx = None if tex is None else tex[rows, cols]
+        tx = None if tex is None else tex[rows, cols].astype(np.float64)
         projection, fit_err = _fit_pinhole(pts, rows, cols)
     else:
         finite = np.all(np.isfinite(arr), axis=1)
@@ -240,10 +276,10 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
         if n_valid < min_points:
             raise ScanError(f"xyz: expected a point cloud with at least {min_points} valid points, got {n_valid}")
         pix = None
-        tx = None if tex is None else tex[finite]
+        tx = None if tex is None else tex[finite].astype(np.float64)
         nrm = border = None
         projection, fit_err = None, 0.0
-    if roi is not None:
+    if roi is not None and not organized:
         lo, hi = (np.asarray(b, dtype=np.float64) for b in roi)
         inside = np.all((pts >= lo) & (pts <= hi), axis=1)
         pts = pts[inside]
@@ -260,6 +296,8 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
         hs, ws = -(-arr.shape[0] // stride), -(-arr.shape[1] // stride)
         grid = np.full((hs, ws), -1, dtype=np.int64)
         grid[pix[:, 0] // stride, pix[:, 1] // stride] = np.arange(len(pts))
+        grid_points = np.full((hs, ws, 3), np.nan)
+        grid_points[pix[:, 0] // stride, pix[:, 1] // stride] = pts
         window = 3 + int(np.ceil(fit_err / stride))
         every = max(1, len(pts) // 500)
         right = grid[pix[::every, 0] // stride, np.minimum(pix[::every, 1] // stride + 1, ws - 1)]
@@ -267,7 +305,8 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
         gap = np.linalg.norm(pts[right[ok]] - pts[::every][ok], axis=1)
         spacing = float(np.median(gap)) if gap.size else 1.0
         surface = ScanSurface(points=pts, normals=nrm, border=border, texture=tx, pixels=pix, spacing=spacing,
-                              n_valid=n_valid, grid=grid, projection=projection, stride=stride, window=window)
+                              n_valid=n_valid, grid=grid, projection=projection, stride=stride, window=window,
+                              grid_points=grid_points, pinhole_error_px=fit_err)
     else:
         tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
         nrm, border = _cloud_normals(pts, tree)
@@ -280,20 +319,82 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
 
 
 def _fit_pinhole(pts: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, float]:
-    """Pinhole (fx, fy, cx, cy) that best maps the points to their pixels, and its worst error (px)."""
+    """Pinhole (fx, fy, cx, cy) that best maps the points to their pixels, and its worst error (px).
+
+    Least squares ``col ~ fx X/Z + cx`` and ``row ~ fy Y/Z + cy`` by their 2x2 normal equations (the
+    centred form, well conditioned).
+    """
     z = pts[:, 2]
-    a = np.stack([pts[:, 0] / z, np.ones_like(z)], axis=1)
-    (fx, cx), *_ = np.linalg.lstsq(a, cols.astype(np.float64), rcond=None)
-    b = np.stack([pts[:, 1] / z, np.ones_like(z)], axis=1)
-    (fy, cy), *_ = np.linalg.lstsq(b, rows.astype(np.float64), rcond=None)
-    err = max(np.abs(a @ [fx, cx] - cols).max(), np.abs(b @ [fy, cy] - rows).max())
-    return np.array([fx, fy, cx, cy]), float(err)
+    out, err = [], 0.0
+    for ray, pixel in ((pts[:, 0] / z, cols.astype(np.float64)), (pts[:, 1] / z, rows.astype(np.float64))):
+        mu, mp = ray.mean(), pixel.mean()
+        dr = ray - mu
+        var = float((dr * dr).sum())  # (not BLAS: its threads stall on a busy machine)
+        f = float((dr * (pixel - mp)).sum()) / var if var > 0 else 0.0
+        c = mp - f * mu
+        out.append((f, c))
+        err = max(err, float(np.abs(f * ray + c - pixel).max()))
+    (fx, cx), (fy, cy) = out
+    return np.array([fx, fy, cx, cy]), err
 
 
 @numba.njit(cache=True, nogil=True)
-def _projective_nearest(query, points, grid, fx, fy, cx, cy, stride, window, max_distance):
+def _ring_bound(z, offset_px, f, cell_px, error_px):
+    """Lower bound (mm) on the distance from a query at depth ``z`` (projected ``offset_px`` from the
+    principal point) to every point whose pinhole pixel is at least ``cell_px - error_px`` pixels away
+    along one axis: the distance to the plane through the camera centre that bounds those points."""
+    d = cell_px - error_px
+    if d <= 0.0:
+        return 0.0
+    a = (abs(offset_px) + d) / f
+    return z * d / (f * np.sqrt(1.0 + a * a))
+
+
+@numba.njit(cache=True, nogil=True)
+def nearest_in_window(qx, qy, qz, grid_points, fx, fy, cx, cy, stride, window, error_px, max_d2):
+    """The kept point nearest to (qx, qy, qz) among the grid cells within ``window`` cells of its
+    pinhole projection: ``(row, col, d2)`` of its cell, ``row = -1`` when none is within ``sqrt(max_d2)``.
+
+    The cells are visited ring by ring outwards; the search stops once no farther ring can hold a
+    closer point (:func:`_ring_bound`, exact), so the answer is that of the whole window."""
+    hs, ws = grid_points.shape[0], grid_points.shape[1]
+    pc = fx * qx / qz + cx
+    pr = fy * qy / qz + cy
+    gc = int(np.floor(pc / stride + 0.5))
+    gr = int(np.floor(pr / stride + 0.5))
+    best = max_d2
+    br = -1
+    bc = -1
+    for k in range(window + 1):
+        r0, r1 = gr - k, gr + k
+        for r in range(max(r0, 0), min(r1, hs - 1) + 1):
+            edge_row = r == r0 or r == r1
+            c = max(gc - k, 0)
+            c_end = min(gc + k, ws - 1)
+            while c <= c_end:
+                dx = grid_points[r, c, 0] - qx
+                dy = grid_points[r, c, 1] - qy
+                dz = grid_points[r, c, 2] - qz
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < best:
+                    best = d2
+                    br = r
+                    bc = c
+                if edge_row or c == gc + k or k == 0:
+                    c += 1
+                else:
+                    c = gc + k  # inner rows of the ring: only its two columns
+        if k < window:
+            cell = stride * (k + 1) - 0.5 * stride
+            bound = min(_ring_bound(qz, pc - cx, fx, cell, error_px), _ring_bound(qz, pr - cy, fy, cell, error_px))
+            if best <= bound * bound:
+                break
+    return br, bc, best
+
+
+@numba.njit(cache=True, nogil=True)
+def _projective_nearest(query, grid_points, grid, fx, fy, cx, cy, stride, window, error_px, max_distance):
     n = query.shape[0]
-    hs, ws = grid.shape
     idx = np.zeros(n, np.int64)
     dist = np.full(n, np.inf)
     md2 = max_distance * max_distance
@@ -301,26 +402,34 @@ def _projective_nearest(query, points, grid, fx, fy, cx, cy, stride, window, max
         z = query[i, 2]
         if not z > 0:
             continue
-        gc = int(np.floor((fx * query[i, 0] / z + cx) / stride + 0.5))
-        gr = int(np.floor((fy * query[i, 1] / z + cy) / stride + 0.5))
-        best = md2
-        bi = -1
-        for r in range(max(gr - window, 0), min(gr + window + 1, hs)):
-            for c in range(max(gc - window, 0), min(gc + window + 1, ws)):
-                j = grid[r, c]
-                if j < 0:
-                    continue
-                dx = points[j, 0] - query[i, 0]
-                dy = points[j, 1] - query[i, 1]
-                dz = points[j, 2] - query[i, 2]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < best:
-                    best = d2
-                    bi = j
-        if bi >= 0:
-            idx[i] = bi
+        br, bc, best = nearest_in_window(query[i, 0], query[i, 1], z, grid_points, fx, fy, cx, cy, stride, window,
+                                         error_px, md2)
+        if br >= 0:
+            idx[i] = grid[br, bc]
             dist[i] = np.sqrt(best)
     return idx, dist
+
+
+def projective_nearest(surface: ScanSurface, query: np.ndarray, max_distance: float,
+                       window: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Nearest kept points of an organized scan's surface by projective search.
+
+    Parameters
+    ----------
+    surface : ScanSurface of an organized scan
+    query : (N, 3) float64, mm, camera frame, C-contiguous
+    max_distance : float, mm
+    window : int, optional, half width of the search window in grid cells (the surface's by default)
+
+    Returns
+    -------
+    index : (N,) int64 into ``surface.points`` (0 where none)
+    distance : (N,) float64, mm (inf where none within ``max_distance``)
+    """
+    fx, fy, cx, cy = surface.projection
+    win = surface.window if window is None else int(window)
+    return _projective_nearest(query, surface.grid_points, surface.grid, fx, fy, cx, cy, surface.stride, win,
+                               float(surface.pinhole_error_px), float(max_distance))
 
 
 def closest_points(surface: ScanSurface, query: np.ndarray, query_normals: np.ndarray | None = None,
@@ -347,9 +456,7 @@ def closest_points(surface: ScanSurface, query: np.ndarray, query_normals: np.nd
     """
     q = np.ascontiguousarray(query, dtype=np.float64)
     if surface.grid is not None and not exact:
-        fx, fy, cx, cy = surface.projection
-        idx, dist = _projective_nearest(q, surface.points, surface.grid, fx, fy, cx, cy, surface.stride,
-                                        surface.window, max_distance)
+        idx, dist = projective_nearest(surface, q, max_distance)
     else:
         dist, idx = surface.tree.query(q, k=1, distance_upper_bound=max_distance,
                                        workers=-1 if len(q) > 6000 else 1)

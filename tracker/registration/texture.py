@@ -29,7 +29,7 @@ import cv2
 import numba
 import numpy as np
 
-from tracker.registration.surface import ScanSurface, _projective_nearest
+from tracker.registration.surface import ScanSurface, projective_nearest
 
 __all__ = ["TexturePyramid", "TextureSamples", "TextureTerm", "VertexPixels", "texture_pyramid", "sample_texture",
            "vertex_pixels"]
@@ -235,9 +235,7 @@ def vertex_pixels(surface: ScanSurface, points: np.ndarray, max_distance: float 
         raise ValueError("surface: expected an organized scan (a texture needs the pixel grid), got a point cloud")
     x = np.ascontiguousarray(points, dtype=np.float64)
     fx, fy, cx, cy = surface.projection
-    win = surface.window if window is None else int(window)
-    idx, dist = _projective_nearest(x, surface.points, surface.grid, fx, fy, cx, cy, surface.stride,
-                                    win, max_distance)
+    idx, dist = projective_nearest(surface, x, max_distance, window)
     visible = np.isfinite(dist)
     z = x[:, 2]
     col = fx * x[:, 0] / z + cx

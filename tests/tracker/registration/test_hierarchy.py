@@ -42,8 +42,11 @@ def test_head_motion_is_tracked_within_half_a_millimetre():
 
 
 @pytest.mark.parametrize("kind", ["smile", "brows_up", pytest.param("jaw_open", marks=pytest.mark.xfail(
-    strict=True, reason="jaw_open measured 0.58 mm: the mouth corner (1.6 mm) sinks into the 15 mm mouth-line "
-    "groove, where the scan has no points and the texture isn't seen")), "mixed"])
+    strict=True, reason="jaw_open measured 0.55 mm (mouth_corner_left 1.4 mm RMS, 2.5 mm at the peak): the lower lip "
+    "slides ~10 mm down against the upper lip within ~2 mm of the mouth line, up to the corners; neither the coarse "
+    "model's region weights nor the 4 mm B-spline FFD (a smooth deformation of space) can follow that shear, so the "
+    "band just below the corners is tracked 3-5 mm too high. The scan does cover the corners (80+ points within "
+    "3 mm, none on the border)")), "mixed"])
 def test_expression_markers_within_half_a_millimetre(kind):
     seq = make_sequence(kind, 12, rng=12, period_frames=24)
     tracker, frames = _track(seq)
@@ -150,9 +153,12 @@ def test_a_large_hole_is_tracked_or_flagged_never_silently_wrong():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured (like for like, frames 16-59 vs 256-299): mouth_corner_left "
-                   "+0.29 mm (its mean error per period 2.21, 2.48, 2.39, 2.52, 2.29 mm: it swings +-0.3 mm between "
-                   "identical periods, no trend; 2-5 mm at the expression peaks), "
-                   "mouth_corner_right +0.05, all others within +-0.03 mm")
+                   "+0.30 mm, mouth_corner_right +0.05, all others within +-0.03 mm. Not accumulated state (the "
+                   "rest shape is fixed after the first frame, the carried local correction decays by 0.9 a frame): "
+                   "a tracker with only frames 0-15 behind it, on the same scans 256-299, gives 1.89 mm there "
+                   "against 2.51 mm after 256 frames and 2.21 mm on frames 16-59 (other scan noise). The corner's "
+                   "fit, 2-5 mm off at the peaks (the jaw_open lip shear, see jaw_open above), is path- and "
+                   "noise-dependent: its mean over the comparable periods is 2.21, 2.65, 2.51 mm, no trend")
 def test_no_marker_error_growth_over_300_frames():
     # Like for like: the expression repeats every 60 frames and the head path (+-10 degrees, +-20 mm) every
     # 120, so frames t and t + 240 show the same face in the same pose; only drift can make a marker's error

@@ -50,3 +50,13 @@ def test_icp_recovers_a_known_rigid_motion_despite_outliers_and_holes():
     assert np.linalg.norm(res.translation - t_true) < 0.1
     assert res.converged
     assert res.rms < 0.3
+
+
+def test_the_trimming_quantile_is_numpy_s_linear_quantile():
+    from tracker.registration.rigid import _quantile
+
+    rng = np.random.default_rng(8)
+    for n in (1, 2, 3, 10, 1047):
+        values = rng.exponential(size=n)
+        for q in (0.0, 0.5, 0.85, 0.999, 1.0):
+            assert _quantile(values, q) == pytest.approx(float(np.quantile(values, q)), rel=1e-12, abs=0)
