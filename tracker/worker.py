@@ -76,24 +76,6 @@ def _load_resume(path) -> dict | None:
         return {k: np.array(z[k], dtype=np.float64) for k in ("parameters", "rotation", "translation", "fine_vertices")}
 
 
-def _resume(tracker, state: dict) -> None:
-    """Carry on from the last frame the previous worker tracked (its model, pose and mesh).
-
-    The tracker is initialized on the session's first scan first (that builds the subject's rest
-    shape, the same as before); then its per-frame state is set to the last good frame's, so the
-    next scan is tracked from there rather than from the first frame's pose.
-    """
-    st = tracker._state
-    if state["parameters"].shape != st.q.shape or state["fine_vertices"].shape != st.fine.shape:
-        raise ValueError(f"resume: expected parameters {st.q.shape} and fine_vertices {st.fine.shape}, got "
-                         f"{state['parameters'].shape} and {state['fine_vertices'].shape}")
-    st.q = state["parameters"].copy()
-    st.rotation = state["rotation"].copy()
-    st.translation = state["translation"].copy()
-    st.fine = state["fine_vertices"].copy()
-    st.offset = None
-
-
 def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0.5, generation: int = 0,
                idle_timeout_s: float | None = None, delay_s: float = 0.0, parent_pid: int | None = None,
                resume: str | None = None) -> int:
@@ -154,7 +136,8 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
                         tracker = Tracker()
                         frame = tracker.initialize(xyz, landmarks, texture)
                         if resume_state is not None:
-                            _resume(tracker, resume_state)
+                            tracker.resume(*(resume_state[k] for k in (
+                                "parameters", "rotation", "translation", "fine_vertices")))
                     elif tracker is None:
                         message = "not initialized: no scan with landmarks came first"
                     else:

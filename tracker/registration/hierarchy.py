@@ -430,6 +430,37 @@ class Tracker:
         return ((rms > cfg.failure_factor * med and rms > med + cfg.failure_excess_mm)
                 or inliers < cfg.failure_inlier_ratio * med_in)
 
+    def resume(self, parameters: np.ndarray, rotation: np.ndarray, translation: np.ndarray,
+               fine_vertices: np.ndarray) -> None:
+        """Carry on from a frame tracked elsewhere (a previous tracking process): its model, pose and mesh.
+
+        The tracker must be initialized on the session's first scan (that builds the subject's rest
+        shape); the next :meth:`track` then starts from the given frame rather than from the last
+        one this tracker saw. The failure history and the texture correction start afresh.
+
+        Parameters
+        ----------
+        parameters : (P,) the global model's parameters
+        rotation : (3, 3), translation : (3,) mm, the rigid pose (model -> camera)
+        fine_vertices : (Nf, 3) mm, camera frame, the fine mesh
+        """
+        if self._state is None:
+            raise RuntimeError("resume: initialize() the tracker on the session's first scan first")
+        st = self._state
+        q = np.array(parameters, dtype=np.float64)
+        r = np.array(rotation, dtype=np.float64)
+        t = np.array(translation, dtype=np.float64).reshape(-1)
+        fine = np.array(fine_vertices, dtype=np.float64)
+        if q.shape != st.q.shape or r.shape != (3, 3) or t.shape != (3,) or fine.shape != st.fine.shape:
+            raise ValueError(f"resume: expected parameters {st.q.shape}, rotation (3, 3), translation (3,) and "
+                             f"fine_vertices {st.fine.shape}, got {q.shape}, {r.shape}, {t.shape} and {fine.shape}")
+        if not (np.isfinite(q).all() and np.isfinite(r).all() and np.isfinite(t).all() and np.isfinite(fine).all()):
+            raise ValueError("resume: the frame to resume from has non-finite values (a failed frame?)")
+        st.q, st.rotation, st.translation, st.fine = q, r, t, fine
+        st.offset = None
+        st.history.clear()
+        st.inliers.clear()
+
     def track(self, xyz, texture=None, stages: Sequence[str] = ("rigid", "global", "local")) -> FrameResult:
         """Track one scan (the frame after the previous call).
 

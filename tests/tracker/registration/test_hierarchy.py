@@ -173,3 +173,25 @@ def test_no_marker_error_growth_over_300_frames():
     last = np.nanmean(err.error[256:300], axis=0)
     growth = dict(zip(err.names, np.round(last - first, 3).tolist()))
     assert np.all(last - first < 0.1), growth
+
+
+def test_resume_carries_on_from_a_frame_tracked_elsewhere():
+    """A second tracker (a restarted worker), initialized on the first scan and resumed from the
+    first tracker's frame 2, tracks frame 3 as the first one does (no texture: nothing else is carried)."""
+    seq = make_sequence("smile", 4, rng=3)
+    scans = [seq.scan(t) for t in range(4)]
+    a, b = Tracker(), Tracker()
+    landmarks = seq.landmarks(0)
+    a.initialize(scans[0].xyz, landmarks)
+    b.initialize(scans[0].xyz, landmarks)
+    for t in (1, 2):
+        r = a.track(scans[t].xyz)
+    with pytest.raises(ValueError, match="fine_vertices"):
+        b.resume(r.parameters, r.rotation, r.translation, r.fine_vertices[:10])
+    b.resume(r.parameters, r.rotation, r.translation, r.fine_vertices)
+    ra, rb = a.track(scans[3].xyz), b.track(scans[3].xyz)
+    assert not ra.failed and not rb.failed
+    # the same state, the same result (tracking frame 3 from frame 0's state instead differs by 0.14 mm)
+    np.testing.assert_allclose(rb.fine_vertices, ra.fine_vertices, atol=1e-4)
+    with pytest.raises(RuntimeError, match="initialize"):
+        Tracker().resume(r.parameters, r.rotation, r.translation, r.fine_vertices)
