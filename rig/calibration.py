@@ -26,6 +26,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Callable
 
 import cv2
 import numpy as np
@@ -266,8 +267,13 @@ def load_calibration(path: str | Path) -> Calibration:
         raise CalibrationError(f"calibration file {path}: {exc}") from exc
 
 
-def save_calibration(calibration: Calibration, path: str | Path) -> None:
-    """Write ``calibration`` as OpenCV FileStorage YAML (shared/DESIGN.md)."""
+def save_calibration(calibration: Calibration, path: str | Path,
+                     extra: Callable[[cv2.FileStorage], None] | None = None) -> None:
+    """Write ``calibration`` as OpenCV FileStorage YAML (shared/DESIGN.md).
+
+    ``extra(fs)``, when given, writes more keys into the same document (a calibration report, say)
+    after the calibration's own; :func:`load_calibration` ignores keys it doesn't know.
+    """
     path = Path(path)
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
     if not fs.isOpened():
@@ -289,6 +295,8 @@ def save_calibration(calibration: Calibration, path: str | Path) -> None:
             fs.write("phase_lut_shifts", c.phase_lut_shifts.reshape(1, -1))
         if c.projector_gamma is not None:
             fs.write("projector_gamma", float(c.projector_gamma))
+        if extra is not None:
+            extra(fs)
     finally:
         fs.release()
 

@@ -46,7 +46,7 @@ from rig.calibrate.capture import (CalibrationPatterns, PoseCapture, PoseMeasure
                                    measure_pose)
 from rig.calibrate.refine import fronto_parallel_corners
 from rig.calibrate.target import ChArUcoTarget
-from rig.calibration import Calibration, CalibrationError
+from rig.calibration import Calibration, CalibrationError, save_calibration
 
 __all__ = ["PoseReport", "CalibrationResult", "calibrate", "calibrate_captures", "save_result", "MIN_POSES"]
 
@@ -295,21 +295,7 @@ def save_result(result: CalibrationResult, path: str | Path, report: str | Path 
     the report as JSON (``report``)."""
     if not isinstance(result, CalibrationResult):
         raise CalibrationError(f"result: expected a CalibrationResult, got {type(result).__name__}")
-    path = Path(path)
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
-    if not fs.isOpened():
-        raise CalibrationError(f"calibration file {path}: can't be written")
-    try:
-        c = result.calibration
-        # the layout of rig.calibration.save_calibration, in one document with the report
-        fs.write("camera_matrix", c.camera_matrix)
-        fs.write("camera_distortion", c.camera_distortion.reshape(1, 5))
-        fs.write("camera_size", np.array([c.camera_size], dtype=np.int32))
-        fs.write("projector_matrix", c.projector_matrix)
-        fs.write("projector_distortion", c.projector_distortion.reshape(1, 5))
-        fs.write("projector_size", np.array([c.projector_size], dtype=np.int32))
-        fs.write("R", c.R)
-        fs.write("T", c.T.reshape(3, 1))
+    def write_report(fs: cv2.FileStorage) -> None:
         fs.write("camera_rms_px", result.camera_rms_px)
         fs.write("projector_rms_px", result.projector_rms_px)
         fs.write("stereo_rms_px", result.stereo_rms_px)
@@ -324,7 +310,7 @@ def save_result(result: CalibrationResult, path: str | Path, report: str | Path 
             fs.write("projector_rms_px", -1.0 if math.isnan(p.projector_rms_px) else p.projector_rms_px)
             fs.endWriteStruct()
         fs.endWriteStruct()
-    finally:
-        fs.release()
+
+    save_calibration(result.calibration, path, extra=write_report)
     if report is not None:
         Path(report).write_text(json.dumps(result.as_dict(), indent=2) + "\n")
