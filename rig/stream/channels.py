@@ -357,13 +357,8 @@ class PreviewSubscriber(_Owned):
         self.stats = {"received": 0, "dropped": 0, "malformed": 0}
 
     def recv(self, timeout_s: float = 0.0) -> Message | None:
-        if not self.socket.poll(max(0, int(timeout_s * 1000)), zmq.POLLIN):
-            return None
-        frames = self.socket.recv_multipart(copy=False)
-        try:
-            msg = decode(frames)
-        except WireError:
-            self.stats["malformed"] += 1
+        msg = _receive(self.socket, self.stats, timeout_s)
+        if msg is None:
             return None
         if msg.kind != "preview":
             self.stats["malformed"] += 1
@@ -375,6 +370,19 @@ class PreviewSubscriber(_Owned):
         self._last = msg.seq
         self.stats["received"] += 1
         return msg
+
+
+def _receive(socket: zmq.Socket, stats: dict, timeout_s: float) -> Message | None:
+    """The next message on ``socket`` within ``timeout_s``; None when none came, or when it wasn't in the
+    wire format (dropped, counted in ``stats["malformed"]``)."""
+    if not socket.poll(max(0, int(timeout_s * 1000)), zmq.POLLIN):
+        return None
+    frames = socket.recv_multipart(copy=False)
+    try:
+        return decode(frames)
+    except WireError:
+        stats["malformed"] += 1
+        return None
 
 
 class EventSender(_Owned):
@@ -416,15 +424,9 @@ class EventReceiver(_Owned):
 
     def recv(self, timeout_s: float = 0.0) -> Message | None:
         """The next message (None after ``timeout_s``, or when one was malformed: dropped and counted)."""
-        if not self.socket.poll(max(0, int(timeout_s * 1000)), zmq.POLLIN):
-            return None
-        frames = self.socket.recv_multipart(copy=False)
-        try:
-            msg = decode(frames)
-        except WireError:
-            self.stats["malformed"] += 1
-            return None
-        self.stats["received"] += 1
+        msg = _receive(self.socket, self.stats, timeout_s)
+        if msg is not None:
+            self.stats["received"] += 1
         return msg
 
 
