@@ -7,6 +7,7 @@
   (projector shadows and enclosed islands)
 - :mod:`rig.decode.geometric`: absolute phase without a marker, from a known depth range
   (the geometric constraint of An, Hyun & Zhang 2016)
+- :mod:`rig.decode.temporal`: marker-less sequences: fringe orders carried from frame to frame
 - :mod:`rig.decode.lut`: the phase-error look-up table and the projector's gamma (Zhang & Yau 2007)
 - :mod:`rig.decode.triangulate`: camera rays against the projector's surfaces of equal phase
 - :mod:`rig.decode.decoder`: :class:`Decoder`, all of it for one calibrated rig
@@ -19,6 +20,7 @@ from rig.decode.fringe import FringeAnalysis, analyze_fringes
 from rig.decode.geometric import DepthSlab, GeometricConstraint, depth_slab, geometric_constraint
 from rig.decode.lut import PhaseErrorCalibration, PhaseErrorTable, calibrate_phase_error
 from rig.decode.marker import MarkerResult
+from rig.decode.temporal import SequenceDecoder, TrackReport
 from rig.decode.triangulate import PhaseToDepth, phase_to_depth_table, triangulate
 from rig.decode.unwrap import UnwrapResult, UnwrapSettings, unwrap_phase
 
@@ -34,6 +36,8 @@ __all__ = [
     "UnwrapSettings",
     "unwrap_phase",
     "MarkerResult",
+    "SequenceDecoder",
+    "TrackReport",
     "AnchorSettings",
     "DepthSlab",
     "depth_slab",

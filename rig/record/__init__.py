@@ -11,6 +11,8 @@ from rig.record.recording import (
     calibration_text,
     clear_write_flag,
 )
+from rig.record.importers import import_bsc_hand, import_image_folder
+from rig.record.replay import replay_frames
 
 __all__ = [
     "FORMAT",
@@ -22,4 +24,7 @@ __all__ = [
     "calibration_text",
     "calibration_from_text",
     "clear_write_flag",
+    "replay_frames",
+    "import_image_folder",
+    "import_bsc_hand",
 ]
