@@ -133,12 +133,14 @@ def test_capture_loop_records_and_decodes_a_face_through_the_dlpc350_and_the_emu
     patterns = fringe_patterns(spec)
     sim = SimulatedRig(face_scene(), rng=3)
     rendered = sim.capture_set(patterns).images
+    folder = tmp_path / "emulator"  # only the images: the emulator replays every file of its folder
+    folder.mkdir()
     for k, im in enumerate(rendered):
-        assert cv2.imwrite(str(tmp_path / f"{k:02d}.png"), im)
+        assert cv2.imwrite(str(folder / f"{k:02d}.png"), im)
     device = EmulatedDLPC350(flash={0: pack_dlpc350(patterns)})
     projector = DLPC350Projector(FakeHidTransport(device), trigger_in=lambda: device.trigger_in(),
                                  sleep=lambda s: None)
-    camera = BaslerCamera(emulator_present, device_class=EMU, emulator_images=tmp_path, size=SIZE)
+    camera = BaslerCamera(emulator_present, device_class=EMU, emulator_images=folder, size=SIZE)
     loop = CaptureLoop(projector, camera, patterns,
                        PatternSequence(trigger_mode=TriggerMode.software),
                        CameraSettings(exposure_us=8000, trigger_mode=TriggerMode.software), spec)
