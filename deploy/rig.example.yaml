@@ -5,6 +5,10 @@
 projector:
   backend: dlpc350            # simulated | dlpc350 | display
   serial: null                # USB serial of the LightCrafter 4500 when there are several (`rig devices`)
+  transport: usb              # usb: the projector over USB HID (hidapi)
+                              # emulated: no projector (dry runs): the fake HID transport and an emulated
+                              #   DLPC350 holding the patterns in flash; with no timer and no cable, each
+                              #   camera frame pulses TRIG_IN_1, then triggers the camera (software trigger)
   source: flash               # flash: the packed frame is stored in the projector's flash (TI GUI)
                               # video: the host shows it on the projector's HDMI input (needs framebuffer)
   flash_images: [0]           # flash image index of each frame of three 8-bit patterns (G, R, B planes)
@@ -20,6 +24,12 @@ camera:
   backend: basler             # simulated | genicam | basler | uvc
   serial: null                # camera serial number; null takes the first camera found
   gentl_producer: null        # genicam backend: the maker's GenTL producer, e.g. /opt/pylon/lib/gentlproducer/gtl/ProducerU3V.cti
+  device_class: null          # basler: one pylon transport layer, BaslerUsb | BaslerGigE | BaslerCamEmu (pylon's
+                              #   camera emulator, dry runs with projector.transport: emulated); null asks them
+                              #   all (GigE enumeration broadcasts a discovery packet on every interface)
+  emulator_images: null       # BaslerCamEmu: a folder of camera images it replays in name order (fringe sets,
+                              #   pattern 0, 1, 2, 0, ...), each of camera.size
+  size: null                  # [width, height] to set on the camera; it must be the calibration's camera size
   exposure_us: 8000           # at most projector.exposure_us, or the camera sees the next pattern
   gain: 1.0                   # factor; set on the camera in dB
   pixel_format: Mono8
@@ -37,3 +47,8 @@ trigger:
 
 patterns: null                # pattern specification (JSON/YAML); null = the built-in three-step set
 calibration: /etc/facetrack/calibration.yaml
+
+# A dry run of the service without any hardware (`rig serve --rig-config dry-run.yaml`; HARDWARE_TEST_PLAN.md, 0):
+#   projector: {backend: dlpc350, transport: emulated}
+#   camera: {backend: basler, device_class: BaslerCamEmu, emulator_images: frames, size: [640, 480]}
+#   calibration: calibration.yaml

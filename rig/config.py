@@ -27,6 +27,7 @@ __all__ = [
     "RigConfigError",
     "ProjectorBackend",
     "CameraBackend",
+    "ProjectorTransport",
     "PatternSourceName",
     "TriggerWiring",
     "ProjectorConfig",
@@ -52,6 +53,11 @@ class CameraBackend(str, enum.Enum):
     genicam = "genicam"  #: any GenICam camera through harvesters and a GenTL producer
     basler = "basler"  #: a Basler camera through pypylon
     uvc = "uvc"  #: a UVC webcam through OpenCV (no trigger input: software sync only)
+
+
+class ProjectorTransport(str, enum.Enum):
+    usb = "usb"  #: the LightCrafter on USB HID (hidapi)
+    emulated = "emulated"  #: no hardware: the fake HID transport with the emulated DLPC350 behind it (dry runs, tests)
 
 
 class PatternSourceName(str, enum.Enum):
@@ -88,6 +94,11 @@ class ProjectorConfig(BaseModel):
 
     backend: ProjectorBackend = ProjectorBackend.simulated
     serial: str | None = Field(None, description="USB serial number of the projector (several on one machine)")
+    transport: ProjectorTransport = Field(ProjectorTransport.usb, description=(
+        "dlpc350: usb (the LightCrafter over hidapi) or emulated (no projector: the fake HID transport and the "
+        "emulated DLPC350, which shows the patterns from the built-in flash of the pattern specification; its "
+        "timer and trigger cable are emulated in software: each camera frame pulses TRIG_IN_1, then triggers "
+        "the camera)"))
     source: PatternSourceName = Field(PatternSourceName.flash, description=(
         "flash: the packed frame is stored in the projector's flash; video: the host shows it on the video port"))
     flash_images: list[Annotated[int, Field(ge=0, le=255)]] = Field(
@@ -116,6 +127,13 @@ class ProjectorConfig(BaseModel):
         if self.backend is ProjectorBackend.dlpc350 and self.exposure_us < minimum:
             raise ValueError(f"projector.exposure_us: the DLPC350 shows {self.bit_depth}-bit patterns for at least "
                              f"{minimum} µs, got {self.exposure_us}")
+        if self.transport is ProjectorTransport.emulated:
+            if self.backend is not ProjectorBackend.dlpc350:
+                raise ValueError(f"projector.transport: emulated is the DLPC350's fake HID transport; expected "
+                                 f"backend dlpc350, got {self.backend.value}")
+            if self.source is not PatternSourceName.flash:
+                raise ValueError("projector.source: the emulated DLPC350 shows the patterns from its flash; "
+                                 f"expected flash, got {self.source.value}")
         needs_fb = self.backend is ProjectorBackend.display or (
             self.backend is ProjectorBackend.dlpc350 and self.source is PatternSourceName.video)
         if needs_fb and self.framebuffer is None:
@@ -133,11 +151,28 @@ class CameraConfig(BaseModel):
     serial: str | None = Field(None, description="serial number of the camera (genicam, basler)")
     gentl_producer: Path | None = Field(None, description="GenTL producer (.cti file) for the genicam backend")
     device: int | str = Field(0, description="uvc: the /dev/videoN index or path")
+    device_class: Literal["BaslerUsb", "BaslerGigE", "BaslerCamEmu"] | None = Field(None, description=(
+        "basler: look on this pylon transport layer only (BaslerCamEmu: pylon's camera emulator, for dry runs); "
+        "null asks them all (GigE enumeration broadcasts a discovery packet on every interface)"))
+    emulator_images: Path | None = Field(None, description=(
+        "BaslerCamEmu: a folder of images the emulator replays in name order (their size must be camera.size)"))
+    size: tuple[Annotated[int, Field(gt=0)], Annotated[int, Field(gt=0)]] | None = Field(
+        None, description="(width, height) to set on the camera, pixels; null: the camera's own")
     exposure_us: Annotated[float, Field(gt=0.0, le=10_000_000.0, description="exposure time, µs")] = 8000.0
     gain: Annotated[float, Field(ge=0.1, le=64.0, description="gain factor (1 = unity)")] = 1.0
     pixel_format: Literal["Mono8", "Mono10", "Mono12", "Mono16"] = Field(
         "Mono8", description="SFNC PixelFormat; deeper formats are shifted to 8 bits")
     frame_timeout_s: Annotated[float, Field(gt=0, le=60)] = 1.0
+
+    @model_validator(mode="after")
+    def _check(self) -> "CameraConfig":
+        if self.device_class is not None and self.backend is not CameraBackend.basler:
+            raise ValueError(f"camera.device_class: a pylon transport layer, for the basler backend only; got "
+                             f"backend {self.backend.value}")
+        if self.emulator_images is not None and self.device_class != "BaslerCamEmu":
+            raise ValueError(f"camera.emulator_images: only pylon's camera emulator replays images; expected "
+                             f"device_class BaslerCamEmu, got {self.device_class}")
+        return self
 
 
 class RigConfig(BaseModel):
@@ -167,6 +202,11 @@ class RigConfig(BaseModel):
         if p.backend is ProjectorBackend.display and t.mode != "software":
             raise ValueError("trigger.mode: a projector driven as a display has no trigger output; expected software, "
                              "got hardware")
+        emulated = p.transport is ProjectorTransport.emulated
+        if c.device_class == "BaslerCamEmu" and not emulated:
+            raise ValueError("camera.device_class: pylon's camera emulator has no trigger input, it only follows "
+                             "the emulated projector; expected projector.transport emulated, got "
+                             f"{p.transport.value}")
         if c.backend is CameraBackend.genicam and c.gentl_producer is None:
             raise ValueError("camera.gentl_producer: the genicam backend needs the camera maker's GenTL producer "
                              "(.cti file); got none")
@@ -177,15 +217,20 @@ class RigConfig(BaseModel):
 
     # -- what the devices take
 
+    @property
+    def software_triggered(self) -> bool:
+        """Both devices triggered by the host: software sync, or the emulated projector (no timer, no cable)."""
+        return self.trigger.mode == "software" or self.projector.transport is ProjectorTransport.emulated
+
     def pattern_sequence(self, repeat: bool = True) -> PatternSequence:
-        """The projector's sequence timing."""
-        mode = TriggerMode.software if self.trigger.mode == "software" else TriggerMode.internal
+        """The projector's sequence timing (its own timer; host-triggered in :attr:`software_triggered` rigs)."""
+        mode = TriggerMode.software if self.software_triggered else TriggerMode.internal
         return PatternSequence(exposure_us=self.projector.exposure_us, period_us=self.projector.period_us,
                                trigger_mode=mode, repeat=repeat)
 
     def camera_settings(self) -> CameraSettings:
-        """The camera's settings: its trigger follows the wiring."""
-        mode = TriggerMode.software if self.trigger.mode == "software" else TriggerMode.external
+        """The camera's settings: its trigger follows the wiring (the host's in :attr:`software_triggered` rigs)."""
+        mode = TriggerMode.software if self.software_triggered else TriggerMode.external
         return CameraSettings(exposure_us=self.camera.exposure_us, gain=self.camera.gain, trigger_mode=mode,
                               frame_period_us=self.projector.period_us)
 
@@ -196,6 +241,9 @@ class RigConfig(BaseModel):
                            ("camera.gentl_producer", self.camera.gentl_producer)):
             if path is not None and not Path(path).is_file():
                 out.append(f"{name}: no such file {path}")
+        images = self.camera.emulator_images
+        if images is not None and not Path(images).is_dir():
+            out.append(f"camera.emulator_images: no such folder {images}")
         return out
 
 
@@ -206,9 +254,12 @@ def _resolve(data: dict, base: Path) -> dict:
         if isinstance(data.get(key), str) and not Path(data[key]).is_absolute():
             data[key] = str(base / data[key])
     cam = data.get("camera")
-    if isinstance(cam, dict) and isinstance(cam.get("gentl_producer"), str) \
-            and not Path(cam["gentl_producer"]).is_absolute():
-        data["camera"] = {**cam, "gentl_producer": str(base / cam["gentl_producer"])}
+    if isinstance(cam, dict):
+        cam = dict(cam)
+        for key in ("gentl_producer", "emulator_images"):
+            if isinstance(cam.get(key), str) and not Path(cam[key]).is_absolute():
+                cam[key] = str(base / cam[key])
+        data["camera"] = cam
     return data
 
 

@@ -2,24 +2,60 @@
 
 The rest of facetrack asks :func:`make_devices` for a :class:`RigDevices`
 and never asks which backend it got.
+
+Dry runs without hardware: ``projector.transport: emulated`` gives the
+DLPC350 driver on the fake HID transport with the emulated controller behind
+it (:class:`rig.hardware.dlpc350_emulator.EmulatedDLPC350`, its flash holding
+the configuration's patterns, TRIG_IN_1 pulsed by the host), and
+``camera.device_class: BaslerCamEmu`` pylon's camera emulator (replaying
+``camera.emulator_images``); :attr:`RigDevices.emulated_projector` is the
+emulated controller (what it showed: ``.shown``).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-from rig.config import CameraBackend, ProjectorBackend, RigConfig
+import os
+
+from rig.config import CameraBackend, ProjectorBackend, ProjectorTransport, RigConfig
 from rig.devices import Camera, Projector
 
-__all__ = ["RigDevices", "make_projector", "make_camera", "make_devices"]
+__all__ = ["RigDevices", "make_projector", "make_camera", "make_devices", "emulated_dlpc350"]
 
 
 @dataclass(frozen=True)
 class RigDevices:
-    """The rig's projector and camera (not yet connected)."""
+    """The rig's projector and camera (not yet connected).
+
+    ``emulated_projector``: the :class:`~rig.hardware.dlpc350_emulator.EmulatedDLPC350` behind the
+    projector of ``projector.transport: emulated`` (None otherwise).
+    """
 
     projector: Projector
     camera: Camera
+    emulated_projector: object = None
+
+
+def emulated_dlpc350(config: RigConfig, patterns=None):
+    """An emulated DLPC350 whose flash holds ``patterns`` at ``projector.flash_images``, three per image.
+
+    Parameters
+    ----------
+    patterns : (N, 1140, 912) uint8, N a multiple of 3 (default the fringe patterns of ``config.patterns``).
+    """
+    import numpy as np  # noqa: PLC0415
+
+    from rig.hardware.dlpc350_emulator import EmulatedDLPC350  # noqa: PLC0415
+    from rig.patterns import fringe_patterns, load_spec, pack_dlpc350  # noqa: PLC0415
+
+    patterns = fringe_patterns(load_spec(config.patterns)) if patterns is None else np.asarray(patterns)
+    images = config.projector.flash_images
+    if patterns.ndim != 3 or len(patterns) % 3 or len(patterns) // 3 > len(images):
+        raise ValueError(f"patterns: expected (3k, H, W) with k <= {len(images)} (projector.flash_images), got "
+                         f"{patterns.shape}")
+    return EmulatedDLPC350(flash={images[k]: pack_dlpc350(patterns[3 * k:3 * k + 3])
+                                  for k in range(len(patterns) // 3)})
 
 
 def make_projector(config: RigConfig, *, transport=None, video_output=None, trigger_in=None, simulated_rig=None):
@@ -60,10 +96,14 @@ def make_camera(config: RigConfig, *, simulated_rig=None):
     if c.backend is CameraBackend.simulated:
         return _simulated(simulated_rig).camera
     if c.backend is CameraBackend.basler:
+        if c.device_class == "BaslerCamEmu":
+            # pylon lists its emulator only when this is set before its transport-layer factory is first made
+            os.environ.setdefault("PYLON_CAMEMU", "1")
         from rig.hardware.basler import BaslerCamera  # noqa: PLC0415
 
         return BaslerCamera(c.serial, pixel_format=c.pixel_format, trigger_source=t.camera_line,
-                            trigger_activation=t.activation)
+                            trigger_activation=t.activation, device_class=c.device_class,
+                            emulator_images=c.emulator_images, size=c.size)
     if c.backend is CameraBackend.genicam:
         from rig.hardware.genicam import GenICamCamera  # noqa: PLC0415
 
@@ -74,12 +114,23 @@ def make_camera(config: RigConfig, *, simulated_rig=None):
     return UVCCamera(c.device, settle_s=t.settle_ms * 1e-3)
 
 
-def make_devices(config: RigConfig, *, simulated_rig=None, **projector_options) -> RigDevices:
-    """Projector and camera of ``config``; the simulated ones share ``simulated_rig``."""
+def make_devices(config: RigConfig, *, simulated_rig=None, patterns=None, **projector_options) -> RigDevices:
+    """Projector and camera of ``config``; the simulated ones share ``simulated_rig``.
+
+    With ``projector.transport: emulated`` (and no ``transport`` option) the projector is the DLPC350 driver on
+    a :class:`~rig.hardware.dlpc350.FakeHidTransport` to an :func:`emulated_dlpc350` holding ``patterns``.
+    """
     if config.projector.backend is ProjectorBackend.simulated:
         simulated_rig = _simulated(simulated_rig)
+    emulated = None
+    if config.projector.transport is ProjectorTransport.emulated and projector_options.get("transport") is None:
+        from rig.hardware.dlpc350 import FakeHidTransport  # noqa: PLC0415
+
+        emulated = emulated_dlpc350(config, patterns)
+        projector_options = {**projector_options, "transport": FakeHidTransport(emulated, serial="emulated")}
+        projector_options.setdefault("trigger_in", emulated.trigger_in)
     return RigDevices(make_projector(config, simulated_rig=simulated_rig, **projector_options),
-                      make_camera(config, simulated_rig=simulated_rig))
+                      make_camera(config, simulated_rig=simulated_rig), emulated)
 
 
 def _simulated(rig):

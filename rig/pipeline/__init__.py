@@ -2,6 +2,7 @@
 
 - :class:`Pipeline` (:mod:`rig.pipeline.pipeline`): the session across OS processes, supervised;
 - :mod:`rig.pipeline.source`: the decoder process;
+- :mod:`rig.pipeline.hardware`: its hardware source (the devices of a rig configuration through the capture loop);
 - :mod:`rig.pipeline.results`: the results file (tracked meshes, HDF5);
 - :mod:`rig.pipeline.scene`: the simulated moving subject (a synthetic smile played in time);
 - :mod:`rig.pipeline.bench`: ``rig bench pipeline``.

@@ -108,7 +108,11 @@ class Pipeline:
 
     Parameters
     ----------
-    source : "simulated" (the simulated rig with a synthetic subject) or the path of a recording to replay
+    source : "simulated" (the simulated rig with a synthetic subject), "hardware" (the devices of ``rig_config``)
+        or the path of a recording to replay
+    rig_config : path, hardware: the rig configuration (:mod:`rig.config`; ``projector.transport: emulated`` and
+        ``camera.device_class: BaslerCamEmu`` for dry runs). Tracking needs ``landmarks`` unless its backends are
+        the simulated ones; without landmarks record with ``track=False``.
     n_sets : int, live: 3D frames to capture (None: until :meth:`stop`)
     subject : dict, live: the simulated subject (:func:`rig.pipeline.scene.subject_scene`; default a smile)
     clock : "simulated" (as fast as rendering goes) or "realtime" (the projector's period)
@@ -134,7 +138,7 @@ class Pipeline:
                  mode: str = "set", realtime: bool = False, speed: float = 1.0, seed: int = 0, heartbeat_s: float = 0.5,
                  heartbeat_timeout_s: float = 5.0, worker_start_timeout_s: float = 60.0, max_restarts: int = 5,
                  window: int = 2, worker_delay_s: float = 0.0, preview_every: int = 1, drain: bool = True,
-                 track: bool = True):
+                 track: bool = True, rig_config=None):
         if mode not in ("set", "sliding"):
             raise PipelineError(f"mode: expected 'set' or 'sliding', got {mode!r}")
         if clock not in ("simulated", "realtime"):
@@ -145,9 +149,16 @@ class Pipeline:
             raise PipelineError(f"n_sets: expected an int >= 1 or None, got {n_sets!r}")
         if not (landmarks == "scene" or isinstance(landmarks, Mapping)):
             raise PipelineError(f"landmarks: expected a mapping iBUG number -> [x, y, z] or 'scene', got {landmarks!r}")
+        if rig_config is not None and source != "hardware":
+            raise PipelineError(f"rig_config: only the 'hardware' source takes a rig configuration, source is "
+                                f"{source!r}")
         if source == "simulated":
             self.source_mode = "live"
             replay_path = None
+        elif source == "hardware":
+            self.source_mode = "hardware"
+            replay_path = None
+            rig_config = self._check_rig_config(rig_config, landmarks, track)
         else:
             replay_path = Path(source)
             if not replay_path.is_file():
@@ -157,7 +168,8 @@ class Pipeline:
             if p is not None and not Path(p).parent.is_dir():
                 raise PipelineError(f"{name}: the folder {Path(p).parent} does not exist")
         if not track and (self.source_mode == "replay" or recording_path is None):
-            raise PipelineError("track: False records without tracking: it needs the live source and a recording_path")
+            raise PipelineError("track: False records without tracking: it needs a live source (simulated or "
+                                "hardware) and a recording_path")
         if recording_path is not None and self.source_mode == "replay":
             raise PipelineError("recording_path: a replay doesn't record again (the recording is its source)")
         self.recording_path = None if recording_path is None else str(recording_path)
@@ -165,6 +177,7 @@ class Pipeline:
         lm = landmarks if landmarks == "scene" else {str(k): [float(c) for c in v] for k, v in landmarks.items()}
         self._config = dict(mode=self.source_mode, subject=dict(subject or {}), n_sets=n_sets, clock=clock, seed=int(seed),
                             recording_path=self.recording_path, replay_path=None if replay_path is None else str(replay_path),
+                            rig_config=rig_config,
                             realtime=bool(realtime), speed=float(speed), assembler_mode=mode, landmarks=lm, preview_every=int(preview_every),
                             heartbeat_s=float(heartbeat_s), drain=bool(drain), track=bool(track))
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
@@ -203,6 +216,23 @@ class Pipeline:
         self._t_end: float | None = None
         self._first_result: float | None = None
         self._done: dict | None = None
+
+    @staticmethod
+    def _check_rig_config(rig_config, landmarks, track: bool) -> str:
+        """The rig configuration's path, checked here so that a bad one fails at once, naming the field."""
+        from rig.config import CameraBackend, RigConfigError, load_rig_config
+
+        if rig_config is None:
+            raise PipelineError("rig_config: the 'hardware' source needs a rig configuration file, got none")
+        try:
+            config = load_rig_config(rig_config)
+        except RigConfigError as exc:
+            raise PipelineError(str(exc)) from exc
+        if track and landmarks == "scene" and config.camera.backend is not CameraBackend.simulated:
+            raise PipelineError("landmarks: tracking from the rig needs the first frame's landmarks (iBUG number -> "
+                                "[x, y, z] mm); 'scene' is the simulated subject's truth. Give them, or record "
+                                "without tracking (track=False)")
+        return str(Path(rig_config).resolve())
 
     # ---------------------------------------------------------------------------------------- public
     @property
@@ -335,6 +365,8 @@ class Pipeline:
                            "stats": w},
                 "recording_path": self.recording_path,
                 "results_path": self.results_path,
+                # hardware source, after the capture: device figures (rig.pipeline.hardware.HardwareRig.report)
+                "hardware": s.get("hardware"),
             }
 
     # ---------------------------------------------------------------------------------------- internals
@@ -458,12 +490,16 @@ class Pipeline:
                 if now - last_status > 0.5:
                     last_status = now
                     self._emit(Event("status", self.status()))
-            # the decoder is done and has told the worker to stop
-            if self._worker is not None:
-                try:
-                    self._worker.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    self._kill_worker()
+            # The decoder is done and has told the worker to stop. The worker's last results come on
+            # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
+            # until the worker has exited and nothing more is queued.
+            deadline = time.monotonic() + 15.0
+            while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
+                self._read_results(events, writer, timeout_s=0.1)
+            if self._worker is not None and self._worker.poll() is None:
+                self._kill_worker()
+            while self._read_results(events, writer, timeout_s=0.2):
+                pass
             try:
                 self._source_proc.wait(timeout=15)
             except subprocess.TimeoutExpired:
@@ -495,6 +531,15 @@ class Pipeline:
             if self._tmp is not None:
                 self._tmp.cleanup()
             self._emit(Event("status", self.status()))
+
+    def _read_results(self, events, writer, timeout_s: float) -> int:
+        """Handle the results queued on ``events`` (after the decoder's "done"); returns how many came."""
+        n = 0
+        while (msg := events.recv(timeout_s if n == 0 else 0.0)) is not None or events.socket.poll(0):
+            if msg is not None and msg.kind == "result":
+                self._on_result(msg, writer)
+                n += 1
+        return n
 
     def _check_processes(self, scans_endpoint, events_endpoint) -> None:
         if self._source_proc is not None and self._source_proc.poll() is not None:

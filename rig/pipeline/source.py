@@ -4,7 +4,8 @@ One OS process (started by :class:`rig.pipeline.Pipeline` with the ``spawn``
 method) runs:
 
 * a **capture thread**: reads camera frames (the simulated rig through its
-  device interface, or a recording's frames), writes each one to the
+  device interface, the devices of a rig configuration (:mod:`rig.pipeline.hardware`),
+  or a recording's frames), writes each one to the
   :class:`Recorder` first (live sessions with a recording path), then puts
   it on the backlog. Nothing downstream can block it, so a slow tracker never
   costs the recording a frame. Only when the backlog holds ``max_backlog``
@@ -46,13 +47,14 @@ class SourceConfig:
     ----------
     events : str, the service's event endpoint
     preview : str, the service's preview endpoint
-    mode : "live" (the simulated rig) or "replay" (a recording)
+    mode : "live" (the simulated rig), "hardware" (the devices of ``rig_config``) or "replay" (a recording)
     subject : dict, live: the simulated subject (:func:`rig.pipeline.scene.subject_scene`)
     n_sets : int, live: 3D frames to capture (None: until stopped)
     clock : "simulated" (as fast as rendering goes) or "realtime" (paced at the projector's period)
     seed : int, the simulated sensor's noise
     recording_path : str or None, live: record the raw frames here
     replay_path : str, replay: the recording
+    rig_config : str, hardware: the rig configuration (:mod:`rig.config`)
     realtime : bool, replay at the recorded timing (else as fast as possible)
     speed : float, replay speed of the realtime mode (2: twice as fast)
     assembler_mode : "set" or "sliding"
@@ -75,6 +77,7 @@ class SourceConfig:
     seed: int = 0
     recording_path: str | None = None
     replay_path: str | None = None
+    rig_config: str | None = None
     realtime: bool = False
     speed: float = 1.0
     assembler_mode: str = "set"
@@ -116,6 +119,12 @@ class _Capture(threading.Thread):
         except Exception as exc:  # reported to the service, not swallowed: the session fails with it
             self.error = f"capture: {type(exc).__name__}: {exc}"
         finally:
+            close = getattr(self.frames, "close", None)
+            if close is not None:  # a generator over devices stops and closes them now, not when collected
+                try:
+                    close()
+                except Exception as exc:  # the devices failed to stop: reported, the recording still closes
+                    self.error = self.error or f"capture: stopping the devices: {type(exc).__name__}: {exc}"
             if self.recorder is not None:
                 self.recorder.close()
             self.done.set()
@@ -175,6 +184,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
     beat = HeartbeatThread(context, config.events, "decoder", config.heartbeat_s, stats=lambda: stats).start()
     local_stop = threading.Event()
     capture = None
+    hardware = None
     try:
         events.send("control", {"command": "ready", "scans": server.endpoint, "pid": os.getpid()})
         from rig.decode import Decoder
@@ -205,6 +215,16 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             if config.recording_path:
                 recorder = Recorder(config.recording_path, calibration, spec, settings)
             frames = _live_frames(rig, spec, config, local_stop)
+        elif config.mode == "hardware":
+            from rig.pipeline.hardware import open_rig, rig_frames
+
+            hardware = open_rig(config.rig_config, subject=config.subject, clock=config.clock, seed=config.seed)
+            calibration, spec, scene = hardware.calibration, hardware.spec, hardware.scene
+            settings = {**hardware.settings, "assembler_mode": config.assembler_mode}
+            recorder = None
+            if config.recording_path:
+                recorder = Recorder(config.recording_path, calibration, spec, settings)
+            frames = rig_frames(hardware, config.n_sets, config.assembler_mode, local_stop)
         elif config.mode == "replay":
             recording = Recording.open(config.replay_path)
             calibration, spec, settings = recording.calibration, recording.spec, dict(recording.settings)
@@ -216,12 +236,12 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             frames = (replay_frames(recording, realtime=True, speed=config.speed) if config.realtime
                       else replay_frames(recording))
         else:
-            raise ValueError(f"mode: expected 'live' or 'replay', got {config.mode!r}")
+            raise ValueError(f"mode: expected 'live', 'hardware' or 'replay', got {config.mode!r}")
         exposure_s = float(settings.get("camera_settings", {}).get("exposure_us", config.exposure_us)) * 1e-6
         decoder = Decoder(calibration, spec)
         assembler = SetAssembler(spec.n_patterns, spec.shifts, mode=config.assembler_mode)
         landmarks = None if config.landmarks == "scene" else config.landmarks
-        if landmarks is None and scene is None:
+        if landmarks is None and scene is None and config.track:
             raise ValueError("landmarks: 'scene' needs a simulated subject (live, or a recording of one); "
                              "give the first frame's landmarks")
         # capture starts once a tracking worker is there (a session starts ready to track)
@@ -331,6 +351,8 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             raise RuntimeError("the service process is gone")
         if capture.error:
             raise RuntimeError(capture.error)
+        if hardware is not None:
+            stats["hardware"] = hardware.report()
         drained = server.drain(stop=None if config.drain else stop_event)
         stats.update(unacked=server.unacked, malformed=server.stats["malformed"],
                      **{k: server.stats[k] for k in ("sent", "resent", "acked")})

@@ -34,8 +34,12 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help=f"folder of the sessions and the index (default $FACETRACK_DATA_DIR or {DEFAULT_DATA_DIR})")
     p.add_argument("--token", default=None, help="token every request must carry (default $FACETRACK_TOKEN); "
                    "required off loopback")
-    p.add_argument("--rig-config", default=None, help="rig configuration (YAML) of the hardware; default: the "
-                   "simulated rig with a synthetic smiling subject")
+    p.add_argument("--rig-config", "--config", dest="rig_config", default=None, help="rig configuration (YAML, "
+                   "deploy/rig.example.yaml) of the hardware; default: the simulated rig with a synthetic smiling "
+                   "subject (--config: the same, as deploy/systemd/facetrack-rig.service spells it)")
+    p.add_argument("--landmarks", default=None, help="first frame's landmarks (JSON: iBUG number -> [x, y, z] mm) for "
+                   "tracking from the rig of --rig-config; without them the rig records (with its preview) but "
+                   "doesn't track")
     p.add_argument("--clock", default="realtime", choices=["realtime", "simulated"],
                    help="simulated rig: 'realtime' paces it like the real one (120 camera frames/s); 'simulated' "
                    "runs as fast as rendering goes (default realtime)")
@@ -57,7 +61,8 @@ def cmd_serve(args) -> int:
         from rig.service.pipeline_controller import default_controller
 
         controller = default_controller(rig_config=None if args.rig_config is None else Path(args.rig_config),
-                                        clock=args.clock)
+                                        clock=args.clock,
+                                        landmarks=None if args.landmarks is None else Path(args.landmarks))
         app = create_app(Path(args.data_dir).expanduser(), token=token, controller=controller)
         server, sock = make_server(app, args.host, args.port, log_level=args.log_level)
     except ServiceError as exc:

@@ -5,10 +5,17 @@ One :class:`PipelineRun` per run: it builds a ``Pipeline`` from the service's
 with their subsampled point clouds, tracked meshes) to the service's
 :class:`~rig.service.controller.LiveSink`, maps ``Pipeline.status()`` to
 :class:`~rig.service.controller.RunStatus`, and ends a live run after
-``job.duration_s``. When the pipeline has finished, a run of the simulated
-subject gets its skin markers added to the results file (``/markers``,
+``job.duration_s`` of capture (counted from its first frame). When the pipeline
+has finished, a run of the simulated subject gets its skin markers added to the results file (``/markers``,
 ``/marker_truth``, attribute ``marker_names``; see :func:`add_subject_markers`),
 so the session's marker downloads hold the tracked markers and their error.
+
+With a rig configuration (``rig serve --rig-config FILE``) live runs capture from its devices
+(``Pipeline("hardware", rig_config=FILE)``; ``projector.transport: emulated`` and
+``camera.device_class: BaslerCamEmu`` make a dry run without hardware). Tracking from real devices needs the
+first frame's landmarks (``rig serve --landmarks LM.json``, the JSON of DESIGN.md: iBUG number -> [x, y, z]
+mm); without them a tracking request is refused with 409 and recording (with its live preview) still works.
+Record-only runs never start a tracking worker (``track=False``), on any rig.
 
 What the adapter expects of ``rig.pipeline`` (the contract, as of issue 4):
 
@@ -40,7 +47,7 @@ import numpy as np
 
 from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RunStatus
 
-__all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers"]
+__all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers", "load_landmarks_file"]
 
 _ENDED = ("finished", "failed")
 
@@ -111,11 +118,50 @@ def add_subject_markers(results_path: str | Path, subject: dict) -> int:
         return int(len(times))
 
 
+def load_landmarks_file(path: str | Path) -> dict[int, list[float]]:
+    """The first frame's landmarks from a JSON file: iBUG number (1..68, as a string) -> [x, y, z] mm.
+
+    Raises
+    ------
+    ValueError
+        A missing or unreadable file, or content that isn't such an object of at least 6 landmarks; the
+        message names the file and the entry.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except FileNotFoundError as exc:
+        raise ValueError(f"landmarks {path}: no such file") from exc
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"landmarks {path}: can't read it as JSON ({exc})") from exc
+    if not isinstance(data, dict):
+        raise ValueError(f"landmarks {path}: expected an object iBUG number -> [x, y, z] mm, got {type(data).__name__}")
+    out = {}
+    for key, value in data.items():
+        try:
+            number = int(key)
+        except ValueError:
+            number = None
+        if number is None or not 1 <= number <= 68:
+            raise ValueError(f"landmarks {path}: expected iBUG numbers 1..68 as keys, got {key!r}")
+        try:
+            xyz = [float(c) for c in value]
+        except (TypeError, ValueError):
+            xyz = []
+        if len(xyz) != 3 or not all(math.isfinite(c) for c in xyz):
+            raise ValueError(f"landmarks {path}: {key}: expected [x, y, z] in mm (3 finite numbers), got {value!r}")
+        out[number] = xyz
+    if len(out) < 6:
+        raise ValueError(f"landmarks {path}: expected at least 6 landmarks for the tracker's first fit, got {len(out)}")
+    return out
+
+
 class PipelineRun:
     """One run of the service on a :class:`rig.pipeline.Pipeline` (the Run protocol)."""
 
     def __init__(self, job: Job, sink: LiveSink, *, clock: str, subject: dict | None, seed: int,
-                 n_sets: int | None, options: dict):
+                 n_sets: int | None, options: dict, rig_config: Path | None = None, simulated_rig: bool = True,
+                 landmarks: dict | None = None):
         from rig.pipeline import Pipeline, PipelineError
 
         self.job = job
@@ -133,29 +179,49 @@ class PipelineRun:
             self.subject = _subject_of_recording(job.source_recording)
             kwargs = dict(results_path=job.results_path, realtime=job.realtime)
         else:
-            source = "simulated"
-            self.subject = dict(subject or {})
-            kwargs = dict(n_sets=n_sets, subject=self.subject, clock=clock, seed=seed,
+            source = "simulated" if rig_config is None else "hardware"
+            self.subject = dict(subject or {}) if simulated_rig else None
+            kwargs = dict(n_sets=n_sets, subject=dict(subject or {}), clock=clock, seed=seed,
                           recording_path=job.recording_path, results_path=job.results_path,
-                          drain=job.kind is JobKind.track)
-        landmarks = "scene" if job.landmarks is None else dict(job.landmarks)
+                          drain=job.kind is JobKind.track, track=job.kind is JobKind.track)
+            if rig_config is not None:
+                kwargs["rig_config"] = rig_config
+        # the controller's landmarks (rig serve --landmarks) are those of the person at the rig: live runs only
+        given = job.landmarks if job.landmarks is not None or job.kind is JobKind.replay else landmarks
+        landmarks = "scene" if given is None else dict(given)
+        if job.kind is JobKind.track and landmarks == "scene" and not simulated_rig:
+            raise ControllerError("tracking from the rig needs the first frame's landmarks, and none were given "
+                                  "(rig serve --landmarks LM.json: iBUG number -> [x, y, z] mm); record without "
+                                  "tracking, or replay a recording of the simulated subject")
         try:
             self.pipeline = Pipeline(source, landmarks=landmarks, mode=job.mode, **kwargs, **options)
         except (PipelineError, ValueError, TypeError) as exc:
             raise ControllerError(str(exc)) from exc
+        # a live run's duration counts from its first captured frame (the heartbeat that reports it, ~0.5 s),
+        # not from the request: starting the processes and opening the devices takes seconds
+        self._duration_s = job.duration_s if job.kind is not JobKind.replay else None
+        self._timer_lock = threading.Lock()
+        self._stopping = False
         self.pipeline.add_listener(self._on_event)
         self.pipeline.start()
-        if job.duration_s is not None and job.kind is not JobKind.replay:
-            self._timer = threading.Timer(job.duration_s, self.pipeline.stop)
-            self._timer.daemon = True
-            self._timer.start()
         self._closer = threading.Thread(target=self._close, name=f"run-{job.session}", daemon=True)
         self._closer.start()
 
     # ------------------------------------------------------------------ events (supervisor thread)
 
+    def _start_timer(self) -> None:
+        with self._timer_lock:
+            if self._duration_s is None or self._timer is not None or self._stopping:
+                return
+            self._timer = threading.Timer(self._duration_s, self.pipeline.stop)
+            self._timer.daemon = True
+            self._timer.start()
+
     def _on_event(self, event) -> None:
         data = event.data
+        if self._duration_s is not None and self._timer is None and (
+                event.kind in ("preview", "result") or (event.kind == "status" and data.get("frames_captured"))):
+            self._start_timer()
         if event.kind == "preview":
             index = int(data.get("set_index", -1))
             texture = data.get("texture")
@@ -205,8 +271,10 @@ class PipelineRun:
     # ------------------------------------------------------------------ the Run protocol
 
     def stop(self) -> None:
-        if self._timer is not None:
-            self._timer.cancel()
+        with self._timer_lock:
+            self._stopping = True
+            if self._timer is not None:
+                self._timer.cancel()
         self.pipeline.stop()
 
     def wait(self, timeout_s: float | None = None) -> bool:
@@ -262,7 +330,8 @@ class PipelineController:
     """
 
     def __init__(self, clock: str = "realtime", subject: dict | None = None, seed: int = 0,
-                 n_sets: int | None = None, **options):
+                 n_sets: int | None = None, rig_config: str | Path | None = None,
+                 landmarks: dict | None = None, **options):
         if clock not in ("realtime", "simulated"):
             raise ValueError(f"clock: expected 'realtime' or 'simulated', got {clock!r}")
         self.clock = clock
@@ -270,13 +339,27 @@ class PipelineController:
         self.seed = int(seed)
         self.n_sets = n_sets
         self.options = options
-        self.description = f"pipeline (simulated rig, {clock} clock)"
+        self.landmarks = None if landmarks is None else {int(k): [float(c) for c in v] for k, v in landmarks.items()}
+        self.rig_config = None if rig_config is None else Path(rig_config).resolve()
+        self.simulated_rig = True
+        if self.rig_config is None:
+            self.description = f"pipeline (simulated rig, {clock} clock)"
+        else:
+            from rig.config import CameraBackend, ProjectorTransport, load_rig_config
+
+            config = load_rig_config(self.rig_config)  # RigConfigError (a ValueError) naming the field
+            self.simulated_rig = config.camera.backend is CameraBackend.simulated
+            p, c = config.projector, config.camera
+            projector = p.backend.value + (" (emulated)" if p.transport is ProjectorTransport.emulated else "")
+            camera = c.backend.value + (f" ({c.device_class})" if c.device_class else "")
+            self.description = f"pipeline (rig configuration {self.rig_config}: {projector} projector, {camera} camera)"
         self._runs: list[PipelineRun] = []
         self._lock = threading.Lock()
 
     def start(self, job: Job, sink: LiveSink) -> PipelineRun:
         run = PipelineRun(job, sink, clock=self.clock, subject=self.subject, seed=self.seed, n_sets=self.n_sets,
-                          options=self.options)
+                          options=self.options, rig_config=self.rig_config, simulated_rig=self.simulated_rig,
+                          landmarks=self.landmarks)
         with self._lock:
             self._runs = [r for r in self._runs if not r.done()] + [run]
         return run
@@ -291,15 +374,29 @@ class PipelineController:
             run.wait(max(0.0, deadline - time.monotonic()))
 
 
-def default_controller(rig_config: Path | None = None, clock: str = "realtime") -> PipelineController:
-    """The controller ``rig serve`` uses: the pipeline on the simulated rig (``clock``: see PipelineController)."""
+def default_controller(rig_config: Path | None = None, clock: str = "realtime",
+                       landmarks: Path | None = None) -> PipelineController:
+    """The controller ``rig serve`` uses: the pipeline on the simulated rig, or on the devices of ``rig_config``.
+
+    Parameters
+    ----------
+    rig_config : path of a rig configuration (:mod:`rig.config`), or None for the simulated rig
+    clock : "realtime" or "simulated", the simulated rig's pace (see :class:`PipelineController`)
+    landmarks : path of the first frame's landmarks JSON, for tracking from the rig
+    """
     from rig.service.app import ServiceError
 
     try:
         from rig.pipeline import Pipeline  # noqa: F401 (the check that it imports)
     except ImportError as exc:
         raise ServiceError(f"the pipeline (rig.pipeline) can't be imported: {exc}") from exc
-    if rig_config is not None:
-        raise ServiceError(f"--rig-config {rig_config}: the pipeline drives the simulated rig only so far "
-                           "(rig.pipeline.Pipeline takes source='simulated' or a recording)")
-    return PipelineController(clock=clock)
+    lm = None
+    if landmarks is not None:
+        try:
+            lm = load_landmarks_file(landmarks)
+        except ValueError as exc:
+            raise ServiceError(f"--landmarks: {exc}") from exc
+    try:
+        return PipelineController(clock=clock, rig_config=rig_config, landmarks=lm)
+    except ValueError as exc:  # RigConfigError: the message names the file and the field
+        raise ServiceError(f"--rig-config: {exc}") from exc

@@ -390,7 +390,8 @@ class EventSender(_Owned):
 
     def __init__(self, context: zmq.Context, endpoint: str, timeout_s: float = 10.0, hwm: int = 64):
         self.socket = context.socket(zmq.PUSH)
-        self.socket.setsockopt(zmq.LINGER, 0)
+        # a worker's last result must leave before its process does (but not hold an exit up for long)
+        self.socket.setsockopt(zmq.LINGER, 2000)
         self.socket.setsockopt(zmq.SNDHWM, int(hwm))
         self.socket.setsockopt(zmq.SNDTIMEO, int(timeout_s * 1000))
         self.socket.connect(endpoint)

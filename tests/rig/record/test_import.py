@@ -118,14 +118,16 @@ def test_bsc_hand_imports_every_frame_with_its_rig(bsc_hand, bsc_recording):
         np.testing.assert_allclose(r.spec.shifts, [0.0, -math.pi / 2, -math.pi, -3 * math.pi / 2])
         assert r.spec.n_periods == pytest.approx(28.5)
         assert r.calibration.camera_size == (640, 480) and r.calibration.projector_size == (1280, 800)
-        # the calibration reproduces the authors' projection matrices (world frame kept in world_to_camera)
+        # the calibration reproduces the authors' projection matrices (world frame kept in world_to_camera),
+        # the camera's in OpenCV's 0-based pixels (the authors' are MATLAB's, 1-based)
         m = json.loads((bsc_hand / "projection_matrices.json").read_text())
         world = np.array([[10.0, -5.0, -60.0, 1.0], [-30.0, 20.0, 0.0, 1.0]])
         cam = (r.calibration.world_to_camera @ world.T).T[:, :3]
         for key, projected in (("camera1", r.calibration.project_to_camera(cam)),
                                ("projector", r.calibration.project_to_projector(cam))):
             x = world @ np.asarray(m[key]).T
-            np.testing.assert_allclose(projected, x[:, :2] / x[:, 2:], atol=1e-6)
+            one_based = 1.0 if key == "camera1" else 0.0
+            np.testing.assert_allclose(projected, x[:, :2] / x[:, 2:] - one_based, atol=1e-6)
         assert r.settings["window"] == 3 and r.settings["depth_range_world_mm"] == [-110.0, 20.0]
 
 
