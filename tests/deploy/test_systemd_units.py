@@ -24,8 +24,8 @@ def scripts() -> set[str]:
     return set(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"])
 
 
-@pytest.mark.parametrize("name, command", [("facetrack-rig.service", "rig"), ("facetrack-tracker.service", "tracker")])
-def test_units_run_the_installed_command_as_the_facetrack_user(name, command):
+def test_the_unit_runs_the_installed_command_as_the_facetrack_user():
+    name, command = "facetrack-rig.service", "rig"
     u = unit(name)
     assert set(u.sections()) == {"Unit", "Service", "Install"}
     s = u["Service"]
@@ -45,10 +45,13 @@ def test_the_rig_service_can_reach_the_devices():
     assert "MemoryDenyWriteExecute" not in s  # numba compiles at run time
 
 
-def test_the_worker_restarts_always_and_stops_with_the_service():
-    u = unit("facetrack-tracker.service")
-    assert u["Service"]["Restart"] == "always" and u["Unit"]["PartOf"] == "facetrack-rig.service"
-    assert u["Service"]["PrivateDevices"] == "yes"
+def test_the_service_is_restarted_and_its_worker_needs_no_unit_of_its_own():
+    """The tracking worker is a child process of the service (supervised by its pipeline): it stops
+    with the service's unit, and a dead service comes back."""
+    s = unit("facetrack-rig.service")["Service"]
+    assert s["Restart"] in ("on-failure", "always")
+    assert sorted(p.name for p in UNITS.glob("*.service")) == ["facetrack-rig.service"]
+    assert "tracker worker" in (ROOT / "deploy" / "README.md").read_text()
 
 
 def test_sysusers_creates_the_account_in_the_device_groups():
@@ -63,12 +66,12 @@ def test_systemd_analyze_verify(tmp_path):
     if analyze is None:
         pytest.skip("systemd-analyze is not installed")
     # verify checks that ExecStart's program exists: point the units at stand-ins
-    for command in ("rig", "tracker"):
+    for command in ("rig",):
         stub = tmp_path / command
         stub.write_text("#!/bin/sh\nexit 0\n")
         stub.chmod(0o755)
     paths = []
-    for name in ("facetrack-rig.service", "facetrack-tracker.service"):
+    for name in ("facetrack-rig.service",):
         text = (UNITS / name).read_text().replace(VENV_BIN, f"{tmp_path}/")
         (tmp_path / name).write_text(text)
         paths.append(str(tmp_path / name))
