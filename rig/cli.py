@@ -5,6 +5,7 @@
 ``rig demo``      record and track a simulated smile live, report it against the truth
 ``rig devices``   list the rig's USB devices and their permissions
 ``rig calibrate`` calibrate the camera and the projector from captures of a ChArUco board
+``rig calibrate-phase``  add the phase-error table and the projector's gamma from captures of a flat board
 ``rig record``    record the raw fringe stream of the (simulated or real) rig to HDF5
 ``rig import``    turn a folder of camera images (or ../shared/data/bsc-hand) into a recording
 ``rig recording`` info, repair and write benchmark of recordings
@@ -138,10 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=devices_command)
 
     from rig.calibrate.cli import add_parser as add_calibrate_parser
+    from rig.calibrate.phase_cli import add_parser as add_calibrate_phase_parser
     from rig.record.cli import add_parser as add_recording_parsers
     from rig.service.cli import add_parser as add_serve_parser
 
     add_calibrate_parser(sub)
+    add_calibrate_phase_parser(sub)
     add_recording_parsers(sub)
     add_serve_parser(sub)
 

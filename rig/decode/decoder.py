@@ -245,7 +245,8 @@ class Decoder:
             if depth_frame != "camera":
                 raise DecodeError(f"depth_frame: expected 'camera' with the marker, got {depth_frame!r}")
             self.phase_to_depth = phase_to_depth_table(calibration, spec, depth_range)
-            self.marker = marker_search(calibration, spec, self.phase_to_depth.depth_range)
+            self.marker = marker_search(calibration, spec, self.phase_to_depth.depth_range,
+                                        phase_corrected=self.phase_error_table is not None)
         self.depth_range = self.phase_to_depth.depth_range
         self.ordering = ordering_sign(calibration, spec, self.depth_range)
         self._table = np.ascontiguousarray(self.phase_to_depth.table)
@@ -378,7 +379,7 @@ class Decoder:
         if self.geometric is not None:
             return self._decode_geometric(f, warnings, timings, t0, t1, reg)
         found = find_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad,
-                            reg.ord_pad, reg.comp_of, reg.total_off) if reg.n_components else MarkerResult(
+                            reg.ord_pad, reg.comp_of, reg.total_off, f.valid_pad) if reg.n_components else MarkerResult(
             False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
         t3 = clock()
         xyz = np.empty((h, w, 3), np.float32)

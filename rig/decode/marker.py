@@ -21,10 +21,27 @@ of the marker (a curve: the camera lens distorts it). The search:
    shape or tilt. The score compares ``B / A`` inside the footprint (away from
    its edges) with ``B / A`` around it: ``ratio = mean_in / mean_out`` is
    ``contrast`` for the right hypothesis and about 1 for the others (whose
-   footprint is a fringe period away). ``score = (1 - ratio) / (1 - contrast)``.
+   footprint is a fringe period away). ``score = (r0 - ratio) / (r0 - rm)``
+   with ``rm`` and ``r0`` the ratios expected with and without the marker.
+   With a linear projector they are ``contrast`` and 1. A projector gamma
+   (``E = p ** gamma``, the calibration's ``projector_gamma``) darkens the
+   cross's average too and makes ``B/A`` depend on the phase, so ``rm`` and
+   ``r0`` come from the pattern levels (offset, modulation, contrast) through
+   that response, weighted by where the footprint samples the phase, with the
+   room light fitted to ``B/A`` around the footprint
+   (:func:`expected_marker_ratios`). The unwrapper may cut such a darkened
+   cross off its surface: usable pixels off the component take their phase
+   from the nearest component pixel along the fringes.
+   A hypothesis is tested only when both arms of the cross are seen in its
+   footprint (at least ``_MIN_ARM_PIXELS`` each) and its inside holds at
+   least a quarter of the pixels the best-seen hypothesis has; its score is
+   the lowest of the whole cross's and each arm's (a cross darkens both arms;
+   a dark streak on a face darkens one).
 3. **Decision.** The marker is found when the best score is at least
    ``min_score`` and beats the runner-up by ``min_margin``; otherwise the
-   result says why it was not.
+   result says why it was not. Without a calibrated gamma every gamma of
+   :data:`GAMMA_RANGE` is tried and the one that brings the best score
+   nearest 1 is kept for the decision.
 """
 
 from __future__ import annotations
@@ -38,10 +55,15 @@ import numpy as np
 
 from rig.calibration import Calibration
 from rig.decode.errors import DecodeError
+from rig.decode.fringe import shift_pseudo_inverse
 from rig.decode.triangulate import PhaseToDepth, pixel_to_normalized, undistort_normalized
 from rig.patterns import Orientation, PatternSpec
 
-__all__ = ["MarkerResult", "MarkerSearch", "marker_search", "find_marker"]
+#: pixels searched along the fringes for a component pixel to carry the phase to an off-component pixel
+_ALONG = 24
+
+__all__ = ["MarkerResult", "MarkerSearch", "marker_search", "find_marker", "modulation_ratio_model",
+           "expected_marker_ratios", "GAMMA_RANGE"]
 
 
 class MarkerResult(NamedTuple):
@@ -59,6 +81,10 @@ class MarkerResult(NamedTuple):
     n_candidates : int, hypotheses tested
     runner_up_score : float, score of the second-best hypothesis (NaN if none)
     reason : str, empty when found, otherwise why not
+    expected_ratio : float, the ratio the marker would give at the best hypothesis (see
+        :func:`expected_marker_ratios`); NaN when nothing was tested
+    gamma : float, the projector gamma of that expectation (the calibration's, or the best fit
+        of :data:`GAMMA_RANGE` when it has none); NaN when nothing was tested
     """
 
     found: bool
@@ -70,6 +96,8 @@ class MarkerResult(NamedTuple):
     n_candidates: int
     runner_up_score: float
     reason: str
+    expected_ratio: float = math.nan
+    gamma: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -84,6 +112,12 @@ class MarkerSearch:
         on a fronto-parallel surface at that depth
     marker_phase : float, the marker's absolute phase, rad
     contrast : float, the marker's modulation contrast
+    projector_gamma : float or None, the projector response ``p ** gamma`` the expected ratio is
+        derived from; None: every gamma of :data:`GAMMA_RANGE` is tried
+    levels_out, levels_in : (N, S) float64, the pattern levels (fraction of full scale) at S true
+        phases over a period, outside the cross and inside it
+    pseudo_inverse : (3, N) float64, of the shift matrix
+    phase_corrected : bool, the decoder takes the phase-error table out of the phase before the search
     """
 
     curve: np.ndarray
@@ -102,11 +136,43 @@ class MarkerSearch:
     T: np.ndarray
     min_score: float
     min_margin: float
+    projector_gamma: float | None = None
+    levels_out: np.ndarray | None = None
+    levels_in: np.ndarray | None = None
+    pseudo_inverse: np.ndarray | None = None
+    phase_corrected: bool = False
+
+
+#: phase bins of the footprint's B/A model
+_N_PHASE_BINS = 24
+#: true phases per period of the B/A model
+_N_MODEL_SAMPLES = 720
+
+
+def _fine_levels(spec: PatternSpec, m: float) -> np.ndarray:
+    """(N, S) pattern levels (fraction of full scale, quantized as projected) at ``_N_MODEL_SAMPLES``
+    true phases over a period (sample ``i`` at ``-pi + (i + 0.5) 2 pi / S``), modulation ``m``."""
+    centres = -np.pi + (np.arange(_N_MODEL_SAMPLES) + 0.5) * (2 * np.pi / _N_MODEL_SAMPLES)
+    top = 2 ** spec.bit_depth - 1
+    d = np.asarray(spec.shifts, np.float64)[:, None]
+    p = np.clip(np.rint((spec.offset + spec.modulation * m * np.cos(centres[None, :] + d)) * top), 0, top)
+    return np.rint(p * (255 / top)) / 255.0
 
 
 def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tuple[float, float], *,
-                  min_score: float = 0.6, min_margin: float = 0.3) -> MarkerSearch:
+                  min_score: float = 0.6, min_margin: float = 0.3,
+                  projector_gamma: float | str | None = None, phase_corrected: bool = False) -> MarkerSearch:
     """Precompute the epipolar curve of the marker centre over ``depth_range`` (mm).
+
+    ``projector_gamma`` (default: the calibration's ``projector_gamma``; ``"search"`` when it has
+    none) is the projector's response ``p ** gamma``, from which the marker's expected drop of
+    ``B/A`` is derived (a gamma above 1 darkens the cross's average too, so its ratio is above
+    ``contrast``: about 0.63 at 1.8, 0.68 at 2.2 on a frontal board). ``"search"`` tries every gamma
+    of :data:`GAMMA_RANGE` and keeps the one that explains the darkest footprint best (on the
+    simulated rig, as reliable as the known gamma; a measured gamma, ``rig calibrate-phase``, is
+    still the safer ground).
+    ``phase_corrected``: the decoder corrects the phase with the calibration's table before the
+    search (the model's phase bins follow).
 
     Raises
     ------
@@ -115,6 +181,16 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
     """
     if spec.marker is None:
         raise DecodeError("spec.marker: the pattern specification has no marker, so there is no absolute phase")
+    if projector_gamma is None:
+        projector_gamma = "search" if calibration.projector_gamma is None else float(calibration.projector_gamma)
+    if isinstance(projector_gamma, str):
+        if projector_gamma != "search":
+            raise DecodeError(f"projector_gamma: expected a gamma in (0.1, 10], None or 'search', got "
+                              f"{projector_gamma!r}")
+        projector_gamma = None
+    elif not (isinstance(projector_gamma, (int, float)) and math.isfinite(projector_gamma)
+              and 0.1 < projector_gamma <= 10.0):
+        raise DecodeError(f"projector_gamma: expected a gamma in (0.1, 10], None or 'search', got {projector_gamma!r}")
     m = spec.marker
     xd, yd = pixel_to_normalized(np.array([m.center], np.float64), calibration.projector_matrix)
     xn, yn = undistort_normalized(xd, yd, calibration.projector_distortion)
@@ -163,18 +239,24 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
                         center=(float(m.center[0]), float(m.center[1])), arm_length=float(m.arm_length),
                         arm_width=float(m.arm_width), orientation=spec.orientation, pitch=float(spec.pitch),
                         projector_matrix=calibration.projector_matrix, projector_distortion=calibration.projector_distortion,
-                        R=calibration.R, T=calibration.T, min_score=float(min_score), min_margin=float(min_margin))
+                        R=calibration.R, T=calibration.T, min_score=float(min_score), min_margin=float(min_margin),
+                        projector_gamma=None if projector_gamma is None else float(projector_gamma),
+                        levels_out=_fine_levels(spec, 1.0), levels_in=_fine_levels(spec, float(m.contrast)),
+                        phase_corrected=bool(phase_corrected),
+                        pseudo_inverse=shift_pseudo_inverse(spec.shifts))
 
 
 @numba.njit(cache=True, nogil=True)
 def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, marker_phase, out_pos, out_comp, out_k,
-                      out_sample):
+                      out_sample, valid_pad, vertical):
     """Hypotheses (component, offset k) from the unwrapped pixels along the curve.
 
     Every unwrapped pixel on the curve proposes the k that brings its absolute phase nearest
     to the marker's; each (component, k) is kept once, at the sample where that absolute phase
     is nearest (the cross centre, or the nearest visible part of its arm when the centre itself
-    is in a shadow). Returns the number of hypotheses."""
+    is in a shadow). A usable pixel off the components (``valid_pad``: the cross, cut out of its
+    surface under a projector gamma) takes its phase and component from the nearest component
+    pixel along the fringes (within ``_ALONG`` pixels). Returns the number of hypotheses."""
     hp, wp = phi_pad.shape
     n = curve.shape[0]
     two_pi = 2 * math.pi
@@ -186,12 +268,30 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
         if not (1 <= x < wp - 1 and 1 <= y < hp - 1):
             continue
         lp = lab_pad[y, x]
-        if lp <= 0:
-            continue
-        c = comp_of[lp]
-        if c <= 0:
-            continue
-        phase_rel = phi_pad[y, x] + two_pi * (ord_pad[y, x] + total_off[lp])
+        c = comp_of[lp] if lp > 0 else 0
+        if c > 0:
+            phase_rel = phi_pad[y, x] + two_pi * (ord_pad[y, x] + total_off[lp])
+        else:
+            if valid_pad[y, x] == 0:
+                continue
+            phase_rel = np.nan
+            for d in range(1, _ALONG + 1):
+                for sgn in (-1, 1):
+                    yy = y + sgn * d if vertical else y
+                    xx = x if vertical else x + sgn * d
+                    if not (1 <= xx < wp - 1 and 1 <= yy < hp - 1):
+                        continue
+                    lq = lab_pad[yy, xx]
+                    if lq > 0 and comp_of[lq] > 0:
+                        step = phi_pad[y, x] - phi_pad[yy, xx]
+                        step -= two_pi * math.floor(step / two_pi + 0.5)
+                        phase_rel = phi_pad[yy, xx] + two_pi * (ord_pad[yy, xx] + total_off[lq]) + step
+                        c = comp_of[lq]
+                        break
+                if phase_rel == phase_rel:
+                    break
+            if not (phase_rel == phase_rel):
+                continue
         k = int(math.floor((marker_phase - phase_rel) / two_pi + 0.5))
         residual = abs(marker_phase - (phase_rel + two_pi * k))
         q = 0
@@ -213,11 +313,28 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
 
 @numba.njit(cache=True, nogil=True)
 def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, mod_pad, avg_pad,
-                     table, vertical, pitch, kp, dist, rot, trans, center_u, center_v, half_len, half_wid):
+                     valid_pad, table, vertical, pitch, kp, dist, rot, trans, center_u, center_v, half_len, half_wid,
+                     hist_in, hist_out, arm_sum):
     """Mean B/A inside the cross footprint (with margins) and around it, for one hypothesis.
+
+    Usable pixels off the component (``valid_pad`` non-zero: the cross itself, cut out of its
+    surface by the unwrapper when the projector's gamma darkens it) take their absolute phase
+    from the nearest pixel of the component along the fringes (within ``_ALONG`` pixels).
+
+    ``hist_in`` ((2, B) float64, zeroed here; row 0: the horizontal arm with the centre, row 1: the
+    vertical arm beyond the centre) and ``hist_out`` ((B,)) count the pixels inside / around the
+    footprint per bin of their wrapped phase (bin ``b`` centred at ``-pi + (b + 0.5) 2 pi / B``):
+    with a projector gamma, ``B/A`` depends on the phase, and the expected ratio on where the
+    footprint samples it.
+
+    ``arm_sum`` ((2,) float64, zeroed here) gets the sum of ``B/A`` over each arm's pixels.
 
     Returns (mean_in, mean_out, n_in, n_out)."""
     hp, wp = phi_pad.shape
+    nb = hist_out.size
+    hist_in[:] = 0.0
+    hist_out[:] = 0.0
+    arm_sum[:] = 0.0
     k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     sum_in = 0.0
     sum_out = 0.0
@@ -232,14 +349,34 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
     j1 = min(wp - 2, int(x0 + hx) + 1)
     for i in range(i0, i1 + 1):
         for j in range(j0, j1 + 1):
-            lp = lab_pad[i, j]
-            if lp <= 0 or comp_of[lp] != comp:
-                continue
             a = avg_pad[i, j]
             if a <= 0:
                 continue
-            order = ord_pad[i, j] + total_off[lp] + k
-            phase = phi_pad[i, j] + 2 * math.pi * order
+            lp = lab_pad[i, j]
+            if lp > 0 and comp_of[lp] == comp:
+                order = ord_pad[i, j] + total_off[lp] + k
+                phase = phi_pad[i, j] + 2 * math.pi * order
+            else:
+                if valid_pad[i, j] == 0:
+                    continue
+                phase = np.nan
+                for d in range(1, _ALONG + 1):
+                    for sgn in (-1, 1):
+                        ii = i + sgn * d if vertical else i
+                        jj = j if vertical else j + sgn * d
+                        if not (1 <= ii < hp - 1 and 1 <= jj < wp - 1):
+                            continue
+                        lq = lab_pad[ii, jj]
+                        if lq > 0 and comp_of[lq] == comp:
+                            ref = phi_pad[ii, jj] + 2 * math.pi * (ord_pad[ii, jj] + total_off[lq] + k)
+                            step = phi_pad[i, j] - phi_pad[ii, jj]
+                            step -= 2 * math.pi * math.floor(step / (2 * math.pi) + 0.5)
+                            phase = ref + step
+                            break
+                    if phase == phase:
+                        break
+                if not (phase == phase):
+                    continue
             c = phase * pitch / (2 * math.pi)
             row = table[i - 1, j - 1]
             cs = row[6]
@@ -275,26 +412,37 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
             ratio = mod_pad[i, j] / a
             inside = ((du <= half_wid - m_u_in and dv <= half_len - m_v_in)
                       or (dv <= half_wid - m_v_in and du <= half_len - m_u_in))
+            wrapped = phase - 2 * math.pi * math.floor(phase / (2 * math.pi) + 0.5)
+            b = min(max(int((wrapped + math.pi) * (nb / (2 * math.pi))), 0), nb - 1)
             if inside:
                 sum_in += ratio
                 n_in += 1
+                arm = 1 if dv > half_wid else 0
+                hist_in[arm, b] += 1.0
+                arm_sum[arm] += ratio
                 continue
             outside = not ((du <= half_wid + m_u_out and dv <= half_len + m_v_out)
                            or (dv <= half_wid + m_v_out and du <= half_len + m_u_out))
             if outside:
                 sum_out += ratio
                 n_out += 1
+                hist_out[b] += 1.0
     mean_in = sum_in / n_in if n_in > 0 else np.nan
     mean_out = sum_out / n_out if n_out > 0 else np.nan
     return mean_in, mean_out, n_in, n_out
 
 
 _N_TESTED = 4
+#: fewest inside pixels a tested hypothesis needs, as a share of the most any tested one has
+_MIN_INSIDE_SHARE = 0.25
+#: pixels each arm of the cross needs inside a hypothesis's footprint for it to be tested
+_MIN_ARM_PIXELS = 6
 
 
 @numba.njit(cache=True, nogil=True)
-def _centre_ratio(x0, y0, hx, hy, mod_pad, avg_pad, lab_pad, comp_of, comp):
-    """Mean B/A in the 3x3 pixels at (x0, y0) over the mean B/A on the window's border ring."""
+def _centre_ratio(x0, y0, hx, hy, mod_pad, avg_pad, lab_pad, comp_of, comp, valid_pad):
+    """Mean B/A in the 3x3 pixels at (x0, y0) (usable pixels of any component) over the mean B/A
+    on the window's border ring (pixels of the component)."""
     hp, wp = mod_pad.shape
     ci = int(math.floor(y0 + 0.5)) + 1
     cj = int(math.floor(x0 + 0.5)) + 1
@@ -302,8 +450,7 @@ def _centre_ratio(x0, y0, hx, hy, mod_pad, avg_pad, lab_pad, comp_of, comp):
     n_in = 0
     for i in range(ci - 1, ci + 2):
         for j in range(cj - 1, cj + 2):
-            if 1 <= i < hp - 1 and 1 <= j < wp - 1 and lab_pad[i, j] > 0 and comp_of[lab_pad[i, j]] == comp \
-                    and avg_pad[i, j] > 0:
+            if 1 <= i < hp - 1 and 1 <= j < wp - 1 and valid_pad[i, j] != 0 and avg_pad[i, j] > 0:
                 s_in += mod_pad[i, j] / avg_pad[i, j]
                 n_in += 1
     s_out = 0.0
@@ -323,17 +470,110 @@ def _centre_ratio(x0, y0, hx, hy, mod_pad, avg_pad, lab_pad, comp_of, comp):
     return (s_in / n_in) / (s_out / n_out)
 
 
+def modulation_ratio_model(levels: np.ndarray, pseudo_inverse: np.ndarray,
+                           gamma: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``B_E``, ``A_E`` and the measured phase of the projected light, for the response ``E = p ** gamma``.
+
+    Parameters
+    ----------
+    levels : (N, S) float, pattern levels (fraction of full scale) of the N patterns at S true phases
+    pseudo_inverse : (3, N) float, of the shift matrix (:func:`rig.decode.fringe.shift_pseudo_inverse`)
+    gamma : float > 0
+
+    Returns
+    -------
+    (B_E, A_E, phase): three (S,) float64: the N-step modulation and average of ``E``, and the
+    wrapped phase (rad) the N-step formula gives. A pixel of albedo and shading ``c1`` and room
+    light ``c0`` measures ``B / A = B_E / (c0 / c1 + A_E)``.
+    """
+    e = np.clip(np.asarray(levels, np.float64), 0.0, 1.0) ** float(gamma)
+    a, c, s = np.asarray(pseudo_inverse, np.float64) @ e
+    return np.hypot(c, s), a, np.arctan2(s, c)
+
+
+def _binned_model(search: "MarkerSearch", gamma: float, nb: int):
+    """Per m (outside, inside): the fine samples' ``B_E``, ``A_E`` and the phase bin the decoder files
+    them in (its measured phase, less the linear-contrast error when the decoder corrects the phase)."""
+    out = []
+    be1, ae1, ph1 = modulation_ratio_model(search.levels_out, search.pseudo_inverse, gamma)
+    true = -np.pi + (np.arange(ph1.size) + 0.5) * (2 * np.pi / ph1.size)
+    error1 = np.angle(np.exp(1j * (ph1 - true)))  # the table the board would give, at measured phase ph1
+    order = np.argsort(ph1)
+    for levels in (search.levels_out, search.levels_in):
+        be, ae, ph = modulation_ratio_model(levels, search.pseudo_inverse, gamma)
+        if search.phase_corrected:
+            ph = ph - np.interp(ph, ph1[order], error1[order], period=2 * np.pi)
+        ph = np.angle(np.exp(1j * ph))
+        b = np.clip(((ph + np.pi) * (nb / (2 * np.pi))).astype(np.int64), 0, nb - 1)
+        out.append((be, ae, b, np.bincount(b, minlength=nb)))
+    return out
+
+
+def expected_marker_ratios(hist_in: np.ndarray, hist_out: np.ndarray, mean_out: float, gamma: float,
+                           search: "MarkerSearch") -> tuple[float, float]:
+    """``(r0, rm)``: the ratio ``mean_in / mean_out`` of ``B/A`` a hypothesis's footprint would
+    measure without the marker and with it, for the projector response ``p ** gamma``.
+
+    ``hist_in`` / ``hist_out`` ((B,) float) count the footprint's pixels per bin of the phase the
+    decoder measured (a gamma bends it, so the model is binned the same way: by the phase the
+    N-step formula gives, less the table's error when ``search.phase_corrected``). The room light
+    over the projector's light, ``a = c0 / c1``, is the one that makes the model's mean ``B/A``
+    around the footprint equal the measured ``mean_out`` (``a = 0`` when even that is below it).
+    For ``gamma = 1`` the ratios are 1 and ``contrast`` whatever ``a``.
+    """
+    hist_in = np.asarray(hist_in, np.float64)
+    hist_out = np.asarray(hist_out, np.float64)
+    nb = hist_in.size
+    (be1, ae1, b1, n1), (bem, aem, bm, nm) = _binned_model(search, gamma, nb)
+    w_in = hist_in / hist_in.sum()
+    w_out = hist_out / hist_out.sum()
+
+    def binned(be, ae, b, n, a):
+        q = be / (a + ae)
+        total = np.bincount(b, weights=q, minlength=nb)
+        return np.where(n > 0, total / np.maximum(n, 1), q.mean())  # an empty bin: the mean
+
+    def out_model(a: float) -> float:
+        return float(w_out @ binned(be1, ae1, b1, n1, a))
+
+    a = 0.0
+    if out_model(0.0) > mean_out:
+        lo, hi = 0.0, 100.0
+        for _ in range(50):  # out_model decreases with a
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if out_model(mid) > mean_out else (lo, mid)
+        a = 0.5 * (lo + hi)
+    ref = out_model(a)
+    return float(w_in @ binned(be1, ae1, b1, n1, a)) / ref, float(w_in @ binned(bem, aem, bm, nm, a)) / ref
+
+
+#: projector gammas tried by ``marker_search(..., projector_gamma="search")`` (1: linear, 3: the most
+#: a projector is expected to bend its levels)
+GAMMA_RANGE = (1.0, 1.4, 1.8, 2.2, 2.6, 3.0)
+
+
 def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.ndarray, mod_pad: np.ndarray,
                 avg_pad: np.ndarray, lab_pad: np.ndarray, ord_pad: np.ndarray, comp_of: np.ndarray,
-                total_off: np.ndarray) -> MarkerResult:
-    """Search the marker on the unwrapped components (padded decoder arrays; see the module docstring)."""
+                total_off: np.ndarray, valid_pad: np.ndarray | None = None) -> MarkerResult:
+    """Search the marker on the unwrapped components (padded decoder arrays; see the module docstring).
+
+    ``valid_pad`` ((H+2, W+2), non-zero where the fringes are usable; None: only the components'
+    pixels) lets the footprint test use the pixels the unwrapper cut off the component (the cross,
+    under a projector gamma). The expected ratio comes from ``search.projector_gamma``; when that is
+    None (``projector_gamma="search"``, the default for a calibration without a gamma), each gamma
+    of :data:`GAMMA_RANGE` is tried and the one whose marker best explains the darkest footprint
+    is kept (the runner-up is judged with the same gamma).
+    """
+    if valid_pad is None:
+        valid_pad = np.zeros(lab_pad.shape, np.uint8)
     cap = 256
     pos = np.empty((cap, 2), np.float64)
     comps = np.empty(cap, np.int64)
     ks = np.empty(cap, np.int64)
     samples = np.empty(cap, np.int64)
+    vertical = search.orientation is Orientation.vertical
     n = _curve_candidates(search.curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, search.marker_phase,
-                          pos, comps, ks, samples)
+                          pos, comps, ks, samples, valid_pad, vertical)
     if n == 0:
         return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan,
                             "no unwrapped pixel along the marker's epipolar curve crosses the marker phase")
@@ -341,22 +581,57 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
     idx = samples[:n]
     half = search.half_extent[idx] * 1.6 + 4.0
     vertical = search.orientation is Orientation.vertical
-    scores = np.full(n, -np.inf)
     ratios = np.full(n, np.nan)
     # prescreen: the cross's centre darkens B/A at every pose; test the full footprint of the
     # few candidates whose centre is darkest relative to their surroundings
     pre = np.array([_centre_ratio(pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], mod_pad, avg_pad, lab_pad, comp_of,
-                                  comps[c]) for c in range(n)])
+                                  comps[c], valid_pad) for c in range(n)])
     tested = np.argsort(np.where(np.isfinite(pre), pre, np.inf))[:_N_TESTED]
+    nb = _N_PHASE_BINS
+    hist_in = np.zeros((2, nb))
+    hist_out = np.zeros(nb)
+    arm_sum = np.zeros(2)
+    measured = []  # (candidate, hist_in, hist_out, mean_out, arm_sum, n_in)
     for c in tested:
         mean_in, mean_out, n_in, n_out = _footprint_ratio(
             pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], comps[c], ks[c], phi_pad, lab_pad, ord_pad, comp_of,
-            total_off, mod_pad, avg_pad, phase_to_depth.table, vertical, search.pitch, search.projector_matrix,
-            search.projector_distortion, search.R, search.T, search.center[0], search.center[1],
-            search.arm_length / 2, search.arm_width / 2)
+            total_off, mod_pad, avg_pad, valid_pad, phase_to_depth.table, vertical, search.pitch,
+            search.projector_matrix, search.projector_distortion, search.R, search.T, search.center[0],
+            search.center[1], search.arm_length / 2, search.arm_width / 2, hist_in, hist_out, arm_sum)
         if n_in >= 8 and n_out >= 20 and mean_out > 0:
             ratios[c] = mean_in / mean_out
-            scores[c] = (1 - ratios[c]) / (1 - search.contrast)
+            measured.append((int(c), hist_in.copy(), hist_out.copy(), float(mean_out), arm_sum.copy(), int(n_in)))
+    # a hypothesis whose footprint holds a small fraction of the inside pixels the others see is
+    # weak evidence (a wrong one at the edge of the true cross can dip on a few of its pixels)
+    if measured:
+        most = max(t[5] for t in measured)
+        measured = [t[:5] for t in measured if t[5] >= _MIN_INSIDE_SHARE * most]
+    if not measured:
+        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
+                            f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
+    gammas = GAMMA_RANGE if search.projector_gamma is None else (search.projector_gamma,)
+    # per gamma: every measured hypothesis's score (r0 - ratio) / (r0 - rm): 0 without the marker, 1 with it
+    trials = []
+    for g in gammas:
+        sc = np.full(n, -np.inf)
+        expected = np.full(n, np.nan)
+        for c, h_in, h_out, m_out, arms in measured:
+            if min(h_in[0].sum(), h_in[1].sum()) < _MIN_ARM_PIXELS:
+                continue  # both arms of the cross must be seen (a single dark streak is no cross)
+            r0, rm = expected_marker_ratios(h_in.sum(axis=0), h_out, m_out, g, search)
+            if not r0 - rm > 1e-3:
+                continue
+            sc[c] = (r0 - ratios[c]) / (r0 - rm)
+            expected[c] = rm
+            # a cross darkens both its arms: each must dip on its own
+            for arm in (0, 1):
+                n_arm = h_in[arm].sum()
+                a0, am = expected_marker_ratios(h_in[arm], h_out, m_out, g, search)
+                if a0 - am > 1e-3:
+                    sc[c] = min(sc[c], (a0 - arms[arm] / n_arm / m_out) / (a0 - am))
+        trials.append((g, sc, expected))
+    # the gamma whose marker explains the best hypothesis best (its score nearest 1)
+    g, scores, expected = min(trials, key=lambda t: abs(float(np.max(t[1])) - 1.0))
     order = np.argsort(-scores)
     best = int(order[0])
     runner = float(scores[order[1]]) if n > 1 and np.isfinite(scores[order[1]]) else math.nan
@@ -366,14 +641,16 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
         return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
                             f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
     margin_ok = not np.isfinite(runner) or best_score - runner >= search.min_margin
+    gamma_note = (f"projector gamma {g:g}" if search.projector_gamma is not None
+                  else f"projector gamma unknown, best fit {g:g}")
     if best_score < search.min_score or not margin_ok:
         why = (f"best candidate at ({pixel[0]:.1f}, {pixel[1]:.1f}) has score {best_score:.2f} "
-               f"(ratio {ratios[best]:.2f}, expected {search.contrast:.2f})")
+               f"(ratio {ratios[best]:.2f}, expected {expected[best]:.2f} with the {gamma_note})")
         if not margin_ok:
             why += f", not clear of the runner-up ({runner:.2f})"
         else:
             why += f", below the minimum {search.min_score:.2f}"
         return MarkerResult(False, (math.nan, math.nan), best_score, float(ratios[best]), 0, 0, n, runner,
-                            f"marker not found: {why}")
-    return MarkerResult(True, pixel, best_score, float(ratios[best]), int(ks[best]), int(comps[best]), n, runner, "")
-
+                            f"marker not found: {why}", float(expected[best]), float(g))
+    return MarkerResult(True, pixel, best_score, float(ratios[best]), int(ks[best]), int(comps[best]), n, runner, "",
+                        float(expected[best]), float(g))
