@@ -47,7 +47,7 @@ of the marker (a curve: the camera lens distorts it). The search:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import numba
@@ -141,6 +141,8 @@ class MarkerSearch:
     levels_in: np.ndarray | None = None
     pseudo_inverse: np.ndarray | None = None
     phase_corrected: bool = False
+    #: the binned B/A models by (gamma, bins), filled as the search needs them
+    models: dict = field(default_factory=dict, compare=False, repr=False)
 
 
 #: phase bins of the footprint's B/A model
@@ -493,7 +495,15 @@ def modulation_ratio_model(levels: np.ndarray, pseudo_inverse: np.ndarray,
 
 def _binned_model(search: "MarkerSearch", gamma: float, nb: int):
     """Per m (outside, inside): the fine samples' ``B_E``, ``A_E`` and the phase bin the decoder files
-    them in (its measured phase, less the linear-contrast error when the decoder corrects the phase)."""
+    them in (its measured phase, less the linear-contrast error when the decoder corrects the phase).
+    Kept in ``search.models``: it depends only on the patterns, the gamma and the bins."""
+    key = (float(gamma), int(nb))
+    if key not in search.models:
+        search.models[key] = _make_binned_model(search, gamma, nb)
+    return search.models[key]
+
+
+def _make_binned_model(search: "MarkerSearch", gamma: float, nb: int):
     out = []
     be1, ae1, ph1 = modulation_ratio_model(search.levels_out, search.pseudo_inverse, gamma)
     true = -np.pi + (np.arange(ph1.size) + 0.5) * (2 * np.pi / ph1.size)
@@ -537,9 +547,10 @@ def expected_marker_ratios(hist_in: np.ndarray, hist_out: np.ndarray, mean_out: 
         return float(w_out @ binned(be1, ae1, b1, n1, a))
 
     a = 0.0
-    if out_model(0.0) > mean_out:
+    # (a linear response gives the same ratios whatever the room light: no need to fit it)
+    if gamma != 1.0 and out_model(0.0) > mean_out:
         lo, hi = 0.0, 100.0
-        for _ in range(50):  # out_model decreases with a
+        for _ in range(30):  # out_model decreases with a; 100 / 2**30 is far below what matters
             mid = 0.5 * (lo + hi)
             lo, hi = (mid, hi) if out_model(mid) > mean_out else (lo, mid)
         a = 0.5 * (lo + hi)
@@ -609,7 +620,18 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
     if not measured:
         return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
                             f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
-    gammas = GAMMA_RANGE if search.projector_gamma is None else (search.projector_gamma,)
+    if search.projector_gamma is not None:
+        return _decide(search, _best_gamma(search, (search.projector_gamma,), measured, ratios, n), pos, ks, comps,
+                       ratios, n)
+    # gamma unknown: a linear projector first (one gamma to score, the common case), then the range
+    found = _decide(search, _best_gamma(search, (1.0,), measured, ratios, n), pos, ks, comps, ratios, n)
+    if found.found:
+        return found
+    return _decide(search, _best_gamma(search, GAMMA_RANGE, measured, ratios, n), pos, ks, comps, ratios, n)
+
+
+def _best_gamma(search: MarkerSearch, gammas, measured, ratios: np.ndarray, n: int):
+    """(gamma, scores (n,), expected ratios (n,)) of the gamma whose marker explains the best hypothesis best."""
     # per gamma: every measured hypothesis's score (r0 - ratio) / (r0 - rm): 0 without the marker, 1 with it
     trials = []
     for g in gammas:
@@ -631,7 +653,13 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
                     sc[c] = min(sc[c], (a0 - arms[arm] / n_arm / m_out) / (a0 - am))
         trials.append((g, sc, expected))
     # the gamma whose marker explains the best hypothesis best (its score nearest 1)
-    g, scores, expected = min(trials, key=lambda t: abs(float(np.max(t[1])) - 1.0))
+    return min(trials, key=lambda t: abs(float(np.max(t[1])) - 1.0))
+
+
+def _decide(search: MarkerSearch, trial, pos: np.ndarray, ks: np.ndarray, comps: np.ndarray, ratios: np.ndarray,
+            n: int) -> MarkerResult:
+    """The marker found, or not and why, from the scores of one gamma."""
+    g, scores, expected = trial
     order = np.argsort(-scores)
     best = int(order[0])
     runner = float(scores[order[1]]) if n > 1 and np.isfinite(scores[order[1]]) else math.nan
