@@ -28,11 +28,6 @@ def test_a_fringe_scan_lies_on_the_subjects_surface_with_the_rigs_noise():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured 0.85 mm on fringe decodes (direct sampling of a smile: "
-                   "0.24 mm): mouth corners 1.85 / 1.08 mm, chin 1.67 mm (the fringe scan has no "
-                   "points below the chin marker, image rows past ~395 of 480, so the first-frame fit there is 2.6 "
-                   "mm off), nose tip 0.60; 15 of the 51 "
-                   "landmarks have no scan point (eyes, inner lips, nostrils: dark or shadowed)")
 def test_markers_on_fringe_decoded_scans_within_half_a_millimetre():
     n = 8
     seq = make_sequence("smile", n, rng=12, period_frames=16)

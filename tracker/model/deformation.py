@@ -19,6 +19,13 @@ right eye to the left, y down towards the mouth, z = x cross y into the face)
 comes from the landmarks of the rest shape, so the same parameters apply to
 any template with landmarks, the generic face or a lab's own.
 
+The fine mesh is ``subdivision @ s(q) + detail``, except across the mouth line:
+there the parameters that act on one lip only (jaw, lower lip, upper lip) get
+fine-level weights with a ~2 mm step between the lips (a real face's lips
+separate there, which 4.8 mm coarse weights can't follow); see
+:meth:`FaceModel.fine_correction` and ``lip_separation_mm`` of
+:func:`build_face_model`.
+
 Following Huang et al. 2004 (Sec. 3) and the deformable-model framework of
 Metaxas; the 20 default parameters (:data:`DEFAULT_PARAMETERS`) extend the
 paper's 17 smile parameters with brows, eyelids and the nose.
@@ -39,8 +46,10 @@ __all__ = [
     "DEFAULT_PARAMETERS",
     "FaceModel",
     "ModelEvaluation",
+    "SiteCorrection",
     "build_face_model",
     "face_frame",
+    "mouth_line_distance",
     "rotation_about_axis",
 ]
 
@@ -165,6 +174,22 @@ class ModelEvaluation:
     jacobian: np.ndarray
 
 
+@dataclass(frozen=True)
+class SiteCorrection:
+    """The fine-level weights' correction at some sites (:meth:`FaceModel.site_correction`).
+
+    Attributes
+    ----------
+    index : (M,) int64, the sites it touches (fine vertex numbers, ascending)
+    correction : (M, 3) float64, mm
+    jacobian : (M, 3, P) float64, its derivative by the parameters
+    """
+
+    index: np.ndarray
+    correction: np.ndarray
+    jacobian: np.ndarray
+
+
 @dataclass(frozen=True, eq=False)
 class FaceModel:
     """The deformable face model on a template with a rest shape.
@@ -191,6 +216,8 @@ class FaceModel:
     _pivots: np.ndarray = field(repr=False)  # (P, 3)
     _kinds: np.ndarray = field(repr=False)  # (P,) index into _KINDS
     _active: tuple = field(repr=False)  # per parameter: indices of nodes with w > 0
+    #: per overridden parameter (see :func:`lip_separation_weights`): (k, fine rows, weight change, fine rest rows)
+    _fine_override: tuple = field(default=(), repr=False)
 
     @property
     def n_parameters(self) -> int:
@@ -266,8 +293,59 @@ class FaceModel:
         return self.evaluate(q, with_jacobian=False).vertices
 
     def fine(self, q) -> np.ndarray:
-        """(Nf, 3) float64: fine model vertices at ``q``, ``subdivision @ s(q) + detail``."""
-        return np.asarray(self.template.subdivision @ self.coarse(q)) + self.detail
+        """(Nf, 3) float64: fine model vertices at ``q``, ``subdivision @ s(q) + detail + fine_correction(q)``."""
+        return np.asarray(self.template.subdivision @ self.coarse(q)) + self.detail + self.fine_correction(q)
+
+    def site_correction(self, q, n_sites: int) -> SiteCorrection:
+        """:meth:`fine_correction` at the first ``n_sites`` fine vertices (the global fit's sites), with its
+        Jacobian, on the sites it touches only.
+
+        Returns
+        -------
+        SiteCorrection
+        """
+        q = self._check_q(q)
+        pieces = [(k, rows[: np.searchsorted(rows, n_sites)], delta, points)
+                  for k, rows, delta, points in self._fine_override]
+        touched = np.unique(np.concatenate([r for _, r, _, _ in pieces])) if pieces else np.zeros(0, np.int64)
+        out = np.zeros((len(touched), 3))
+        jac = np.zeros((len(touched), 3, self.n_parameters))
+        for k, rows, delta, points in pieces:
+            m = len(rows)
+            if m == 0:
+                continue
+            at = np.searchsorted(touched, rows)
+            dl = delta[:m, None]
+            axis = self._directions[k, 0]
+            if _KINDS[self._kinds[k]] == "translate":
+                out[at] += dl * (q[k] * axis)
+                jac[at, :, k] += dl * axis
+            else:
+                rel = points[:m] - self._pivots[k]
+                rotated = rel @ rotation_about_axis(axis, q[k]).T
+                out[at] += dl * (rotated - rel)
+                jac[at, :, k] += dl * np.cross(axis, rotated)
+        return SiteCorrection(index=touched, correction=out, jacobian=jac)
+
+    def fine_correction(self, q) -> np.ndarray:
+        """(Nf, 3) float64, mm: what the fine-level weights add to the subdivided coarse model at ``q``.
+
+        The parameters that act on one lip only (jaw, lower lip, upper lip) have sharper weights on the
+        fine mesh than subdivision gives, across the mouth line (:func:`lip_separation_weights`); this is
+        ``sum_k (w_fine_k - S w_k) d_k(q)`` with ``d_k`` the parameter's full-weight displacement at the
+        fine rest points (zero everywhere else).
+        """
+        q = self._check_q(q)
+        out = np.zeros((self.template.n_fine, 3))
+        for k, rows, delta, points in self._fine_override:
+            kind = _KINDS[self._kinds[k]]
+            if kind == "translate":
+                d = q[k] * np.broadcast_to(self._directions[k, 0], points.shape)
+            else:  # rotate (normal-kind parameters are never overridden)
+                rel = points - self._pivots[k]
+                d = rel @ rotation_about_axis(self._directions[k, 0], q[k]).T - rel
+            out[rows] += delta[:, None] * d
+        return out
 
     def with_rest(self, rest: np.ndarray, detail: np.ndarray | None = None) -> "FaceModel":
         """The same parameters rebuilt on a new rest shape (e.g. the subject's, after the first frame)."""
@@ -283,8 +361,49 @@ def _neighbour_average(faces: np.ndarray, n: int) -> sp.csr_matrix:
     return sp.diags(1.0 / deg) @ a
 
 
+#: iBUG inner-lip landmarks along the mouth line: the upper lip's (61 -> 65) and the lower lip's (61 -> 65)
+_INNER_UPPER = (61, 62, 63, 64, 65)
+_INNER_LOWER = (61, 68, 67, 66, 65)
+
+
+def _smoothstep(e0: float, e1: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - e0) / (e1 - e0), 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+def mouth_line_distance(fine: np.ndarray, points: dict[int, np.ndarray], frame: np.ndarray) -> tuple[np.ndarray,
+                                                                                                      np.ndarray]:
+    """Signed distance of fine points below the mouth line, and how far inside its corners they lie.
+
+    The mouth line is the mean of the upper and lower inner-lip polylines (iBUG 61-65 and 61, 68-65), in
+    the face frame's (x, y) plane.
+
+    Parameters
+    ----------
+    fine : (N, 3) float, mm, model frame
+    points : iBUG number -> (3,) position (needs 61-68)
+    frame : (3, 3) face frame (columns x, y down, z)
+
+    Returns
+    -------
+    below : (N,) float64, mm, face-frame y of a point minus the mouth line's at its x (> 0: lower lip side)
+    inside : (N,) float64, mm, face-frame x distance to the nearer corner (inner-lip corners 61 and 65),
+        positive between the corners, negative beyond them
+    """
+    up = np.array([points[n] for n in _INNER_UPPER]) @ frame
+    lo = np.array([points[n] for n in _INNER_LOWER]) @ frame
+    line = 0.5 * (up + lo)
+    order = np.argsort(line[:, 0])
+    lx, ly = line[order, 0], line[order, 1]
+    p = np.asarray(fine, dtype=np.float64) @ frame
+    below = p[:, 1] - np.interp(p[:, 0], lx, ly)
+    inside = np.minimum(p[:, 0] - lx[0], lx[-1] - p[:, 0])
+    return below, inside
+
+
 def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest: np.ndarray | None = None,
-                     detail: np.ndarray | None = None, mask_smoothing: int = 3) -> FaceModel:
+                     detail: np.ndarray | None = None, mask_smoothing: int = 3,
+                     lip_separation_mm: float | None = 1.0) -> FaceModel:
     """Build the deformable model on a template.
 
     Parameters
@@ -297,6 +416,15 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
         Fine offsets added after subdivision; zeros by default.
     mask_smoothing : int
         Neighbour-averaging passes that soften the region masks' borders.
+    lip_separation_mm : float or None
+        Half width (mm) of the step across the mouth line in the fine-level weights of the parameters
+        that act on one lip only (jaw and lower lip, or the upper lip): the lips separate there, which
+        the coarse weights (4.8 mm nodes, smoothed) and their subdivision can't follow. Between the
+        inner-lip corners (from 8 mm inside them, fading out 2 mm inside) and within ~10 mm of the line
+        (fading out from 4 mm), the fine weights are the step times the parameter's falloff; elsewhere
+        the subdivided coarse weights. The model's fine points (:meth:`FaceModel.fine`) and the global
+        fit's sites (:meth:`FaceModel.site_correction`) both carry them. None (or a template
+        without the inner-lip landmarks 61-68): subdivided coarse weights everywhere.
 
     Returns
     -------
@@ -365,6 +493,34 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
             directions[k] = v / norm
         pivots[k] = centre + frame @ np.asarray(p.pivot, dtype=np.float64)
         active.append(np.flatnonzero(weights[k] > 1e-6))
+    override = []
+    lips = {"upper_lip", "lower_lip"} <= set(region_index) and all(n in points for n in range(61, 69))
+    if lip_separation_mm is not None and lips:
+        below, inside = mouth_line_distance(fine, points, frame)
+        step = _smoothstep(-lip_separation_mm, lip_separation_mm, below)
+        # full between the corners; towards them the subdivided weights take over (a step right up to the
+        # corners tracked them worse: there the lips join, and the skin beside them stretches)
+        blend = _smoothstep(2.0, 8.0, inside) * (1.0 - _smoothstep(4.0, 10.0, np.abs(below)))
+        rows = np.flatnonzero(blend > 0)
+        sub = template.subdivision[rows]
+        for k, p in enumerate(params):
+            lower_side = "lower_lip" in p.regions and "upper_lip" not in p.regions
+            upper_side = "upper_lip" in p.regions and "lower_lip" not in p.regions
+            if p.kind == "normal" or not (lower_side or upper_side):
+                continue
+            centre = np.mean([points[n] for n in p.anchor], axis=0) + frame @ np.asarray(p.offset, dtype=np.float64)
+            r = np.linalg.norm(fine[rows] - centre, axis=1) / p.radius
+            falloff = np.where(r < 1.0, (1.0 - np.minimum(r, 1.0) ** 2) ** 3, 0.0)
+            sharp = (step[rows] if lower_side else 1.0 - step[rows]) * falloff
+            subdivided = np.asarray(sub @ weights[k]).ravel()
+            delta = blend[rows] * (sharp - subdivided)
+            keep = np.abs(delta) > 1e-6
+            if keep.any():
+                pts = fine[rows[keep]].copy()
+                dl = delta[keep].copy()
+                for arr in (pts, dl):
+                    arr.setflags(write=False)
+                override.append((k, rows[keep], dl, pts))
     for arr in (weights, directions, pivots, kinds, frame):
         arr.setflags(write=False)
     e = e.copy()
@@ -372,4 +528,5 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
     e.setflags(write=False)
     d.setflags(write=False)
     return FaceModel(template=template, rest=e, detail=d, parameters=params, weights=weights, frame=frame,
-                     _directions=directions, _pivots=pivots, _kinds=kinds, _active=tuple(active))
+                     _directions=directions, _pivots=pivots, _kinds=kinds, _active=tuple(active),
+                     _fine_override=tuple(override))

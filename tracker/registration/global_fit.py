@@ -62,7 +62,8 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
                translation: np.ndarray, site_matrix: sp.csr_matrix, site_detail: np.ndarray,
                site_weights: np.ndarray | None = None, site_normals: np.ndarray | None = None,
                max_iter: int = 15, step: float = 1.0, max_distance: float = 8.0, huber_mm: float = 1.0,
-               tol: float = 1e-3, rigid: bool = True, levenberg: float = 1e-3, exact: bool = False) -> GlobalResult:
+               tol: float = 1e-3, rigid: bool = True, levenberg: float = 1e-3, exact: bool = False,
+               site_correction: bool = False) -> GlobalResult:
     """Track the global parameters (and rigid pose) of the face model onto a scan.
 
     Parameters
@@ -87,6 +88,8 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     rigid : bool, also update the rigid pose
     levenberg : float, relative diagonal damping
     exact : bool, closest points by the k-d tree (see :func:`closest_points`)
+    site_correction : bool, the sites are the first K fine vertices: add the model's fine-level
+        correction there (:meth:`FaceModel.site_correction`)
 
     Returns
     -------
@@ -108,6 +111,11 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
         ev = model.evaluate(q)
         s = np.asarray(site_matrix @ ev.vertices) + site_detail
         js = np.asarray(site_matrix @ ev.jacobian.reshape(ev.jacobian.shape[0], -1)).reshape(k_sites, 3, n_p)
+        if site_correction:
+            # the fine-level weights (the lips' separation) at the sites, the first K fine vertices
+            sc = model.site_correction(q, k_sites)
+            s[sc.index] += sc.correction
+            js[sc.index] += sc.jacobian
         x = s @ r.T + t
         xn = None if site_normals is None else site_normals @ r.T
         c = closest_points(surface, x, xn, max_distance=max_distance, exact=exact)

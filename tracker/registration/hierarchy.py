@@ -10,7 +10,7 @@ parameters, and what the coarse mesh can't hold is kept as fine detail.
 
 Every later frame (:meth:`Tracker.track`): robust rigid ICP of the previous
 frame's model; global tracking of the parameters and pose; the coarse result,
-subdivided, initializes the fine mesh; the local FFD registers it. Each frame
+subdivided (with the fine-level lip weights), initializes the fine mesh; the local FFD registers it. Each frame
 starts from the model (parameters and pose) of the last good frame, not from
 the previous local deformation, so local errors don't accumulate.
 
@@ -70,7 +70,10 @@ class TrackerConfig(BaseModel):
     local_alpha: float = Field(0.05, ge=0.0)
     init_spacings_mm: tuple[PositiveFloat, ...] = (40.0, 20.0, 10.0, 5.0, 2.5)
     init_iterations: tuple[PositiveInt, ...] = (4, 4, 4, 4, 4)
-    init_band_mm: tuple[PositiveFloat, ...] = (25.0, 12.0, 6.0, 3.0, 2.0)
+    init_band_mm: tuple[PositiveFloat, ...] = Field((25.0, 12.0, 8.0, 5.0, 3.0), description="narrow band "
+                                                   "per first-frame level: wide enough at the 10 and 5 mm levels "
+                                                   "that a region without landmarks (lips in a decoder's hole) or "
+                                                   "without the neck below it (the chin) still comes in")
     feature_beta: PositiveFloat = Field(30.0, description="weight of a landmark against one data sample")
     landmark_max_distance_mm: PositiveFloat = Field(5.0, description="a landmark farther from the scan is rejected")
     min_landmarks: PositiveInt = 6
@@ -88,6 +91,9 @@ class TrackerConfig(BaseModel):
                                                          "local level, camera pixels")
     texture_shading_px: PositiveFloat = Field(5.0, description="low-pass the texture is divided by (shading)")
     texture_robust: PositiveFloat = Field(0.1, description="residual scale of the photometric term's Cauchy weights")
+    lip_separation_mm: PositiveFloat | None = Field(1.0, description="half width of the step across the mouth "
+                                                    "line in the fine-level weights of the jaw and lip parameters "
+                                                    "(the lips separate there); None: subdivided coarse weights")
     offset_memory: float = Field(0.9, ge=0.0, le=1.0, description="share of the last frame's local correction "
                                  "the next frame starts from (texture tracking; < 1 forgets what the texture "
                                  "doesn't keep confirming, so it can't drift)")
@@ -200,7 +206,8 @@ class Tracker:
         self.template = generic_face() if template is None else template
         self.config = TrackerConfig() if config is None else config
         self._parameters = tuple(parameters)
-        self.model: FaceModel = build_face_model(self.template, self._parameters)
+        self.model: FaceModel = build_face_model(self.template, self._parameters,
+                                                 lip_separation_mm=self.config.lip_separation_mm)
         nc = self.template.n_coarse
         s = self.template.subdivision
         self._site_matrix = s[:nc].tocsr()
@@ -314,7 +321,8 @@ class Tracker:
             raise LandmarkError(f"landmarks: the template fits them only at scale {sim.scale:.2f} (expected about 1): "
                                 "are the numbers right and in mm?")
         # The scaled template is the starting rest shape.
-        model = build_face_model(self.template, self._parameters, rest=self.template.coarse_vertices * sim.scale)
+        model = build_face_model(self.template, self._parameters, rest=self.template.coarse_vertices * sim.scale,
+                                 lip_separation_mm=cfg.lip_separation_mm)
         q = np.zeros(model.n_parameters)
         sites = self._sites(model, q)
         icp = rigid_icp(surface, sites, rotation=sim.rotation, translation=sim.translation,
@@ -322,9 +330,11 @@ class Tracker:
         t_rigid = time.perf_counter()
         nc = self.template.n_coarse
         glob = fit_global(model, surface, q, icp.rotation, icp.translation, self._site_matrix,
-                          model.detail[:nc], max_iter=20, max_distance=15.0, tol=cfg.global_tol, exact=True)
+                          model.detail[:nc], max_iter=20, max_distance=15.0, tol=cfg.global_tol, exact=True,
+                          site_correction=True)
         t_global = time.perf_counter()
-        fine_model = np.asarray(self.template.subdivision @ glob.coarse_vertices) + model.detail
+        fine_model = (np.asarray(self.template.subdivision @ glob.coarse_vertices) + model.detail
+                      + model.fine_correction(glob.parameters))
         fine_cam = fine_model @ glob.rotation.T + glob.translation
         t_fine = time.perf_counter()
         local = local_registration(surface, fine_cam, None, cfg.init_spacings_mm, cfg.init_iterations,
@@ -341,7 +351,8 @@ class Tracker:
         sts = (s.T @ s).tocsc() + sp.identity(nc, format="csc") * 1e-8
         coarse_rest = spla.splu(sts).solve(np.asarray(s.T @ fine_rest))
         detail = fine_rest - np.asarray(s @ coarse_rest)
-        self.model = build_face_model(self.template, self._parameters, rest=coarse_rest, detail=detail)
+        self.model = build_face_model(self.template, self._parameters, rest=coarse_rest, detail=detail,
+                                      lip_separation_mm=cfg.lip_separation_mm)
         q0 = np.zeros(self.model.n_parameters)
         rms, inl = self._residual(surface, local.vertices)
         self._carried = self._carry_texture(surface, local.vertices, self._pyramid(xyz, texture))
@@ -381,12 +392,12 @@ class Tracker:
             glob = fit_global(model, surface, q, rotation, translation, self._site_matrix, model.detail[:nc],
                               max_iter=cfg.global_iterations * (2 if wide else 1),
                               max_distance=cfg.global_max_distance_mm * (2.0 if wide else 1.0), tol=cfg.global_tol,
-                              rigid=cfg.global_rigid)
+                              rigid=cfg.global_rigid, site_correction=True)
             q, rotation, translation = glob.parameters, glob.rotation, glob.translation
             converged["global"] = glob.converged
         t2 = time.perf_counter()
         coarse = model.coarse(q)
-        fine_model = np.asarray(self.template.subdivision @ coarse) + model.detail
+        fine_model = np.asarray(self.template.subdivision @ coarse) + model.detail + model.fine_correction(q)
         term = None
         if "local" in stages and pyramid is not None and self._carried is not None and surface.grid is not None:
             # texture anchors the local stage to the first frame, so the last frame's local correction

@@ -77,3 +77,90 @@ def test_rotation_parameters_are_nonlinear_but_translations_linear(model):
 def test_default_parameters_name_distinct_parameters():
     names = [p.name for p in DEFAULT_PARAMETERS]
     assert len(names) == len(set(names))
+
+
+def _mouth_probe(model):
+    """Fine vertices 10 mm off the mid-line, just above and just below the mouth line (1.5-3 mm)."""
+    from tracker.model.deformation import mouth_line_distance
+
+    fine = model.fine_rest
+    points = {n: fine[i] for n, i in model.template.landmarks.items()}
+    below, inside = mouth_line_distance(fine, points, model.frame)
+    lateral = np.abs((fine @ model.frame)[:, 0] - (fine[model.template.landmarks[63]] @ model.frame)[0])
+    near = (inside > 8.0) & (lateral < 12.0)
+    return np.flatnonzero(near & (below < -1.5) & (below > -3.0)), np.flatnonzero(near & (below > 1.5) & (below < 3.0))
+
+
+@pytest.mark.parametrize("name", ["jaw_open", "lower_lip_depress"])
+def test_the_lips_separate_along_the_mouth_line_on_the_fine_mesh(name):
+    # a real face's lower lip slides down against the upper one within ~2 mm of the mouth line: the fine
+    # mesh's jaw and lower-lip parameters move the lower lip's first rows fully and leave the upper lip
+    sharp = build_face_model(generic_face())
+    smooth = build_face_model(generic_face(), lip_separation_mm=None)
+    above, below = _mouth_probe(sharp)
+    assert len(above) >= 5 and len(below) >= 5
+    k = sharp.names.index(name)
+    q = np.zeros(sharp.n_parameters)
+    q[k] = 0.15 if name == "jaw_open" else 4.0
+    moved = {}
+    for label, m in (("sharp", sharp), ("smooth", smooth)):
+        d = np.linalg.norm(m.fine(q) - m.fine_rest, axis=1)
+        moved[label] = (np.median(d[above]), np.median(d[below]))
+    up, down = moved["sharp"]
+    assert up < 0.05 * down
+    # the subdivided coarse weights (4.8 mm nodes) can't: the upper lip goes along by a fifth or more
+    up_s, down_s = moved["smooth"]
+    assert up_s > 0.2 * down_s
+
+
+def test_the_upper_lip_raise_leaves_the_lower_lip():
+    m = build_face_model(generic_face())
+    above, below = _mouth_probe(m)
+    q = np.zeros(m.n_parameters)
+    q[m.names.index("upper_lip_raise")] = 3.0
+    d = np.linalg.norm(m.fine(q) - m.fine_rest, axis=1)
+    assert np.median(d[below]) < 0.05 * np.median(d[above])
+
+
+def test_the_fine_weights_keep_the_rest_shape_and_far_regions(model):
+    q = np.zeros(model.n_parameters)
+    assert np.array_equal(model.fine_correction(q), np.zeros((model.template.n_fine, 3)))
+    rng = np.random.default_rng(3)
+    q = rng.uniform(-0.5, 0.5, model.n_parameters) * np.minimum(model.upper, 1.0)
+    corr = model.fine_correction(q)
+    fine = model.fine_rest
+    lm = model.template.landmarks
+    # nothing changes far from the mouth (eyes, forehead): only the lips' band carries a correction
+    far = np.linalg.norm(fine - 0.5 * (fine[lm[49]] + fine[lm[55]]), axis=1) > 40.0
+    assert np.abs(corr[far]).max() == 0.0
+    assert np.abs(corr).max() > 0.1
+
+
+def test_site_correction_is_the_fine_correction_with_its_jacobian(model):
+    nc = model.template.n_coarse
+    q = np.zeros(model.n_parameters)
+    for name, value in (("jaw_open", 0.2), ("jaw_slide", 1.5), ("lower_lip_depress", 2.0), ("upper_lip_raise", -1.0)):
+        q[model.names.index(name)] = value
+    sc = model.site_correction(q, nc)
+    full = np.zeros((nc, 3))
+    full[sc.index] = sc.correction
+    assert np.allclose(full, model.fine_correction(q)[:nc], atol=1e-12)
+    assert np.abs(sc.correction).max() > 0.1  # coarse nodes on and beside the mouth line are among the sites
+    eps = 1e-6
+    for k in range(model.n_parameters):
+        dq = np.zeros_like(q)
+        dq[k] = eps
+        fd = (model.site_correction(q + dq, nc).correction - model.site_correction(q - dq, nc).correction) / (2 * eps)
+        assert np.allclose(sc.jacobian[:, :, k], fd, atol=1e-6), model.names[k]
+
+
+def test_a_template_without_inner_lip_landmarks_keeps_the_subdivided_weights():
+    from dataclasses import replace
+    from types import MappingProxyType
+
+    tpl = generic_face()
+    lm = {n: i for n, i in tpl.landmarks.items() if not 61 <= n <= 68}
+    m = build_face_model(replace(tpl, landmarks=MappingProxyType(lm)))
+    q = np.zeros(m.n_parameters)
+    q[m.names.index("jaw_open")] = 0.2
+    assert np.array_equal(m.fine(q), np.asarray(tpl.subdivision @ m.coarse(q)) + m.detail)

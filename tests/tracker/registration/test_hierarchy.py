@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
-from tracker.evaluate import marker_errors
+from tracker.evaluate import closest_points_on_mesh, marker_errors
 from tracker.registration import LandmarkError, ScanError, Tracker
-from tracker.synthetic import make_sequence
+from tracker.synthetic import default_camera_matrix, make_sequence
 
 #: The issue's accuracy bar: marker RMS over each synthetic sequence.
 MARKER_RMS_MM = 0.5
@@ -42,11 +42,13 @@ def test_head_motion_is_tracked_within_half_a_millimetre():
 
 
 @pytest.mark.parametrize("kind", ["smile", "brows_up", pytest.param("jaw_open", marks=pytest.mark.xfail(
-    strict=True, reason="jaw_open measured 0.55 mm (mouth_corner_left 1.4 mm RMS, 2.5 mm at the peak): the lower lip "
-    "slides ~10 mm down against the upper lip within ~2 mm of the mouth line, up to the corners; neither the coarse "
-    "model's region weights nor the 4 mm B-spline FFD (a smooth deformation of space) can follow that shear, so the "
-    "band just below the corners is tracked 3-5 mm too high. The scan does cover the corners (80+ points within "
-    "3 mm, none on the border)")), "mixed"])
+    strict=True, reason="jaw_open measured 0.501 mm (mouth_corner_left 1.39 mm RMS, 2.45 mm at the peak; every other "
+    "marker <= 0.61 mm, lower lip 0.26): the lips now separate along the mouth line on the fine mesh, but the "
+    "corner itself is left. In the synthetic face the mandible's weight is a ~2 mm step whose middle runs through the "
+    "corner and widens to ~40 mm within 25 mm beside it, so the corner moves about a third of the jaw's motion and a "
+    "1 mm error in where the mouth line ends changes that by half. The fine weights fade out 2-8 mm inside the "
+    "corners (a step right up to them tracked the corners worse: 1.6 mm), and the 4 mm B-spline FFD is too smooth "
+    "to follow the rest")), "mixed"])
 def test_expression_markers_within_half_a_millimetre(kind):
     seq = make_sequence(kind, 12, rng=12, period_frames=24)
     tracker, frames = _track(seq)
@@ -153,12 +155,12 @@ def test_a_large_hole_is_tracked_or_flagged_never_silently_wrong():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured (like for like, frames 16-59 vs 256-299): mouth_corner_left "
-                   "+0.30 mm, mouth_corner_right +0.05, all others within +-0.03 mm. Not accumulated state (the "
-                   "rest shape is fixed after the first frame, the carried local correction decays by 0.9 a frame): "
-                   "a tracker with only frames 0-15 behind it, on the same scans 256-299, gives 1.89 mm there "
-                   "against 2.51 mm after 256 frames and 2.21 mm on frames 16-59 (other scan noise). The corner's "
-                   "fit, 2-5 mm off at the peaks (the jaw_open lip shear, see jaw_open above), is path- and "
-                   "noise-dependent: its mean over the comparable periods is 2.21, 2.65, 2.51 mm, no trend")
+                   "+0.50 mm, mouth_corner_right +0.07, all others within +-0.06 mm. Not accumulated state (the "
+                   "rest shape and the fine-level lip weights are fixed after the first frame, the carried local "
+                   "correction decays by 0.9 a frame). The corner's fit, 2-5 mm off at the peaks (the jaw_open "
+                   "corner, see jaw_open above), is path- and noise-dependent: its mean over the comparable "
+                   "periods is 1.97, 2.34, 2.47 mm (before the lips separated on the fine mesh: 2.21, 2.65, 2.51, "
+                   "+0.30; lower in every period now, but the first period gained most)")
 def test_no_marker_error_growth_over_300_frames():
     # Like for like: the expression repeats every 60 frames and the head path (+-10 degrees, +-20 mm) every
     # 120, so frames t and t + 240 show the same face in the same pose; only drift can make a marker's error
@@ -195,3 +197,24 @@ def test_resume_carries_on_from_a_frame_tracked_elsewhere():
     np.testing.assert_allclose(rb.fine_vertices, ra.fine_vertices, atol=1e-4)
     with pytest.raises(RuntimeError, match="initialize"):
         Tracker().resume(r.parameters, r.rotation, r.translation, r.fine_vertices)
+
+
+def test_the_first_fit_reaches_a_chin_without_neck_or_lower_lip_landmarks():
+    # what the fringe decoder leaves on some frames: no neck below the chin, the lower lip in a hole (its
+    # landmarks dropped); the chin must still come onto the scan (the narrow bands of the first frame's
+    # middle levels are wide enough), or every later frame tracks the wrong skin there
+    seq = make_sequence("neutral", 1, rng=12)
+    scan = seq.scan(0)
+    xyz = scan.xyz.copy()
+    chin = seq.markers[0, seq.marker_names.index("chin")]
+    k = default_camera_matrix()
+    row = int(k[1, 1] * chin[1] / chin[2] + k[1, 2])
+    xyz[row + 24:] = np.nan  # nothing from ~12 mm below the chin marker
+    landmarks = {n: p for n, p in seq.landmarks(0).items() if not 56 <= n <= 68 or n in (61, 65)}
+    first = Tracker().initialize(xyz, landmarks, scan.texture)
+    v = first.fine_vertices.astype(np.float64)
+    near = np.linalg.norm(v - chin, axis=1) < 8.0
+    _, dist = closest_points_on_mesh(seq.vertices(0), seq.face.faces, v[near])
+    # with 3 / 2 mm bands at the 5 / 2.5 mm levels: median 1.0 mm, a third within 0.5 mm
+    assert np.median(dist) < 0.2
+    assert np.mean(dist < 0.5) > 0.9
