@@ -9,6 +9,7 @@
 ``rig record``    record the raw fringe stream of the (simulated or real) rig to HDF5
 ``rig import``    turn a folder of camera images (or ../shared/data/bsc-hand) into a recording
 ``rig recording`` info, repair and write benchmark of recordings
+``rig replay``    play a recording through decoding and tracking (the live path)
 ``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 ``rig bench pipeline``  live pipeline: 3D frame rate, latency, drops, stream and recording rates
@@ -140,12 +141,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     from rig.calibrate.cli import add_parser as add_calibrate_parser
     from rig.calibrate.phase_cli import add_parser as add_calibrate_phase_parser
+    from rig.pipeline.cli import add_parser as add_replay_parser
     from rig.record.cli import add_parser as add_recording_parsers
     from rig.service.cli import add_parser as add_serve_parser
 
     add_calibrate_parser(sub)
     add_calibrate_phase_parser(sub)
     add_recording_parsers(sub)
+    add_replay_parser(sub)
     add_serve_parser(sub)
 
     from rig.pipeline.bench import add_parser as add_pipeline_bench_parser

@@ -1,8 +1,9 @@
-"""The ``rig`` command as a user runs it: patterns, decode, demo."""
+"""The ``rig`` command as a user runs it: patterns, decode, demo, replay."""
 
 import json
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 
@@ -115,3 +116,11 @@ def test_demo_records_and_tracks_a_smile_live(tmp_path, capsys):
         assert (tmp_path / name).stat().st_size > 0
     printed = capsys.readouterr().out
     assert "wrong fringe orders: 0" in printed and str(tmp_path / "recording.h5") in printed
+
+    # rig replay: the recording through the same path again gives the same meshes
+    assert main(["replay", str(tmp_path / "recording.h5"), "--results", str(tmp_path / "replay.h5")]) == 0
+    assert "10 tracked (0 failed), lossless drops 0" in capsys.readouterr().out
+    with h5py.File(tmp_path / "replay.h5", "r") as f:
+        order = np.argsort(f["frame_index"][()])
+        np.testing.assert_allclose(f["vertices"][()][order], meshes["vertices"], atol=0.05)
+    assert main(["replay", str(tmp_path / "missing.h5"), "--results", str(tmp_path / "r.h5")]) == 2
