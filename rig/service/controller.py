@@ -21,7 +21,7 @@ Contract, for implementers:
   ``Run.status()`` holds the final figures; ``status().error`` says why a
   failed run failed.
 * The files: a live run with ``job.recording_path`` writes the raw recording
-  there (helper A's HDF5 layout); ``job.results_path`` gets the tracked
+  there (the layout of :mod:`rig.record.recording`); ``job.results_path`` gets the tracked
   meshes in the results layout of :mod:`rig.service.results`. Write them
   under those names only (the session folder is the truth the service
   rebuilds its index from).

@@ -14,7 +14,6 @@ from tests.rig.service.fakes import FakeController
 CHROMIUM = os.environ.get("FACETRACK_CHROMIUM", "/usr/bin/chromium")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
          "--disable-component-update", "--disable-sync", "--no-first-run"]
-SCREENSHOT = "/tmp/facetrack_dashboard.png"
 
 playwright_sync = pytest.importorskip("playwright.sync_api", reason="python playwright is not installed")
 if not (os.path.isfile(CHROMIUM) and os.access(CHROMIUM, os.X_OK)) and shutil.which("chromium") is None:
@@ -88,7 +87,7 @@ def test_start_stop_and_live_view(tmp_path, browser):
         page.wait_for_timeout(300)
         turned = page.evaluate(_PIXELS, "view3d")
         assert turned["hash"] != front["hash"] and turned["mesh"] > 2000, turned
-        page.screenshot(path=SCREENSHOT)
+        page.screenshot(path=str(tmp_path / "dashboard.png"))  # to look at: pytest --basetemp=DIR
 
         page.click("#btn-stop")
         page.wait_for_function("document.getElementById('session-state').textContent === 'completed'", timeout=10000)
