@@ -124,16 +124,26 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
     return n, n_other
 
 
-def _vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
-                  min_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
-    """Per component, the most common ``difference`` (geometric order - unwrapped order) among its
-    ``voters``; anchored when it has at least ``min_share`` of the votes and half the component votes.
-    Returns (offset, anchored), both (n_components + 1,), index 0 unused."""
+def vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
+                 min_share: float, min_votes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per unwrapped component, the most common ``difference`` (an order offset) among its ``voters``.
+
+    Parameters
+    ----------
+    labels : (H, W) int, component of each pixel (0: none); difference : (H, W) int; voters : (H, W) bool
+    n_components : int; min_share : float, share of the votes the top offset needs
+    min_votes : float or (n_components + 1,) array, votes a component needs
+
+    Returns
+    -------
+    (offset, decided, votes), all (n_components + 1,), index 0 unused.
+    """
     offset = np.zeros(n_components + 1, np.int64)
-    anchored = np.zeros(n_components + 1, bool)
+    decided = np.zeros(n_components + 1, bool)
+    votes = np.zeros(n_components + 1, np.int64)
     vote = voters & (labels > 0)
     if n_components == 0 or not vote.any():
-        return offset, anchored
+        return offset, decided, votes
     lab = labels[vote].astype(np.int64)
     diff = difference[vote].astype(np.int64)
     lo = int(diff.min())
@@ -141,11 +151,19 @@ def _vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray
     counts = np.bincount(lab * span + (diff - lo), minlength=(n_components + 1) * span).reshape(-1, span)
     best = counts.argmax(axis=1)
     votes = counts.sum(axis=1)
-    sizes = np.bincount(labels[labels > 0].astype(np.int64), minlength=n_components + 1)
     top = counts[np.arange(n_components + 1), best]
-    anchored = (votes > 0) & (top >= min_share * votes) & (votes >= 0.5 * sizes)
-    anchored[0] = False
-    offset = best + lo
+    decided = (votes > 0) & (top >= min_share * votes) & (votes >= min_votes)
+    decided[0] = False
+    return best + lo, decided, votes
+
+
+def _vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
+                  min_share: float = 0.6) -> tuple[np.ndarray, np.ndarray]:
+    """Per component, the most common ``difference`` (geometric order - unwrapped order) among its
+    ``voters``; anchored when it has at least ``min_share`` of the votes and half the component votes.
+    Returns (offset, anchored), both (n_components + 1,), index 0 unused."""
+    sizes = np.bincount(labels[labels > 0].astype(np.int64), minlength=n_components + 1)
+    offset, anchored, _ = vote_offsets(labels, difference, voters, n_components, min_share, 0.5 * sizes)
     return offset, anchored
 
 

@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from rig.decode.decoder import Decoder, _cloud_kernel
+from rig.decode.decoder import Decoder, _cloud_kernel, vote_offsets
 from rig.decode.errors import DecodeError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level
 from rig.decode.triangulate import _projector_coordinate, camera_ray_grid
@@ -85,31 +85,6 @@ class TrackReport:
     pixels_refused: int
     n_filled: int
     median_change: float
-
-
-def _vote(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
-          min_share: float, min_votes: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per component, the most common ``difference`` among its ``voters``.
-
-    Returns (offset, decided, votes), all (n_components + 1,), index 0 unused: ``decided`` where the
-    top offset has at least ``min_share`` of the votes and there are at least ``min_votes``."""
-    offset = np.zeros(n_components + 1, np.int64)
-    decided = np.zeros(n_components + 1, bool)
-    votes = np.zeros(n_components + 1, np.int64)
-    vote = voters & (labels > 0)
-    if n_components == 0 or not vote.any():
-        return offset, decided, votes
-    lab = labels[vote].astype(np.int64)
-    diff = difference[vote].astype(np.int64)
-    lo = int(diff.min())
-    span = int(diff.max()) - lo + 1
-    counts = np.bincount(lab * span + (diff - lo), minlength=(n_components + 1) * span).reshape(-1, span)
-    best = counts.argmax(axis=1)
-    votes = counts.sum(axis=1)
-    top = counts[np.arange(n_components + 1), best]
-    decided = (votes > 0) & (top >= min_share * votes) & (votes >= min_votes)
-    decided[0] = False
-    return best + lo, decided, votes
 
 
 class SequenceDecoder:
@@ -365,15 +340,15 @@ class SequenceDecoder:
         needed = np.minimum(self.min_tracked, np.ceil(0.25 * sizes))
         # tracked: the pixels decoded in the previous set vote; a component whose votes split is
         # ambiguous and is not handed to the depth range either
-        off_t, dec_t, votes_t = _vote(labels, k - orders, confident & direct, n_components, self.tracked_share,
-                                      needed)
+        off_t, dec_t, votes_t = vote_offsets(labels, k - orders, confident & direct, n_components,
+                                             self.tracked_share, needed)
         contested = (~dec_t) & (votes_t >= needed)
         # no prediction: the declared depth range and the depth of the previous set's nearest points
         # must give the same order (either alone can be a whole fringe off: the scene has moved out of
         # the range, or a new surface appeared beside one at another depth)
         half = np.ceil(0.5 * sizes)
-        off_r, dec_r, _ = _vote(labels, k_range - orders, in_range, n_components, 0.6, half)
-        off_n, dec_n, _ = _vote(labels, k - orders, confident, n_components, 0.6, half)
+        off_r, dec_r, _ = vote_offsets(labels, k_range - orders, in_range, n_components, 0.6, half)
+        off_n, dec_n, _ = vote_offsets(labels, k - orders, confident, n_components, 0.6, half)
         dec_r &= dec_n & (off_r == off_n) & ~dec_t & ~contested
         decided = dec_t | dec_r
         decided[0] = False
