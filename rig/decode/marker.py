@@ -248,6 +248,28 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
                         pseudo_inverse=shift_pseudo_inverse(spec.shifts))
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _carried_phase(y, x, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical):
+    """The absolute phase (with offset ``k``) of usable pixel (y, x) off the components: the nearest
+    pixel along the fringes (within ``_ALONG`` pixels) of component ``comp`` (any component for
+    ``comp`` < 0), plus the wrapped step between the two. Returns (phase, its component), (NaN, 0)
+    when there is none."""
+    hp, wp = lab_pad.shape
+    two_pi = 2 * math.pi
+    for d in range(1, _ALONG + 1):
+        for sgn in (-1, 1):
+            yy = y + sgn * d if vertical else y
+            xx = x if vertical else x + sgn * d
+            if not (1 <= xx < wp - 1 and 1 <= yy < hp - 1):
+                continue
+            lq = lab_pad[yy, xx]
+            if lq > 0 and comp_of[lq] > 0 and (comp < 0 or comp_of[lq] == comp):
+                step = phi_pad[y, x] - phi_pad[yy, xx]
+                step -= two_pi * math.floor(step / two_pi + 0.5)
+                return phi_pad[yy, xx] + two_pi * (ord_pad[yy, xx] + total_off[lq] + k) + step, comp_of[lq]
+    return np.nan, 0
+
+
 @numba.njit(cache=True, nogil=True)
 def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, marker_phase, out_pos, out_comp, out_k,
                       out_sample, valid_pad, vertical):
@@ -276,22 +298,7 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
         else:
             if valid_pad[y, x] == 0:
                 continue
-            phase_rel = np.nan
-            for d in range(1, _ALONG + 1):
-                for sgn in (-1, 1):
-                    yy = y + sgn * d if vertical else y
-                    xx = x if vertical else x + sgn * d
-                    if not (1 <= xx < wp - 1 and 1 <= yy < hp - 1):
-                        continue
-                    lq = lab_pad[yy, xx]
-                    if lq > 0 and comp_of[lq] > 0:
-                        step = phi_pad[y, x] - phi_pad[yy, xx]
-                        step -= two_pi * math.floor(step / two_pi + 0.5)
-                        phase_rel = phi_pad[yy, xx] + two_pi * (ord_pad[yy, xx] + total_off[lq]) + step
-                        c = comp_of[lq]
-                        break
-                if phase_rel == phase_rel:
-                    break
+            phase_rel, c = _carried_phase(y, x, -1, 0, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical)
             if not (phase_rel == phase_rel):
                 continue
         k = int(math.floor((marker_phase - phase_rel) / two_pi + 0.5))
@@ -361,22 +368,7 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
             else:
                 if valid_pad[i, j] == 0:
                     continue
-                phase = np.nan
-                for d in range(1, _ALONG + 1):
-                    for sgn in (-1, 1):
-                        ii = i + sgn * d if vertical else i
-                        jj = j if vertical else j + sgn * d
-                        if not (1 <= ii < hp - 1 and 1 <= jj < wp - 1):
-                            continue
-                        lq = lab_pad[ii, jj]
-                        if lq > 0 and comp_of[lq] == comp:
-                            ref = phi_pad[ii, jj] + 2 * math.pi * (ord_pad[ii, jj] + total_off[lq] + k)
-                            step = phi_pad[i, j] - phi_pad[ii, jj]
-                            step -= 2 * math.pi * math.floor(step / (2 * math.pi) + 0.5)
-                            phase = ref + step
-                            break
-                    if phase == phase:
-                        break
+                phase = _carried_phase(i, j, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical)[0]
                 if not (phase == phase):
                     continue
             c = phase * pitch / (2 * math.pi)
