@@ -12,8 +12,6 @@ the table of the phase error per bin of the measured phase, the shifts it holds 
 fitted gamma are written with the calibration (keys ``phase_lut``, ``phase_lut_shifts``,
 ``projector_gamma``), which :class:`rig.decode.Decoder` then applies by default. The phase RMS
 against the board fit before and after the table, and the gamma, are printed.
-
-The lead wires :func:`add_parser` into ``rig``'s sub-commands.
 """
 
 from __future__ import annotations
@@ -23,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["add_parser", "calibrate_phase_command", "load_board_set", "IMAGE_SUFFIXES"]
+from rig.calibrate.capture import image_files, read_image_stack
 
-#: file name endings read as camera images
-IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm")
+__all__ = ["add_parser", "calibrate_phase_command", "load_board_set"]
 
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
@@ -58,29 +55,16 @@ def load_board_set(folder: str | Path, n_images: int) -> np.ndarray:
         No such folder, another number of images than ``n_images``, unreadable or colour images,
         or images of different sizes.
     """
-    import cv2
-
     from rig.decode import DecodeError
 
     folder = Path(folder)
     if not folder.is_dir():
         raise DecodeError(f"board set {folder}: no such folder")
-    files = sorted(f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+    files = image_files(folder)
     if len(files) != n_images:
         raise DecodeError(f"board set {folder}: expected {n_images} images (one per phase shift of the "
                           f"specification, in projection order), got {len(files)}")
-    images = []
-    for f in files:
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im is None:
-            raise DecodeError(f"image {f}: not an image OpenCV can read")
-        if im.ndim != 2:
-            raise DecodeError(f"image {f}: expected a grayscale camera image, got {im.shape[2]} channels")
-        if images and im.shape != images[0].shape:
-            raise DecodeError(f"image {f}: expected {images[0].shape[1]}x{images[0].shape[0]} like the first image, "
-                              f"got {im.shape[1]}x{im.shape[0]}")
-        images.append(im)
-    return np.stack(images)
+    return read_image_stack(files, DecodeError)
 
 
 def calibrate_phase_command(args) -> int:
