@@ -96,7 +96,7 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
     """
     import zmq
 
-    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, ScanClient
+    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, ScanClient, process_alive
     from tracker.registration.hierarchy import LandmarkError, Tracker
     from tracker.registration.surface import ScanError
 
@@ -112,7 +112,7 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
             while True:
                 msg = client.recv(0.25)
                 stats["malformed"] = client.stats["malformed"]
-                if not _alive(parent):
+                if not process_alive(parent):
                     break
                 if msg is None:
                     if idle_timeout_s is not None and time.monotonic() - client.last_seen > idle_timeout_s:
@@ -182,20 +182,6 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
         context.term()
     return 0
 
-
-def _alive(pid: int) -> bool:
-    """The process ``pid`` (the worker's parent) still runs."""
-    if pid <= 1:
-        return True
-    if os.getppid() == pid:
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:

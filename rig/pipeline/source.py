@@ -170,7 +170,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
     """
     import zmq
 
-    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, PreviewPublisher, ScanServer
+    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, PreviewPublisher, ScanServer, process_alive
 
     context = zmq.Context()
     stats = {"captured": 0, "recorded": 0, "capture_waits": 0, "sets": 0, "decoded": 0, "decode_failed": 0,
@@ -249,7 +249,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         while (config.track and not server.worker_connected and time.monotonic() < deadline
                and not stop_event.is_set()):
             server.poll(0.05)
-            if not _alive(parent_pid):
+            if not process_alive(parent_pid):
                 raise RuntimeError("the service process is gone")
         if stop_event.is_set():
             frames = iter(())  # stopped before the capture began: nothing to capture
@@ -323,7 +323,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         while True:
             if not local_stop.is_set() and stop_event.is_set():
                 local_stop.set()
-            if not _alive(parent_pid):
+            if not process_alive(parent_pid):
                 local_stop.set()
                 orphaned = True
                 break
@@ -375,17 +375,6 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             s.close()
         context.term()
 
-
-def _alive(pid: int | None) -> bool:
-    if pid is None:
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def main(argv=None) -> int:

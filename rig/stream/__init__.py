@@ -15,9 +15,10 @@ from rig.stream.channels import (
     PreviewSubscriber,
     ScanClient,
     ScanServer,
+    process_alive,
 )
 from rig.stream.wire import KINDS, WIRE_VERSION, Message, WireError, decode, encode, topic_of
 
 __all__ = ["WIRE_VERSION", "KINDS", "Message", "WireError", "encode", "decode", "topic_of", "ScanServer",
            "ScanClient", "PreviewPublisher", "PreviewSubscriber", "EventSender", "EventReceiver", "HeartbeatThread", "ChannelClosed",
-           "LOCALHOST"]
+           "LOCALHOST", "process_alive"]

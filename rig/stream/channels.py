@@ -431,6 +431,20 @@ class EventReceiver(_Owned):
         return msg
 
 
+def process_alive(pid: int | None) -> bool:
+    """Whether process ``pid`` (a peer's parent: the service, say) still runs; True for None or pid <= 1
+    (nothing to watch)."""
+    if pid is None or pid <= 1 or os.getppid() == pid:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
 class HeartbeatThread:
     """A thread that sends a ``heartbeat`` (with live stats) every ``period_s`` on its own PUSH socket.
 
