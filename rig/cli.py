@@ -28,19 +28,6 @@ class CommandError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def _read_gray(path: Path):
-    import cv2
-
-    if not path.is_file():
-        raise CommandError(f"image {path}: no such file")
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise CommandError(f"image {path}: not an image OpenCV can read")
-    if image.ndim == 3:
-        raise CommandError(f"image {path}: expected a grayscale camera image, got {image.shape[2]} channels")
-    return image
-
-
 def cmd_patterns(args) -> int:
     import cv2
 
@@ -64,10 +51,9 @@ def cmd_patterns(args) -> int:
 
 
 def cmd_decode(args) -> int:
-    import numpy as np
-
     from rig.calibration import load_calibration
     from rig.decode import Decoder
+    from rig.image_files import read_gray_stack
     from rig.patterns import load_spec
 
     calibration = load_calibration(args.calibration)
@@ -75,22 +61,13 @@ def cmd_decode(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".ply", ".npz"):
         raise CommandError(f"--out {out}: expected a .ply or .npz file name")
-    images = np.stack(_checked_images([Path(p) for p in args.images]))
+    images = read_gray_stack(args.images, CommandError)
     scan = Decoder(calibration, spec).decode(images)
     if not scan.status.ok:
         raise CommandError("; ".join(scan.status.warnings) or "the images decode to no points")
     scan.save(out)
     print(scan.summary())
     return 0
-
-
-def _checked_images(paths: list[Path]) -> list:
-    images = [_read_gray(p) for p in paths]
-    shapes = {im.shape for im in images}
-    if len(shapes) > 1:
-        listed = ", ".join(f"{p.name} {im.shape}" for p, im in zip(paths, images))
-        raise CommandError(f"images: expected images of the same shape, got {listed}")
-    return images
 
 
 def cmd_demo(args) -> int:

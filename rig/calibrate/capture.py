@@ -48,6 +48,7 @@ from rig.calibrate.target import ChArUcoTarget, detect_target, read_model
 from rig.calibration import CalibrationError
 from rig.decode.errors import DecodeError
 from rig.decode.fringe import analyze_fringes, as_image_stack, default_saturation_level
+from rig.image_files import read_gray_stack
 from rig.patterns import Orientation, PatternSpec, fringe_patterns
 
 __all__ = [
@@ -417,7 +418,7 @@ def load_captures(folder: str | Path, patterns: CalibrationPatterns) -> list[Pos
         if len(files) != n:
             raise CaptureError(f"captures {d}: expected {n} images (2 directions x {len(patterns.pitches)} pitches x "
                                f"{len(patterns.shifts)} shifts), got {len(files)}")
-        images = read_image_stack(files, CaptureError)
+        images = read_gray_stack(files, CaptureError)
         if out and images.shape != out[0].images.shape:
             h, w = out[0].images.shape[1:]
             raise CaptureError(f"image {files[0]}: expected {w}x{h} like the first image, "
@@ -433,23 +434,3 @@ IMAGE_SUFFIXES = (".png", ".tif", ".tiff", ".bmp", ".pgm")
 def image_files(folder: Path) -> list[Path]:
     """The image files of ``folder`` (by :data:`IMAGE_SUFFIXES`), sorted by name."""
     return sorted(f for f in Path(folder).iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
-
-
-def read_image_stack(files, error: type[Exception]) -> np.ndarray:
-    """(N, H, W) grayscale camera images from ``files``, in that order.
-
-    Raises ``error`` naming the file for an unreadable or colour image, or one of another size
-    than the first.
-    """
-    images = []
-    for f in files:
-        im = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-        if im is None:
-            raise error(f"image {f}: not an image OpenCV can read")
-        if im.ndim != 2:
-            raise error(f"image {f}: expected a grayscale camera image, got {im.shape[2]} channels")
-        if images and im.shape != images[0].shape:
-            raise error(f"image {f}: expected {images[0].shape[1]}x{images[0].shape[0]} like the first image, "
-                        f"got {im.shape[1]}x{im.shape[0]}")
-        images.append(im)
-    return np.stack(images)

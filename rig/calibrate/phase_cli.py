@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from rig.calibrate.capture import image_files, read_image_stack
+from rig.calibrate.capture import image_files
+from rig.image_files import read_gray_stack
 
 __all__ = ["add_parser", "calibrate_phase_command", "load_board_set"]
 
@@ -64,7 +65,7 @@ def load_board_set(folder: str | Path, n_images: int) -> np.ndarray:
     if len(files) != n_images:
         raise DecodeError(f"board set {folder}: expected {n_images} images (one per phase shift of the "
                           f"specification, in projection order), got {len(files)}")
-    return read_image_stack(files, DecodeError)
+    return read_gray_stack(files, DecodeError)
 
 
 def calibrate_phase_command(args) -> int:

@@ -26,11 +26,11 @@ import os
 import re
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from rig.calibration import Calibration, from_projection_matrices
 from rig.devices import Frame
+from rig.image_files import read_gray
 from rig.patterns import Orientation, PatternSpec
 from rig.record.recording import Recorder, RecordingError
 
@@ -45,20 +45,6 @@ BSC_HAND_DEPTH_RANGE_WORLD = (-110.0, 20.0)
 
 def _natural_key(path: Path):
     return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]
-
-
-def _read_gray(path: Path) -> np.ndarray:
-    image = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if image is None:
-        raise RecordingError(f"image {path}: not an image OpenCV can read")
-    if image.ndim == 3:
-        if image.shape[2] in (3, 4) and all(np.array_equal(image[..., 0], image[..., c]) for c in (1, 2)):
-            image = image[..., 0]  # gray stored as RGB
-        else:
-            raise RecordingError(f"image {path}: expected a grayscale camera image, got {image.shape[2]} channels")
-    if image.dtype not in (np.uint8, np.uint16):
-        raise RecordingError(f"image {path}: expected 8- or 16-bit pixels, got {image.dtype}")
-    return image
 
 
 def import_image_folder(folder: str | os.PathLike, calibration: Calibration, spec: PatternSpec,
@@ -102,7 +88,7 @@ def import_image_folder(folder: str | os.PathLike, calibration: Calibration, spe
     paths = sorted((p for p in folder.glob(pattern) if p.is_file()), key=_natural_key)
     if not paths:
         raise RecordingError(f"image folder {folder}: no files match {pattern!r}")
-    first = _read_gray(paths[0])
+    first = read_gray(paths[0], RecordingError)
     w, h = calibration.camera_size
     if first.shape != (h, w):
         raise RecordingError(f"image {paths[0]}: the calibration is for a {w}x{h} camera, got "
@@ -114,7 +100,7 @@ def import_image_folder(folder: str | os.PathLike, calibration: Calibration, spe
     rec = Recorder(out_path, calibration, spec, info, overwrite=overwrite, dtype=first.dtype, flush_interval_s=None)
     try:
         for i, p in enumerate(paths):
-            image = first if i == 0 else _read_gray(p)
+            image = first if i == 0 else read_gray(p, RecordingError)
             if image.shape != first.shape or image.dtype != first.dtype:
                 raise RecordingError(f"image {p}: expected {first.shape[1]}x{first.shape[0]} {first.dtype} like "
                                      f"{paths[0].name}, got {image.shape[1]}x{image.shape[0]} {image.dtype}")

@@ -81,7 +81,7 @@ def test_decode_bad_inputs_name_the_problem(captured_plane, tmp_path, capsys):
     cv2.imwrite(str(small), np.zeros((10, 10), np.uint8))
     assert main(["decode", "--calibration", cal, str(paths[0]), str(paths[1]), str(small),
                  "--out", str(tmp_path / "b.ply")]) == 2
-    assert "same shape" in capsys.readouterr().err
+    assert "small.png: expected 640x480 uint8 like the first image, got 10x10" in capsys.readouterr().err
     assert main(["decode", "--calibration", cal, *map(str, paths), "--out", str(tmp_path / "c.txt")]) == 2
     assert ".ply or .npz" in capsys.readouterr().err
     assert main(["decode", "--calibration", str(tmp_path / "none.yaml"), *map(str, paths),

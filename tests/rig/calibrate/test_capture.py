@@ -176,8 +176,10 @@ def test_bad_capture_folders_say_what_is_wrong(tmp_path):
         cv2.imwrite(str(pose / f"{k:02d}.png"), np.zeros((48, 64) if k != 9 else (48, 65), np.uint8))
     with pytest.raises(CaptureError, match="09.png: expected 64x48"):
         load_captures(tmp_path, p)
-    cv2.imwrite(str(pose / "09.png"), np.zeros((48, 64, 3), np.uint8))
-    with pytest.raises(CaptureError, match="grayscale"):
+    colour = np.zeros((48, 64, 3), np.uint8)
+    colour[..., 2] = 200  # gray saved as three equal channels would be read as gray
+    cv2.imwrite(str(pose / "09.png"), colour)
+    with pytest.raises(CaptureError, match="09.png: expected a grayscale camera image, got 3 channels"):
         load_captures(tmp_path, p)
     (pose / "09.png").write_bytes(b"not a png")
     with pytest.raises(CaptureError, match="not an image"):
