@@ -190,6 +190,28 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
     return rows[:n], cols[:n], normals[:n], border[:n], lengths[:n]
 
 
+@numba.njit(cache=True, nogil=True)
+def _kept_points(xyz, tex, has_texture, rows, cols, stride, hs, ws):
+    """The kept pixels' points (float64) and texture, the grid of their indices (-1 where none) and the
+    grid of their points (NaN where none)."""
+    n = rows.shape[0]
+    pts = np.empty((n, 3))
+    tx = np.empty(n if has_texture else 0)
+    grid = np.full((hs, ws), -1, np.int64)
+    grid_points = np.full((hs, ws, 3), np.nan)
+    for i in range(n):
+        r, c = rows[i], cols[i]
+        gr, gc = r // stride, c // stride
+        grid[gr, gc] = i
+        for k in range(3):
+            v = np.float64(xyz[r, c, k])
+            pts[i, k] = v
+            grid_points[gr, gc, k] = v
+        if has_texture:
+            tx[i] = tex[r, c]
+    return pts, tx, grid, grid_points
+
+
 def _cloud_normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> tuple[np.ndarray, np.ndarray]:
     """PCA normals and a border flag for an unorganized cloud."""
     k = min(k, len(points))
@@ -239,6 +261,9 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
     ScanError
         Wrong shape, or fewer than ``min_points`` valid points.
     """
+    if int(stride) != stride or stride < 1:
+        raise ValueError(f"stride: expected a positive integer, got {stride!r}")
+    stride = int(stride)
     arr = np.asarray(xyz)
     if arr.dtype.kind not in "fiu":
         raise ScanError(f"xyz: expected a numeric array, got dtype {arr.dtype}")
@@ -258,16 +283,19 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
             lo, hi = np.full(3, -np.inf), np.full(3, np.inf)
         else:
             lo, hi = (np.asarray(b, dtype=np.float64).reshape(3) for b in roi)
-        rows, cols, nrm, border, lengths = _organized_samples(np.ascontiguousarray(arr), max(1, stride),
-                                                              max(1, stride), border_width, lo, hi)
+        rows, cols, nrm, border, lengths = _organized_samples(np.ascontiguousarray(arr), stride,
+                                                              stride, border_width, lo, hi)
         if roi is not None and len(rows) < min_points:
             raise ScanError(f"xyz: expected at least {min_points} valid points near the face, got {len(rows)}")
         ok_len = lengths[np.isfinite(lengths)]
         typical = float(np.median(ok_len)) if ok_len.size else 1.0
         border = border | ~(lengths < 4.0 * typical)
-        pts = arr[rows, cols].astype(np.float64)
+        hs, ws = -(-arr.shape[0] // stride), -(-arr.shape[1] // stride)
+        tex_in = np.zeros((1, 1)) if tex is None else np.ascontiguousarray(tex)
+        pts, tx, grid, grid_points = _kept_points(np.ascontiguousarray(arr), tex_in, tex is not None, rows, cols,
+                                                  stride, hs, ws)
+        tx = None if tex is None else tx
         pix = np.stack([rows, cols], axis=1)
-        tx = None if tex is None else tex[rows, cols].astype(np.float64)
         projection, fit_err = _fit_pinhole(pts, rows, cols)
     else:
         finite = np.all(np.isfinite(arr), axis=1)
@@ -290,14 +318,8 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
         if len(pts) < min_points:
             raise ScanError(f"xyz: expected at least {min_points} valid points near the face, got {len(pts)}")
     pts = np.ascontiguousarray(pts)
-    grid = None
     window = 3
     if organized:
-        hs, ws = -(-arr.shape[0] // stride), -(-arr.shape[1] // stride)
-        grid = np.full((hs, ws), -1, dtype=np.int64)
-        grid[pix[:, 0] // stride, pix[:, 1] // stride] = np.arange(len(pts))
-        grid_points = np.full((hs, ws, 3), np.nan)
-        grid_points[pix[:, 0] // stride, pix[:, 1] // stride] = pts
         window = 3 + int(np.ceil(fit_err / stride))
         every = max(1, len(pts) // 500)
         right = grid[pix[::every, 0] // stride, np.minimum(pix[::every, 1] // stride + 1, ws - 1)]
@@ -318,6 +340,33 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
     return surface
 
 
+@numba.njit(cache=True, nogil=True)
+def _fit_axis(ray, pixel):
+    """Least squares ``pixel ~ f ray + c`` (centred normal equations) and its worst error."""
+    n = ray.shape[0]
+    if n == 0:
+        return 0.0, 0.0, 0.0
+    mu = 0.0
+    mp = 0.0
+    for i in range(n):
+        mu += ray[i]
+        mp += pixel[i]
+    mu /= n
+    mp /= n
+    var = 0.0
+    cov = 0.0
+    for i in range(n):
+        dr = ray[i] - mu
+        var += dr * dr
+        cov += dr * (pixel[i] - mp)
+    f = cov / var if var > 0 else 0.0
+    c = mp - f * mu
+    err = 0.0
+    for i in range(n):
+        err = max(err, abs(f * ray[i] + c - pixel[i]))
+    return f, c, err
+
+
 def _fit_pinhole(pts: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[np.ndarray, float]:
     """Pinhole (fx, fy, cx, cy) that best maps the points to their pixels, and its worst error (px).
 
@@ -325,29 +374,9 @@ def _fit_pinhole(pts: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> tuple[n
     centred form, well conditioned).
     """
     z = pts[:, 2]
-    out, err = [], 0.0
-    for ray, pixel in ((pts[:, 0] / z, cols.astype(np.float64)), (pts[:, 1] / z, rows.astype(np.float64))):
-        mu, mp = ray.mean(), pixel.mean()
-        dr = ray - mu
-        var = float((dr * dr).sum())  # (not BLAS: its threads stall on a busy machine)
-        f = float((dr * (pixel - mp)).sum()) / var if var > 0 else 0.0
-        c = mp - f * mu
-        out.append((f, c))
-        err = max(err, float(np.abs(f * ray + c - pixel).max()))
-    (fx, cx), (fy, cy) = out
-    return np.array([fx, fy, cx, cy]), err
-
-
-@numba.njit(cache=True, nogil=True)
-def _ring_bound(z, offset_px, f, cell_px, error_px):
-    """Lower bound (mm) on the distance from a query at depth ``z`` (projected ``offset_px`` from the
-    principal point) to every point whose pinhole pixel is at least ``cell_px - error_px`` pixels away
-    along one axis: the distance to the plane through the camera centre that bounds those points."""
-    d = cell_px - error_px
-    if d <= 0.0:
-        return 0.0
-    a = (abs(offset_px) + d) / f
-    return z * d / (f * np.sqrt(1.0 + a * a))
+    fx, cx, err_x = _fit_axis(pts[:, 0] / z, cols.astype(np.float64))
+    fy, cy, err_y = _fit_axis(pts[:, 1] / z, rows.astype(np.float64))
+    return np.array([fx, fy, cx, cy]), float(max(err_x, err_y))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -356,12 +385,20 @@ def nearest_in_window(qx, qy, qz, grid_points, fx, fy, cx, cy, stride, window, e
     pinhole projection: ``(row, col, d2)`` of its cell, ``row = -1`` when none is within ``sqrt(max_d2)``.
 
     The cells are visited ring by ring outwards; the search stops once no farther ring can hold a
-    closer point (:func:`_ring_bound`, exact), so the answer is that of the whole window."""
+    closer point, so the answer is that of the whole window. The bound: every point whose pinhole pixel
+    is at least ``d = stride (k + 1/2) - error_px`` pixels from the query's along one axis (those beyond
+    ring ``k``) lies beyond the plane through the camera centre at that pixel offset, whose distance from
+    the query is ``z d / (f sqrt(1 + a^2))``, ``a = (|offset| + d) / f``; taking ``a`` at the window's
+    edge for every ring makes it a little smaller (still a bound) for one square root per query."""
     hs, ws = grid_points.shape[0], grid_points.shape[1]
     pc = fx * qx / qz + cx
     pr = fy * qy / qz + cy
     gc = int(np.floor(pc / stride + 0.5))
     gr = int(np.floor(pr / stride + 0.5))
+    d_max = stride * (window + 0.5)
+    ax = (abs(pc - cx) + d_max) / fx
+    ay = (abs(pr - cy) + d_max) / fy
+    scale = min(qz / (fx * np.sqrt(1.0 + ax * ax)), qz / (fy * np.sqrt(1.0 + ay * ay)))
     best = max_d2
     br = -1
     bc = -1
@@ -385,10 +422,11 @@ def nearest_in_window(qx, qy, qz, grid_points, fx, fy, cx, cy, stride, window, e
                 else:
                     c = gc + k  # inner rows of the ring: only its two columns
         if k < window:
-            cell = stride * (k + 1) - 0.5 * stride
-            bound = min(_ring_bound(qz, pc - cx, fx, cell, error_px), _ring_bound(qz, pr - cy, fy, cell, error_px))
-            if best <= bound * bound:
-                break
+            d = stride * (k + 0.5) - error_px
+            if d > 0.0:
+                bound = d * scale
+                if best <= bound * bound:
+                    break
     return br, bc, best
 
 
@@ -408,6 +446,37 @@ def _projective_nearest(query, grid_points, grid, fx, fy, cx, cy, stride, window
             idx[i] = grid[br, bc]
             dist[i] = np.sqrt(best)
     return idx, dist
+
+
+@numba.njit(cache=True, nogil=True)
+def projective_correspondences(query, query_normals, cos_min, points, normals, border, grid_points, grid, fx, fy,
+                               cx, cy, stride, window, error_px, max_distance, idx, pts, nrm, dist, signed, valid):
+    """:func:`closest_points` on an organized scan in one pass: the projective search of each query
+    point, then its closest point, normal, distances and rejections (border; ``query_normals``, when it
+    has rows, farther than ``acos(cos_min)`` from the scan normal)."""
+    md2 = max_distance * max_distance
+    check_normals = query_normals.shape[0] > 0
+    for i in range(query.shape[0]):
+        qx, qy, qz = query[i, 0], query[i, 1], query[i, 2]
+        j = 0
+        found = False
+        d2 = 0.0
+        if qz > 0:
+            br, bc, d2 = nearest_in_window(qx, qy, qz, grid_points, fx, fy, cx, cy, stride, window, error_px, md2)
+            if br >= 0:
+                j = grid[br, bc]
+                found = True
+        idx[i] = j
+        px, py, pz = points[j, 0], points[j, 1], points[j, 2]
+        n0, n1, n2 = normals[j, 0], normals[j, 1], normals[j, 2]
+        pts[i, 0], pts[i, 1], pts[i, 2] = px, py, pz
+        nrm[i, 0], nrm[i, 1], nrm[i, 2] = n0, n1, n2
+        dist[i] = np.sqrt(d2) if found else np.inf
+        signed[i] = (qx - px) * n0 + (qy - py) * n1 + (qz - pz) * n2
+        ok = found and not border[j]
+        if ok and check_normals:
+            ok = n0 * query_normals[i, 0] + n1 * query_normals[i, 1] + n2 * query_normals[i, 2] > cos_min
+        valid[i] = ok
 
 
 def projective_nearest(surface: ScanSurface, query: np.ndarray, max_distance: float,
@@ -455,11 +524,27 @@ def closest_points(surface: ScanSurface, query: np.ndarray, query_normals: np.nd
     Correspondences
     """
     q = np.ascontiguousarray(query, dtype=np.float64)
+    if q.ndim != 2 or q.shape[1] != 3:
+        raise ValueError(f"query: expected (N, 3) points, got shape {q.shape}")
+    if query_normals is not None and np.shape(query_normals) != q.shape:
+        raise ValueError(f"query_normals: expected shape {q.shape} to match query, got {np.shape(query_normals)}")
     if surface.grid is not None and not exact:
-        idx, dist = projective_nearest(surface, q, max_distance)
-    else:
-        dist, idx = surface.tree.query(q, k=1, distance_upper_bound=max_distance,
-                                       workers=-1 if len(q) > 6000 else 1)
+        n = len(q)
+        qn = np.zeros((0, 3)) if query_normals is None else np.ascontiguousarray(query_normals, dtype=np.float64)
+        idx = np.empty(n, dtype=np.int64)
+        pts = np.empty((n, 3))
+        nrm = np.empty((n, 3))
+        dist = np.empty(n)
+        signed = np.empty(n)
+        valid = np.empty(n, dtype=np.bool_)
+        fx, fy, cx, cy = surface.projection
+        projective_correspondences(q, qn, float(np.cos(np.deg2rad(max_angle_deg))), surface.points,
+                                   surface.normals, surface.border, surface.grid_points, surface.grid, fx, fy, cx,
+                                   cy, surface.stride, surface.window, float(surface.pinhole_error_px),
+                                   float(max_distance), idx, pts, nrm, dist, signed, valid)
+        return Correspondences(index=idx, points=pts, normals=nrm, distance=dist, signed_distance=signed,
+                               valid=valid)
+    dist, idx = surface.tree.query(q, k=1, distance_upper_bound=max_distance, workers=-1 if len(q) > 6000 else 1)
     found = np.isfinite(dist)
     idx = np.where(found, idx, 0)
     pts = surface.points[idx]

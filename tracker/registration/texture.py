@@ -103,6 +103,82 @@ def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
     return cv2.GaussianBlur(img, (k, k), sigma, borderType=cv2.BORDER_REPLICATE)
 
 
+@numba.njit(cache=True, nogil=True)
+def _usable_pixels(tex, valid):
+    """``valid & isfinite(tex) & (tex > 0)`` and the first and last row and column holding one (-1 when none)."""
+    h, w = tex.shape
+    ok = np.zeros((h, w), np.bool_)
+    r0, r1, c0, c1 = -1, -1, w, -1
+    for r in range(h):
+        for c in range(w):
+            v = tex[r, c]
+            if valid[r, c] and np.isfinite(v) and v > 0:
+                ok[r, c] = True
+                if r0 < 0:
+                    r0 = r
+                r1 = r
+                c0 = min(c0, c)
+                c1 = max(c1, c)
+    return ok, r0, r1, c0 if c1 >= 0 else -1, c1
+
+
+@numba.njit(cache=True, nogil=True)
+def _masked(tex, ok):
+    """The mask as float32 and the texture with zeros where it is not usable."""
+    h, w = tex.shape
+    m = np.zeros((h, w), np.float32)
+    t0 = np.zeros((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            if ok[r, c]:
+                m[r, c] = 1.0
+                t0[r, c] = tex[r, c]
+    return m, t0
+
+
+@numba.njit(cache=True, nogil=True)
+def _shading_free(t0, ok, t0_low, m_low):
+    """``t0 / low`` where usable (0 elsewhere), ``low = t0_low / max(m_low, 1e-6)`` the normalized
+    convolution (float32 throughout, as NumPy computes it)."""
+    h, w = t0.shape
+    eps = np.float32(1e-6)
+    out = np.zeros((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            if ok[r, c]:
+                low = t0_low[r, c] / max(m_low[r, c], eps)
+                out[r, c] = t0[r, c] / max(low, eps)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _level_image(blurred, wsum, ok):
+    """The level's image ``blurred / max(wsum, 1e-6)`` and the pixels whose filter saw almost only usable
+    ones (``ok & wsum > 0.98``, uint8)."""
+    h, w = blurred.shape
+    eps = np.float32(1e-6)
+    full = np.float32(0.98)
+    img = np.empty((h, w), np.float32)
+    good = np.zeros((h, w), np.uint8)
+    for r in range(h):
+        for c in range(w):
+            ws = wsum[r, c]
+            img[r, c] = blurred[r, c] / max(ws, eps)
+            if ok[r, c] and ws > full:
+                good[r, c] = 1
+    return img, good
+
+
+@numba.njit(cache=True, nogil=True)
+def _where_good(img, good):
+    h, w = img.shape
+    out = np.empty((h, w), np.float32)
+    for r in range(h):
+        for c in range(w):
+            out[r, c] = img[r, c] if good[r, c] else np.nan
+    return out
+
+
 def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigma_px: float = 10.0,
                     valid: np.ndarray | None = None) -> TexturePyramid:
     """Prepare a scan texture for the photometric term.
@@ -118,40 +194,38 @@ def texture_pyramid(texture: np.ndarray, sigmas_px=(4.0, 2.0, 1.0), shading_sigm
     -------
     TexturePyramid
     """
-    tex = np.asarray(texture, dtype=np.float32)
+    tex = np.ascontiguousarray(texture, dtype=np.float32)
     if tex.ndim != 2:
         raise ValueError(f"texture: expected an (H, W) image, got shape {tex.shape}")
-    ok = np.isfinite(tex) if valid is None else (np.asarray(valid, dtype=bool) & np.isfinite(tex))
-    ok &= tex > 0
+    if valid is None:
+        mask = np.ones(tex.shape, dtype=np.bool_)
+    else:
+        mask = np.ascontiguousarray(valid, dtype=np.bool_)
+        if mask.shape != tex.shape:
+            raise ValueError(f"valid: expected shape {tex.shape} to match texture, got {mask.shape}")
+    ok, rows_lo, rows_hi, cols_lo, cols_hi = _usable_pixels(tex, mask)
     # work on the valid pixels' bounding box with a margin wider than every filter, which gives the
     # same images as the whole frame (outside the box there is nothing valid) for less work
     margin = int(np.ceil(3 * max([float(shading_sigma_px), *[float(x) for x in sigmas_px]]))) + 4
-    rows_ok = np.flatnonzero(ok.any(axis=1))
-    cols_ok = np.flatnonzero(ok.any(axis=0))
-    if rows_ok.size:
-        r0, r1 = max(int(rows_ok[0]) - margin, 0), min(int(rows_ok[-1]) + margin + 1, tex.shape[0])
-        c0, c1 = max(int(cols_ok[0]) - margin, 0), min(int(cols_ok[-1]) + margin + 1, tex.shape[1])
+    if rows_lo >= 0:
+        r0, r1 = max(rows_lo - margin, 0), min(rows_hi + margin + 1, tex.shape[0])
+        c0, c1 = max(cols_lo - margin, 0), min(cols_hi + margin + 1, tex.shape[1])
     else:
         r0, r1, c0, c1 = 0, tex.shape[0], 0, tex.shape[1]
     tex = tex[r0:r1, c0:c1]
-    ok = ok[r0:r1, c0:c1]
-    m = ok.astype(np.float32)
-    t0 = np.where(ok, tex, 0.0).astype(np.float32)
-    low = _blur(t0, shading_sigma_px) / np.maximum(_blur(m, shading_sigma_px), 1e-6)
-    norm = np.where(ok, t0 / np.maximum(low, 1e-6), 0.0).astype(np.float32)
+    ok = np.ascontiguousarray(ok[r0:r1, c0:c1])
+    m, t0 = _masked(tex, ok)
+    norm = _shading_free(t0, ok, _blur(t0, shading_sigma_px), _blur(m, shading_sigma_px))
     images, gxs, gys = [], [], []
+    kernel = np.ones((3, 3), np.uint8)
     for sigma in sigmas_px:
         sigma = float(sigma)
-        wsum = _blur(m, sigma)
-        img = _blur(norm, sigma) / np.maximum(wsum, 1e-6)
-        good = ok & (wsum > 0.98)
+        img, good = _level_image(_blur(norm, sigma), _blur(m, sigma), ok)
         # one more pixel of margin so that the gradient never reaches across the border
-        good = cv2.erode(good.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
-        gx = cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125)
-        gy = cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)
-        images.append(np.where(good, img, np.nan).astype(np.float32))
-        gxs.append(gx)
-        gys.append(gy)
+        good = cv2.erode(good, kernel)
+        gxs.append(cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125))
+        gys.append(cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125))
+        images.append(_where_good(img, good))
     return TexturePyramid(images=tuple(images), grad_x=tuple(gxs), grad_y=tuple(gys),
                           sigmas_px=tuple(float(s) for s in sigmas_px), origin=(c0, r0))
 

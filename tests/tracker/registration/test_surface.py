@@ -89,3 +89,48 @@ def test_the_region_of_interest_keeps_only_points_inside_it(face_surface):
     assert np.allclose(np.sort(cropped.texture), np.sort(surface.texture[inside]))
     with pytest.raises(ScanError, match="near the face"):
         prepare_scan(scan.xyz, stride=2, roi=(lo, lo + 1.0))
+
+
+def test_closest_points_pair_each_query_with_its_nearest_kept_point_and_reject_border_and_tilted_normals(
+        face_surface):
+    surface, tpl = face_surface
+    rng = np.random.default_rng(34)
+    base = tpl.fine_vertices[rng.choice(tpl.n_fine, 800, replace=False)] + np.array([0.0, 0.0, 800.0])
+    q = base + rng.normal(0.0, 0.5, base.shape)
+    near_idx, near_dist = projective_nearest(surface, np.ascontiguousarray(q), max_distance=3.0)
+    found = np.isfinite(near_dist)
+    # query normals: the scan's own at the nearest point for half, turned by 75 degrees for the other half
+    n = surface.normals[near_idx]
+    side = np.cross(n, [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side, axis=1, keepdims=True)
+    tilted = np.cos(np.deg2rad(75.0)) * n + np.sin(np.deg2rad(75.0)) * side
+    turn = np.arange(len(q)) % 2 == 1
+    qn = np.where(turn[:, None], tilted, n)
+    c = closest_points(surface, q, qn, max_distance=3.0, max_angle_deg=60.0)
+    assert found.mean() > 0.9
+    assert np.array_equal(c.index[found], near_idx[found])
+    assert np.array_equal(c.points[found], surface.points[near_idx[found]])
+    assert np.array_equal(c.normals[found], surface.normals[near_idx[found]])
+    assert np.allclose(c.distance[found], np.linalg.norm(q - surface.points[near_idx], axis=1)[found], atol=1e-12)
+    assert np.all(np.isinf(c.distance[~found]))
+    signed = np.einsum("ij,ij->i", q - c.points, c.normals)
+    assert np.allclose(c.signed_distance, signed, rtol=0, atol=1e-12)
+    expected_valid = found & ~surface.border[near_idx] & ~turn
+    assert np.array_equal(c.valid, expected_valid)
+    assert expected_valid.sum() > 0.3 * len(q)
+
+
+def test_the_pixel_grids_hold_each_kept_point_in_its_cell(face_surface):
+    surface, _ = face_surface
+    s = surface.stride
+    cells = surface.pixels // s
+    assert np.array_equal(surface.grid[cells[:, 0], cells[:, 1]], np.arange(surface.n_points))
+    assert (surface.grid >= 0).sum() == surface.n_points
+    assert np.array_equal(surface.grid_points[cells[:, 0], cells[:, 1]], surface.points)
+    assert np.all(np.isnan(surface.grid_points[surface.grid < 0]))
+
+
+def test_a_stride_below_one_is_rejected():
+    xyz = np.zeros((40, 40, 3)) + [0.0, 0.0, 800.0]
+    with pytest.raises(ValueError, match="stride: expected a positive integer, got 0"):
+        prepare_scan(xyz, stride=0)

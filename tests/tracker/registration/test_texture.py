@@ -1,6 +1,8 @@
 """The photometric term: shading-free texture, vertex -> pixel, and tangential motion that geometry can't see."""
 
+import cv2
 import numpy as np
+import pytest
 from scipy.ndimage import gaussian_filter
 
 from tracker.registration import prepare_scan
@@ -68,3 +70,51 @@ def test_texture_recovers_a_tangential_shift_on_a_flat_surface():
     assert np.median(err) < 0.15 and np.percentile(err, 95) < 0.4
     assert np.abs(with_texture.vertices[:, 2] - Z).max() < 0.1  # still on the surface
     assert np.allclose(geometry_only.vertices - material, shift, atol=0.05)  # geometry alone can't tell
+
+
+def _reference_pyramid(texture, sigmas, shading, valid):
+    """The pyramid as its docstring defines it, written with NumPy and OpenCV on the whole frame."""
+    def blur(img, sigma):
+        k = int(2 * np.ceil(3 * sigma) + 1)
+        return cv2.GaussianBlur(img, (k, k), sigma, borderType=cv2.BORDER_REPLICATE)
+
+    tex = texture.astype(np.float32)
+    ok = valid & np.isfinite(tex) & (tex > 0)
+    m = ok.astype(np.float32)
+    t0 = np.where(ok, tex, 0.0).astype(np.float32)
+    low = blur(t0, shading) / np.maximum(blur(m, shading), 1e-6)
+    norm = np.where(ok, t0 / np.maximum(low, 1e-6), 0.0).astype(np.float32)
+    out = []
+    for sigma in sigmas:
+        wsum = blur(m, sigma)
+        img = blur(norm, sigma) / np.maximum(wsum, 1e-6)
+        good = cv2.erode((ok & (wsum > 0.98)).astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+        out.append((np.where(good, img, np.nan), cv2.Sobel(img, cv2.CV_32F, 1, 0, ksize=3, scale=0.125),
+                    cv2.Sobel(img, cv2.CV_32F, 0, 1, ksize=3, scale=0.125)))
+    return out
+
+
+def test_the_pyramid_is_the_normalized_convolution_of_the_valid_pixels_on_its_bounding_box():
+    rng = np.random.default_rng(5)
+    tex = _skin(rng) * (0.7 + 0.3 * np.mgrid[0:480, 0:640][1] / 640.0)
+    valid = np.zeros((480, 640), dtype=bool)
+    valid[90:400, 150:520] = True  # the face
+    valid[200:230, 300:360] = False  # a hole
+    tex[valid & (rng.uniform(size=tex.shape) < 0.01)] = np.nan  # dropped pixels
+    pyramid = texture_pyramid(tex, (4.0, 2.0, 1.0), 5.0, valid=valid)
+    c0, r0 = pyramid.origin
+    assert 0 < c0 < 150 and 0 < r0 < 90  # cropped to the valid box with a margin
+    for level, (img, gx, gy) in enumerate(_reference_pyramid(tex, (4.0, 2.0, 1.0), 5.0, valid)):
+        h, w = pyramid.images[level].shape
+        ref = img[r0:r0 + h, c0:c0 + w]
+        assert np.array_equal(np.isnan(pyramid.images[level]), np.isnan(ref))
+        assert np.isnan(img).sum() == np.isnan(ref).sum() + (img.size - ref.size)  # nothing valid left out
+        assert np.nanmax(np.abs(pyramid.images[level] - ref)) < 1e-6
+        good = ~np.isnan(ref)
+        assert np.abs(pyramid.grad_x[level][good] - gx[r0:r0 + h, c0:c0 + w][good]).max() < 1e-6
+        assert np.abs(pyramid.grad_y[level][good] - gy[r0:r0 + h, c0:c0 + w][good]).max() < 1e-6
+
+
+def test_a_valid_mask_of_another_shape_is_rejected():
+    with pytest.raises(ValueError, match=r"valid: expected shape \(48, 64\)"):
+        texture_pyramid(np.ones((48, 64)), (1.0,), 5.0, valid=np.ones((48, 60), dtype=bool))
