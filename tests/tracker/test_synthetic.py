@@ -28,9 +28,13 @@ def test_a_fringe_scan_lies_on_the_subjects_surface_with_the_rigs_noise():
 
 
 @pytest.mark.slow
-def test_markers_on_fringe_decoded_scans_within_half_a_millimetre():
+@pytest.mark.parametrize("kind", ["smile", "jaw_open", "mixed"])
+def test_markers_on_fringe_decoded_scans_within_half_a_millimetre(kind):
+    # the jaw opening (jaw_open, mixed): the decoder leaves the opened lower lip out (an undecoded band above
+    # it) and sees the inside of the mouth behind it, and the projector beside the camera shades the face
+    # differently as the head turns
     n = 8
-    seq = make_sequence("smile", n, rng=12, period_frames=16)
+    seq = make_sequence(kind, n, rng=12, period_frames=16)
     scans = [seq.fringe_scan(t) for t in range(n)]
     tracker = Tracker()
     # the projector's shadow (beside the nose) leaves some landmarks without scan points: a detector wouldn't

@@ -27,14 +27,15 @@ separate there, which 4.8 mm coarse weights can't follow); see
 :func:`build_face_model`.
 
 Following Huang et al. 2004 (Sec. 3) and the deformable-model framework of
-Metaxas; the 20 default parameters (:data:`DEFAULT_PARAMETERS`) extend the
-paper's 17 smile parameters with brows, eyelids and the nose.
+Metaxas; the 21 default parameters (:data:`DEFAULT_PARAMETERS`) extend the
+paper's 17 smile parameters with brows, eyelids, the nose and the jaw's forward glide.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
@@ -102,6 +103,10 @@ DEFAULT_PARAMETERS: tuple[ParameterSpec, ...] = (
     ParameterSpec("jaw_open", "rotate", (58, 9), 80.0, ("jaw", "lower_lip"), (1.0, 0.0, 0.0),
                   pivot=(0.0, -62.0, 85.0), stiffness=0.5 * 80.0 ** 2, lower=-0.08, upper=0.45),
     ParameterSpec("jaw_slide", "translate", (58, 9), 80.0, ("jaw", "lower_lip"), (1.0, 0.0, 0.0), lower=-8, upper=8),
+    # the mandible glides forward as it opens (the condyles translate on the articular eminence): with the
+    # rotation about the hinge alone, the chin would go back as much as down
+    ParameterSpec("jaw_protrude", "translate", (58, 9), 80.0, ("jaw", "lower_lip"), (0.0, 0.0, -1.0),
+                  stiffness=2.0, lower=-8, upper=8),
     ParameterSpec("mouth_corner_raise_right", "translate", (49,), 34.0, _mouth("right"), (0.0, -1.0, 0.35)),
     ParameterSpec("mouth_corner_raise_left", "translate", (55,), 34.0, _mouth("left"), (0.0, -1.0, 0.35)),
     ParameterSpec("mouth_corner_stretch_right", "translate", (49,), 34.0, _mouth("right"), (-1.0, 0.0, 0.3)),
@@ -158,6 +163,99 @@ def face_frame(points: dict[int, np.ndarray]) -> np.ndarray:
     ey = ey / np.linalg.norm(ey)
     ez = np.cross(ex, ey)
     return np.stack([ex, ey, ez], axis=1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _evaluate_kernel(rest, q, weights, directions, pivots, rotate, rotations, active, offsets, with_jacobian, s, jac):
+    """:meth:`FaceModel.evaluate` into ``s`` (the rest shape on entry) and ``jac`` (zero on entry): parameter
+    ``k`` moves the nodes ``active[offsets[k]:offsets[k + 1]]``, along its direction (translate, normal) or
+    by ``rotations[k]`` about its pivot (rotate)."""
+    for k in range(q.shape[0]):
+        qk = q[k]
+        for m in range(offsets[k], offsets[k + 1]):
+            i = active[m]
+            w = weights[k, i]
+            if rotate[k]:
+                a0, a1, a2 = directions[k, 0, 0], directions[k, 0, 1], directions[k, 0, 2]
+                r0 = rest[i, 0] - pivots[k, 0]
+                r1 = rest[i, 1] - pivots[k, 1]
+                r2 = rest[i, 2] - pivots[k, 2]
+                o0 = r0 * rotations[k, 0, 0] + r1 * rotations[k, 0, 1] + r2 * rotations[k, 0, 2]
+                o1 = r0 * rotations[k, 1, 0] + r1 * rotations[k, 1, 1] + r2 * rotations[k, 1, 2]
+                o2 = r0 * rotations[k, 2, 0] + r1 * rotations[k, 2, 1] + r2 * rotations[k, 2, 2]
+                s[i, 0] += w * (o0 - r0)
+                s[i, 1] += w * (o1 - r1)
+                s[i, 2] += w * (o2 - r2)
+                c0 = w * (a1 * o2 - a2 * o1)
+                c1 = w * (a2 * o0 - a0 * o2)
+                c2 = w * (a0 * o1 - a1 * o0)
+            else:
+                c0 = w * directions[k, i, 0]
+                c1 = w * directions[k, i, 1]
+                c2 = w * directions[k, i, 2]
+                s[i, 0] += qk * c0
+                s[i, 1] += qk * c1
+                s[i, 2] += qk * c2
+            if with_jacobian:
+                jac[i, 0, k] = c0
+                jac[i, 1, k] = c1
+                jac[i, 2, k] = c2
+
+
+@numba.njit(cache=True, nogil=True)
+def _site_correction_kernel(n_sites, n_parameters, ks, offsets, rows, delta, points, rotate, axes, pivots, rotations,
+                            q):
+    """:meth:`FaceModel.site_correction` of the overrides flattened: override ``o`` is parameter ``ks[o]`` on
+    the fine rows ``rows[offsets[o]:offsets[o + 1]]`` (ascending) with weight changes ``delta`` and rest points
+    ``points`` there. Returns the touched sites (ascending), the correction and its Jacobian."""
+    slot = np.full(n_sites, -1, np.int64)
+    for o in range(ks.shape[0]):
+        for m in range(offsets[o], offsets[o + 1]):
+            if rows[m] >= n_sites:
+                break
+            slot[rows[m]] = 0
+    n_touched = 0
+    for r in range(n_sites):
+        if slot[r] == 0:
+            n_touched += 1
+    touched = np.empty(n_touched, np.int64)
+    n_touched = 0
+    for r in range(n_sites):
+        if slot[r] == 0:
+            slot[r] = n_touched
+            touched[n_touched] = r
+            n_touched += 1
+    out = np.zeros((n_touched, 3))
+    jac = np.zeros((n_touched, 3, n_parameters))
+    for o in range(ks.shape[0]):
+        k = ks[o]
+        a0, a1, a2 = axes[k, 0], axes[k, 1], axes[k, 2]
+        for m in range(offsets[o], offsets[o + 1]):
+            if rows[m] >= n_sites:
+                break
+            at = slot[rows[m]]
+            dl = delta[m]
+            if rotate[k]:
+                r0 = points[m, 0] - pivots[k, 0]
+                r1 = points[m, 1] - pivots[k, 1]
+                r2 = points[m, 2] - pivots[k, 2]
+                o0 = r0 * rotations[k, 0, 0] + r1 * rotations[k, 0, 1] + r2 * rotations[k, 0, 2]
+                o1 = r0 * rotations[k, 1, 0] + r1 * rotations[k, 1, 1] + r2 * rotations[k, 1, 2]
+                o2 = r0 * rotations[k, 2, 0] + r1 * rotations[k, 2, 1] + r2 * rotations[k, 2, 2]
+                out[at, 0] += dl * (o0 - r0)
+                out[at, 1] += dl * (o1 - r1)
+                out[at, 2] += dl * (o2 - r2)
+                jac[at, 0, k] += dl * (a1 * o2 - a2 * o1)
+                jac[at, 1, k] += dl * (a2 * o0 - a0 * o2)
+                jac[at, 2, k] += dl * (a0 * o1 - a1 * o0)
+            else:
+                out[at, 0] += dl * (q[k] * a0)
+                out[at, 1] += dl * (q[k] * a1)
+                out[at, 2] += dl * (q[k] * a2)
+                jac[at, 0, k] += dl * a0
+                jac[at, 1, k] += dl * a1
+                jac[at, 2, k] += dl * a2
+    return touched, out, jac
 
 
 @dataclass(frozen=True)
@@ -265,27 +363,19 @@ class FaceModel:
         ModelEvaluation
         """
         q = self._check_q(q)
-        s = self.rest.copy()
+        s = np.array(self.rest, dtype=np.float64, order="C")
         n_p = self.n_parameters if with_jacobian else 0
         jac = np.zeros((self.rest.shape[0], 3, n_p))
-        for k in range(self.n_parameters):
-            idx = self._active[k]
-            if idx.size == 0:
-                continue
-            w = self.weights[k, idx][:, None]
-            kind = _KINDS[self._kinds[k]]
-            if kind in ("translate", "normal"):
-                col = w * self._directions[k, idx]
-                s[idx] += q[k] * col
-            else:
-                axis = self._directions[k, 0]
-                rel = self.rest[idx] - self._pivots[k]
-                rot = rotation_about_axis(axis, q[k])
-                rotated = rel @ rot.T
-                s[idx] += w * (rotated - rel)
-                col = w * np.cross(axis, rotated)
-            if with_jacobian:
-                jac[idx, :, k] = col
+        rotate = self._kinds == _KINDS.index("rotate")
+        rotations = np.zeros((self.n_parameters, 3, 3))
+        for k in np.flatnonzero(rotate):
+            rotations[k] = rotation_about_axis(self._directions[k, 0], q[k])
+        sizes = np.array([len(a) for a in self._active], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)])
+        active = np.concatenate(self._active).astype(np.int64) if len(self._active) else np.zeros(0, np.int64)
+        _evaluate_kernel(np.ascontiguousarray(self.rest, dtype=np.float64), q, np.ascontiguousarray(self.weights),
+                         np.ascontiguousarray(self._directions), np.ascontiguousarray(self._pivots), rotate, rotations,
+                         active, offsets, bool(with_jacobian), s, jac)
         return ModelEvaluation(vertices=s, jacobian=jac)
 
     def coarse(self, q) -> np.ndarray:
@@ -305,26 +395,26 @@ class FaceModel:
         SiteCorrection
         """
         q = self._check_q(q)
-        pieces = [(k, rows[: np.searchsorted(rows, n_sites)], delta, points)
-                  for k, rows, delta, points in self._fine_override]
-        touched = np.unique(np.concatenate([r for _, r, _, _ in pieces])) if pieces else np.zeros(0, np.int64)
-        out = np.zeros((len(touched), 3))
-        jac = np.zeros((len(touched), 3, self.n_parameters))
-        for k, rows, delta, points in pieces:
-            m = len(rows)
-            if m == 0:
-                continue
-            at = np.searchsorted(touched, rows)
-            dl = delta[:m, None]
-            axis = self._directions[k, 0]
-            if _KINDS[self._kinds[k]] == "translate":
-                out[at] += dl * (q[k] * axis)
-                jac[at, :, k] += dl * axis
-            else:
-                rel = points[:m] - self._pivots[k]
-                rotated = rel @ rotation_about_axis(axis, q[k]).T
-                out[at] += dl * (rotated - rel)
-                jac[at, :, k] += dl * np.cross(axis, rotated)
+        n_sites = int(n_sites)
+        overrides = self._fine_override
+        rotate = self._kinds == _KINDS.index("rotate")
+        rotations = np.zeros((self.n_parameters, 3, 3))
+        for k, _, _, _ in overrides:
+            if rotate[k]:
+                rotations[k] = rotation_about_axis(self._directions[k, 0], q[k])
+        if overrides:
+            ks = np.array([k for k, _, _, _ in overrides], dtype=np.int64)
+            offsets = np.concatenate([[0], np.cumsum([len(r) for _, r, _, _ in overrides])]).astype(np.int64)
+            rows = np.concatenate([r for _, r, _, _ in overrides]).astype(np.int64)
+            delta = np.concatenate([d for _, _, d, _ in overrides]).astype(np.float64)
+            points = np.concatenate([p for _, _, _, p in overrides]).astype(np.float64)
+        else:
+            ks, offsets, rows = np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)
+            delta, points = np.zeros(0), np.zeros((0, 3))
+        # the unit axis as rotation_about_axis takes it (translations: their direction, already unit)
+        axes = np.ascontiguousarray(self._directions[:, 0, :], dtype=np.float64)
+        touched, out, jac = _site_correction_kernel(n_sites, self.n_parameters, ks, offsets, rows, delta, points,
+                                                    rotate, axes, np.ascontiguousarray(self._pivots), rotations, q)
         return SiteCorrection(index=touched, correction=out, jacobian=jac)
 
     def fine_correction(self, q) -> np.ndarray:

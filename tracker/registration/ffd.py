@@ -337,10 +337,11 @@ def _compact_lattice(bases: np.ndarray, shape, halo: int) -> _CompactLattice:
 
 @numba.njit(cache=True, nogil=True)
 def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, fy, cx, cy, stride, window, error_px,
-                    max_distance, img, gx, gy, col0, row0, carried, g, r, ok):
+                    max_distance, img, gx, gy, col0, row0, carried, min_cos, g, r, ok):
     """Per point: its pixel (pinhole + the offset at the nearest scan point, as :func:`vertex_pixels`), the
     texture there (bilinear, as :func:`sample_texture`), the residual against ``carried`` and the texture
-    gradient in 3D (per mm) projected on the scan's tangent plane."""
+    gradient in 3D (per mm) projected on the scan's tangent plane; none where the camera sees the nearest
+    scan point more obliquely than ``acos(min_cos)``."""
     md2 = max_distance * max_distance
     for i in range(x.shape[0]):
         ok[i] = False
@@ -358,6 +359,10 @@ def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, f
         if border[bi]:
             continue
         nx_, ny_, nz_ = points[bi, 0], points[bi, 1], points[bi, 2]
+        if min_cos > 0.0:
+            view = -(normals[bi, 0] * nx_ + normals[bi, 1] * ny_ + normals[bi, 2] * nz_)
+            if view < min_cos * np.sqrt(nx_ * nx_ + ny_ * ny_ + nz_ * nz_):
+                continue
         col = fx * px / pz + cx + (pixels[bi, 1] - (fx * nx_ / nz_ + cx)) - col0
         row = fy * py / pz + cy + (pixels[bi, 0] - (fy * ny_ / nz_ + cy)) - row0
         sampled, v, dcol, drow = bilinear_at(img, gx, gy, col, row)
@@ -382,9 +387,10 @@ def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, f
 
 
 def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, level: int, carried: np.ndarray,
-                    max_distance: float = 2.0):
+                    max_distance: float = 2.0, min_cos: float = 0.0):
     """Per texture sample at ``x``: tangential 3D texture gradient (per mm), ``-residual`` and weight
-    (``carried``: the samples' first-frame texture on this level)."""
+    (``carried``: the samples' first-frame texture on this level; none where the surface is seen more
+    obliquely than ``acos(min_cos)``)."""
     if surface.grid is None or surface.pixels is None:
         raise ValueError("surface: expected an organized scan (a texture needs the pixel grid), got a point cloud")
     lev = min(level, term.pyramid.n_levels - 1)
@@ -399,7 +405,8 @@ def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, leve
                     surface.border, float(fx), float(fy), float(cx), float(cy), surface.stride, 1,
                     float(surface.pinhole_error_px), float(max_distance),
                     term.pyramid.images[lev], term.pyramid.grad_x[lev], term.pyramid.grad_y[lev],
-                    float(col0), float(row0), np.ascontiguousarray(carried, dtype=np.float64), g, r, ok)
+                    float(col0), float(row0), np.ascontiguousarray(carried, dtype=np.float64), float(min_cos),
+                    g, r, ok)
     g2 = np.einsum("ij,ij->i", g, g)
     mean_g2 = float(g2[ok].mean()) if ok.any() else 1.0
     gamma = np.where(ok, 1.0 / (1.0 + (r / term.robust) ** 2), 0.0) / mean_g2
@@ -409,6 +416,63 @@ def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, leve
 def _cell_key(base: np.ndarray, shape) -> np.ndarray:
     """(N,) int64 linear index of each point's first control point (C order)."""
     return (base[:, 0] * shape[1] + base[:, 1]) * shape[2] + base[:, 2]
+
+
+@numba.njit(cache=True, nogil=True)
+def _counting_order(key, n_keys):
+    """The stable order of ``key`` (N,) int64 in [0, n_keys) (``np.argsort(key, kind="stable")``), by counting."""
+    start = np.zeros(n_keys + 1, np.int64)
+    for i in range(key.shape[0]):
+        start[key[i] + 1] += 1
+    for k in range(n_keys):
+        start[k + 1] += start[k]
+    order = np.empty(key.shape[0], np.int64)
+    for i in range(key.shape[0]):
+        k = key[i]
+        order[start[k]] = i
+        start[k] += 1
+    return order
+
+
+@numba.njit(cache=True, nogil=True)
+def _sort_segments(order, key, values):
+    """Within each run of equal ``key[order]``, sort ``order`` stably by ``values``."""
+    n = order.shape[0]
+    i = 0
+    while i < n:
+        j = i + 1
+        while j < n and key[order[j]] == key[order[i]]:
+            j += 1
+        if j - i > 1:
+            seg = order[i:j].copy()
+            by = np.argsort(values[seg], kind="mergesort")
+            for m in range(j - i):
+                order[i + m] = seg[by[m]]
+        i = j
+
+
+def _lattice_order(base: np.ndarray, shape) -> np.ndarray:
+    """The rows in lattice order of their first control point: ``np.argsort(_cell_key(base, shape),
+    kind="stable")``, by a counting sort."""
+    n_keys = int(np.prod(shape))
+    key = _cell_key(base, shape)
+    if n_keys > 16 * len(key) + 1_000_000:
+        return np.argsort(key, kind="stable")
+    return _counting_order(np.ascontiguousarray(key, dtype=np.int64), n_keys)
+
+
+def _image_order(band_row: np.ndarray, col: np.ndarray) -> np.ndarray:
+    """``np.lexsort((col, band_row))`` for integral ``band_row``: a counting sort by band, then each band by
+    column (stable)."""
+    if len(band_row) == 0:
+        return np.zeros(0, dtype=np.int64)
+    lo, hi = float(band_row.min()), float(band_row.max())
+    if not (hi - lo < 1_000_000 and np.all(band_row == np.floor(band_row))):
+        return np.lexsort((col, band_row))
+    key = (band_row - lo).astype(np.int64)
+    order = _counting_order(key, int(hi - lo) + 1)
+    _sort_segments(order, key, np.ascontiguousarray(col, dtype=np.float64))
+    return order
 
 
 def evaluate_ffd(weights: LatticeWeights, theta: np.ndarray) -> np.ndarray:
@@ -438,12 +502,111 @@ def _membrane_step(theta, num, den, neighbours, reg, rhs, new_theta):
             new_theta[j, c] = v / dr
 
 
+@numba.njit(cache=True, nogil=True)
+def _bspline_rows(points, rows, origin, spacing, shape, base, w):
+    """:func:`_bspline_weights` of ``points[rows]`` (no gathered copy)."""
+    for m in range(rows.shape[0]):
+        i = rows[m]
+        for k in range(3):
+            u = (points[i, k] - origin[k]) / spacing
+            cell = np.floor(u)
+            t = u - cell
+            b = int(cell) - 1
+            hi = shape[k] - 4
+            if b < 0 or b > hi:
+                b = min(max(b, 0), hi)
+                t = 0.0 if b == 0 else 1.0
+            t2 = t * t
+            t3 = t2 * t
+            base[m, k] = b
+            w[m, k, 0] = (1 - t) ** 3 / 6.0
+            w[m, k, 1] = (3 * t3 - 6 * t2 + 4) / 6.0
+            w[m, k, 2] = (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0
+            w[m, k, 3] = t3 / 6.0
+
+
+def _row_weights(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice) -> LatticeWeights:
+    """``lattice_weights(points[rows], lattice)``."""
+    rows = np.ascontiguousarray(rows, dtype=np.int64)
+    base = np.empty((len(rows), 3), dtype=np.int64)
+    w = np.empty((len(rows), 3, 4))
+    _bspline_rows(points, rows, np.asarray(lattice.origin, dtype=np.float64), float(lattice.spacing),
+                  np.asarray(lattice.shape, dtype=np.int64), base, w)
+    return LatticeWeights(base=base, weights=w)
+
+
+def _lattice_rows(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice):
+    """``rows`` in lattice order of their first control point (stable) and their weights in that order."""
+    order = _lattice_order(_row_weights(points, rows, lattice).base, lattice.shape)
+    rows = rows[order]
+    return rows, _row_weights(points, rows, lattice)
+
+
+@numba.njit(cache=True, nogil=True)
+def _rows_sum(a, b, rows):
+    """``a[rows] + b[rows]`` of two (N, 3) arrays."""
+    out = np.empty((rows.shape[0], 3))
+    for m in range(rows.shape[0]):
+        i = rows[m]
+        for k in range(3):
+            out[m, k] = a[i, k] + b[i, k]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _set_rows_difference(out, rows, a, b):
+    """``out[rows] = a - b[rows]``."""
+    for m in range(rows.shape[0]):
+        i = rows[m]
+        for k in range(3):
+            out[i, k] = a[m, k] - b[i, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _add_rows(out, rows, a):
+    """``out[rows] += a`` (``rows`` without repeats)."""
+    for m in range(rows.shape[0]):
+        i = rows[m]
+        for k in range(3):
+            out[i, k] += a[m, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _set_pulls(target, omega, pos, ok, phi, normals):
+    """``target[pos] = -phi n`` and ``omega[pos] = 1`` where ``ok``, zero elsewhere."""
+    for m in range(pos.shape[0]):
+        j = pos[m]
+        if ok[m]:
+            for k in range(3):
+                target[j, k] = -phi[m] * normals[m, k]
+            omega[j] = 1.0
+        else:
+            for k in range(3):
+                target[j, k] = 0.0
+            omega[j] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _largest_move(xa, pos, x):
+    """``max_m |xa[pos[m]] - x[m]|`` (0 for none)."""
+    best = 0.0
+    for m in range(pos.shape[0]):
+        j = pos[m]
+        d = 0.0
+        for k in range(3):
+            e = xa[j, k] - x[m, k]
+            d += e * e
+        best = max(best, d)
+    return np.sqrt(best)
+
+
 def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index: np.ndarray | None = None,
                        spacings=(16.0, 8.0, 4.0), iterations=(2, 2, 2), alpha: float = 0.05,
                        band=(6.0, 3.0, 2.0), feature_index: np.ndarray | None = None,
                        feature_targets: np.ndarray | None = None, beta: float = 20.0,
                        vertex_normals: np.ndarray | None = None, max_angle_deg: float = 60.0,
-                       tol: float = 0.02, exact: bool = False, texture: TextureTerm | None = None) -> LocalResult:
+                       tol: float = 0.02, exact: bool = False, texture: TextureTerm | None = None,
+                       texture_max_view_deg: float = 90.0) -> LocalResult:
     """Register vertices to a scan by a multilevel cubic B-spline FFD.
 
     Parameters
@@ -473,6 +636,10 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         pyramid level ``k`` (normal flow). The control points gather those
         pulls in a 3x3 system (Lucas-Kanade), so that many gradient
         directions fix the tangential motion the distance function can't see.
+    texture_max_view_deg : float, degrees
+        Texture samples where the camera sees the scan more obliquely than this are left out: there the
+        captured texture is foreshortened and its shading (the projector's light at a grazing angle)
+        changes fastest with the head's pose, which brightness constancy doesn't allow for.
 
     Returns
     -------
@@ -517,7 +684,6 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         fidx = np.zeros(0, dtype=np.int64)
         ftarget = np.zeros((0, 3))
         pts = x0
-    n_s = len(sample)
     n_f = len(fidx)
     feature_rows = n_x + np.arange(n_f)
     texture_counts = None
@@ -531,8 +697,9 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
             raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
         texture_counts = texture.counts
     n_t = len(tidx)
-    lo = x0.min(axis=0) - 1.0
-    hi = x0.max(axis=0) + 1.0
+    cols = np.ascontiguousarray(x0.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
+    lo = cols.min(axis=1) - 1.0
+    hi = cols.max(axis=1) + 1.0
     disp = np.zeros((len(pts), 3))
     n_iter = 0
     rms, inlier_fraction, moved = np.inf, 0.0, np.inf
@@ -547,11 +714,8 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         live_rows[feature_rows] = True
         live_rows[tidx[:n_use]] = True
         active = np.flatnonzero(live_rows)
-        wts = lattice_weights(pts[active], lattice)
         # rows in lattice order, so that the kernels walk the control points' memory in order
-        order = np.argsort(_cell_key(wts.base, lattice.shape), kind="stable")
-        active = active[order]
-        wts = LatticeWeights(base=wts.base[order], weights=wts.weights[order])
+        active, wts = _lattice_rows(pts, active, lattice)
         where = np.full(len(pts), -1, dtype=np.int64)
         where[active] = np.arange(len(active))
         s_pos, f_pos = where[sample], where[feature_rows]
@@ -563,16 +727,16 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
             if surface.projection is not None:
                 # the texture samples in image order (bands of 8 rows), so that the texture kernel walks the
                 # images and the pixel grid in memory order
-                xt = pts[t_rows] + disp[t_rows]
+                xt = _rows_sum(pts, disp, t_rows)
                 fx, fy, cx, cy = surface.projection
                 with np.errstate(divide="ignore", invalid="ignore"):
                     band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
                     col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
-                image_order = np.lexsort((col, band_row))
+                image_order = _image_order(band_row, col)
                 t_rows, carried_t = t_rows[image_order], np.ascontiguousarray(carried_t[image_order])
         t_pos = where[t_rows]
         rest = np.flatnonzero(~live_rows[:n_x]) if n_it else np.zeros(0, dtype=np.int64)
-        w_rest = lattice_weights(pts[rest], lattice) if len(rest) else None
+        w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
         # the control points that this level's points reach (the rest included: they take the level's
         # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
         compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
@@ -584,7 +748,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         grad = np.zeros((len(active), 3))
         rhs_t = np.zeros(len(active))
         gamma_a = np.zeros(len(active))
-        xa = pts[active] + disp[active]  # the active rows' positions, moved in place by each step
+        xa = _rows_sum(pts, disp, active)  # the active rows' positions, moved in place by each step
         for _ in range(n_it):
             n_iter += 1
             x = xa[s_pos]
@@ -592,14 +756,14 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
                                max_angle_deg=max_angle_deg, exact=exact)
             phi = c.signed_distance
             ok = c.valid & (np.abs(phi) < half_band)
-            target[s_pos] = np.where(ok[:, None], -phi[:, None] * c.normals, 0.0)
-            omega[s_pos] = ok
+            _set_pulls(target, omega, s_pos, ok, phi, c.normals)
             if has_features:
                 target[f_pos] = ftarget - xa[f_pos]
                 omega[f_pos] = beta
             if texture is not None and n_use:
                 # texture samples: a prefix of the texture vertices, denser on finer levels
-                g, rt, gamma, _ = _texture_forces(texture, surface, xa[t_pos], level, carried_t)
+                g, rt, gamma, _ = _texture_forces(texture, surface, xa[t_pos], level, carried_t,
+                                                  min_cos=np.cos(np.deg2rad(texture_max_view_deg)))
                 gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
                 grad[t_pos] = g
                 rhs_t[t_pos] = rt
@@ -620,12 +784,12 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
             if ok.any():
                 rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
             inlier_fraction = float(ok.mean())
-            moved = float(np.sqrt(((xa[s_pos] - x) ** 2).sum(1).max())) if n_s else 0.0
-        disp[active] = xa - pts[active]
+            moved = float(_largest_move(xa, s_pos, x))
+        _set_rows_difference(disp, active, xa, pts)
         if w_rest is not None:
             d_rest = np.zeros((len(rest), 3))
             _evaluate_compact(w_rest.base, w_rest.weights, compact.index, theta, d_rest)
-            disp[rest] += d_rest
+            _add_rows(disp, rest, d_rest)
     out = x0 + disp[:n_x]
     return LocalResult(vertices=out, rms=rms, inlier_fraction=inlier_fraction, n_iter=n_iter,
                        converged=bool(moved < tol))

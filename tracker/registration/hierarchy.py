@@ -89,7 +89,14 @@ class TrackerConfig(BaseModel):
     texture_weight: float = Field(1.0, ge=0.0, description="photometric term against the data term (0: off)")
     texture_sigmas_px: tuple[PositiveFloat, ...] = Field((4.0, 2.0, 1.0), description="texture smoothing per "
                                                          "local level, camera pixels")
-    texture_shading_px: PositiveFloat = Field(5.0, description="low-pass the texture is divided by (shading)")
+    texture_shading_px: PositiveFloat = Field(3.0, description="low-pass the texture is divided by (shading: "
+                                              "the rig's light is the projector, beside the camera, so the shading "
+                                              "of curved skin changes with the head's pose; 5 px left enough of "
+                                              "it to pull the cheeks and the nose on fringe scans)")
+    texture_max_view_deg: float = Field(60.0, gt=0.0, le=90.0, description="texture samples seen more "
+                                        "obliquely than this (degrees between the scan normal and the camera "
+                                        "ray) are not used: foreshortened, and lit by the projector at a grazing "
+                                        "angle, their texture changes most with the head's pose")
     texture_robust: PositiveFloat = Field(0.1, description="residual scale of the photometric term's Cauchy weights")
     lip_separation_mm: PositiveFloat | None = Field(1.0, description="half width of the step across the mouth "
                                                     "line in the fine-level weights of the jaw and lip parameters "
@@ -256,7 +263,8 @@ class Tracker:
 
     def _roi(self, vertices: np.ndarray):
         m = self.config.roi_margin_mm
-        return vertices.min(axis=0) - m, vertices.max(axis=0) + m
+        cols = np.ascontiguousarray(vertices.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
+        return cols.min(axis=1) - m, cols.max(axis=1) + m
 
     def _sites(self, model: FaceModel, q: np.ndarray):
         ev = model.evaluate(q, with_jacobian=False)
@@ -320,8 +328,10 @@ class Tracker:
         if not 0.6 < sim.scale < 1.6:
             raise LandmarkError(f"landmarks: the template fits them only at scale {sim.scale:.2f} (expected about 1): "
                                 "are the numbers right and in mm?")
-        # The scaled template is the starting rest shape.
-        model = build_face_model(self.template, self._parameters, rest=self.template.coarse_vertices * sim.scale,
+        # The scaled template is the starting rest shape. Its jaw doesn't protrude: a first scan often lacks the
+        # neck below the chin (the projector's shadow), and nothing else holds the jaw's glide there.
+        first = tuple(p for p in self._parameters if p.name != "jaw_protrude")
+        model = build_face_model(self.template, first, rest=self.template.coarse_vertices * sim.scale,
                                  lip_separation_mm=cfg.lip_separation_mm)
         q = np.zeros(model.n_parameters)
         sites = self._sites(model, q)
@@ -414,7 +424,8 @@ class Tracker:
                                    weight=cfg.texture_weight, robust=cfg.texture_robust,
                                    counts=self._texture_counts)
             local = local_registration(surface, fine_cam, np.arange(self._n_level1), cfg.local_spacings_mm,
-                                       cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm, texture=term)
+                                       cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm, texture=term,
+                                       texture_max_view_deg=cfg.texture_max_view_deg)
             fine_cam = local.vertices
             converged["local"] = local.converged
             if term is not None:
@@ -432,7 +443,8 @@ class Tracker:
         st = self._state
         if not np.isfinite(rms) or rms > cfg.failure_abs_mm or inliers < cfg.failure_min_inliers:
             return True
-        if fine is not None and np.linalg.norm(fine.mean(axis=0) - st.fine.mean(axis=0)) > cfg.failure_motion_mm:
+        if fine is not None and np.linalg.norm(np.ascontiguousarray(fine.T).mean(axis=1)
+                                               - np.ascontiguousarray(st.fine.T).mean(axis=1)) > cfg.failure_motion_mm:
             return True
         if not st.history:
             return False

@@ -62,6 +62,22 @@ def test_zero_parameters_give_the_rest_shape_and_the_fine_mesh_follows(model):
     assert np.linalg.norm(model.fine(q)[forehead] - model.fine_rest[forehead]) < 1e-9
 
 
+def test_the_jaw_glides_forward_as_it_opens(model):
+    # a mandible opens by turning about its condyles while they glide forward: the glide moves the chin and
+    # the lower lip towards the camera (the face frame's -z), the upper lip and the rest of the face not at all
+    tpl = model.template
+    q = np.zeros(model.n_parameters)
+    q[model.names.index("jaw_protrude")] = 3.0
+    moved = model.fine(q) - model.fine_rest
+    forward = -model.frame[:, 2]
+    for n in (9, 58):  # chin, lower lip
+        d = moved[tpl.landmarks[n]]
+        assert 1.5 < d @ forward <= 3.0 + 1e-9, n
+        assert np.linalg.norm(d - (d @ forward) * forward) < 1e-6 * np.linalg.norm(d), n
+    for n in (28, 31, 37, 46, 52):  # nose bridge, nose tip, eye corners, upper lip
+        assert np.linalg.norm(moved[tpl.landmarks[n]]) < 0.05, n
+
+
 def test_rotation_parameters_are_nonlinear_but_translations_linear(model):
     k_t = model.names.index("brow_raise_left")
     k_r = model.names.index("jaw_open")
