@@ -7,7 +7,11 @@ principal point scaled by two, the same lenses and projector). Both run on one
 core: the process is pinned to a single CPU for the measurement
 (``os.sched_setaffinity``), OpenCV gets ``cv2.setNumThreads(1)``, and the
 thread variables of the BLAS / OpenMP runtimes are set to 1 (facetrack's
-kernels are numba without ``parallel``: one thread).
+kernels are numba without ``parallel``: numba's thread pool is never started,
+so ``NUMBA_NUM_THREADS`` plays no part; any thread would share the one CPU).
+``sets_per_second`` is from the mean time of a set; the JSON also gives the
+median and the best, which a busy machine (other processes on the same CPU)
+moves apart from the mean.
 
 * **facetrack**: :meth:`rig.decode.Decoder.decode` of the whole set (wrapped
   phase, quality, unwrapping, marker, absolute phase, triangulation to xyz),
@@ -183,6 +187,7 @@ def _measure_size(size, repeats: int, opencv_repeats: int, seed: int) -> dict:
         "sets_per_second": repeats / total,
         "ms_per_set_mean": 1e3 * total / repeats,
         "ms_per_set_median": 1e3 * float(np.median(per_set)),
+        "ms_per_set_best": 1e3 * float(np.min(per_set)),
         "stages_ms": {k: 1e3 * v / repeats for k, v in stage_sums.items()},
         "phase_rms_rad": float(np.sqrt(np.mean(err ** 2))) if err.size else math.nan,
         "wrapped_phase_rms_rad": float(np.sqrt(np.mean(_wrap(scan.wrapped_phase[m] - truth[m]) ** 2))) if err.size
@@ -244,7 +249,9 @@ def decode_benchmark(repeats: int = 200, sizes=((640, 480), (1280, 1024)), *, op
               f"{c['phase_rms_rad']:10.4f} {c['wrapped_phase_rms_rad']:12.4f} "
               f"{100 * c['fringe_order_error_fraction']:9.1f}% {100 * c['coverage']:8.1f}%")
         stages = ", ".join(f"{k} {v:.2f}" for k, v in f["stages_ms"].items())
-        print(f"{'':>10} facetrack stages (ms): {stages}")
+        print(f"{'':>10} facetrack stages (ms, mean): {stages}")
+        print(f"{'':>10} facetrack ms/set: mean {f['ms_per_set_mean']:.2f}, median {f['ms_per_set_median']:.2f}, "
+              f"best {f['ms_per_set_best']:.2f} (the median and best show how much other load on the CPU cost)")
         print(f"{'':>10} OpenCV convention: sign {c['sign']:+d}, offset {c['offset_rad']:+.3f} rad, "
               f"global fringe offset {c['global_fringe_offset']} (removed before its errors)")
     first = results[sizes[0]]
@@ -253,6 +260,9 @@ def decode_benchmark(repeats: int = 200, sizes=((640, 480), (1280, 1024)), *, op
         "cores": 1,
         "sets_per_second": round(first["facetrack"]["sets_per_second"], 2),
         "opencv_sets_per_second": round(first["opencv"]["sets_per_second"], 2),
+        "ms_per_set_mean": round(first["facetrack"]["ms_per_set_mean"], 3),
+        "ms_per_set_median": round(first["facetrack"]["ms_per_set_median"], 3),
+        "ms_per_set_best": round(first["facetrack"]["ms_per_set_best"], 3),
         "phase_rms_rad": round(first["facetrack"]["phase_rms_rad"], 5),
         "opencv_phase_rms_rad": round(first["opencv"]["phase_rms_rad"], 5),
         "wrapped_phase_rms_rad": round(first["facetrack"]["wrapped_phase_rms_rad"], 5),
@@ -262,6 +272,7 @@ def decode_benchmark(repeats: int = 200, sizes=((640, 480), (1280, 1024)), *, op
         "stages_ms": {k: round(v, 3) for k, v in first["facetrack"]["stages_ms"].items()},
         "by_size": {f"{w}x{h}": {
             "sets_per_second": round(r["facetrack"]["sets_per_second"], 2),
+            "ms_per_set_median": round(r["facetrack"]["ms_per_set_median"], 3),
             "opencv_sets_per_second": round(r["opencv"]["sets_per_second"], 2),
             "phase_rms_rad": round(r["facetrack"]["phase_rms_rad"], 5),
             "opencv_phase_rms_rad": round(r["opencv"]["phase_rms_rad"], 5),

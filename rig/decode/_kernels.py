@@ -6,8 +6,11 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 
-__all__ = ["fast_atan2", "wrap_angle", "TWO_PI", "PI"]
+__all__ = ["fast_atan2", "wrap_angle", "TWO_PI", "PI", "stream_fill", "stream_copy", "store_fence"]
 
 PI = np.float32(math.pi)
 TWO_PI = np.float32(2 * math.pi)
@@ -42,3 +45,111 @@ def fast_atan2(y, x):
 def wrap_angle(d):
     """Wrap an angle difference to [-pi, pi) (float32)."""
     return d - TWO_PI * math.floor(d / TWO_PI + np.float32(0.5))
+
+
+# Non-temporal ("streaming") stores for the decoder's output arrays. A fresh output array is not in
+# the cache: ordinary stores first read every line they write from memory (read for ownership),
+# non-temporal stores write whole cache lines without reading them. Filling the 7.6 MB of a
+# 640x480 scan's outputs (NaN / 0 backgrounds) this way takes about 0.35 ms instead of 0.85 ms.
+# They pay only in long runs into one array: switching between arrays every few kB (row by row
+# into five outputs) was as slow as ordinary stores, so the callers fill each array in one pass.
+# The ``nontemporal`` hint is x86's MOVNT; other targets may store normally (same result).
+_LINE = 64  # bytes, the cache line
+
+
+@intrinsic
+def _stream_line(typingctx, dst, index, value):
+    """Store one 64-byte line of ``value`` at ``dst[index:]``; ``dst`` 1-D, that address 64-byte aligned
+    (not bool: a bool array's view as uint8)."""
+    if not isinstance(dst, types.Array) or isinstance(dst.dtype, types.Boolean):
+        return None
+    sig = types.void(dst, index, dst.dtype)
+
+    def codegen(context, builder, signature, args):
+        array, i, v = args
+        aty = signature.args[0]
+        data = context.make_array(aty)(context, builder, array).data
+        element = context.get_value_type(aty.dtype)
+        vector_type = ir.VectorType(element, _LINE // context.get_abi_sizeof(element))
+        vector = ir.Constant(vector_type, ir.Undefined)
+        for k in range(vector_type.count):
+            vector = builder.insert_element(vector, v, ir.Constant(ir.IntType(32), k))
+        store = builder.store(vector, builder.bitcast(builder.gep(data, [i]), vector_type.as_pointer()), align=_LINE)
+        store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+
+    return sig, codegen
+
+
+@intrinsic
+def _stream_copy_line(typingctx, dst, index, src, src_index):
+    """Copy 64 bytes from ``src[src_index:]`` (any alignment) to ``dst[index:]`` (64-byte aligned);
+    1-D arrays of one dtype (not bool)."""
+    if not (isinstance(dst, types.Array) and isinstance(src, types.Array) and dst.dtype == src.dtype) \
+            or isinstance(dst.dtype, types.Boolean):
+        return None
+    sig = types.void(dst, index, src, src_index)
+
+    def codegen(context, builder, signature, args):
+        d, i, s, si = args
+        dst_data = context.make_array(signature.args[0])(context, builder, d).data
+        src_data = context.make_array(signature.args[2])(context, builder, s).data
+        element = context.get_value_type(signature.args[0].dtype)
+        vector_type = ir.VectorType(element, _LINE // context.get_abi_sizeof(element))
+        vector = builder.load(builder.bitcast(builder.gep(src_data, [si]), vector_type.as_pointer()), align=1)
+        store = builder.store(vector, builder.bitcast(builder.gep(dst_data, [i]), vector_type.as_pointer()),
+                              align=_LINE)
+        store.set_metadata("nontemporal", builder.module.add_metadata([ir.Constant(ir.IntType(32), 1)]))
+
+    return sig, codegen
+
+
+@intrinsic
+def store_fence(typingctx):
+    """Order the streaming stores before everything after (x86: MFENCE); call once after them."""
+    sig = types.void()
+
+    def codegen(context, builder, signature, args):
+        builder.fence("seq_cst")
+
+    return sig, codegen
+
+
+@numba.njit(inline="always", cache=True)
+def _head(dst, start, n):
+    """Elements of ``dst[start:]`` before the first 64-byte line boundary (all ``n`` if misaligned)."""
+    size = dst.itemsize
+    address = dst.ctypes.data + start * size
+    if address % size != 0 or _LINE % size != 0:
+        return n
+    return min(((_LINE - address % _LINE) % _LINE) // size, n)
+
+
+@numba.njit(inline="always", cache=True)
+def stream_fill(dst, start, stop, value):
+    """``dst[start:stop] = value`` (``dst`` 1-D contiguous), whole cache lines by streaming stores.
+
+    Call :func:`store_fence` once after the last streaming store of a kernel."""
+    per_line = _LINE // dst.itemsize
+    k = start + _head(dst, start, stop - start)
+    for m in range(start, k):
+        dst[m] = value
+    while k + per_line <= stop:
+        _stream_line(dst, k, value)
+        k += per_line
+    for m in range(k, stop):
+        dst[m] = value
+
+
+@numba.njit(inline="always", cache=True)
+def stream_copy(dst, start, src, src_start, n):
+    """``dst[start:start + n] = src[src_start:src_start + n]`` (1-D contiguous, one dtype), by
+    streaming stores as :func:`stream_fill`."""
+    per_line = _LINE // dst.itemsize
+    k = _head(dst, start, n)
+    for m in range(k):
+        dst[start + m] = src[src_start + m]
+    while k + per_line <= n:
+        _stream_copy_line(dst, start + k, src, src_start + k)
+        k += per_line
+    for m in range(k, n):
+        dst[start + m] = src[src_start + m]

@@ -147,6 +147,29 @@ def as_image_stack(images, n_images: int | None = None, name: str = "images") ->
     return np.ascontiguousarray(stack)
 
 
+@numba.njit(inline="always", cache=True)
+def _row_span(val_row, sat_row, w):
+    """(first, last, n_valid, n_saturated) of one row's flags (first > last: no valid pixel). Apart
+    from the pixel loop, so that its float32 arithmetic vectorizes at full width (int64 counters and
+    min / max in it halved the vector width)."""
+    first = w
+    last = -1
+    for j in range(w):
+        if val_row[j]:
+            first = j
+            break
+    for j in range(w - 1, first - 1, -1):
+        if val_row[j]:
+            last = j
+            break
+    n_valid = 0
+    n_sat = 0
+    for j in range(w):
+        n_valid += val_row[j]
+        n_sat += sat_row[j]
+    return first, last, n_valid, n_sat
+
+
 @numba.njit(fastmath=True, cache=True, nogil=True)
 def _fringe3_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pad, avg_pad, texture, row_lo, row_hi):
     """Three images: fused least squares, atan2, modulation, validity, and the span of valid pixels
@@ -157,6 +180,7 @@ def _fringe3_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pad
     p20, p21, p22 = np.float32(pinv[2, 0]), np.float32(pinv[2, 1]), np.float32(pinv[2, 2])
     b2min = np.float32(min_b2)
     sat = np.float32(saturation)
+    sat_row = np.empty(w, np.uint8)
     n_valid = 0
     n_sat = 0
     for i in range(h):
@@ -168,8 +192,6 @@ def _fringe3_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pad
         i0r = stack[0, i]
         i1r = stack[1, i]
         i2r = stack[2, i]
-        jlo = w
-        jhi = -1
         for j in range(w):
             i0 = np.float32(i0r[j])
             i1 = np.float32(i1r[j])
@@ -184,14 +206,13 @@ def _fringe3_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pad
             a_row[j] = a
             t_row[j] = a + b
             is_sat = max(i0, max(i1, i2)) >= sat
-            ok = (b2 >= b2min) and not is_sat
-            val_row[j] = ok
-            n_valid += ok
-            n_sat += is_sat
-            jlo = min(jlo, j if ok else w)
-            jhi = max(jhi, j if ok else -1)
-        row_lo[i + 1] = jlo + 1 if jhi >= 0 else w + 2
-        row_hi[i + 1] = jhi + 1 if jhi >= 0 else w + 1
+            val_row[j] = (b2 >= b2min) and not is_sat
+            sat_row[j] = is_sat
+        first, last, nv, ns = _row_span(val_row, sat_row, w)
+        n_valid += nv
+        n_sat += ns
+        row_lo[i + 1] = first + 1 if last >= 0 else w + 2
+        row_hi[i + 1] = last + 1 if last >= 0 else w + 1
     row_lo[0] = row_lo[h + 1] = w + 2
     row_hi[0] = row_hi[h + 1] = w + 1
     return n_valid, n_sat
@@ -204,11 +225,11 @@ def _fringe_n_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pa
     b2min = np.float32(min_b2)
     sat = np.float32(saturation)
     p = pinv.astype(np.float32)
+    sat_row = np.empty(w, np.uint8)
     n_valid = 0
     n_sat = 0
     for i in range(h):
-        jlo = w
-        jhi = -1
+        val_row = valid_pad[i + 1, 1:w + 1]
         for j in range(w):
             a = np.float32(0.0)
             c = np.float32(0.0)
@@ -227,15 +248,13 @@ def _fringe_n_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pa
             avg_pad[i + 1, j + 1] = a
             texture[i, j] = a + b
             is_sat = mx >= sat
-            ok = (b2 >= b2min) and not is_sat
-            valid_pad[i + 1, j + 1] = ok
-            n_valid += ok
-            n_sat += is_sat
-            if ok:
-                jlo = min(jlo, j)
-                jhi = j
-        row_lo[i + 1] = jlo + 1 if jhi >= 0 else w + 2
-        row_hi[i + 1] = jhi + 1 if jhi >= 0 else w + 1
+            val_row[j] = (b2 >= b2min) and not is_sat
+            sat_row[j] = is_sat
+        first, last, nv, ns = _row_span(val_row, sat_row, w)
+        n_valid += nv
+        n_sat += ns
+        row_lo[i + 1] = first + 1 if last >= 0 else w + 2
+        row_hi[i + 1] = last + 1 if last >= 0 else w + 1
     row_lo[0] = row_lo[h + 1] = w + 2
     row_hi[0] = row_hi[h + 1] = w + 1
     return n_valid, n_sat

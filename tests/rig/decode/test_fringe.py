@@ -126,3 +126,38 @@ def test_shifts_that_do_not_determine_the_phase_are_refused():
     im = np.zeros((3, 4, 4), np.uint8)
     with pytest.raises(DecodeError, match="shifts"):
         analyze_fringes(im, (0.0, 0.0, 2 * np.pi))
+
+
+@pytest.mark.parametrize("n_images", [3, 4])
+def test_the_fringe_kernel_counts_and_spans_match_its_flags(n_images):
+    """The decoder's kernel gives, with the flags, their counts and each row's span of valid pixels
+    (first and last valid column + 1 in padded coordinates; rows without one: lo > hi)."""
+    from rig.decode._workspace import Workspace
+    from rig.decode.fringe import _padded_fringes, shift_pseudo_inverse
+
+    rng = np.random.default_rng(5)
+    shifts = np.arange(n_images) * 2 * np.pi / n_images
+    images, _, _, _ = _synthetic(shifts, rng, shape=(50, 77))
+    images = np.clip(images, 0, 255).astype(np.uint8)
+    images[:, 3:9, 10:20] = 255                     # saturated
+    images[:, 20, :] = 90                           # a row without fringes
+    images[:, 30:33, 5:70] = 100                    # no fringes inside, fringes at both ends
+    images[0, 40, 60] = 255                         # one saturated pixel in one image
+    pinv = shift_pseudo_inverse(shifts)
+    h, w = images.shape[1:]
+    ws = Workspace(h, w)
+    f = _padded_fringes(images, pinv, 8.0, 255.0, ws)
+    ref = analyze_fringes(images, shifts, min_modulation=8.0)
+    valid = f.valid_pad[1:-1, 1:-1].astype(bool)
+    assert np.array_equal(valid, ref.valid)
+    assert f.n_valid == valid.sum() and f.n_saturated == ref.saturated.sum() == 6 * 10 + 1
+    assert not valid[20].any() and valid[31, :5].any() and valid[31, 70:].any()
+    ws_lo, ws_hi = ws.row_lo, ws.row_hi
+    for i in range(h):
+        cols = np.flatnonzero(valid[i])
+        if cols.size:
+            assert (ws_lo[i + 1], ws_hi[i + 1]) == (cols[0] + 1, cols[-1] + 1), i
+        else:
+            assert ws_lo[i + 1] > ws_hi[i + 1], i
+    assert ws_lo[0] > ws_hi[0] and ws_lo[h + 1] > ws_hi[h + 1]
+
