@@ -20,12 +20,22 @@ lowers the fringe modulation but not the average intensity, so:
   surface albedo and camera exposure, so it is found by a ratio test against
   its neighbourhood, searched along the epipolar line of its centre.
 
+Further crosses of the same shape (``marker.extra_centers``; by default three:
+``(456, 228)`` on the forehead, ``(456, 998)`` and ``(536, 998)`` on the neck of a
+face at the rig's working distance, see :func:`default_extra_centers`) give
+their absolute phase to the surfaces the main one misses: the decoder anchors
+the unwrapped component each one falls on (:mod:`rig.decode.marker`). A
+specification whose marker has no ``extra_centers`` (one written before they
+existed, too) gets that default layout; ``extra_centers: []`` projects the main
+cross alone, as such a rig did.
+
 The specification is a JSON or YAML file whose keys are the fields of
 :class:`PatternSpec` (all optional), for example::
 
     {"pitch": 24, "shifts": [-2.0944, 0.0, 2.0944], "orientation": "vertical",
      "width": 912, "height": 1140, "bit_depth": 8,
-     "marker": {"center": [456, 570], "arm_length": 33, "arm_width": 5, "contrast": 0.5}}
+     "marker": {"center": [456, 570], "arm_length": 33, "arm_width": 5, "contrast": 0.5,
+                "extra_centers": [[456, 228], [456, 998], [536, 998]]}}
 
 ``shifts`` are radians. ``marker: null`` projects no marker.
 """
@@ -48,6 +58,7 @@ __all__ = [
     "PatternSpec",
     "PatternSpecError",
     "load_spec",
+    "default_extra_centers",
     "fringe_patterns",
     "marker_mask",
     "pack_dlpc350",
@@ -76,6 +87,10 @@ class MarkerSpec(BaseModel):
     arm_length: Annotated[int, Field(ge=5, le=201, description="length of each bar, projector pixels (odd)")] = 33
     arm_width: Annotated[int, Field(ge=1, le=51, description="width of each bar, projector pixels (odd)")] = 5
     contrast: Annotated[float, Field(gt=0.1, lt=0.95, description="modulation inside the marker / outside")] = 0.5
+    extra_centers: tuple[tuple[float, float], ...] | None = Field(None, description=(
+        "projector pixels (u, v) of further crosses of the same shape, each anchoring the surface it falls "
+        "on; in a PatternSpec None (the default) gives the default layout (default_extra_centers: the "
+        "forehead and the neck of a face), () the main cross alone"))
 
 
 class PatternSpec(BaseModel):
@@ -98,7 +113,8 @@ class PatternSpec(BaseModel):
     @model_validator(mode="before")
     @classmethod
     def _centre_marker(cls, data):
-        """A marker without a centre sits at the projector's centre pixel."""
+        """A marker without a centre sits at the projector's centre pixel; one without
+        ``extra_centers`` gets the default layout of further crosses (:func:`default_extra_centers`)."""
         if not isinstance(data, dict):
             return data
         width = data.get("width", cls.model_fields["width"].default)
@@ -107,7 +123,23 @@ class PatternSpec(BaseModel):
             return data
         marker = data.get("marker", {})
         if isinstance(marker, dict) and "center" not in marker:
-            data = {**data, "marker": {**marker, "center": (float(width // 2), float(height // 2))}}
+            marker = {**marker, "center": (float(width // 2), float(height // 2))}
+        if isinstance(marker, dict) and marker.get("extra_centers") is None:
+            try:
+                layout = default_extra_centers(marker["center"], marker.get("arm_length", 33), width, height,
+                                               data.get("orientation", Orientation.vertical))
+            except (TypeError, ValueError):
+                layout = ()  # a malformed marker or orientation: its own field's validation says what is wrong
+            marker = {**marker, "extra_centers": layout}
+        elif isinstance(marker, MarkerSpec) and marker.extra_centers is None:
+            try:
+                layout = default_extra_centers(marker.center, marker.arm_length, width, height,
+                                               data.get("orientation", Orientation.vertical))
+            except ValueError:
+                layout = ()  # a bad orientation: its own field's validation says so
+            marker = marker.model_copy(update={"extra_centers": layout})
+        if "marker" in data or marker != {}:
+            data = {**data, "marker": marker}
         return data
 
     @model_validator(mode="after")
@@ -124,6 +156,20 @@ class PatternSpec(BaseModel):
             u, v = self.marker.center
             if not (0 <= u < self.width and 0 <= v < self.height):
                 raise ValueError(f"marker.center: expected inside the {self.width}x{self.height} projector, got {(u, v)}")
+            centres = self.marker_centers()
+            for i, (u, v) in enumerate(centres[1:]):
+                if not (0 <= u < self.width and 0 <= v < self.height):
+                    raise ValueError(f"marker.extra_centers[{i}]: expected inside the {self.width}x{self.height} "
+                                     f"projector, got {(u, v)}")
+            gap = _MIN_CROSS_GAP * self.marker.arm_length
+            for i, a in enumerate(centres):
+                for j in range(i + 1, len(centres)):
+                    b = centres[j]
+                    if max(abs(a[0] - b[0]), abs(a[1] - b[1])) < gap:
+                        first = "marker.center" if i == 0 else f"marker.extra_centers[{i - 1}]"
+                        raise ValueError(f"marker.extra_centers[{j - 1}]: expected at least {gap:g} projector pixels "
+                                         f"({_MIN_CROSS_GAP} arm lengths) from every other cross along u or v, got "
+                                         f"{b} against {first} {a}")
         return self
 
     @property
@@ -149,12 +195,58 @@ class PatternSpec(BaseModel):
         """Projector column (vertical fringes) or row (horizontal) of an absolute phase, pixels."""
         return np.asarray(absolute_phase) * (self.pitch / (2 * np.pi))
 
+    def marker_centers(self) -> tuple[tuple[float, float], ...]:
+        """Projector pixels (u, v) of every cross: the main one first, then ``marker.extra_centers``
+        (empty without a marker)."""
+        if self.marker is None:
+            return ()
+        return (tuple(self.marker.center),) + tuple(tuple(c) for c in (self.marker.extra_centers or ()))
+
     def marker_absolute_phase(self) -> float:
         """Absolute phase at the marker centre, rad."""
         if self.marker is None:
             raise PatternSpecError("marker: the pattern specification has no marker")
         u, v = self.marker.center
         return float(self.absolute_phase(u if self.orientation is Orientation.vertical else v))
+
+
+#: crosses stand at least this many arm lengths apart along u or v (the marker search tests each
+#: one's footprint and a ring around it, which must not hold another)
+_MIN_CROSS_GAP = 2
+#: the default further crosses: (offset across the fringes from the main cross, as a fraction of
+#: the projector's width; position along the fringes, as a fraction of its height), for vertical
+#: fringes (width and height swap for horizontal ones)
+_DEFAULT_EXTRA_LAYOUT = ((0.0, 0.2), (0.0, 0.875), (0.0877, 0.875))
+
+
+def default_extra_centers(center, arm_length: int, width: int, height: int,
+                          orientation: Orientation | str = Orientation.vertical) -> tuple[tuple[float, float], ...]:
+    """The default further crosses of a marker centred at ``center`` (u, v), projector pixels.
+
+    For vertical fringes: one on the centre's column at a fifth of the height (row 228 of the
+    DLPC350's 1140: the forehead of a face that fills the camera), two at seven eighths of it (row
+    998: the neck), on the centre's column and 0.0877 of the width (80 of 912 columns) to its
+    right. The neck lies behind the face, so a projector on the camera's right sees it at larger
+    columns than the face: on 34 simulated head poses (yaw -30..30, pitch -12..12, distance
+    700..950 mm) it spans columns 340-665 at row 998, and one of the two crosses lies on it in
+    each. For horizontal fringes rows and columns swap. A position whose cross would not fit inside
+    the projector, or would come closer than ``_MIN_CROSS_GAP`` arm lengths to another cross, is
+    left out.
+    """
+    u, v = (float(c) for c in center)
+    vertical = Orientation(orientation) is Orientation.vertical
+    across, along = (width, height) if vertical else (height, width)
+    half = arm_length / 2
+    out: list[tuple[float, float]] = []
+    for f_across, f_along in _DEFAULT_EXTRA_LAYOUT:
+        a = (u if vertical else v) + float(round(f_across * across))
+        t = float(round(f_along * along))
+        c = (a, t) if vertical else (t, a)
+        fits = half <= a <= across - 1 - half and half <= t <= along - 1 - half
+        apart = all(max(abs(c[0] - o[0]), abs(c[1] - o[1])) >= _MIN_CROSS_GAP * arm_length for o in [(u, v), *out])
+        if fits and apart:
+            out.append(c)
+    return tuple(out)
 
 
 def load_spec(path: str | Path | None) -> PatternSpec:
@@ -169,17 +261,18 @@ def load_spec(path: str | Path | None) -> PatternSpec:
 
 
 def marker_mask(spec: PatternSpec) -> np.ndarray:
-    """(height, width) bool: the projector pixels inside the marker cross."""
+    """(height, width) bool: the projector pixels inside the marker's crosses (all of them)."""
     mask = np.zeros((spec.height, spec.width), dtype=bool)
     if spec.marker is None:
         return mask
     m = spec.marker
     u, v = np.arange(spec.width), np.arange(spec.height)
-    du = np.abs(u - m.center[0])[None, :]
-    dv = np.abs(v - m.center[1])[:, None]
     half_len, half_w = m.arm_length / 2, m.arm_width / 2
-    mask |= (du < half_len) & (dv < half_w)
-    mask |= (dv < half_len) & (du < half_w)
+    for cu, cv in spec.marker_centers():
+        du = np.abs(u - cu)[None, :]
+        dv = np.abs(v - cv)[:, None]
+        mask |= (du < half_len) & (dv < half_w)
+        mask |= (dv < half_len) & (du < half_w)
     return mask
 
 

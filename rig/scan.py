@@ -50,6 +50,8 @@ class ScanStatus:
     n_components_dropped : int, components the marker could not anchor, dropped
     pixels_dropped : int, unwrapped pixels of the dropped components
     n_rejected : int, pixels the unwrapping refused (neighbours disagreed on their fringe order)
+    n_marker_anchored : int, components anchored through a further cross of the marker (the
+        surfaces the main cross and the links between components miss, such as the neck)
     warnings : tuple of str, what went wrong or needs attention, in words
     """
 
@@ -65,6 +67,7 @@ class ScanStatus:
     n_components_dropped: int = 0
     pixels_dropped: int = 0
     n_rejected: int = 0
+    n_marker_anchored: int = 0
     warnings: tuple[str, ...] = field(default_factory=tuple)
 
     def to_json(self) -> str:
@@ -138,7 +141,9 @@ class Scan:
             lines.append(f"scan {w}x{h}: NO POINT CLOUD")
         if s.marker_found:
             lines.append(f"marker at ({s.marker_pixel[0]:.1f}, {s.marker_pixel[1]:.1f}) px, score {s.marker_score:.2f}, "
-                         f"fringe offset {s.fringe_offset}")
+                         f"fringe offset {s.fringe_offset}"
+                         + (f"; its further crosses anchor {s.n_marker_anchored} more components"
+                            if s.n_marker_anchored else ""))
         else:
             lines.append("marker NOT found")
         lines.append(f"usable fringes {s.n_usable} px, saturated {s.n_saturated} px, components {s.n_components} "

@@ -42,6 +42,19 @@ of the marker (a curve: the camera lens distorts it). The search:
    result says why it was not. Without a calibrated gamma every gamma of
    :data:`GAMMA_RANGE` is tried and the one that brings the best score
    nearest 1 is kept for the decision.
+4. **Further crosses.** The pattern's further crosses (``spec.marker.extra_centers``:
+   by default on the forehead and the neck) each have their own epipolar curve
+   (:class:`CrossCurve`, precomputed by :func:`marker_search`). After the links
+   between components (:func:`rig.decode.components.anchor_components`), each
+   unanchored component of at least ``min_component`` pixels that a further
+   cross's curve crosses is searched for the crosses with the same candidates,
+   shape test, scores and margins, restricted to that component, at the gamma
+   the main cross was found with (:func:`find_component_markers`); a cross found
+   there gives the component its own fringe order, and the components linked to
+   it theirs (:func:`anchor_with_crosses`). Two crosses, or a cross and the
+   links, that give one component different orders leave it out. On 34
+   simulated head poses the right hypotheses on the neck scored 0.96-1.10, the
+   wrong ones -0.10-0.32.
 """
 
 from __future__ import annotations
@@ -54,6 +67,7 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration
+from rig.decode.components import AnchorSettings, ComponentAnchors, anchor_components
 from rig.decode.errors import DecodeError
 from rig.decode.fringe import shift_pseudo_inverse
 from rig.decode.triangulate import PhaseToDepth, pixel_to_normalized, undistort_normalized
@@ -62,8 +76,9 @@ from rig.patterns import Orientation, PatternSpec
 #: pixels searched along the fringes for a component pixel to carry the phase to an off-component pixel
 _ALONG = 24
 
-__all__ = ["MarkerResult", "MarkerSearch", "marker_search", "find_marker", "modulation_ratio_model",
-           "expected_marker_ratios", "GAMMA_RANGE"]
+__all__ = ["MarkerResult", "MarkerSearch", "CrossCurve", "marker_search", "find_marker", "modulation_ratio_model",
+           "expected_marker_ratios", "GAMMA_RANGE", "ComponentMarkers", "find_component_markers", "CrossAnchoring",
+           "anchor_with_crosses", "VIA_CROSS"]
 
 
 class MarkerResult(NamedTuple):
@@ -100,6 +115,26 @@ class MarkerResult(NamedTuple):
     gamma: float = math.nan
 
 
+class CrossCurve(NamedTuple):
+    """The epipolar curve of one cross of the marker.
+
+    Attributes
+    ----------
+    center : (u, v) float, projector pixel of the cross's centre
+    marker_phase : float, its absolute phase, rad
+    curve : (S, 2) float64, camera pixels (x, y) along its epipolar curve, ~0.5 px apart
+    curve_depth : (S,) float64, camera z (mm) of its projector ray at each sample
+    half_extent : (S, 2) float64, half width and height (camera pixels) of its box on a
+        fronto-parallel surface at that depth
+    """
+
+    center: tuple[float, float]
+    marker_phase: float
+    curve: np.ndarray
+    curve_depth: np.ndarray
+    half_extent: np.ndarray
+
+
 @dataclass(frozen=True)
 class MarkerSearch:
     """What the marker search precomputes from the calibration and the pattern specification.
@@ -118,6 +153,12 @@ class MarkerSearch:
         phases over a period, outside the cross and inside it
     pseudo_inverse : (3, N) float64, of the shift matrix
     phase_corrected : bool, the decoder takes the phase-error table out of the phase before the search
+    extra : tuple of CrossCurve, the further crosses (``spec.marker.extra_centers``) whose curve
+        crosses the camera image, searched by :func:`find_component_markers`
+    min_component : int, pixels; the smallest unwrapped component searched for a further cross
+    check_anchored : bool, :func:`anchor_with_crosses` also searches the components the links between
+        components anchored, and leaves out those where a cross and the links disagree (about 0.8 ms
+        a set when the neck is in view and linked by its shadow); False: only the unanchored ones
     """
 
     curve: np.ndarray
@@ -141,6 +182,9 @@ class MarkerSearch:
     levels_in: np.ndarray | None = None
     pseudo_inverse: np.ndarray | None = None
     phase_corrected: bool = False
+    extra: tuple = ()
+    min_component: int = 2000
+    check_anchored: bool = False
     #: the binned B/A models by (gamma, bins), filled as the search needs them
     models: dict = field(default_factory=dict, compare=False, repr=False)
 
@@ -163,8 +207,11 @@ def _fine_levels(spec: PatternSpec, m: float) -> np.ndarray:
 
 def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tuple[float, float], *,
                   min_score: float = 0.6, min_margin: float = 0.3,
-                  projector_gamma: float | str | None = None, phase_corrected: bool = False) -> MarkerSearch:
-    """Precompute the epipolar curve of the marker centre over ``depth_range`` (mm).
+                  projector_gamma: float | str | None = None, phase_corrected: bool = False,
+                  min_component: int = 2000, check_anchored: bool = False) -> MarkerSearch:
+    """Precompute the epipolar curve of the marker centre over ``depth_range`` (mm), and those of
+    the further crosses (``spec.marker.extra_centers``; one whose curve misses the camera image is
+    left out).
 
     ``projector_gamma`` (default: the calibration's ``projector_gamma``; ``"search"`` when it has
     none) is the projector's response ``p ** gamma``, from which the marker's expected drop of
@@ -175,6 +222,9 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
     still the safer ground).
     ``phase_corrected``: the decoder corrects the phase with the calibration's table before the
     search (the model's phase bins follow).
+    ``min_component``: the smallest unwrapped component (pixels) searched for a further cross;
+    ``check_anchored``: search the components the links anchored too, as a check of the links
+    (see :func:`anchor_with_crosses`).
 
     Raises
     ------
@@ -183,6 +233,8 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
     """
     if spec.marker is None:
         raise DecodeError("spec.marker: the pattern specification has no marker, so there is no absolute phase")
+    if isinstance(min_component, bool) or not isinstance(min_component, (int, np.integer)) or min_component < 1:
+        raise DecodeError(f"min_component: expected a positive number of pixels, got {min_component!r}")
     if projector_gamma is None:
         projector_gamma = "search" if calibration.projector_gamma is None else float(calibration.projector_gamma)
     if isinstance(projector_gamma, str):
@@ -194,10 +246,46 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
               and 0.1 < projector_gamma <= 10.0):
         raise DecodeError(f"projector_gamma: expected a gamma in (0.1, 10], None or 'search', got {projector_gamma!r}")
     m = spec.marker
-    xd, yd = pixel_to_normalized(np.array([m.center], np.float64), calibration.projector_matrix)
+    main = _cross_curve(calibration, m.center, float(m.arm_length), depth_range)
+    if main is None:
+        z_min, z_max = depth_range
+        raise DecodeError(f"calibration, spec.marker: the marker's epipolar curve over {z_min:g}-{z_max:g} mm "
+                          "does not cross the camera image")
+    extra = []
+    for center in spec.marker_centers()[1:]:
+        cross = _cross_curve(calibration, center, float(m.arm_length), depth_range)
+        if cross is not None:  # a cross the camera can't see anchors nothing, but is no error
+            extra.append(cross._replace(marker_phase=float(spec.absolute_phase(
+                center[0] if spec.orientation is Orientation.vertical else center[1]))))
+    curve, depth, half = main.curve, main.curve_depth, main.half_extent
+    return MarkerSearch(curve=curve, curve_depth=depth, half_extent=half,
+                        marker_phase=float(spec.marker_absolute_phase()), contrast=float(m.contrast),
+                        center=(float(m.center[0]), float(m.center[1])), arm_length=float(m.arm_length),
+                        arm_width=float(m.arm_width), orientation=spec.orientation, pitch=float(spec.pitch),
+                        projector_matrix=calibration.projector_matrix, projector_distortion=calibration.projector_distortion,
+                        R=calibration.R, T=calibration.T, min_score=float(min_score), min_margin=float(min_margin),
+                        projector_gamma=None if projector_gamma is None else float(projector_gamma),
+                        levels_out=_fine_levels(spec, 1.0), levels_in=_fine_levels(spec, float(m.contrast)),
+                        phase_corrected=bool(phase_corrected),
+                        pseudo_inverse=shift_pseudo_inverse(spec.shifts), extra=tuple(extra),
+                        min_component=int(min_component), check_anchored=bool(check_anchored))
+
+
+def _cross_curve(calibration: Calibration, center, arm_length: float,
+                 depth_range: tuple[float, float]) -> "CrossCurve | None":
+    """The epipolar curve of one cross centred on projector pixel ``center`` (u, v) over
+    ``depth_range`` (mm), with the half box of the cross at each sample; None when it misses the
+    camera image (``marker_phase`` is left NaN for the caller).
+
+    Raises
+    ------
+    DecodeError
+        If the projector lens model can't be inverted at the centre, or its ray points away.
+    """
+    xd, yd = pixel_to_normalized(np.array([center], np.float64), calibration.projector_matrix)
     xn, yn = undistort_normalized(xd, yd, calibration.projector_distortion)
     if not (np.isfinite(xn).all() and np.isfinite(yn).all()):
-        raise DecodeError("spec.marker.center: the projector lens model can't be inverted at the marker")
+        raise DecodeError(f"spec.marker: the projector lens model can't be inverted at the cross centred on {center}")
     ray_p = np.array([xn[0], yn[0], 1.0])
     r, t = calibration.R, calibration.T
     # X_cam(s) = R^T (s * ray_p - T); camera depth is linear in s
@@ -219,13 +307,12 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
     w, h = calibration.camera_size
     inside = (curve[:, 0] >= 1) & (curve[:, 0] <= w - 2) & (curve[:, 1] >= 1) & (curve[:, 1] <= h - 2)
     if not inside.any():
-        raise DecodeError(f"calibration, spec.marker: the marker's epipolar curve over {z_min:g}-{z_max:g} mm "
-                          "does not cross the camera image")
+        return None
     curve, depth = curve[inside], depth[inside]
     # the cross's box on a fronto-parallel plane at each depth (arm ends through the projector)
-    hl = m.arm_length / 2
-    ends = np.array([[m.center[0] - hl, m.center[1]], [m.center[0] + hl, m.center[1]],
-                     [m.center[0], m.center[1] - hl], [m.center[0], m.center[1] + hl]])
+    hl = arm_length / 2
+    cu, cv = float(center[0]), float(center[1])
+    ends = np.array([[cu - hl, cv], [cu + hl, cv], [cu, cv - hl], [cu, cv + hl]])
     exd, eyd = pixel_to_normalized(ends, calibration.projector_matrix)
     exn, eyn = undistort_normalized(exd, eyd, calibration.projector_distortion)
     rays_p = np.stack([exn, eyn, np.ones(4)], axis=1)
@@ -236,16 +323,7 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
     ends_px = calibration.project_to_camera(ends3.reshape(-1, 3)).reshape(-1, 4, 2)
     half = np.stack([np.abs(ends_px[:, :, 0] - curve[:, None, 0]).max(axis=1),
                      np.abs(ends_px[:, :, 1] - curve[:, None, 1]).max(axis=1)], axis=1)
-    return MarkerSearch(curve=curve, curve_depth=depth, half_extent=half,
-                        marker_phase=float(spec.marker_absolute_phase()), contrast=float(m.contrast),
-                        center=(float(m.center[0]), float(m.center[1])), arm_length=float(m.arm_length),
-                        arm_width=float(m.arm_width), orientation=spec.orientation, pitch=float(spec.pitch),
-                        projector_matrix=calibration.projector_matrix, projector_distortion=calibration.projector_distortion,
-                        R=calibration.R, T=calibration.T, min_score=float(min_score), min_margin=float(min_margin),
-                        projector_gamma=None if projector_gamma is None else float(projector_gamma),
-                        levels_out=_fine_levels(spec, 1.0), levels_in=_fine_levels(spec, float(m.contrast)),
-                        phase_corrected=bool(phase_corrected),
-                        pseudo_inverse=shift_pseudo_inverse(spec.shifts))
+    return CrossCurve((cu, cv), math.nan, curve, depth, half)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -272,7 +350,7 @@ def _carried_phase(y, x, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off,
 
 @numba.njit(cache=True, nogil=True)
 def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, marker_phase, out_pos, out_comp, out_k,
-                      out_sample, valid_pad, vertical):
+                      out_sample, valid_pad, vertical, only):
     """Hypotheses (component, offset k) from the unwrapped pixels along the curve.
 
     Every unwrapped pixel on the curve proposes the k that brings its absolute phase nearest
@@ -280,7 +358,9 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
     is nearest (the cross centre, or the nearest visible part of its arm when the centre itself
     is in a shadow). A usable pixel off the components (``valid_pad``: the cross, cut out of its
     surface under a projector gamma) takes its phase and component from the nearest component
-    pixel along the fringes (within ``_ALONG`` pixels). Returns the number of hypotheses."""
+    pixel along the fringes (within ``_ALONG`` pixels). ``only`` > 0: only the hypotheses of that
+    component (its pixels, and the usable pixels whose nearest component pixel is one of its).
+    Returns the number of hypotheses."""
     hp, wp = phi_pad.shape
     n = curve.shape[0]
     two_pi = 2 * math.pi
@@ -294,12 +374,14 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
         lp = lab_pad[y, x]
         c = comp_of[lp] if lp > 0 else 0
         if c > 0:
+            if only > 0 and c != only:
+                continue
             phase_rel = phi_pad[y, x] + two_pi * (ord_pad[y, x] + total_off[lp])
         else:
             if valid_pad[y, x] == 0:
                 continue
             phase_rel, c = _carried_phase(y, x, -1, 0, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical)
-            if not (phase_rel == phase_rel):
+            if not (phase_rel == phase_rel) or (only > 0 and c != only):
                 continue
         k = int(math.floor((marker_phase - phase_rel) / two_pi + 0.5))
         residual = abs(marker_phase - (phase_rel + two_pi * k))
@@ -323,7 +405,7 @@ def _curve_candidates(curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, mark
 @numba.njit(cache=True, nogil=True)
 def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, mod_pad, avg_pad,
                      valid_pad, table, vertical, pitch, kp, dist, rot, trans, center_u, center_v, half_len, half_wid,
-                     hist_in, hist_out, arm_sum):
+                     hist_in, hist_out, arm_sum, own):
     """Mean B/A inside the cross footprint (with margins) and around it, for one hypothesis.
 
     Usable pixels off the component (``valid_pad`` non-zero: the cross itself, cut out of its
@@ -337,6 +419,10 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
     footprint samples it.
 
     ``arm_sum`` ((2,) float64, zeroed here) gets the sum of ``B/A`` over each arm's pixels.
+
+    ``own``: leave out the pixels of the other components, and the usable pixels off the
+    components whose nearest component pixel along the fringes is another component's (a search
+    restricted to one component, whose footprint must not borrow another surface's cross).
 
     Returns (mean_in, mean_out, n_in, n_out)."""
     hp, wp = phi_pad.shape
@@ -368,7 +454,15 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
             else:
                 if valid_pad[i, j] == 0:
                     continue
-                phase = _carried_phase(i, j, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical)[0]
+                if own:
+                    if lp > 0 and comp_of[lp] > 0:
+                        continue
+                    phase, nearest = _carried_phase(i, j, -1, k, phi_pad, lab_pad, ord_pad, comp_of, total_off,
+                                                    vertical)
+                    if nearest != comp:
+                        continue
+                else:
+                    phase = _carried_phase(i, j, comp, k, phi_pad, lab_pad, ord_pad, comp_of, total_off, vertical)[0]
                 if not (phase == phase):
                     continue
             c = phase * pitch / (2 * math.pi)
@@ -535,8 +629,15 @@ def expected_marker_ratios(hist_in: np.ndarray, hist_out: np.ndarray, mean_out: 
         total = np.bincount(b, weights=q, minlength=nb)
         return np.where(n > 0, total / np.maximum(n, 1), q.mean())  # an empty bin: the mean
 
+    # the binned model without room light (a = 0) depends on the patterns, the gamma and the bins
+    # only: kept in search.models with them
+    key = ("no room light", float(gamma), int(nb))
+    if key not in search.models:
+        search.models[key] = (binned(be1, ae1, b1, n1, 0.0), binned(bem, aem, bm, nm, 0.0))
+    dark1, darkm = search.models[key]
+
     def out_model(a: float) -> float:
-        return float(w_out @ binned(be1, ae1, b1, n1, a))
+        return float(w_out @ (dark1 if a == 0.0 else binned(be1, ae1, b1, n1, a)))
 
     a = 0.0
     # (a linear response gives the same ratios whatever the room light: no need to fit it)
@@ -547,6 +648,8 @@ def expected_marker_ratios(hist_in: np.ndarray, hist_out: np.ndarray, mean_out: 
             lo, hi = (mid, hi) if out_model(mid) > mean_out else (lo, mid)
         a = 0.5 * (lo + hi)
     ref = out_model(a)
+    if a == 0.0:
+        return float(w_in @ dark1) / ref, float(w_in @ darkm) / ref
     return float(w_in @ binned(be1, ae1, b1, n1, a)) / ref, float(w_in @ binned(bem, aem, bm, nm, a)) / ref
 
 
@@ -569,21 +672,30 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
     """
     if valid_pad is None:
         valid_pad = np.zeros(lab_pad.shape, np.uint8)
+    main = CrossCurve(search.center, search.marker_phase, search.curve, search.curve_depth, search.half_extent)
+    return _find_cross(search, main, phase_to_depth, phi_pad, mod_pad, avg_pad, lab_pad, ord_pad, comp_of, total_off,
+                       valid_pad, None, 0)
+
+
+def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseToDepth, phi_pad, mod_pad, avg_pad,
+                lab_pad, ord_pad, comp_of, total_off, valid_pad, gammas, only: int) -> MarkerResult:
+    """One cross searched along its curve (see :func:`find_marker`); ``only`` > 0: only the
+    hypotheses of that component. ``gammas`` None: the search's gamma (or the search over
+    :data:`GAMMA_RANGE`), else the gammas to try."""
     cap = 256
     pos = np.empty((cap, 2), np.float64)
     comps = np.empty(cap, np.int64)
     ks = np.empty(cap, np.int64)
     samples = np.empty(cap, np.int64)
     vertical = search.orientation is Orientation.vertical
-    n = _curve_candidates(search.curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, search.marker_phase,
-                          pos, comps, ks, samples, valid_pad, vertical)
+    n = _curve_candidates(cross.curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, cross.marker_phase,
+                          pos, comps, ks, samples, valid_pad, vertical, int(only))
     if n == 0:
         return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan,
                             "no unwrapped pixel along the marker's epipolar curve crosses the marker phase")
     # window size: the fronto-parallel box at the crossing's depth, enlarged for tilted surfaces
     idx = samples[:n]
-    half = search.half_extent[idx] * 1.6 + 4.0
-    vertical = search.orientation is Orientation.vertical
+    half = cross.half_extent[idx] * 1.6 + 4.0
     ratios = np.full(n, np.nan)
     # prescreen: the cross's centre darkens B/A at every pose; test the full footprint of the
     # few candidates whose centre is darkest relative to their surroundings
@@ -599,8 +711,8 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
         mean_in, mean_out, n_in, n_out = _footprint_ratio(
             pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], comps[c], ks[c], phi_pad, lab_pad, ord_pad, comp_of,
             total_off, mod_pad, avg_pad, valid_pad, phase_to_depth.table, vertical, search.pitch,
-            search.projector_matrix, search.projector_distortion, search.R, search.T, search.center[0],
-            search.center[1], search.arm_length / 2, search.arm_width / 2, hist_in, hist_out, arm_sum)
+            search.projector_matrix, search.projector_distortion, search.R, search.T, cross.center[0],
+            cross.center[1], search.arm_length / 2, search.arm_width / 2, hist_in, hist_out, arm_sum, only > 0)
         if n_in >= 8 and n_out >= 20 and mean_out > 0:
             ratios[c] = mean_in / mean_out
             measured.append((int(c), hist_in.copy(), hist_out.copy(), float(mean_out), arm_sum.copy(), int(n_in)))
@@ -612,6 +724,8 @@ def find_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.
     if not measured:
         return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
                             f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
+    if gammas is not None:
+        return _decide(search, _best_gamma(search, tuple(gammas), measured, ratios, n), pos, ks, comps, ratios, n)
     if search.projector_gamma is not None:
         return _decide(search, _best_gamma(search, (search.projector_gamma,), measured, ratios, n), pos, ks, comps,
                        ratios, n)
@@ -674,3 +788,272 @@ def _decide(search: MarkerSearch, trial, pos: np.ndarray, ks: np.ndarray, comps:
                             f"marker not found: {why}", float(expected[best]), float(g))
     return MarkerResult(True, pixel, best_score, float(ratios[best]), int(ks[best]), int(comps[best]), n, runner, "",
                         float(expected[best]), float(g))
+
+
+class ComponentMarkers(NamedTuple):
+    """Further crosses found on single components (:func:`find_component_markers`).
+
+    Attributes
+    ----------
+    components : (M,) int64, the components a cross anchors (each once)
+    offsets : (M,) int64, ``k`` of each: absolute phase = its relative phase + 2 pi k
+    results : tuple of M MarkerResult, the cross that anchors each (the best-scored one where
+        several agree)
+    n_searched : int, (component, cross) pairs searched
+    n_conflicting : int, components on which two crosses were found with different offsets (left out)
+    """
+
+    components: np.ndarray
+    offsets: np.ndarray
+    results: tuple
+    n_searched: int
+    n_conflicting: int
+
+
+def find_component_markers(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.ndarray,
+                           mod_pad: np.ndarray, avg_pad: np.ndarray, lab_pad: np.ndarray, ord_pad: np.ndarray,
+                           comp_of: np.ndarray, total_off: np.ndarray, valid_pad: np.ndarray | None,
+                           components, gamma: float) -> ComponentMarkers:
+    """Search each further cross (``search.extra``) on each of ``components`` alone.
+
+    Each search is :func:`find_marker`'s (candidates along the cross's own epipolar curve, the
+    footprint shape test, ``min_score`` and ``min_margin``) with the candidates restricted to the
+    component (its pixels on the curve, and the usable pixels off the components whose nearest
+    component pixel along the fringes is one of its), so each component that holds a cross finds
+    its own fringe order.
+    ``gamma`` is the projector gamma the main cross was found with (``MarkerResult.gamma``): one
+    projector, one response. A component on which two crosses give different offsets is left out
+    (and counted).
+
+    Parameters
+    ----------
+    search : MarkerSearch
+    phase_to_depth : PhaseToDepth
+    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, padded wrapped phase (rad), ``B`` and ``A`` (DN)
+    lab_pad, ord_pad : (H+2, W+2) int32, region label and fringe order of each padded pixel
+    comp_of, total_off : (L + 1,) int32, component and order offset of each label
+    valid_pad : (H+2, W+2) uint8 or None, usable pixels
+    components : sequence of int, the components to search
+    gamma : float > 0
+
+    Returns
+    -------
+    ComponentMarkers
+    """
+    if not (isinstance(gamma, (int, float)) and math.isfinite(gamma) and gamma > 0):
+        raise DecodeError(f"gamma: expected the positive projector gamma the main cross was found with, got {gamma!r}")
+    if valid_pad is None:
+        valid_pad = np.zeros(lab_pad.shape, np.uint8)
+    found: dict[int, list[MarkerResult]] = {}
+    n_searched = 0
+    for c in components:
+        c = int(c)
+        for cross in search.extra:
+            n_searched += 1
+            r = _find_cross(search, cross, phase_to_depth, phi_pad, mod_pad, avg_pad, lab_pad, ord_pad, comp_of,
+                            total_off, valid_pad, (float(gamma),), c)
+            if r.found:
+                found.setdefault(c, []).append(r)
+    comps, offsets, results = [], [], []
+    n_conflicting = 0
+    for c, rs in found.items():
+        if len({r.fringe_offset for r in rs}) > 1:
+            n_conflicting += 1
+            continue
+        comps.append(c)
+        offsets.append(rs[0].fringe_offset)
+        results.append(max(rs, key=lambda r: r.score))
+    return ComponentMarkers(np.asarray(comps, np.int64), np.asarray(offsets, np.int64), tuple(results), n_searched,
+                            n_conflicting)
+
+
+class CrossAnchoring(NamedTuple):
+    """The component anchoring after the further crosses (:func:`anchor_with_crosses`).
+
+    Attributes
+    ----------
+    anchors : ComponentAnchors, the link anchoring with the crosses' components added (``via``
+        :data:`VIA_CROSS` for a component a cross anchors, 1 for one linked to it: both stay apart
+        from the main component until the decoder has filled the holes)
+    markers : ComponentMarkers, what the search found
+    n_marker_anchored : int, components anchored through a further cross (its own and those linked to it)
+    n_confirmed : int, components that the links had anchored already, at the offset the cross gives
+    n_conflicts : int, crosses whose offset the links (or another cross) contradict: neither is
+        trusted, the component is left out
+    """
+
+    anchors: ComponentAnchors
+    markers: ComponentMarkers
+    n_marker_anchored: int
+    n_confirmed: int
+    n_conflicts: int
+
+
+#: ``ComponentAnchors.via`` of a component anchored by a further cross of the marker
+VIA_CROSS = 2
+
+
+@numba.njit(cache=True, nogil=True)
+def _component_sizes(comp_pad, n, wanted):
+    """(n + 1,) int64: pixels of each component with ``wanted[c]`` (0 for the others)."""
+    sizes = np.zeros(n + 1, np.int64)
+    flat = comp_pad.ravel()
+    for x in range(flat.size):
+        c = flat[x]
+        if 0 < c <= n and wanted[c]:
+            sizes[c] += 1
+    return sizes
+
+
+@numba.njit(cache=True, nogil=True)
+def _touched(curve, comp_pad, valid_pad, n, out):
+    """Mark in ``out`` ((n + 1,) bool) the components of the pixels along ``curve`` ((S, 2) camera
+    x, y) and of the component pixels up to ``_ALONG`` rows above and below a usable pixel
+    off the components there (the cross cut out of its surface)."""
+    hp, wp = comp_pad.shape
+    for s in range(curve.shape[0]):
+        x = int(math.floor(curve[s, 0] + 0.5)) + 1
+        y = int(math.floor(curve[s, 1] + 0.5)) + 1
+        if not (1 <= x < wp - 1 and 1 <= y < hp - 1):
+            continue
+        c = comp_pad[y, x]
+        if 0 < c <= n:
+            out[c] = True
+        elif valid_pad[y, x] != 0:
+            for d in range(-_ALONG, _ALONG + 1):
+                yy = y + d
+                if 1 <= yy < hp - 1:
+                    c = comp_pad[yy, x]
+                    if 0 < c <= n:
+                        out[c] = True
+            for d in range(-_ALONG, _ALONG + 1):
+                xx = x + d
+                if 1 <= xx < wp - 1:
+                    c = comp_pad[y, xx]
+                    if 0 < c <= n:
+                        out[c] = True
+
+
+def _single_anchor(n: int, c: int, k: int) -> ComponentAnchors:
+    """ComponentAnchors of component ``c`` alone at offset ``k``."""
+    offsets = np.zeros(n + 1, np.int32)
+    offsets[c] = k
+    anchored = np.zeros(n + 1, bool)
+    anchored[c] = True
+    return ComponentAnchors(offsets=offsets, anchored=anchored, n_anchored=1, votes=np.zeros(n + 1, np.int64),
+                            dissent=np.zeros(n + 1), residual=np.zeros(n + 1), via=np.full(n + 1, -1, np.int8))
+
+
+def anchor_with_crosses(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.ndarray,
+                        mod_pad: np.ndarray, avg_pad: np.ndarray, valid_pad: np.ndarray, comp_pad: np.ndarray,
+                        ord_pad: np.ndarray, n_components: int, anchors: ComponentAnchors, main_component: int,
+                        gamma: float, ordering: int, shadow_side: int, settings: AnchorSettings, *,
+                        row_lo: np.ndarray, row_hi: np.ndarray) -> CrossAnchoring:
+    """Anchor the components the main cross and the links miss with the further crosses.
+
+    Every component that the links (``anchors``, from
+    :func:`rig.decode.components.anchor_components`) did not anchor, that a further cross's
+    epipolar curve crosses and that has at least ``search.min_component`` pixels is searched for a
+    further cross (:func:`find_component_markers`). It takes the cross's offset, and the
+    components linked to it (``anchor_components`` from it: its islands, the surfaces behind its
+    shadows) theirs; a group that contradicts an anchored component or another cross is left out.
+    With ``search.check_anchored`` the components the links anchored are searched as well: a cross
+    must give the links' offset there, else neither is trusted and the component is left out.
+
+    Parameters
+    ----------
+    search, phase_to_depth : the decoder's
+    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, padded wrapped phase (rad), ``B``, ``A`` (DN)
+    valid_pad : (H+2, W+2) uint8, usable pixels
+    comp_pad, ord_pad : (H+2, W+2) int32, component (1 .. n_components, 0: none) and fringe order
+        of each pixel in its component's frame (not modified)
+    n_components : int
+    anchors : ComponentAnchors from the main cross's component
+    main_component : int, the main cross's component
+    gamma : float, the projector gamma the main cross was found with
+    ordering, shadow_side, settings : as for ``anchor_components``
+    row_lo, row_hi : (H+2,) int64, first and last usable column of each padded row
+
+    Returns
+    -------
+    CrossAnchoring
+    """
+    n = int(n_components)
+    none = ComponentMarkers(np.zeros(0, np.int64), np.zeros(0, np.int64), (), 0, 0)
+    if not search.extra or n < 2:
+        return CrossAnchoring(anchors, none, 0, 0, 0)
+    # the components some further cross's curve crosses: the only ones a cross can anchor
+    touched = np.zeros(n + 1, np.bool_)
+    for cross in search.extra:
+        _touched(cross.curve, comp_pad, valid_pad, n, touched)
+    touched[main_component] = False
+    if not search.check_anchored:
+        touched &= ~anchors.anchored
+    if not touched.any():
+        return CrossAnchoring(anchors, none, 0, 0, 0)
+    wanted = np.flatnonzero(_component_sizes(comp_pad, n, touched) >= search.min_component)
+    if wanted.size == 0:
+        return CrossAnchoring(anchors, none, 0, 0, 0)
+    identity = np.arange(n + 1, dtype=np.int32)
+    markers = find_component_markers(search, phase_to_depth, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, identity,
+                                     np.zeros(n + 1, np.int32), valid_pad, wanted, gamma)
+    n_conflicts = markers.n_conflicting
+    if markers.components.size == 0:
+        return CrossAnchoring(anchors, markers, 0, 0, n_conflicts)
+    offsets = anchors.offsets.copy()
+    anchored = anchors.anchored.copy()
+    votes, dissent, residual, via = (anchors.votes.copy(), anchors.dissent.copy(), anchors.residual.copy(),
+                                     anchors.via.copy())
+    n_confirmed = 0
+    distrusted = np.zeros(n + 1, bool)
+    groups = []  # (cross component, its group's ComponentAnchors)
+    for c, k in zip(markers.components.tolist(), markers.offsets.tolist()):
+        if anchors.anchored[c]:
+            if int(anchors.offsets[c]) == k:
+                n_confirmed += 1
+            else:  # the links and the cross disagree: trust neither
+                n_conflicts += 1
+                anchored[c] = False
+                distrusted[c] = True
+            continue
+        groups.append((c, k))
+    # the links from a cross's component: needed only where components are left that neither the
+    # links from the main cross nor a cross anchor (the links are symmetric, so a component linked to
+    # an anchored one is anchored already)
+    lone = ~anchors.anchored
+    lone[0] = False
+    lone[[c for c, _ in groups]] = False
+    for a, (c, k) in enumerate(groups):
+        if lone.any():
+            group = anchor_components(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, n, c, k, ordering,
+                                      shadow_side, settings, row_lo=row_lo, row_hi=row_hi)
+        else:
+            group = _single_anchor(n, c, k)
+        groups[a] = (c, group)
+    # a group must agree with the link anchoring and with every other group wherever they meet
+    bad = set()
+    for a, (c, g) in enumerate(groups):
+        if (g.anchored & anchors.anchored & (g.offsets != anchors.offsets)).any():
+            bad.add(a)
+        for b in range(a + 1, len(groups)):
+            h = groups[b][1]
+            if (g.anchored & h.anchored & (g.offsets != h.offsets)).any():
+                bad.update((a, b))
+    n_conflicts += len(bad)
+    n_marker = 0
+    for a, (c, g) in enumerate(groups):
+        if a in bad:
+            continue
+        new = g.anchored & ~anchored & ~distrusted
+        offsets[new] = g.offsets[new]
+        votes[new], dissent[new], residual[new] = g.votes[new], g.dissent[new], g.residual[new]
+        via[new] = 1
+        via[c] = VIA_CROSS
+        anchored[new] = True
+        n_marker += int(new.sum())
+    via[~anchored] = -1
+    offsets[~anchored] = 0
+    votes[~anchored] = 0
+    out = ComponentAnchors(offsets=offsets, anchored=anchored, n_anchored=int(anchored.sum()), votes=votes,
+                           dissent=dissent, residual=residual, via=via)
+    return CrossAnchoring(out, markers, n_marker, n_confirmed, n_conflicts)

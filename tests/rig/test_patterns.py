@@ -56,11 +56,21 @@ def test_any_three_shifts_encode_the_same_phase():
     assert np.abs(np.angle(np.exp(1j * (phase[0] - expected)))).max() < 0.01
 
 
+def _cross(spec, center):
+    """(height, width) bool: the projector pixels of one cross, from its definition."""
+    u, v = np.meshgrid(np.arange(spec.width), np.arange(spec.height))
+    du, dv = np.abs(u - center[0]), np.abs(v - center[1])
+    half_len, half_w = spec.marker.arm_length / 2, spec.marker.arm_width / 2
+    return ((du < half_len) & (dv < half_w)) | ((dv < half_len) & (du < half_w))
+
+
 def test_marker_lowers_modulation_only():
     spec = PatternSpec()
     a, b, phase = _fit(fringe_patterns(spec), spec)
     inside = marker_mask(spec)
-    assert 200 < inside.sum() < 400  # a thin cross: a few hundred of the 1M projector pixels
+    # four thin crosses (the main one and the three further ones): a few hundred pixels each of the
+    # 1M projector pixels
+    assert 4 * 200 < inside.sum() < 4 * 400
     np.testing.assert_allclose(b[inside], 0.5 * 127.5, atol=0.8)
     np.testing.assert_allclose(a[inside], 127.5, atol=0.5)
     u = np.broadcast_to(np.arange(spec.width), inside.shape)[inside]
@@ -83,8 +93,65 @@ def test_spec_files_json_and_yaml(tmp_path):
     (tmp_path / "s.yaml").write_text("pitch: 30\nshifts: [0, 1.5707963, 3.1415926]\nmarker:\n  contrast: 0.6\n")
     js, ys = load_spec(tmp_path / "s.json"), load_spec(tmp_path / "s.yaml")
     assert js.pitch == 30 and js.orientation is Orientation.horizontal and js.marker is None
-    assert ys.shifts[1] == pytest.approx(math.pi / 2) and ys.marker == MarkerSpec(contrast=0.6)
+    assert ys.shifts[1] == pytest.approx(math.pi / 2) and ys.marker.contrast == 0.6
+    assert ys.marker.extra_centers == PatternSpec().marker.extra_centers  # the default layout
     assert load_spec(None) == PatternSpec()
+
+
+def test_the_default_marker_has_crosses_on_the_forehead_and_the_neck():
+    spec = PatternSpec()
+    assert spec.marker.center == (456.0, 570.0)
+    assert spec.marker.extra_centers == ((456.0, 228.0), (456.0, 998.0), (536.0, 998.0))
+    assert spec.marker_centers() == ((456.0, 570.0), (456.0, 228.0), (456.0, 998.0), (536.0, 998.0))
+    mask = marker_mask(spec)
+    expected = np.zeros_like(mask)
+    for c in spec.marker_centers():
+        expected |= _cross(spec, c)
+    np.testing.assert_array_equal(mask, expected)
+    # every cross lowers the modulation by the contrast, at the average level and the right phase
+    a, b, phase = _fit(fringe_patterns(spec), spec)
+    for c in spec.marker.extra_centers:
+        one = _cross(spec, c)
+        assert one.sum() == 33 * 5 * 2 - 25
+        np.testing.assert_allclose(b[one], 0.5 * 127.5, atol=0.8)
+        np.testing.assert_allclose(a[one], 127.5, atol=0.5)
+    # the same cross's shape and contrast, and the fringes untouched between the crosses
+    between = ~np.zeros_like(mask)
+    for c in spec.marker_centers():
+        between &= ~_cross(spec, c)
+    np.testing.assert_allclose(b[between], 127.5, atol=0.8)
+
+
+def test_spec_files_without_extra_centers_get_the_default_layout_and_can_ask_for_one_cross(tmp_path):
+    """A specification written before the further crosses (no extra_centers) still loads, with the
+    default layout for its projector and its marker's centre; an empty list keeps the main cross alone."""
+    (tmp_path / "old.json").write_text(json.dumps(
+        {"pitch": 18, "width": 800, "height": 600, "marker": {"center": [400, 300], "contrast": 0.4}}))
+    (tmp_path / "one.yaml").write_text("marker:\n  extra_centers: []\n")
+    (tmp_path / "mine.yaml").write_text("marker:\n  extra_centers: [[456, 900], [300, 570]]\n")
+    old, one, mine = (load_spec(tmp_path / n) for n in ("old.json", "one.yaml", "mine.yaml"))
+    # rows 0.2 and 0.875 of 600 on the centre's column; 0.0877 of 800 = 70 columns to its right
+    assert old.marker.extra_centers == ((400.0, 120.0), (400.0, 525.0), (470.0, 525.0))
+    assert one.marker_centers() == ((456.0, 570.0),)
+    assert mine.marker_centers() == ((456.0, 570.0), (456.0, 900.0), (300.0, 570.0))
+    assert marker_mask(one).sum() == 33 * 5 * 2 - 25
+    assert PatternSpec(marker=None).marker_centers() == ()
+    # a MarkerSpec without extra_centers, in code, gets the layout of its centre's column too
+    assert PatternSpec(marker=MarkerSpec(center=(400.0, 600.0))).marker.extra_centers == (
+        (400.0, 228.0), (400.0, 998.0), (480.0, 998.0))
+    # the specification round-trips through its JSON with the crosses it resolved
+    for spec in (old, one, mine):
+        path = tmp_path / "again.json"
+        path.write_text(spec.model_dump_json())
+        assert load_spec(path) == spec
+
+
+def test_a_small_projector_gets_only_the_crosses_that_fit():
+    # 8 rows: no room for another cross along the column; horizontal fringes: along the row
+    assert PatternSpec(width=64, height=8).marker.extra_centers == ()
+    spec = PatternSpec(width=640, height=400, orientation="horizontal")
+    # columns 0.2 and 0.875 of 640 on the centre's row; the third (35 rows off) would touch the second
+    assert spec.marker.extra_centers == ((128.0, 200.0), (560.0, 200.0))
 
 
 @pytest.mark.parametrize(
@@ -95,6 +162,12 @@ def test_spec_files_json_and_yaml(tmp_path):
         ('{"shifts": [0, 0, 6.283185307179586]}', "don't determine the phase"),
         ('{"offset": 0.8, "modulation": 0.5}', "offset, modulation"),
         ('{"marker": {"center": [5000, 10]}}', "marker.center"),
+        ('{"marker": {"extra_centers": [[456, 2000]]}}', r"marker\.extra_centers\[0\]: expected inside the 912x1140"),
+        ('{"marker": {"extra_centers": [[456, 600]]}}',
+         r"marker\.extra_centers\[0\]: expected at least 66 projector pixels .* against marker\.center"),
+        ('{"marker": {"extra_centers": [[456, 900], [480, 930]]}}',
+         r"marker\.extra_centers\[1\]: .* against marker\.extra_centers\[0\]"),
+        ('{"marker": {"extra_centers": [[456]]}}', "extra_centers"),
         ('{"pich": 24}', "pich"),
         ('[1, 2]', "expected a mapping"),
         ('{"pitch": ', r"spec\.json: not valid JSON"),

@@ -82,7 +82,7 @@ class Rendering:
     xyz : (H, W, 3) float64, mm, camera frame, the surface point of each pixel (NaN: background)
     lit : (H, W) bool, seen by the camera and lit by the projector (inside its image)
     modulation : (H, W) float64, true fringe modulation B (DN), 0 where not lit
-    in_marker : (H, W) bool, the pixel sees the marker cross
+    in_marker : (H, W) bool, the pixel sees a cross of the marker (the main one or a further one)
     """
 
     images: np.ndarray
@@ -156,11 +156,12 @@ def render(calibration: Calibration, spec: PatternSpec, surfaces, *, noise_sigma
     in_marker = np.zeros((h, w), bool)
     if spec.marker is not None:
         mk = spec.marker
-        du = np.abs(uv[..., 0] - mk.center[0])
-        dv = np.abs(uv[..., 1] - mk.center[1])
-        with np.errstate(invalid="ignore"):
-            in_marker = lit & (((du < mk.arm_length / 2) & (dv < mk.arm_width / 2))
-                               | ((dv < mk.arm_length / 2) & (du < mk.arm_width / 2)))
+        for cu, cv in spec.marker_centers():  # the main cross and the further ones
+            du = np.abs(uv[..., 0] - cu)
+            dv = np.abs(uv[..., 1] - cv)
+            with np.errstate(invalid="ignore"):
+                in_marker |= lit & (((du < mk.arm_length / 2) & (dv < mk.arm_width / 2))
+                                    | ((dv < mk.arm_length / 2) & (du < mk.arm_width / 2)))
         m[in_marker] = mk.contrast
     if shading:
         to_proj = pc - xyz
