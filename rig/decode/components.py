@@ -7,8 +7,9 @@ shadow, the lips and nostrils behind an albedo edge) have fringe orders
 relative to an unknown start. :func:`anchor_components` finds the order offset
 of such a component relative to an anchored one from what lies between them
 along image rows and columns, and keeps it only when the evidence is
-unanimous; :func:`fill_holes` then unwraps the pixels left out inside one
-anchored component (the rings the texture cuts leave around the eyes).
+unanimous; :func:`fill_holes` then unwraps, piece by piece, the pixels left out
+inside one anchored component (the rings the texture cuts leave around the eyes,
+the slivers they cut the lips into).
 
 Evidence, per step from a labelled pixel ``a`` of component ``C_a`` to the
 next labelled pixel ``b`` of another component ``C_b`` on the same row (or
@@ -64,6 +65,7 @@ import numba
 import numpy as np
 
 from rig.decode.errors import DecodeError
+from rig.decode.unwrap import _UNREL  # the unwrapping's code of an unreliable edge
 
 __all__ = ["AnchorSettings", "ComponentAnchors", "anchor_components", "pair_links"]
 
@@ -603,19 +605,121 @@ def merge_anchored(comp_pad: np.ndarray, ord_pad: np.ndarray, anchors: Component
     return int(_merge(comp_pad, ord_pad, int(target), shift, row_lo, row_hi))
 
 
+_TARGET = -1  # piece index of the anchored component in the links of fill_holes
+_BLOCKING = 0  # kinds of component in fill_holes
+_ANCHORED = 1
+_FILLABLE = 2
+_OPEN = 0  # piece states of fill_holes
+_KEPT = 1
+_REFUSED = 2
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
+def _step_order(pf, p, q, max_jump, ordering, sgn):
+    """Order of q minus order of p across the edge p -> q from the wrapped step (``sgn`` +1: q is right
+    of p, -1: left, 0: along a column); _UNREL when the step is too large or against the ordering."""
+    d = pf[q] - pf[p]
+    d = d - _TWO_PI * math.floor(d / _TWO_PI + 0.5)
+    if abs(d) > max_jump or (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
+        return _UNREL
+    return int(math.floor((pf[p] + d - pf[q]) / _TWO_PI + 0.5))
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
+def _implied(pc, start, csr, link_a, link_b, link_d, state, offset):
+    """The offsets that the target and the kept pieces imply for piece pc through its links:
+    (how many, the first, whether they all agree, how many sources give them (0, 1 or 2: more),
+    whether pc is linked to a refused piece)."""
+    n_known = 0
+    value = 0
+    agree = True
+    first = -2
+    n_sources = 0
+    beside_refused = False
+    for x in range(start[pc], start[pc + 1]):
+        e = csr[x]
+        a = link_a[e]
+        b = link_b[e]
+        other = b if a == pc else a
+        if other != _TARGET and state[other] == _REFUSED:
+            beside_refused = True
+        if a == pc:
+            if b == _TARGET:
+                v = link_d[e]
+            elif state[b] == _KEPT:
+                v = offset[b] + link_d[e]
+            else:
+                continue
+        elif state[a] == _KEPT:
+            v = offset[a] - link_d[e]
+        else:
+            continue
+        if n_known == 0:
+            value = v
+        elif v != value:
+            agree = False
+        n_known += 1
+        if n_sources == 0:
+            first = other
+            n_sources = 1
+        elif other != first:
+            n_sources = 2
+    return n_known, value, agree, n_sources, beside_refused
+
+
 @numba.njit(cache=True, nogil=True)
-def _fill_holes(phi, avg, min_dn, qbin, usable, near, comp, ordr, anchored, max_jump, ordering, max_hole,
-                hole_buf, stack_buf, members_buf, known_buf, lo, hi):
-    """Unwrap the usable pixels left out inside one anchored component (see :func:`fill_holes`).
-    Returns the number of pixels filled."""
+def _blob_enclosed(q0, mark, hole, stack, floor, cf, qf, uf, members, base, size, target, wp, max_blob):
+    """Mark the 4-connected blob of usable, unreliable, unlabelled pixels at q0 with ``mark`` (< 0) in
+    ``hole``; 1 when it has at most ``max_blob`` pixels and every pixel around it is a member of the
+    hole (numbered from ``base``) or of the ``target`` component, else 0. Uses the top of ``stack``,
+    above index ``floor`` (0 when it would reach it)."""
+    n = stack.size
+    if n - 1 <= floor:
+        return 0
+    hole[q0] = mark
+    stack[n - 1] = q0
+    depth = 1
+    count = 1
+    ok = 1
+    while depth > 0:
+        depth -= 1
+        p = stack[n - 1 - depth]
+        for t in range(4):
+            q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+            if cf[q] == target:
+                continue
+            if cf[q] == 0 and qf[q] == 255 and uf[q] != 0:  # (usable: inside the row spans, hole is fresh)
+                if hole[q] == mark:
+                    continue
+                if hole[q] == 0 and count < max_blob and n - 2 - depth > floor:
+                    hole[q] = mark
+                    count += 1
+                    stack[n - 1 - depth] = q
+                    depth += 1
+                    continue
+                ok = 0  # too large (or met another blob: none can, they are marked whole)
+                continue
+            kq = hole[q] - base
+            if not (0 <= kq < size and members[kq] == q):
+                ok = 0  # something else beside it: the silhouette, another surface, a cut
+    return ok
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, max_jump, ordering, max_hole,
+                min_links, hole_buf, stack_buf, members_buf, lo, hi, max_blob, frame, multi):
+    """Order the usable pixels left out inside one anchored component, piece by piece (see
+    :func:`fill_holes`). Returns the number of pixels filled."""
     hp, wp = phi.shape
     cf = comp.ravel()
     of = ordr.ravel()
     qf = qbin.ravel()  # 255: not reliable
-    sf = usable.ravel()
     nf = near.ravel()
-    af = avg.ravel()
     pf = phi.ravel()
+    af = avg.ravel()
+    uf = usable.ravel()
+    krf = kr.ravel()
+    kdf = kd.ravel()
     hole = hole_buf
     for i in range(1, hp - 1):  # usable pixels lie inside the row spans
         for p in range(i * wp + max(lo[i], 0), i * wp + min(hi[i], wp - 1) + 1):
@@ -623,126 +727,342 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, near, comp, ordr, anchored, max_
     stack = stack_buf
     members = members_buf
     cap = members.size
-    known = known_buf
-    known[:] = 0
-    two_pi = 2 * math.pi
+    piece = np.empty(cap, np.int32)  # piece of each member
+    rel = np.empty(cap, np.int32)  # order of each member in its piece's frame
+    state = np.empty(cap, np.int8)  # per piece
+    witness = np.empty(cap, np.uint8)  # per piece: its own frame is consistent (its links can be checked)
+    offset = np.empty(cap, np.int32)  # per piece: order in the target's frame - order in the piece's
+    link_a = np.empty(4 * cap, np.int32)
+    link_b = np.empty(4 * cap, np.int32)  # _TARGET: the anchored component
+    link_d = np.empty(4 * cap, np.int32)  # offset[a] = offset[b] + link_d (offset[_TARGET] = 0)
+    start = np.empty(cap + 1, np.int32)  # links of each piece (both ends), CSR
+    fill = np.empty(cap, np.int32)
+    csr = np.empty(8 * cap, np.int32)  # link index
+    queue = np.empty(cap, np.int32)  # pieces to decide (circular)
+    queued = np.empty(cap, np.uint8)
+    sources = np.empty(cap, np.uint8)  # per kept piece: how many sources (target, kept pieces) gave its offset
+    enclosed = np.zeros(cap + 1, np.uint8)  # per blob of unreliable pixels (marked -blob in hole): an island
+    n_blobs = 0
     n_filled = 0
-    n_holes = 0
+    g = 0  # hole marks: members of a hole get consecutive numbers from its ``base``
     for i0 in range(1, hp - 1):
         for p0 in range(i0 * wp + max(lo[i0], 1), i0 * wp + min(hi[i0], wp - 2) + 1):
-            if cf[p0] != 0 or qf[p0] == 255 or nf[p0] != 0 or hole[p0] != 0:
+            if kind[cf[p0]] != _FILLABLE or qf[p0] == 255 or nf[p0] != 0 or hole[p0] != 0:
                 continue
-            # the hole: 4-connected usable pixels outside every component, off the phase cuts
-            n_holes += 1
-            hole[p0] = n_holes
+            # the hole: 4-connected reliable pixels outside every component (or in an open one), off the
+            # phase cuts
+            g += 1
+            base = g
+            hole[p0] = g
+            members[0] = p0
+            size = 1
             top = 0
             stack[top] = p0
             top += 1
-            size = 0
-            ok = True
             target = 0
+            ok = True
             while top > 0:
                 top -= 1
                 p = stack[top]
-                if size < cap:
-                    members[size] = p
-                size += 1
                 for t in range(4):
                     q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
                     c = cf[q]
-                    if c > 0:
+                    if kind[c] != _FILLABLE:
                         if target == 0:
                             target = c
-                        if c != target or anchored[c] == 0:
+                        if kind[c] != _ANCHORED or (c != target and not multi):
                             ok = False  # touches two components, or one without fringe order
-                        continue
-                    if nf[q] != 0 or (qf[q] == 255 and sf[q] != 0) or af[q] < min_dn:
-                        ok = False  # beside a phase cut, an unreliable pixel or nothing: maybe a discontinuity
-                    elif qf[q] != 255 and hole[q] == 0:
-                        hole[q] = n_holes
+                    elif qf[q] != 255 and nf[q] == 0 and hole[q] == 0:
+                        g += 1
+                        hole[q] = g
+                        if size < cap:
+                            members[size] = q
+                        size += 1
                         stack[top] = q
                         top += 1
-            if not ok or size > max_hole or size > cap or target == 0:
+            if not ok or target == 0 or size > max_hole or size > cap:
                 continue
-            # breadth-first unwrapping from the target's pixels around it; every usable edge must agree
-            head = 0
-            tail = 0
-            for s in range(size):
-                p = members[s]
+            # pieces: the members joined by the unwrapping's reliable edges, each ordered in its own frame
+            for k in range(size):
+                piece[k] = -1
+            n_pieces = 0
+            for k0 in range(size):
+                if piece[k0] >= 0:
+                    continue
+                pc = n_pieces
+                n_pieces += 1
+                state[pc] = _OPEN
+                witness[pc] = 1
+                piece[k0] = pc
+                rel[k0] = 0
+                top = 0
+                stack[top] = members[k0]
+                top += 1
+                while top > 0:
+                    top -= 1
+                    p = stack[top]
+                    for t in range(4):
+                        if t == 0:
+                            q = p + 1
+                            st = krf[p]
+                        elif t == 1:
+                            q = p - 1
+                            st = krf[q]
+                        elif t == 2:
+                            q = p + wp
+                            st = kdf[p]
+                        else:
+                            q = p - wp
+                            st = kdf[q]
+                        kq = hole[q] - base
+                        if st == _UNREL or kq < 0 or kq >= size or members[kq] != q:
+                            continue  # (hole holds stale numbers outside the usable pixels)
+                        oq = rel[hole[p] - base] + (st if t == 0 or t == 2 else -st)
+                        if piece[kq] < 0:
+                            piece[kq] = pc
+                            rel[kq] = oq
+                            stack[top] = q
+                            top += 1
+                        elif rel[kq] != oq:
+                            state[pc] = _REFUSED  # a residue inside the piece
+                            witness[pc] = 0
+                    for t in range(4):
+                        q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+                        if cf[q] != 0:
+                            continue
+                        if af[q] < min_dn:
+                            state[pc] = _REFUSED  # beside nothing (a silhouette): it may reach another surface
+                        elif qf[q] == 255 and uf[q] != 0:
+                            # beside a usable pixel of a steep or broken phase: the piece may reach another
+                            # surface there, its links can't vouch for its order; unless that pixel's blob is
+                            # an island inside this hole and the component (a crease, the line of the lips)
+                            if hole[q] == 0 and n_blobs < cap:
+                                n_blobs += 1
+                                enclosed[n_blobs] = _blob_enclosed(q, -n_blobs, hole, stack, top, cf, qf, uf,
+                                                                   members, base, size, target, wp, max_blob)
+                            if hole[q] >= 0 or enclosed[-hole[q]] == 0:
+                                state[pc] = _REFUSED
+            # links: every edge from a piece to the target or to another piece whose wrapped step is
+            # small (and along rows not against the ordering); inside a piece such an edge must agree
+            n_links = 0
+            for k in range(size):
+                p = members[k]
+                a = piece[k]
                 for t in range(4):
                     q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
-                    if cf[q] == target and known[p] == 0:
-                        d = pf[p] - pf[q]
-                        d = d - two_pi * math.floor(d / two_pi + 0.5)
-                        sgn = 1 if t == 1 else (-1 if t == 0 else 0)  # +1: p is right of q
-                        if abs(d) <= max_jump and not (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
-                            of[p] = of[q] + int(math.floor((pf[q] + d - pf[p]) / two_pi + 0.5))
-                            known[p] = 1
-                            stack[tail] = p
-                            tail += 1
-            while head < tail:
-                p = stack[head]
-                head += 1
-                for t in range(4):
-                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
-                    inside = cf[q] == 0 and qf[q] != 255 and hole[q] == hole[p]
-                    if not inside and cf[q] != target:
+                    sgn = 1 if t == 0 else (-1 if t == 1 else 0)
+                    if kind[cf[q]] == _ANCHORED:  # the target (or, with frame, another anchored one)
+                        s = _step_order(pf, p, q, max_jump, ordering, sgn)
+                        if s != _UNREL:
+                            link_a[n_links] = a
+                            link_b[n_links] = _TARGET
+                            link_d[n_links] = of[q] + frame[cf[q]] - frame[target] - rel[k] - s
+                            n_links += 1
                         continue
-                    d = pf[q] - pf[p]
-                    d = d - two_pi * math.floor(d / two_pi + 0.5)
-                    sgn = 1 if t == 0 else (-1 if t == 1 else 0)  # +1: q is right of p
-                    if abs(d) > max_jump or (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
+                    kq = hole[q] - base
+                    if t == 1 or t == 3 or kq < 0 or kq >= size or members[kq] != q:
+                        continue  # each edge between members once (from its left or upper pixel)
+                    s = _step_order(pf, p, q, max_jump, ordering, sgn)
+                    if s == _UNREL:
                         continue
-                    oq = of[p] + int(math.floor((pf[p] + d - pf[q]) / two_pi + 0.5))
-                    if inside:
-                        if known[q] == 0:
-                            known[q] = 1
-                            of[q] = oq
-                            stack[tail] = q
-                            tail += 1
-                        elif of[q] != oq:
-                            ok = False
-                    elif of[q] != oq:
-                        ok = False
-            for s in range(size):
-                p = members[s]
-                if ok and known[p] != 0:
+                    b = piece[kq]
+                    if b == a:
+                        if rel[kq] - rel[k] != s:
+                            state[a] = _REFUSED
+                            witness[a] = 0
+                        continue
+                    link_a[n_links] = a
+                    link_b[n_links] = b
+                    link_d[n_links] = rel[kq] - rel[k] - s
+                    n_links += 1
+            for pc in range(n_pieces + 1):
+                start[pc] = 0
+            for e in range(n_links):
+                start[link_a[e] + 1] += 1
+                if link_b[e] >= 0:
+                    start[link_b[e] + 1] += 1
+            for pc in range(n_pieces):
+                start[pc + 1] += start[pc]
+                fill[pc] = start[pc]
+            for e in range(n_links):
+                csr[fill[link_a[e]]] = e
+                fill[link_a[e]] += 1
+                if link_b[e] >= 0:
+                    csr[fill[link_b[e]]] = e
+                    fill[link_b[e]] += 1
+            # a piece is kept when at least min_links links to the target and to kept pieces give one
+            # offset; one that gets two is refused. Then the checks (every one that fails refuses at
+            # least one kept piece, so this ends), and the pieces are decided again after a failure.
+            while True:
+                # breadth first from the pieces that touch the target
+                head = 0
+                n_queued = 0
+                for pc in range(n_pieces):
+                    if state[pc] == _KEPT:
+                        state[pc] = _OPEN
+                    queued[pc] = 0
+                for e in range(n_links):
+                    a = link_a[e]
+                    if link_b[e] == _TARGET and state[a] == _OPEN and queued[a] == 0:
+                        queue[head + n_queued] = a  # head is 0 here
+                        queued[a] = 1
+                        n_queued += 1
+                while n_queued > 0:
+                    pc = queue[head]
+                    head = head + 1 if head + 1 < n_pieces else 0
+                    n_queued -= 1
+                    queued[pc] = 0
+                    if state[pc] != _OPEN:
+                        continue
+                    n_known, value, agree, n_src, _ = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
+                    if not agree:
+                        state[pc] = _REFUSED
+                    elif n_known >= min_links:
+                        state[pc] = _KEPT
+                        offset[pc] = value
+                        sources[pc] = n_src
+                        for x in range(start[pc], start[pc + 1]):
+                            e = csr[x]
+                            other = link_b[e] if link_a[e] == pc else link_a[e]
+                            if other != _TARGET and state[other] == _OPEN and queued[other] == 0:
+                                tail = head + n_queued
+                                queue[tail - n_pieces if tail >= n_pieces else tail] = other
+                                queued[other] = 1
+                                n_queued += 1
+                conflict = False
+                for e in range(n_links):
+                    a = link_a[e]
+                    b = link_b[e]
+                    if state[a] != _KEPT or (b != _TARGET and state[b] != _KEPT):
+                        continue
+                    if offset[a] != (0 if b == _TARGET else offset[b]) + link_d[e]:
+                        conflict = True
+                        state[a] = _REFUSED
+                        if b != _TARGET:
+                            state[b] = _REFUSED
+                # a refused piece with a consistent frame is a witness: the target and the kept pieces
+                # around it must imply one offset for it (two mean a wrong link among theirs)
+                for pc in range(n_pieces):
+                    if state[pc] != _REFUSED or witness[pc] == 0:
+                        continue
+                    n_known, value, agree, _, _ = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
+                    if agree:
+                        continue
+                    for x in range(start[pc], start[pc + 1]):
+                        e = csr[x]
+                        other = link_b[e] if link_a[e] == pc else link_a[e]
+                        if other != _TARGET and state[other] == _KEPT:
+                            state[other] = _REFUSED
+                            conflict = True
+                # beside a refused piece (a doubtful place), a piece needs the word of two sources
+                for pc in range(n_pieces):
+                    if state[pc] == _KEPT and sources[pc] < 2:
+                        _, _, _, _, beside = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
+                        if beside:
+                            state[pc] = _REFUSED
+                            conflict = True
+                if not conflict:
+                    break
+            for k in range(size):
+                if state[piece[k]] == _KEPT:
+                    p = members[k]
                     cf[p] = target
+                    of[p] = rel[k] + offset[piece[k]]
                     n_filled += 1
-                known[p] = 0
     return n_filled
 
 
 def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, valid_pad: np.ndarray,
-               near_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, anchored: np.ndarray, ordering: int,
-               max_jump: float = 2.0, max_hole: int = 4000, min_dn: float = 3.0, scratch=None,
-               row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None) -> int:
+               kr_pad: np.ndarray, kd_pad: np.ndarray, near_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray,
+               anchored: np.ndarray, ordering: int, max_jump: float = 2.0, max_hole: int = 16000, max_open: int = 2000,
+               min_links: int = 2, min_dn: float = 3.0, component_sizes: np.ndarray | None = None, scratch=None,
+               row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None,
+               offsets: np.ndarray | None = None) -> int:
     """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component.
 
     A *hole* is a 4-connected set of reliable pixels (``qbin_pad`` != 255, the unwrapping's
-    reliability buckets: usable and with a small phase curvature) outside every component and away
-    from the phase cuts (``near_pad`` != 0: they may see two surfaces). A hole that touches the
-    pixels of exactly one component, an anchored one (``anchored[c]``), touches no pixel near a
-    phase cut, no usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep or
-    discontinuous phase) and no pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: the hole
-    is on a silhouette), and has at most ``max_hole`` pixels, is unwrapped breadth first from that component's pixels around it over the edges whose
-    wrapped step is at most ``max_jump`` (and, along rows, not against the ``ordering``); it is kept
-    only when every such edge, inside it and to the component, agrees. A hole between two components
-    (the gap along an occlusion, where one side's order would be carried onto the other surface) is
-    left alone. Works in place on the decoder's padded scratch arrays; returns the pixels filled.
-    ``scratch``: None, or (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32,
-    known (N,) uint8) work arrays with N = the padded pixel count (the decoder passes its own).
-    ``row_lo`` / ``row_hi``: first and last usable column of each padded row (default: all).
+    reliability buckets: usable and with a small phase curvature), away from the phase cuts
+    (``near_pad`` != 0: they may see two surfaces), outside every component or in an *open* one: a
+    component without fringe order (``anchored[c]`` False) of at most ``max_open`` pixels (the core
+    regions that the shading edges of the lips leave). Only a hole that touches exactly one other
+    component, an anchored one (or, with ``offsets``, only anchored ones), and has at most ``max_hole``
+    pixels is filled: a hole that also touches a large component without order (the neck, where one
+    side's order would be carried onto the other surface) is left alone.
+
+    The hole is filled piece by piece, so that one doubtful edge no longer costs all of it. Its
+    *pieces* are its pixels joined by the unwrapping's reliable edges (``kr_pad`` / ``kd_pad`` != 100:
+    no jump, ordering or shading step), each ordered in its own frame. A *link* is an edge from a
+    piece to the component or to another piece whose wrapped step is at most ``max_jump`` (along rows
+    not against the ``ordering``); it gives the piece's order offset.
+
+    * Refused outright: a piece with a residue, or with a small-step edge inside it that disagrees
+      with its orders; a piece beside a pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: a
+      silhouette) or beside a usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep
+      or broken phase). There the piece may reach another surface (the neck behind the jaw line, one
+      fringe off and invisible in the phase), so its links can't vouch for its order. Except beside
+      an *island* of unreliable pixels: a 4-connected blob of at most 400 usable, unreliable pixels
+      outside every component whose every neighbour is a pixel of the hole or of the anchored
+      component (a crease, the line of the lips: no way to another surface through it).
+    * Kept: a piece whose links to the component and to kept pieces, at least ``min_links`` of them,
+      all give one offset; refused when they give two.
+    * Checked: every link between kept pieces and the component must agree; the kept pieces around
+      a refused piece without residue must imply one offset for it; a kept piece linked to a refused
+      one (a doubtful place) must have had its offset from two sources (the component, kept pieces),
+      not from one neighbour alone. Where not, the kept pieces involved are refused and the rest is
+      decided again.
+
+    So the filled pixels agree with every small-step edge among them and to the component. Measured
+    on the simulated faces (43 poses and frames of the tracker's subject, 30 under a projector gamma):
+    no wrong fringe order, 1-5 % more of the lit pixels than the all-or-nothing filling; the islands
+    of unreliable pixels another 0-2.7 % (the lips at 950 mm, the far eye at a yaw). What this
+    cannot see: a piece on another surface whose every link to the component and to its kept
+    neighbours crosses a jump of a whole fringe (its links then agree on the wrong order).
+
+    Works in place on the decoder's padded scratch arrays: kept pixels get the component's label in
+    ``comp_pad`` and their order in its frame in ``ord_pad``; nothing else changes. Returns the
+    pixels filled. ``scratch``: None, or
+    (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work arrays with N = the
+    padded pixel count (the decoder passes its own). ``row_lo`` / ``row_hi``: first and last usable
+    column of each padded row (default: all). ``component_sizes``: (n_components + 1,) pixels per
+    component (default: counted in ``comp_pad``; the decoder passes the unwrapping's). ``offsets``:
+    None, or (n_components + 1,) int fringe-order offsets of the anchored components (absolute order =
+    order + offsets[c]): then a hole may touch several anchored components, its links to each count
+    in one frame, and it is filled in the frame of the first it meets (the decoder passes the link
+    anchoring's, so that a hole between the face and a cheek anchored behind the nose's shadow is
+    filled; the pieces linked to both sides must agree with both).
     """
-    flags = np.asarray(anchored, np.uint8)
+    if max_hole < 1 or max_open < 0 or min_links < 1:
+        raise DecodeError(f"max_hole, max_open, min_links: expected >= 1, >= 0, >= 1, got {max_hole}, {max_open}, "
+                          f"{min_links}")
+    shape = np.shape(phi_pad)
+    for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
+                      ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
+        if np.shape(arr) != shape or len(shape) != 2:
+            raise DecodeError(f"{name}: expected a 2-D array of the shape of phi_pad {shape}, got {np.shape(arr)}")
+    anchored = np.asarray(anchored, bool)
+    if component_sizes is None:
+        component_sizes = np.bincount(np.asarray(comp_pad).ravel().clip(0), minlength=anchored.size)
+    sizes = np.asarray(component_sizes)
+    if anchored.ndim != 1 or sizes.shape != anchored.shape:
+        raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
+                          f"{anchored.shape} and {sizes.shape}")
+    kind = np.where(anchored, _ANCHORED, np.where(sizes <= max_open, _FILLABLE, _BLOCKING)).astype(np.uint8)
+    if offsets is None:
+        frame = np.zeros(anchored.size, np.int64)
+    else:
+        frame = np.asarray(offsets, np.int64)
+        if frame.shape != anchored.shape:
+            raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
+                              f"{frame.shape}")
+    kind[0] = _FILLABLE
     n = phi_pad.size
     if scratch is None:
-        scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32), np.empty(n, np.uint8))
-    hole, stack, members, known = scratch
+        scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32))
+    hole, stack, members = scratch
     hp, wp = phi_pad.shape
     if row_lo is None or row_hi is None:
         row_lo = np.zeros(hp, np.int64)
         row_hi = np.full(hp, wp - 1, np.int64)
-    return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, near_pad, comp_pad, ord_pad, flags,
-                           float(max_jump), int(ordering), int(max_hole), hole, stack, members, known, row_lo,
-                           row_hi))
+    return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad,
+                           ord_pad, kind, float(max_jump), int(ordering), int(max_hole), int(min_links), hole, stack,
+                           members, row_lo, row_hi, 400, frame, offsets is not None))

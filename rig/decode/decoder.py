@@ -35,13 +35,14 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration, CalibrationError
+from rig.decode._kernels import store_fence, stream_copy, stream_fill
 from rig.decode._workspace import Workspace
 from rig.decode.components import AnchorSettings, anchor_components, fill_holes, merge_anchored
 from rig.decode.errors import DecodeError, MarkerNotFoundError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
 from rig.decode.geometric import geometric_constraint
 from rig.decode.lut import _correct_kernel, fit_table_scale, phase_error_table_of, texture_gain_table
-from rig.decode.marker import MarkerResult, find_marker, marker_search
+from rig.decode.marker import MarkerResult, anchor_with_crosses, find_marker, marker_search
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
 from rig.patterns import PatternSpec
@@ -69,8 +70,10 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
                   xyz, absolute, wrapped, quality, mask):
     """Absolute phase, depth and xyz of the anchored component; NaN / 0 elsewhere.
 
-    ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel.
-    Returns (n_points, n_other): points made, unwrapped pixels of the other components."""
+    ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel. The outputs
+    (C-contiguous) are first filled whole, one at a time, by streaming stores (NaN, 0, the wrapped
+    phase: :mod:`rig.decode._kernels`), then the points written over the row spans. Returns
+    (n_points, n_other): points made, unwrapped pixels of the other components."""
     h, w = wrapped.shape
     nan = np.float32(np.nan)
     two_pi = np.float32(2 * math.pi)
@@ -78,24 +81,29 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
     one = np.float32(1.0)
     zero = np.float32(0.0)
     u1 = np.uint64(1)
+    xyz_flat = xyz.reshape(-1)
+    stream_fill(xyz_flat, 0, xyz_flat.size, nan)
+    absolute_flat = absolute.reshape(-1)
+    stream_fill(absolute_flat, 0, absolute_flat.size, nan)
+    quality_flat = quality.reshape(-1)
+    stream_fill(quality_flat, 0, quality_flat.size, zero)
+    mask_flat = mask.reshape(-1).view(np.uint8)
+    stream_fill(mask_flat, 0, mask_flat.size, np.uint8(0))
+    wrapped_flat = wrapped.reshape(-1)
+    phi_flat = phi_pad.reshape(-1)
+    wp = phi_pad.shape[1]
+    for i in range(h):
+        stream_copy(wrapped_flat, w * i, phi_flat, wp * (i + 1) + 1, w)
+    store_fence()
     n = 0
     n_other = 0
     for i in range(h):
         i1 = i + 1
         phr = phi_pad[i1]
-        wr = wrapped[i]
-        for j in range(w):
-            wr[j] = phr[j + 1]
         xr = xyz[i].ravel()
-        for j in range(3 * w):
-            xr[j] = nan
         ar = absolute[i]
         qr = quality[i]
         mr = mask[i]
-        for j in range(w):
-            ar[j] = nan
-            qr[j] = zero
-            mr[j] = False
         ja = np.uint64(max(row_lo[i1] - 1, 0))
         jb = np.uint64(max(min(row_hi[i1], w), 0))
         cr = comp_pad[i1]
@@ -109,11 +117,13 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
             if c != component:
                 n_other += 1
                 continue
-            phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + offset)
             cs = tab[j, 6]
+            if cs == zero:  # no parallax at this pixel (its curve is all zeros: 1 / 0 would raise)
+                continue
+            phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + offset)
             t = (phase * c_scale - tab[j, 5]) * cs
             z = (one + tab[j, 4] * t) / (tab[j, 0] + t * (tab[j, 1] + t * (tab[j, 2] + t * tab[j, 3])))
-            if cs != zero and abs(t) <= one and z > zero:
+            if abs(t) <= one and z > zero:
                 xr[3 * j] = z * tab[j, 7]
                 xr[3 * j + 1] = z * tab[j, 8]
                 xr[3 * j + 2] = z
@@ -407,6 +417,7 @@ class Decoder:
         mask = np.empty((h, w), np.bool_)
         component = found.component if found.found else 0
         n_anchored = 1 if found.found else 0
+        crosses = None
         if found.found and self.anchor_settings is not None:
             ws = self._workspace
             anchored = np.zeros(reg.n_components + 1, bool)
@@ -416,6 +427,12 @@ class Decoder:
                                             reg.n_components, component, found.fringe_offset, self.ordering,
                                             self.shadow_side, self.anchor_settings, row_lo=reg.row_lo,
                                             row_hi=reg.row_hi)
+                # the further crosses anchor the components they fall on (checked against the links)
+                crosses = anchor_with_crosses(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad,
+                                              ws.valid_pad, reg.lab_pad, reg.ord_pad, reg.n_components, anchors,
+                                              component, found.gamma, self.ordering, self.shadow_side,
+                                              self.anchor_settings, row_lo=reg.row_lo, row_hi=reg.row_hi)
+                anchors = crosses.anchors
                 anchored = anchors.anchored.copy()
                 n_anchored = anchors.n_anchored
                 # islands of the marker's surface join it before the holes are filled (a hole between
@@ -423,11 +440,13 @@ class Decoder:
                 merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
                 anchored[anchors.via == 0] = False
             near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
-            fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, near, reg.lab_pad, reg.ord_pad, anchored,
-                       self.ordering, self.unwrap_settings.max_jump, min_dn=self.anchor_settings.shadow_min_dn,
-                       scratch=(ws.nxt, ws.rest, ws.c_p, ws.queued), row_lo=reg.row_lo, row_hi=reg.row_hi)
-            if n_anchored > 1:
-                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=1)
+            fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad, near, reg.lab_pad,
+                       reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
+                       min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
+                       scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
+                       offsets=anchors.offsets if reg.n_components > 1 else None)
+            if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own
+                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=None)
         t4 = clock()
         n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, reg.lab_pad, reg.ord_pad, component,
                                           found.fringe_offset, self._table, float(self.spec.pitch),
@@ -440,13 +459,18 @@ class Decoder:
             if dropped_components:
                 warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) can't be anchored "
                                 "by the marker or to an anchored component and are left out")
+            if crosses is not None and crosses.n_conflicts:
+                warnings.append(f"{crosses.n_conflicts} further marker crosses disagree with the fringe order the "
+                                "links (or another cross) give their component: neither is trusted")
         else:
             warnings.append(found.reason)
         status = ScanStatus(ok=found.found and n_points > 0, marker_found=found.found, marker_pixel=found.pixel,
                             marker_score=found.score, fringe_offset=found.fringe_offset, n_points=n_points,
                             n_usable=f.n_valid, n_saturated=f.n_saturated, n_components=reg.n_components,
                             n_components_dropped=dropped_components, pixels_dropped=pixels_dropped,
-                            n_rejected=reg.n_rejected, warnings=tuple(warnings))
+                            n_rejected=reg.n_rejected,
+                            n_marker_anchored=0 if crosses is None else crosses.n_marker_anchored,
+                            warnings=tuple(warnings))
         if not found.found:
             return self._fail(status, f.texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
         return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,

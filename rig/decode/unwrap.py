@@ -203,6 +203,7 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, or
     fr = np.zeros(wp, np.float32)
     fd = np.zeros(wp, np.float32)
     bins = np.zeros(wp, np.float32)
+    nk = np.zeros(wp, np.float32)
     ok_h = np.zeros(wp, np.float32)
     ok_v = np.zeros(wp, np.float32)
     tx_h = np.ones(wp, np.float32)
@@ -259,6 +260,27 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, or
             usable = (b < np.float32(nb)) and fr[j] != zero
             us_cur[j] = one if usable else zero
             bins[j] = b if usable else np.float32(_INVALID)
+            nk[j] = n_ok
+        # a pixel without a usable neighbour on both sides in any direction (the tip of a spur at a
+        # silhouette) has no centred second difference: check the one-sided ones, where it has two
+        # usable pixels in a line (a mixed pixel of two surfaces there breaks the straight continuation)
+        for j in range(ja, jb + u1):
+            if nk[j] < half and us_cur[j] != zero:
+                worst = np.float32(-1.0)
+                for di, dj in ((0, -1), (0, 1), (-1, 0), (1, 0)):
+                    i1 = i + di
+                    i2 = i + 2 * di
+                    j1 = np.int64(j) + dj
+                    j2 = np.int64(j) + 2 * dj
+                    if i2 < 0 or i2 >= hp or j2 < 0 or j2 >= wp:
+                        continue
+                    if not (valid_pad[i1, j1] and valid_pad[i2, j2]):
+                        continue
+                    dd = _wr(phr[j] - phi_pad[i1, j1]) - _wr(phi_pad[i1, j1] - phi_pad[i2, j2])
+                    worst = max(worst, abs(dd))
+                if worst >= zero and worst * worst * sc2 >= np.float32(nb * nb):
+                    us_cur[j] = zero
+                    bins[j] = np.float32(_INVALID)
         qr = qbin_pad[i]
         for j in range(ja, jb + u1):
             qr[j] = np.uint8(bins[j])
@@ -698,6 +720,7 @@ class _Regions(NamedTuple):
     n_dropped: int
     row_lo: np.ndarray  # (H+2,) first usable column of each padded row
     row_hi: np.ndarray  # (H+2,) last usable column (< row_lo: none)
+    sizes: np.ndarray  # (n_components + 1,) int64, pixels per component before the drops at cuts and borders
 
 
 def _diamond(r: int) -> np.ndarray:
@@ -783,7 +806,7 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
         n_dropped += _erode_open_borders(ws.comp_pad, qbin_pad, lo, hi, ws.grown_pad)
     n_comp = int(keep.size)
     return _Regions(ws.comp_pad, ord_pad, np.arange(n_comp + 1, dtype=np.int32), np.zeros(n_comp + 1, np.int32),
-                    n_comp, int(n_rej + g_rej), n_dropped, lo, hi)
+                    n_comp, int(n_rej + g_rej), n_dropped, lo, hi, np.concatenate(([0], root_size[keep])))
 
 
 def infer_ordering(wrapped_phase: np.ndarray, valid: np.ndarray) -> int:

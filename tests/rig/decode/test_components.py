@@ -4,9 +4,12 @@ coverage with them, against the simulator's ground truth."""
 import numpy as np
 import pytest
 
-from rig.decode import UnwrapSettings, unwrap_phase
-from rig.decode.components import AnchorSettings, anchor_components
-from rig.patterns import fringe_patterns
+from rig.decode import FACE_UNWRAP, Decoder, UnwrapSettings, unwrap_phase
+from rig.decode._workspace import Workspace
+from rig.decode.components import AnchorSettings, anchor_components, fill_holes
+from rig.decode.errors import DecodeError
+from rig.decode.unwrap import _unwrap_regions
+from rig.patterns import MarkerSpec, PatternSpec, fringe_patterns
 from rig.sim.face import face_mesh
 from rig.sim.render import Renderer
 from rig.sim.scenes import face_scene, head_pose
@@ -69,20 +72,21 @@ def test_anchor_settings_are_checked():
 
 TIMES = [0.0, 1 / 120, 2 / 120]
 
-#: Head poses of the coverage check, and a floor for the coverage of the lit pixels: measured 0.931-0.948
-#: with the neck anchored through the chin's shadow and the eyes and lips filled in (0.72-0.92 with the
-#: marker's component alone, Decoder(anchor=None)); each floor is just under that pose's figure. The
-#: issue's 95 % is not reached yet: the rest is the grazing sides of the head, the jaw line and the
-#: rings around the lips and nostrils.
+#: Head poses of the coverage check, and a floor for the coverage of the lit pixels: measured 0.942-0.959
+#: with the neck anchored through the chin's shadow and the eyes and lips filled in piece by piece
+#: (0.931-0.948 with the all-or-nothing hole filling, 0.72-0.92 with the marker's component alone,
+#: Decoder(anchor=None)); each floor is about half a percent under that pose's figure. The issue's 95 % is
+#: not reached at every pose yet: the rest is the grazing sides of the head and the bands along the jaw
+#: line and the nostrils.
 POSES = {
-    "frontal": ({}, 0.94),
-    "yaw +10 roll +8": ({"yaw_deg": 10, "roll_deg": 8}, 0.92),
-    "at 950 mm": ({"distance_mm": 950}, 0.94),
-    "yaw -20 pitch -8": ({"yaw_deg": -20, "pitch_deg": -8}, 0.93),
-    "yaw 10 pitch -8": ({"yaw_deg": 10, "pitch_deg": -8}, 0.93),
-    "yaw 20 pitch -10": ({"yaw_deg": 20, "pitch_deg": -10}, 0.93),
-    "at 750 mm": ({"distance_mm": 750}, 0.93),
-    "yaw 15 pitch -5 roll 10": ({"yaw_deg": 15, "pitch_deg": -5, "roll_deg": 10}, 0.93),
+    "frontal": ({}, 0.95),
+    "yaw +10 roll +8": ({"yaw_deg": 10, "roll_deg": 8}, 0.94),
+    "at 950 mm": ({"distance_mm": 950}, 0.95),
+    "yaw -20 pitch -8": ({"yaw_deg": -20, "pitch_deg": -8}, 0.95),
+    "yaw 10 pitch -8": ({"yaw_deg": 10, "pitch_deg": -8}, 0.94),
+    "yaw 20 pitch -10": ({"yaw_deg": 20, "pitch_deg": -10}, 0.935),
+    "at 750 mm": ({"distance_mm": 750}, 0.95),
+    "yaw 15 pitch -5 roll 10": ({"yaw_deg": 15, "pitch_deg": -5, "roll_deg": 10}, 0.935),
 }
 
 
@@ -151,15 +155,193 @@ def test_an_island_of_the_same_surface_is_anchored_across_its_albedo_edge_and_no
 
 
 @pytest.mark.slow
-def test_a_neck_without_a_shadow_under_the_chin_is_left_out_not_guessed(face, renderer, decoder, spec):
+def test_a_neck_without_a_shadow_under_the_chin_is_left_out_not_guessed(face, renderer, calibration):
     """Turned 20 degrees towards the projector, the chin casts no shadow on the neck: nothing fixes the
     neck's order (the phase runs on smoothly from the chin with a whole fringe missing), so it is left
-    out and the status says so."""
+    out and the status says so. (Projected with the main cross alone: the default pattern's neck
+    crosses anchor it, tests/rig/decode/test_marker_crosses.py.)"""
+    spec = PatternSpec(marker=MarkerSpec(extra_centers=()))
     scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, yaw_deg=20))
     captured = renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=2)
-    scan = decoder.decode(captured.images)
+    scan = Decoder(calibration, spec).decode(captured.images)
     m = scan.mask
     err = scan.absolute_phase[m] - 2 * np.pi * captured.truth.projector_uv[..., 0][m] / spec.pitch
     assert np.abs(err).max() < np.pi
     assert scan.status.n_components_dropped >= 1 and scan.status.pixels_dropped > 10_000
     assert any("can't be anchored" in w for w in scan.status.warnings)
+
+
+# --------------------------------------------------------------------------- fill_holes
+
+
+def _unwrapped(wrapped, valid, average):
+    """The decoder's unwrapping (FACE_UNWRAP, ordering +1) on its padded work arrays."""
+    ws = Workspace(H, W)
+    ws.phi_pad[1:-1, 1:-1] = wrapped
+    ws.valid_pad[1:-1, 1:-1] = valid
+    return ws, _unwrap_regions(ws, _pad(average, np.float32), None, 1, FACE_UNWRAP)
+
+
+def _fill(ws, reg, average, target):
+    anchored = np.zeros(reg.n_components + 1, bool)
+    anchored[target] = True
+    comp, order = reg.lab_pad.copy(), reg.ord_pad.copy()
+    n = fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+                   ws.near_pad, comp, order, anchored, 1)
+    return n, comp[1:-1, 1:-1], order[1:-1, 1:-1]
+
+
+def _lips_scene():
+    """A smooth surface with lips: an ellipse of darker albedo, striped (a shading step every 4 rows, and
+    one 14-row band that the unwrapping makes a component of its own), with an unusable mouth line."""
+    x = np.arange(W, dtype=np.float64)[None, :].repeat(H, 0)
+    y = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
+    phase = 0.26 * x + 0.002 * (y - 60) ** 2 + 1.0
+    lips = ((x - 120) / 70) ** 2 + ((y - 60) / 30) ** 2 <= 1
+    stripes = np.where((y // 4) % 2 == 0, 36.0, 26.0)
+    stripes[(y >= 36) & (y < 50)] = 36.0
+    average = np.where(lips, stripes, 60.0)
+    mouth = lips & (np.abs(y - 60) <= 1)
+    average[mouth] = 12.0
+    rng = np.random.default_rng(7)
+    wrapped = np.angle(np.exp(1j * (phase + rng.normal(0, 0.03, phase.shape)))).astype(np.float32)
+    return phase, wrapped, ~mouth, average.astype(np.float32), lips
+
+
+def test_the_lips_are_filled_piece_by_piece_with_their_true_orders():
+    """The shading steps cut the lips into slivers and a component without order of their own; the pieces
+    between the face, the slivers and the mouth line all get the face's order (measured: all of the usable
+    lip pixels; the old all-or-nothing hole filling kept 54 %: not the hole that touched the lip component)."""
+    phase, wrapped, valid, average, lips = _lips_scene()
+    ws, reg = _unwrapped(wrapped, valid, average)
+    target = int(reg.lab_pad[10 + 1, 10 + 1])
+    labels = reg.lab_pad[1:-1, 1:-1]
+    assert target > 0 and len(set(np.unique(labels[lips])) - {0, target}) >= 1  # an unanchored lip component
+    k = np.rint((phase - wrapped - 2 * np.pi * reg.ord_pad[1:-1, 1:-1]) / (2 * np.pi))
+    k_target = int(np.median(k[labels == target]))
+    n, comp, order = _fill(ws, reg, average, target)
+    filled = comp == target
+    usable = lips & valid
+    assert n > 0 and (filled & usable).sum() >= 0.95 * usable.sum()
+    err = wrapped + 2 * np.pi * (order + k_target) - phase
+    assert np.abs(err[filled]).max() < np.pi
+
+
+def test_a_piece_beside_nothing_is_left_out_though_its_links_agree():
+    """The jaw line over the neck at the silhouette: a brighter patch one whole fringe off (invisible in
+    the wrapped phase) reaches the background. Every link from the face gives it the same wrong order, so
+    only the rule that a piece beside nothing can't be vouched for keeps it out; an eye (a darker disc)
+    in the same face is filled."""
+    x = np.arange(W, dtype=np.float64)[None, :].repeat(H, 0)
+    y = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
+    phase = 0.26 * x + 0.002 * (y - 60) ** 2 + 1.0
+    background = x >= 200
+    neck = (y >= 70) & (y < 90) & (x >= 150) & ~background
+    eye = np.hypot(x - 60, y - 40) <= 12
+    phase = np.where(neck, phase + 2 * np.pi, phase)
+    average = np.where(background, 0.0, np.where(neck, 90.0, np.where(eye, 35.0, 60.0))).astype(np.float32)
+    rng = np.random.default_rng(8)
+    wrapped = np.angle(np.exp(1j * (phase + rng.normal(0, 0.03, phase.shape)))).astype(np.float32)
+    ws, reg = _unwrapped(wrapped, ~background, average)
+    target = int(reg.lab_pad[10 + 1, 10 + 1])
+    labels = reg.lab_pad[1:-1, 1:-1]
+    assert not (labels[neck] == target).any() and (labels[eye] != target).sum() > 100
+    k = np.rint((phase - wrapped - 2 * np.pi * reg.ord_pad[1:-1, 1:-1]) / (2 * np.pi))
+    k_target = int(np.median(k[labels == target]))
+    n, comp, order = _fill(ws, reg, average, target)
+    filled = comp == target
+    assert filled[eye].all() and not (filled & neck).any()
+    err = wrapped + 2 * np.pi * (order + k_target) - phase
+    assert np.abs(err[filled]).max() < np.pi
+
+
+def test_fill_holes_checks_its_arrays():
+    phase, wrapped, valid, average, lips = _lips_scene()
+    ws, reg = _unwrapped(wrapped, valid, average)
+    with pytest.raises(DecodeError, match="kd_pad"):
+        fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad[1:],
+                   ws.near_pad, reg.lab_pad, reg.ord_pad, np.ones(reg.n_components + 1, bool), 1)
+    with pytest.raises(DecodeError, match="min_links"):
+        fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+                   ws.near_pad, reg.lab_pad, reg.ord_pad, np.ones(reg.n_components + 1, bool), 1, min_links=0)
+
+
+def _crease_scene(reach_background):
+    """A darker disc (an albedo edge all round: a hole of its own) with a crease across its middle: a
+    3-row band whose phase zigzags by +-1.2 rad, usable but too steep to be reliable. Enclosed by the
+    disc, or running on to the silhouette."""
+    x = np.arange(W, dtype=np.float64)[None, :].repeat(H, 0)
+    y = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
+    phase = 0.26 * x + 0.002 * (y - 60) ** 2 + 1.0
+    background = x >= 200
+    disc = np.hypot(x - 110, y - 60) <= 25
+    crease = (np.abs(y - 60) <= 1) & ((x >= 102) & ~background if reach_background else (np.abs(x - 110) <= 8))
+    phase = phase + np.where(crease, 1.2 * ((x.astype(int) % 2) * 2 - 1), 0.0)
+    average = np.where(background, 0.0, np.where(disc, 35.0, 60.0)).astype(np.float32)
+    rng = np.random.default_rng(9)
+    wrapped = np.angle(np.exp(1j * (phase + rng.normal(0, 0.03, phase.shape)))).astype(np.float32)
+    return phase, wrapped, ~background, average, disc, crease
+
+
+@pytest.mark.parametrize("reach_background", [False, True])
+def test_a_piece_beside_a_steep_crease_is_filled_only_when_the_crease_is_an_island(reach_background):
+    """The line of the lips: a piece beside usable but unreliable pixels is filled when their blob lies
+    inside the hole and the component (measured: 97.8 % of the disc, the rest near the crease); a crease
+    that runs on to the silhouette may lead to another surface, so the pieces beside it stay out."""
+    phase, wrapped, valid, average, disc, crease = _crease_scene(reach_background)
+    ws, reg = _unwrapped(wrapped, valid, average)
+    assert (ws.qbin_pad[1:-1, 1:-1][crease] == 255).mean() > 0.99
+    target = int(reg.lab_pad[10 + 1, 10 + 1])
+    labels = reg.lab_pad[1:-1, 1:-1]
+    assert target > 0 and not (labels[disc] == target).any()
+    k = np.rint((phase - wrapped - 2 * np.pi * reg.ord_pad[1:-1, 1:-1]) / (2 * np.pi))
+    k_target = int(np.median(k[labels == target]))
+    n, comp, order = _fill(ws, reg, average, target)
+    filled = comp == target
+    if reach_background:
+        assert not (filled & disc).any()
+    else:
+        assert (filled & disc & ~crease).sum() >= 0.95 * (disc & ~crease).sum()
+        assert not (filled & crease).any()
+    err = wrapped + 2 * np.pi * (order + k_target) - phase
+    assert np.abs(err[filled]).max() < np.pi
+
+
+def test_a_hole_between_two_anchored_components_is_filled_in_one_frame_with_their_offsets():
+    """A darker disc on the albedo edge between two components (say the face and a cheek anchored behind
+    the nose's shadow): with the components' fringe-order offsets the hole is filled from both sides with
+    the true orders; without them it touches two components and is left alone. (min_dn -1: the band
+    along the albedo edge reaches the image border, which is no silhouette here.)"""
+    x = np.arange(W, dtype=np.float64)[None, :].repeat(H, 0)
+    y = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
+    phase = 0.26 * x + 0.002 * (y - 60) ** 2 + 1.0
+    disc = np.hypot(x - 120, y - 60) <= 20
+    average = np.where(disc, 35.0, np.where(x < 120, 60.0, 80.0)).astype(np.float32)
+    rng = np.random.default_rng(10)
+    wrapped = np.angle(np.exp(1j * (phase + rng.normal(0, 0.03, phase.shape)))).astype(np.float32)
+    ws, reg = _unwrapped(wrapped, np.ones((H, W), bool), average)
+    labels = reg.lab_pad[1:-1, 1:-1]
+    left, right = int(labels[60, 10]), int(labels[60, 230])
+    assert left > 0 and right > 0 and left != right and not np.isin(labels[disc], [left, right]).any()
+    k = np.rint((phase - wrapped - 2 * np.pi * reg.ord_pad[1:-1, 1:-1]) / (2 * np.pi))
+    offsets = np.zeros(reg.n_components + 1, np.int64)
+    for c in (left, right):
+        offsets[c] = int(np.median(k[labels == c]))
+    assert offsets[left] != offsets[right]
+    anchored = np.zeros(reg.n_components + 1, bool)
+    anchored[[left, right]] = True
+    for given in (None, offsets):
+        comp, order = reg.lab_pad.copy(), reg.ord_pad.copy()
+        n = fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+                       ws.near_pad, comp, order, anchored, 1, min_dn=-1.0, offsets=given)
+        comp, order = comp[1:-1, 1:-1], order[1:-1, 1:-1]
+        filled = np.isin(comp, [left, right]) & ~np.isin(labels, [left, right])
+        if given is None:
+            assert n == 0 and not filled.any()
+        else:
+            assert n == filled.sum() and filled[disc].all()
+            err = wrapped + 2 * np.pi * (order + offsets[comp]) - phase
+            assert np.abs(err[filled]).max() < np.pi
+    with pytest.raises(DecodeError, match="offsets"):
+        fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+                   ws.near_pad, reg.lab_pad.copy(), reg.ord_pad.copy(), anchored, 1, offsets=offsets[1:])

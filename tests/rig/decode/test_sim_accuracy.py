@@ -99,10 +99,12 @@ def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, 
     depth = np.linalg.norm(scan.xyz[m].astype(np.float64) - truth.xyz[m], axis=1)
     assert np.sqrt(np.mean(depth ** 2)) < 0.5
     # coverage of the face itself: the neck behind the jaw line is another surface, which the
-    # marker on the face can't anchor (it is anchored only where it joins the face smoothly)
+    # marker's main cross on the face can't anchor (the chin's shadow links it, or the neck crosses)
     geometry = renderer.geometry(scene.mesh_at(TIMES[1]))
     seen = geometry.triangle >= 0
     neck = np.zeros(seen.shape, bool)
     neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
     face_lit = truth.lit & ~neck
-    assert (m & face_lit).sum() >= 0.85 * face_lit.sum()
+    # the neck, with its own crosses where the chin casts no shadow on it: 0.89 (yaw +20) to 0.98 measured
+    assert (m & truth.lit & neck).sum() >= 0.85 * (truth.lit & neck).sum(), "the neck is left out"
+    assert (m & face_lit).sum() >= 0.92 * face_lit.sum()  # measured 0.929 (yaw -30) to 0.962 (frontal)

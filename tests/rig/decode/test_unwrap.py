@@ -133,3 +133,27 @@ def test_bad_arguments_are_named(kwargs, expected):
 def test_the_wrapped_phase_must_be_a_float_image():
     with pytest.raises(DecodeError, match="wrapped_phase"):
         unwrap_phase(np.zeros((4, 4), np.int32))
+
+
+@pytest.mark.parametrize("excess, kept", [(0.0, True), (0.75, False)])
+def test_the_tip_of_a_one_pixel_spur_needs_a_straight_continuation(excess, kept):
+    # a ramp of 0.3 rad per column; one usable pixel sticks out of its right border, with no usable
+    # pixel above, below or to its right (a silhouette): no centred second difference checks it.
+    # On the surface it continues the ramp; a mixed pixel of the near surface and one a fringe
+    # farther (the jaw over the neck) steps 1.05 rad: its neighbour passes the curvature test (over two
+    # directions), the step is below max_jump, the tip must be left out.
+    y, x = np.mgrid[0:60, 0:80].astype(np.float64)
+    truth = 0.3 * x + 0.01 * y + 0.5
+    valid = (x >= 10) & (x <= 60) & (y >= 10) & (y <= 50)
+    tip = (30, 61)
+    valid[tip] = True
+    wrapped = np.angle(np.exp(1j * truth))
+    wrapped[tip] = np.angle(np.exp(1j * (truth[tip] + excess)))
+    r = unwrap_phase(wrapped.astype(np.float32), valid, ordering=1)
+    u = r.unwrapped_phase(wrapped.astype(np.float32))
+    inside = r.labels == 1
+    off = np.rint((truth - u)[inside] / (2 * np.pi))
+    assert inside.sum() >= 0.95 * (valid.sum() - 1) and np.unique(off).size == 1
+    assert bool(r.labels[tip] == 1) is kept
+    if kept:
+        assert abs(u[tip] + 2 * np.pi * off[0] - truth[tip]) < 1e-4
