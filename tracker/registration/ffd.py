@@ -43,8 +43,8 @@ import numpy as np
 from tracker.registration.surface import ScanSurface, closest_points, nearest_in_window
 from tracker.registration.texture import TextureTerm, bilinear_at
 
-__all__ = ["ControlLattice", "LatticeWeights", "LocalResult", "control_lattice", "lattice_weights",
-           "evaluate_ffd", "local_registration"]
+__all__ = ["ControlLattice", "LatticeWeights", "LocalResult", "TextureResidual", "control_lattice",
+           "lattice_weights", "evaluate_ffd", "local_registration", "texture_residual"]
 
 
 @dataclass(frozen=True)
@@ -387,7 +387,7 @@ def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, f
 
 
 def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, level: int, carried: np.ndarray,
-                    max_distance: float = 2.0, min_cos: float = 0.0):
+                    max_distance: float = 2.0, min_cos: float = 0.0, reliability: np.ndarray | None = None):
     """Per texture sample at ``x``: tangential 3D texture gradient (per mm), ``-residual`` and weight
     (``carried``: the samples' first-frame texture on this level; none where the surface is seen more
     obliquely than ``acos(min_cos)``)."""
@@ -408,9 +408,53 @@ def _texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, leve
                     float(col0), float(row0), np.ascontiguousarray(carried, dtype=np.float64), float(min_cos),
                     g, r, ok)
     g2 = np.einsum("ij,ij->i", g, g)
-    mean_g2 = float(g2[ok].mean()) if ok.any() else 1.0
-    gamma = np.where(ok, 1.0 / (1.0 + (r / term.robust) ** 2), 0.0) / mean_g2
+    # the gradients' mean square normalizes the term; samples weigh into it as much as they count
+    rel = np.ones(n) if reliability is None else np.asarray(reliability, dtype=np.float64)
+    w_ok = np.where(ok, rel, 0.0)
+    mean_g2 = float((w_ok * g2).sum() / w_ok.sum()) if w_ok.sum() > 0 else 1.0
+    gamma = w_ok / (1.0 + (r / term.robust) ** 2) / mean_g2
     return g, -r, gamma, ok
+
+
+@dataclass(frozen=True)
+class TextureResidual:
+    """The photometric term's residual at some vertices (:func:`texture_residual`).
+
+    Attributes
+    ----------
+    residual : (K,) float64, current texture minus the carried one (normalized texture units; 0 where not valid)
+    valid : (K,) bool, where the vertex has a texture sample
+    """
+
+    residual: np.ndarray
+    valid: np.ndarray
+
+
+def texture_residual(term: TextureTerm, surface: ScanSurface, vertices: np.ndarray,
+                     texture_max_view_deg: float = 90.0) -> TextureResidual:
+    """The texture residual of the term's vertices at their positions, on the finest pyramid level.
+
+    Parameters
+    ----------
+    term : TextureTerm
+    surface : ScanSurface, organized (the pixel grid)
+    vertices : (N, 3) float, mm, camera frame; the rows ``term.index`` are the term's vertices
+    texture_max_view_deg : float, degrees, as :func:`local_registration`'s
+
+    Returns
+    -------
+    TextureResidual, in the order of ``term.index``
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    idx = np.asarray(term.index, dtype=np.int64)
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"vertices: expected (N, 3) points, got shape {v.shape}")
+    if len(idx) and (idx.min() < 0 or idx.max() >= len(v)):
+        raise ValueError(f"term: expected vertex indices in [0, {len(v)}), got [{idx.min()}, {idx.max()}]")
+    lev = min(term.pyramid.n_levels, term.carried.shape[0]) - 1
+    _, minus_r, _, ok = _texture_forces(term, surface, v[idx], lev, term.carried[lev],
+                                        min_cos=np.cos(np.deg2rad(texture_max_view_deg)))
+    return TextureResidual(residual=np.where(ok, -minus_r, 0.0), valid=ok)
 
 
 def _cell_key(base: np.ndarray, shape) -> np.ndarray:
@@ -695,6 +739,9 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
                              f"{texture.carried.shape}")
         if len(tidx) and (tidx.min() < 0 or tidx.max() >= n_x):
             raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
+        if texture.reliability is not None and np.shape(texture.reliability) != (len(tidx),):
+            raise ValueError(f"texture: expected a reliability per vertex, shape ({len(tidx)},), got "
+                             f"{np.shape(texture.reliability)}")
         texture_counts = texture.counts
     n_t = len(tidx)
     cols = np.ascontiguousarray(x0.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
@@ -720,10 +767,12 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         where[active] = np.arange(len(active))
         s_pos, f_pos = where[sample], where[feature_rows]
         t_rows = tidx[:n_use]
-        carried_t = None
+        carried_t = reliability_t = None
         if texture is not None and n_use:
             lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
             carried_t = texture.carried[lev_c, :n_use]
+            if texture.reliability is not None:
+                reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
             if surface.projection is not None:
                 # the texture samples in image order (bands of 8 rows), so that the texture kernel walks the
                 # images and the pixel grid in memory order
@@ -734,6 +783,8 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
                     col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
                 image_order = _image_order(band_row, col)
                 t_rows, carried_t = t_rows[image_order], np.ascontiguousarray(carried_t[image_order])
+                if reliability_t is not None:
+                    reliability_t = reliability_t[image_order]
         t_pos = where[t_rows]
         rest = np.flatnonzero(~live_rows[:n_x]) if n_it else np.zeros(0, dtype=np.int64)
         w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
@@ -763,7 +814,8 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
             if texture is not None and n_use:
                 # texture samples: a prefix of the texture vertices, denser on finer levels
                 g, rt, gamma, _ = _texture_forces(texture, surface, xa[t_pos], level, carried_t,
-                                                  min_cos=np.cos(np.deg2rad(texture_max_view_deg)))
+                                                  min_cos=np.cos(np.deg2rad(texture_max_view_deg)),
+                                                  reliability=reliability_t)
                 gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
                 grad[t_pos] = g
                 rhs_t[t_pos] = rt

@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field, PositiveFloat, PositiveInt
 from tracker.model.deformation import DEFAULT_PARAMETERS, FaceModel, build_face_model
 from tracker.model.mesh import subdivide, vertex_normals
 from tracker.model.template import FaceTemplate, generic_face
-from tracker.registration.ffd import local_registration
+from tracker.registration.ffd import local_registration, texture_residual
 from tracker.registration.global_fit import fit_global
 from tracker.registration.rigid import rigid_icp, umeyama
 from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
@@ -97,6 +97,16 @@ class TrackerConfig(BaseModel):
                                         "obliquely than this (degrees between the scan normal and the camera "
                                         "ray) are not used: foreshortened, and lit by the projector at a grazing "
                                         "angle, their texture changes most with the head's pose")
+    texture_constancy_scale: PositiveFloat | None = Field(0.05, description="a vertex's texture samples weigh "
+                                                          "1 / (1 + c / scale^2), c its mean squared residual at "
+                                                          "the end of the frames before (normalized texture "
+                                                          "units; ~0.02-0.03 rms where constancy holds): where its "
+                                                          "texture stopped matching what it carried, however it "
+                                                          "moved, its shading changed (the mouth corners as the "
+                                                          "jaw opens: 0.07-0.15 rms at the true correspondences) "
+                                                          "and it would pull the skin the wrong way. None: off")
+    texture_constancy_memory: float = Field(0.7, ge=0.0, lt=1.0, description="share of the last mean the next "
+                                            "frame's keeps (an exponential mean of the squared residuals)")
     texture_robust: PositiveFloat = Field(0.1, description="residual scale of the photometric term's Cauchy weights")
     lip_separation_mm: PositiveFloat | None = Field(1.0, description="half width of the step across the mouth "
                                                     "line in the fine-level weights of the jaw and lip parameters "
@@ -164,6 +174,7 @@ class _State:
     translation: np.ndarray
     fine: np.ndarray  # camera frame, last good
     offset: np.ndarray | None = None  # model frame, last good local correction (texture tracking)
+    constancy: np.ndarray | None = None  # (Nf,) mean squared texture residual per vertex after the local stage
     stages: tuple = ("rigid", "global", "local")  # the stages behind ``history``
     history: deque = field(default_factory=lambda: deque(maxlen=10))
     inliers: deque = field(default_factory=lambda: deque(maxlen=10))
@@ -259,6 +270,24 @@ class Tracker:
             smp = sample_texture(pyramid, lev, vp.pixels)
             ok = smp.valid & vp.visible
             out[lev, ok] = smp.value[ok]
+        return out
+
+    def _texture_reliability(self, constancy: np.ndarray | None) -> np.ndarray | None:
+        """(Nf,) factor on each vertex's texture samples, from its mean squared residual (None: all 1)."""
+        scale = self.config.texture_constancy_scale
+        if constancy is None or scale is None:
+            return None
+        return 1.0 / (1.0 + constancy / scale ** 2)
+
+    def _texture_constancy(self, term: TextureTerm, surface: ScanSurface, fine_cam: np.ndarray,
+                           constancy: np.ndarray | None) -> np.ndarray:
+        """The mean squared texture residual per vertex updated with this frame's (finest level, after the
+        local stage; vertices without a sample this frame keep theirs)."""
+        cfg = self.config
+        res = texture_residual(term, surface, fine_cam, texture_max_view_deg=cfg.texture_max_view_deg)
+        out = np.zeros(len(fine_cam)) if constancy is None else constancy.copy()
+        a = cfg.texture_constancy_memory
+        out[res.valid] = a * out[res.valid] + (1.0 - a) * res.residual[res.valid] ** 2
         return out
 
     def _roi(self, vertices: np.ndarray):
@@ -383,7 +412,7 @@ class Tracker:
 
     # -- later frames -----------------------------------------------------------------------------------------
     def _attempt(self, surface: ScanSurface, q, rotation, translation, wide: bool, stages=("rigid", "global", "local"),
-                 pyramid=None, offset=None):
+                 pyramid=None, offset=None, constancy=None):
         cfg = self.config
         model = self.model
         nc = self.template.n_coarse
@@ -418,16 +447,19 @@ class Tracker:
         fine_cam = fine_model @ rotation.T + translation
         t3 = time.perf_counter()
         new_offset = None
+        new_constancy = constancy
         if "local" in stages:
             if term is not None:
                 term = TextureTerm(pyramid=pyramid, index=np.arange(len(fine_cam)), carried=self._carried,
                                    weight=cfg.texture_weight, robust=cfg.texture_robust,
-                                   counts=self._texture_counts)
+                                   counts=self._texture_counts, reliability=self._texture_reliability(constancy))
             local = local_registration(surface, fine_cam, np.arange(self._n_level1), cfg.local_spacings_mm,
                                        cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm, texture=term,
                                        texture_max_view_deg=cfg.texture_max_view_deg)
             fine_cam = local.vertices
             converged["local"] = local.converged
+            if term is not None and cfg.texture_constancy_scale is not None:
+                new_constancy = self._texture_constancy(term, surface, fine_cam, constancy)
             if term is not None:
                 new_offset = cfg.offset_memory * ((fine_cam - translation) @ rotation
                                                   - (fine_model - (0.0 if offset is None else offset)))
@@ -436,7 +468,8 @@ class Tracker:
         t5 = time.perf_counter()
         timing = {"rigid": t1 - t0, "global": t2 - t1, "fine": t3 - t2, "local": t4 - t3, "residual": t5 - t4}
         return dict(q=q, rotation=rotation, translation=translation, coarse=coarse @ rotation.T + translation,
-                    fine=fine_cam, rms=rms, inliers=inl, timing=timing, converged=converged, offset=new_offset)
+                    fine=fine_cam, rms=rms, inliers=inl, timing=timing, converged=converged, offset=new_offset,
+                    constancy=new_constancy)
 
     def _is_bad(self, rms: float, inliers: float, fine: np.ndarray | None = None) -> bool:
         cfg = self.config
@@ -481,6 +514,7 @@ class Tracker:
             raise ValueError("resume: the frame to resume from has non-finite values (a failed frame?)")
         st.q, st.rotation, st.translation, st.fine = q, r, t, fine
         st.offset = None
+        st.constancy = None
         st.history.clear()
         st.inliers.clear()
 
@@ -528,13 +562,13 @@ class Tracker:
         pyramid = self._pyramid(xyz, texture)
         t_scan = time.perf_counter() - t_start
         res = self._attempt(surface, st.q, st.rotation, st.translation, wide=False, stages=stages, pyramid=pyramid,
-                            offset=st.offset)
+                            offset=st.offset, constancy=st.constancy)
         recovered = failed = False
         message = ""
         if self._is_bad(res["rms"], res["inliers"], res["fine"]):
             first = res
             retry = self._attempt(surface, np.zeros_like(st.q), st.rotation, st.translation, wide=True,
-                                  stages=tuple(stages), pyramid=pyramid)
+                                  stages=tuple(stages), pyramid=pyramid, constancy=st.constancy)
             res = retry if retry["rms"] < first["rms"] or not np.isfinite(first["rms"]) else first
             for k, v in first["timing"].items():
                 res["timing"][k] = res["timing"][k] + v if res is retry else v
@@ -552,6 +586,7 @@ class Tracker:
             st.q, st.rotation, st.translation = res["q"], res["rotation"], res["translation"]
             st.fine = res["fine"]
             st.offset = res["offset"]
+            st.constancy = res["constancy"]
             st.history.append(res["rms"])
             st.inliers.append(res["inliers"])
         fine = nan_fine if failed else res["fine"].astype(np.float32)

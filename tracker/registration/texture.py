@@ -14,6 +14,13 @@ and keeps the albedo's detail (skin, brows, lips). It is then smoothed at
 one scale per lattice level (coarse to fine: a wide basin first, detail
 last), with its gradients.
 
+Brightness constancy fails where the shading changes faster than that
+low-pass follows (the mouth corners as the jaw opens: the lips part and
+the corner creases). There the texture prefers a wrong position to the
+true one, so the tracker weighs each vertex's samples by how well its
+texture kept matching in the frames before (``reliability``, from
+:func:`tracker.registration.ffd.texture_residual` after each frame).
+
 Vertex -> pixel: the fitted pinhole of the organized scan, corrected by the
 offset between the pinhole and the true pixel of the nearest kept scan
 point (so lens distortion, which the fit leaves out, drops out locally). A
@@ -86,6 +93,9 @@ class TextureTerm:
     robust : float, residual scale of the Cauchy weights (normalized texture units)
     counts : tuple of int or None, per lattice level how many of the first
         texture vertices take part (coarse levels need fewer; None: all)
+    reliability : (K,) float64 in [0, 1] or None, per vertex a factor on its
+        samples' weights (how well its texture kept constant in the frames
+        before; None: 1)
     """
 
     pyramid: TexturePyramid
@@ -94,6 +104,7 @@ class TextureTerm:
     weight: float = 1.0
     robust: float = 0.1
     counts: tuple | None = None
+    reliability: np.ndarray | None = None
 
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:

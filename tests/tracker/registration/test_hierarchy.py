@@ -41,15 +41,7 @@ def test_head_motion_is_tracked_within_half_a_millimetre():
     assert {"rigid", "global", "local", "total"} <= set(f.timing_ms)
 
 
-@pytest.mark.parametrize("kind", ["smile", "brows_up", pytest.param("jaw_open", marks=pytest.mark.xfail(
-    strict=True, reason="jaw_open measured 0.547 mm (mouth_corner_left 1.60 mm RMS, about 2 mm too high at the peak; "
-    "every other marker <= 0.51 mm, lower lip 0.25; 0.501 mm before the jaw's forward glide was a parameter, which "
-    "brought the fringe-decoded mixed bench sequence from 1.8 to 0.5 mm): the lips now separate along the mouth "
-    "line on the fine mesh, but the corner itself is left. In the synthetic face the mandible's weight is a ~2 mm "
-    "step whose middle runs through the corner and widens to ~40 mm within 25 mm beside it, so the corner moves "
-    "about a third of the jaw's motion and a 1 mm error in where the mouth line ends changes that by half. The fine "
-    "weights fade out 2-8 mm inside the corners (a step right up to them, or 2 mm beyond, tracked the corners "
-    "worse: 1.5-1.6 mm), and the 4 mm B-spline FFD is too smooth (a 2 mm level: 2.35 mm)")), "mixed"])
+@pytest.mark.parametrize("kind", ["smile", "brows_up", "jaw_open", "mixed"])
 def test_expression_markers_within_half_a_millimetre(kind):
     seq = make_sequence(kind, 12, rng=12, period_frames=24)
     tracker, frames = _track(seq)
@@ -156,11 +148,14 @@ def test_a_large_hole_is_tracked_or_flagged_never_silently_wrong():
 
 @pytest.mark.slow
 @pytest.mark.xfail(strict=True, reason="measured (like for like, frames 16-59 vs 256-299): mouth_corner_left "
-                   "+0.56 mm (its mean 2.66 -> 3.23 mm), mouth_corner_right +0.07, lower_lip +0.05, all others "
-                   "within +-0.05 mm (before the jaw's forward glide was a parameter: +0.50, 1.97 -> 2.47 mm). Not "
-                   "accumulated state (the rest shape and the fine-level lip weights are fixed after the first "
-                   "frame, the carried local correction decays by 0.9 a frame). The corner's fit, 2-5 mm off at the "
-                   "peaks (the jaw_open corner, see jaw_open above), is path- and noise-dependent")
+                   "+0.21 mm (its mean 1.90 -> 2.11 mm), mouth_corner_right +0.02, lower_lip +0.03, all others "
+                   "within +-0.02 mm (before the texture's constancy weights: +0.56, 2.66 -> 3.23 mm; before the "
+                   "jaw's forward glide was a parameter: +0.50, 1.97 -> 2.47 mm). Not accumulated state (the rest "
+                   "shape and the fine-level lip weights are fixed after the first frame, the carried local "
+                   "correction decays by 0.9 a frame, the constancy mean by 0.7). The corner's fit (its mean error "
+                   "~2 mm here) is path- and noise-dependent: at the jaw's peaks the texture's constancy fails (the "
+                   "lips part, the corner creases) and the 4 mm FFD can't follow the ~2 mm wide step of the skin's "
+                   "motion")
 def test_no_marker_error_growth_over_300_frames():
     # Like for like: the expression repeats every 60 frames and the head path (+-10 degrees, +-20 mm) every
     # 120, so frames t and t + 240 show the same face in the same pose; only drift can make a marker's error
