@@ -108,7 +108,13 @@ def test_demo_records_and_tracks_a_smile_live(tmp_path, capsys):
     assert report["tracked"] == 10 and report["pipeline"]["drops"]["lossless"] == 0
     assert report["marker_rms_mm"] < 1.5  # the paper's markers: about 1 mm
     assert len(report["marker_rms_per_marker_mm"]) >= 4
-    assert report["first_set"]["wrong_fringe_orders"] == 0 and report["first_set"]["depth_rms_mm"] < 0.4
+    first = report["first_set"]
+    # a wrong fringe order is a depth error of a whole fringe (about 43 mm at 800 mm): none anywhere
+    assert first["wrong_fringe_orders"] == 0 and first["coverage"] >= 0.9
+    # The RMS covers every decoded point: since the lips, eyes and neck are decoded too (coverage 72.7 ->
+    # 91.9 %), dim grazing pixels whose noise grows as 1/B (1.3 mm RMS at B < 10 DN, 0.36 mm at B >= 50 DN,
+    # on a subject that moves between the three exposures) bring it from below 0.4 to 0.44 mm.
+    assert first["depth_rms_mm"] < 0.5
     scan = load_scan(tmp_path / "scan.npz")
     assert scan.mask.sum() == report["first_set"]["n_points"] > 50_000
     for name in ("report/marker_errors.png", "report/markers_mouth_corner_left.png", "camera_00.png",
