@@ -104,23 +104,7 @@ def control_lattice(lo: np.ndarray, hi: np.ndarray, spacing: float) -> ControlLa
 
 @numba.njit(cache=True, nogil=True)
 def _bspline_weights(points, origin, spacing, shape, base, w):
-    for i in range(points.shape[0]):
-        for k in range(3):
-            u = (points[i, k] - origin[k]) / spacing
-            cell = np.floor(u)
-            t = u - cell
-            b = int(cell) - 1
-            hi = shape[k] - 4
-            if b < 0 or b > hi:
-                b = min(max(b, 0), hi)
-                t = 0.0 if b == 0 else 1.0
-            t2 = t * t
-            t3 = t2 * t
-            base[i, k] = b
-            w[i, k, 0] = (1 - t) ** 3 / 6.0
-            w[i, k, 1] = (3 * t3 - 6 * t2 + 4) / 6.0
-            w[i, k, 2] = (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0
-            w[i, k, 3] = t3 / 6.0
+    _bspline_rows(points, np.arange(points.shape[0]), origin, spacing, shape, base, w)
 
 
 def lattice_weights(points: np.ndarray, lattice: ControlLattice) -> LatticeWeights:
@@ -548,7 +532,8 @@ def _membrane_step(theta, num, den, neighbours, reg, rhs, new_theta):
 
 @numba.njit(cache=True, nogil=True)
 def _bspline_rows(points, rows, origin, spacing, shape, base, w):
-    """:func:`_bspline_weights` of ``points[rows]`` (no gathered copy)."""
+    """Cubic B-spline base cell ``base[m]`` (3,) and weights ``w[m]`` (3, 4) of ``points[rows[m]]``
+    on the lattice (no gathered copy); points outside are clamped to its border cells."""
     for m in range(rows.shape[0]):
         i = rows[m]
         for k in range(3):
