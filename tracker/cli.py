@@ -66,24 +66,13 @@ def load_scan(path: Path):
 
 
 def load_landmarks(path: Path) -> dict[int, list[float]]:
-    """Landmarks JSON: an object iBUG number (1-based, as a string) -> [x, y, z] mm."""
-    path = Path(path)
-    if not path.is_file():
-        raise CommandError(f"landmarks {path}: no such file")
+    """Landmarks JSON: an object iBUG number (1..68, as a string) -> [x, y, z] mm."""
+    from tracker.landmarks_file import read_landmarks
+
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise CommandError(f"landmarks {path}: not valid JSON ({exc})") from exc
-    if not isinstance(data, dict):
-        raise CommandError(f"landmarks {path}: expected an object number -> [x, y, z], got {type(data).__name__}")
-    out = {}
-    for key, value in data.items():
-        try:
-            number = int(key)
-        except ValueError as exc:
-            raise CommandError(f"landmarks {path}: expected iBUG numbers as keys, got {key!r}") from exc
-        out[number] = value
-    return out
+        return read_landmarks(path)
+    except ValueError as exc:
+        raise CommandError(str(exc)) from exc
 
 
 def cmd_track(args) -> int:
