@@ -7,7 +7,8 @@
   devices and reads frames through an assembler.
 """
 
-from rig.capture.assembler import AssemblerMode, CaptureStats, PhaseSet, SetAssembler
+from rig.capture.assembler import AssemblerMode, CaptureStats, PhaseSet, SetAssembler, frames_for_sets
 from rig.capture.loop import CaptureLoop, CaptureStep
 
-__all__ = ["PhaseSet", "CaptureStats", "SetAssembler", "AssemblerMode", "CaptureLoop", "CaptureStep"]
+__all__ = ["PhaseSet", "CaptureStats", "SetAssembler", "AssemblerMode", "frames_for_sets", "CaptureLoop",
+           "CaptureStep"]

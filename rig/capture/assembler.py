@@ -37,7 +37,7 @@ import numpy as np
 
 from rig.devices import Frame
 
-__all__ = ["PhaseSet", "CaptureStats", "SetAssembler", "AssemblerMode"]
+__all__ = ["PhaseSet", "CaptureStats", "SetAssembler", "AssemblerMode", "frames_for_sets"]
 
 AssemblerMode = Literal["set", "sliding"]
 
@@ -307,3 +307,11 @@ class SetAssembler:
         for a in arrays.values():
             a.setflags(write=False)
         return PhaseSet(index=g, time=float(timestamps.mean()), **arrays)
+
+
+def frames_for_sets(n_sets: int | None, n_patterns: int, mode: AssemblerMode) -> int | None:
+    """Camera frames that give ``n_sets`` sets (None for None): ``n_sets * n_patterns`` in "set" mode,
+    ``n_sets + n_patterns - 1`` in "sliding" mode, where every frame after the first cycle ends a set."""
+    if n_sets is None:
+        return None
+    return n_sets * n_patterns if mode == "set" else n_sets + n_patterns - 1

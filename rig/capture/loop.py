@@ -224,16 +224,17 @@ class CaptureLoop:
         """:meth:`read`'s frame (its sets are counted in :attr:`stats`; use :meth:`read` to get them)."""
         return self.read(timeout_s).frame
 
-    def steps(self, n_frames: int | None = None) -> Iterator[CaptureStep]:
-        """:meth:`read` ``n_frames`` times (forever with None, until :meth:`request_stop`)."""
+    def steps(self, n_frames: int | None = None, stop: threading.Event | None = None) -> Iterator[CaptureStep]:
+        """:meth:`read` ``n_frames`` times (forever with None), until :meth:`request_stop` or ``stop`` is set."""
         k = 0
-        while (n_frames is None or k < n_frames) and not self._stop_requested.is_set():
+        while (n_frames is None or k < n_frames) and not self._stop_requested.is_set() \
+                and not (stop is not None and stop.is_set()):
             yield self.read()
             k += 1
 
-    def frames(self, n_frames: int | None = None) -> Iterator[Frame]:
-        """The camera frames, in the order they arrive."""
-        for step in self.steps(n_frames):
+    def frames(self, n_frames: int | None = None, stop: threading.Event | None = None) -> Iterator[Frame]:
+        """The camera frames, in the order they arrive (as :meth:`steps`)."""
+        for step in self.steps(n_frames, stop):
             yield step.frame
 
     def sets(self, n_sets: int | None = None) -> Iterator[PhaseSet]:

@@ -140,12 +140,11 @@ def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) 
     ValueError
         The camera's images are not the size the calibration is for (``camera.size``).
     """
-    from rig.capture import CaptureLoop
+    from rig.capture import CaptureLoop, frames_for_sets
     from rig.patterns import fringe_patterns
 
     config, spec = rig.config, rig.spec
-    n = spec.n_patterns
-    total = None if n_sets is None else (n_sets * n if assembler_mode == "set" else n_sets + n - 1)
+    total = frames_for_sets(n_sets, spec.n_patterns, assembler_mode)
     loop = CaptureLoop(rig.devices.projector, rig.devices.camera, fringe_patterns(spec), config.pattern_sequence(),
                        config.camera_settings(), spec, mode=assembler_mode,
                        read_timeout_s=config.camera.frame_timeout_s)
@@ -157,9 +156,6 @@ def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) 
             raise ValueError(f"camera.size: the camera gives {size[0]}x{size[1]} images, the calibration "
                              f"{config.calibration} is for {expected[0]}x{expected[1]}; set camera.size or "
                              "recalibrate")
-        k = 0
-        while (total is None or k < total) and not stop.is_set():
-            yield loop.read_frame()
-            k += 1
+        yield from loop.frames(total, stop)
     finally:
         loop.stop()

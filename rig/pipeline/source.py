@@ -132,23 +132,18 @@ class _Capture(threading.Thread):
 
 def _live_frames(rig, spec, config: SourceConfig, stop: threading.Event):
     """Camera frames of the simulated rig through the device interface (:class:`rig.capture.CaptureLoop`)."""
-    from rig.capture import CaptureLoop
+    from rig.capture import CaptureLoop, frames_for_sets
     from rig.devices import CameraSettings, PatternSequence, TriggerMode
     from rig.patterns import fringe_patterns
 
     sequence = PatternSequence(exposure_us=int(config.period_us), period_us=int(config.period_us))
     settings = CameraSettings(exposure_us=float(config.exposure_us), trigger_mode=TriggerMode.external)
-    n = spec.n_patterns
-    total = None if config.n_sets is None else (
-        config.n_sets * n if config.assembler_mode == "set" else config.n_sets + n - 1)
+    total = frames_for_sets(config.n_sets, spec.n_patterns, config.assembler_mode)
     loop = CaptureLoop(rig.projector, rig.camera, fringe_patterns(spec), sequence, settings, spec,
                        mode=config.assembler_mode)
     loop.start()  # connects the devices, arms the camera, then starts the projector
     try:
-        k = 0
-        while (total is None or k < total) and not stop.is_set():
-            yield loop.read_frame()
-            k += 1
+        yield from loop.frames(total, stop)
     finally:
         loop.stop()
 

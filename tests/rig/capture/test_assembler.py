@@ -225,3 +225,11 @@ def test_bad_frames_are_refused():
         a.push(Frame(np.zeros((3, 5), np.uint8), 1, 0.0, 8000.0))
     with pytest.raises(ValueError, match="frame.trigger_index: expected an integer >= 0, got -1"):
         a.push(Frame(np.zeros((2, 5), np.uint8), -1, 0.0, 8000.0))
+
+
+def test_frames_for_sets_in_either_mode():
+    from rig.capture import frames_for_sets
+
+    # "set": each set takes its own cycle of three; "sliding": every frame after the first two ends a set
+    assert frames_for_sets(4, 3, "set") == 12 and frames_for_sets(4, 3, "sliding") == 6
+    assert frames_for_sets(None, 3, "set") is None

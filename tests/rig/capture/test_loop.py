@@ -129,3 +129,16 @@ def test_wrong_use_is_refused(scene):
     loop = CaptureLoop(rig.projector, rig.camera)
     with pytest.raises(DeviceError, match="read\\(\\) needs a started loop"):
         loop.read()
+
+
+def test_frames_stop_at_the_count_or_when_the_callers_event_is_set(scene):
+    rig = SimulatedRig(scene, rng=17)
+    stop = threading.Event()
+    with CaptureLoop(rig.projector, rig.camera) as loop:
+        assert [f.trigger_index for f in loop.frames(2, stop)] == [0, 1]
+        got = []
+        for frame in loop.frames(None, stop):
+            got.append(frame.trigger_index)
+            if len(got) == 3:
+                stop.set()
+    assert got == [2, 3, 4]
