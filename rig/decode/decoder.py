@@ -30,6 +30,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -37,7 +38,7 @@ import numpy as np
 from rig.calibration import Calibration, CalibrationError
 from rig.decode._kernels import store_fence, stream_copy, stream_fill
 from rig.decode._workspace import Workspace
-from rig.decode.components import AnchorSettings, anchor_components, fill_holes, merge_anchored
+from rig.decode.components import AnchorSettings, ComponentAnchors, anchor_components, fill_holes, merge_anchored
 from rig.decode.errors import DecodeError, MarkerNotFoundError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
 from rig.decode.geometric import geometric_constraint
@@ -65,12 +66,19 @@ class CalibrationMismatchError(DecodeError, CalibrationError):
 FACE_UNWRAP = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, cut_drop_radius=1)
 
 
+#: ``shift`` of a component that :func:`_cloud_kernel` does not fold into the triangulated one.
+_NO_SHIFT = np.int32(-(2 ** 31))
+
+
 @numba.njit(fastmath=True, cache=True, nogil=True)
-def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table, pitch, row_lo, row_hi,
+def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift, table, pitch, row_lo, row_hi,
                   xyz, absolute, wrapped, quality, mask):
     """Absolute phase, depth and xyz of the anchored component; NaN / 0 elsewhere.
 
-    ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel. The outputs
+    ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel. ``shift``
+    (int32, indexed by component): a component c with ``shift[c] != _NO_SHIFT`` is triangulated as
+    part of ``component``, its orders ``ord + shift[c]`` in that frame (the fold of
+    :func:`rig.decode.components.merge_anchored`, without a pass to relabel it). The outputs
     (C-contiguous) are first filled whole, one at a time, by streaming stores (NaN, 0, the wrapped
     phase: :mod:`rig.decode._kernels`), then the points written over the row spans. Returns
     (n_points, n_other): points made, unwrapped pixels of the other components."""
@@ -81,6 +89,7 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
     one = np.float32(1.0)
     zero = np.float32(0.0)
     u1 = np.uint64(1)
+    n_shift = shift.size
     xyz_flat = xyz.reshape(-1)
     stream_fill(xyz_flat, 0, xyz_flat.size, nan)
     absolute_flat = absolute.reshape(-1)
@@ -114,13 +123,16 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
             c = cr[j + u1]
             if c <= 0:
                 continue
+            k = offset
             if c != component:
-                n_other += 1
-                continue
+                if c >= n_shift or shift[c] == _NO_SHIFT:
+                    n_other += 1
+                    continue
+                k += shift[c]
             cs = tab[j, 6]
             if cs == zero:  # no parallax at this pixel (its curve is all zeros: 1 / 0 would raise)
                 continue
-            phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + offset)
+            phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + k)
             t = (phase * c_scale - tab[j, 5]) * cs
             z = (one + tab[j, 4] * t) / (tab[j, 0] + t * (tab[j, 1] + t * (tab[j, 2] + t * tab[j, 3])))
             if abs(t) <= one and z > zero:
@@ -132,6 +144,15 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, table,
                 mr[j] = True
                 n += 1
     return n, n_other
+
+
+def _fold_shifts(anchors: ComponentAnchors, target: int) -> np.ndarray:
+    """(n_components + 1,) int32: the order shift of every anchored component into the frame of
+    ``target`` (``_NO_SHIFT`` for the others and the target), as
+    :func:`rig.decode.components.merge_anchored` (``only_via=None``) applies them."""
+    shift = np.where(anchors.anchored, anchors.offsets - anchors.offsets[target], _NO_SHIFT).astype(np.int32)
+    shift[target] = _NO_SHIFT
+    return shift
 
 
 def vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
@@ -175,6 +196,29 @@ def _vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray
     sizes = np.bincount(labels[labels > 0].astype(np.int64), minlength=n_components + 1)
     offset, anchored, _ = vote_offsets(labels, difference, voters, n_components, min_share, 0.5 * sizes)
     return offset, anchored
+
+
+class CloudArrays(NamedTuple):
+    """The point cloud of one set (:meth:`Decoder._triangulate`): the scan's five organized outputs.
+
+    Attributes
+    ----------
+    xyz : (H, W, 3) float32, mm, camera frame; NaN where no point
+    absolute_phase : (H, W) float32, rad; NaN where no point
+    wrapped_phase : (H, W) float32, rad
+    quality : (H, W) float32, DN, the modulation B of each point; 0 where no point
+    mask : (H, W) bool, where a point was made
+    n_points : int, points made
+    n_other : int, unwrapped pixels of the components that were not triangulated
+    """
+
+    xyz: np.ndarray
+    absolute_phase: np.ndarray
+    wrapped_phase: np.ndarray
+    quality: np.ndarray
+    mask: np.ndarray
+    n_points: int
+    n_other: int
 
 
 class Decoder:
@@ -319,6 +363,27 @@ class Decoder:
                         np.ascontiguousarray(scale, np.float32), gain, texture)
         return f
 
+    def _triangulate(self, f, comp_pad: np.ndarray, ord_pad: np.ndarray, component: int = 1, offset: int = 0,
+                     out: CloudArrays | None = None, shift: np.ndarray | None = None) -> CloudArrays:
+        """Absolute phase, depth and xyz of the pixels of ``component`` in ``comp_pad`` ((H+2, W+2)
+        int32, padded like the workspace), fringe order ``ord_pad + offset``, from the fringe kernel's
+        padded arrays ``f`` (and the workspace's row spans). ``shift``: None, or the (n_components + 1,)
+        int32 order shifts of the components folded into ``component``
+        (:func:`_fold_shifts`). The five outputs are allocated, or ``out``'s arrays are written again
+        (a second pass over the same set)."""
+        if shift is None:
+            shift = np.full(1, _NO_SHIFT, np.int32)
+        if out is None:
+            h, w = self.image_shape
+            arrays = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w), np.float32),
+                      np.empty((h, w), np.float32), np.empty((h, w), np.bool_))
+        else:
+            arrays = out[:5]
+        ws = self._workspace
+        n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, comp_pad, ord_pad, int(component), int(offset),
+                                          shift, self._table, float(self.spec.pitch), ws.row_lo, ws.row_hi, *arrays)
+        return CloudArrays(*arrays, int(n_points), int(n_other))
+
     @property
     def image_shape(self) -> tuple[int, int]:
         """(H, W) of the camera images this decoder takes."""
@@ -410,14 +475,10 @@ class Decoder:
                             reg.ord_pad, reg.comp_of, reg.total_off, f.valid_pad) if reg.n_components else MarkerResult(
             False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
         t3 = clock()
-        xyz = np.empty((h, w, 3), np.float32)
-        absolute = np.empty((h, w), np.float32)
-        wrapped = np.empty((h, w), np.float32)
-        quality = np.empty((h, w), np.float32)
-        mask = np.empty((h, w), np.bool_)
         component = found.component if found.found else 0
         n_anchored = 1 if found.found else 0
         crosses = None
+        shift = None
         if found.found and self.anchor_settings is not None:
             ws = self._workspace
             anchored = np.zeros(reg.n_components + 1, bool)
@@ -445,12 +506,12 @@ class Decoder:
                        min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
                        scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
                        offsets=anchors.offsets if reg.n_components > 1 else None)
-            if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own
-                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=None)
+            if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own,
+                # folded into the marker's component by the cloud kernel
+                shift = _fold_shifts(anchors, component)
         t4 = clock()
-        n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, reg.lab_pad, reg.ord_pad, component,
-                                          found.fringe_offset, self._table, float(self.spec.pitch),
-                                          reg.row_lo, reg.row_hi, xyz, absolute, wrapped, quality, mask)
+        cloud = self._triangulate(f, reg.lab_pad, reg.ord_pad, component, found.fringe_offset, shift=shift)
+        xyz, absolute, wrapped, quality, mask, n_points, n_other = cloud
         if timings is not None:
             timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, anchor=t4 - t3, triangulate=clock() - t4)
         dropped_components = max(reg.n_components - n_anchored, 0)
@@ -513,14 +574,7 @@ class Decoder:
                 warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) have no clear "
                                 f"fringe order from the depth range {g.slab.depth_range} mm and are left out")
         t2 = clock()
-        xyz = np.empty((h, w, 3), np.float32)
-        absolute = np.empty((h, w), np.float32)
-        wrapped = np.empty((h, w), np.float32)
-        quality = np.empty((h, w), np.float32)
-        mask = np.empty((h, w), np.bool_)
-        n_points, _ = _cloud_kernel(f.phi_pad, f.mod_pad, lab_pad, ord_pad, 1, 0, self._table,
-                                    float(self.spec.pitch), ws.row_lo, ws.row_hi, xyz, absolute, wrapped,
-                                    quality, mask)
+        xyz, absolute, wrapped, quality, mask, n_points, _ = self._triangulate(f, lab_pad, ord_pad)
         # pixel by pixel, points outside the depth range: their order can't be right (or they are not in
         # the volume); a component's points outside it are kept (its order is the one of its other points)
         with np.errstate(invalid="ignore"):

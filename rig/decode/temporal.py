@@ -44,7 +44,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
-from rig.decode.decoder import Decoder, _cloud_kernel, vote_offsets
+from rig.decode.decoder import Decoder, vote_offsets
 from rig.decode.errors import DecodeError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level
 from rig.decode.triangulate import _projector_coordinate, camera_ray_grid
@@ -365,17 +365,8 @@ class SequenceDecoder:
             warnings.append(f"{n_refused} unwrapped components ({pixels_refused} px) have no clear fringe order: "
                             f"their pixels decoded in the previous set disagree on it, or too few were decoded "
                             f"there and the depth range {g.slab.depth_range} mm doesn't hold them; left out")
-        xyz = np.empty((h, w, 3), np.float32)
-        absolute = np.empty((h, w), np.float32)
-        wrapped = np.empty((h, w), np.float32)
-        quality = np.empty((h, w), np.float32)
-        mask = np.empty((h, w), np.bool_)
-
-        def cloud() -> int:
-            return _cloud_kernel(f.phi_pad, f.mod_pad, lab_pad, ord_pad, 1, 0, d._table, float(d.spec.pitch),
-                                 ws.row_lo, ws.row_hi, xyz, absolute, wrapped, quality, mask)[0]
-
-        n_points = cloud()
+        cloud = d._triangulate(f, lab_pad, ord_pad)
+        xyz, absolute, wrapped, quality, mask, n_points, _ = cloud
         with np.errstate(invalid="ignore"):
             both = mask & self._previous.mask
             change = absolute[both].astype(np.float64) - self._previous.absolute_phase[both]
@@ -384,7 +375,7 @@ class SequenceDecoder:
         if self.fill_holes and n_points:
             n_filled = self._fill(d, phi, holes & near, predicted, median_change, mask, xyz, lab_pad, ord_pad)
             if n_filled:
-                n_points = cloud()
+                n_points = d._triangulate(f, lab_pad, ord_pad, out=cloud).n_points
         self.last_report = TrackReport(self._index, "tracked", n_tracked, n_from_range, n_refused, pixels_refused,
                                        n_filled, median_change)
         status = ScanStatus(ok=n_points > 0, marker_found=False, n_points=int(n_points), n_usable=f.n_valid,

@@ -58,6 +58,7 @@ safeguards above close that gap on the simulated face and on real data.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import cv2
@@ -457,6 +458,35 @@ def _flatten(parent, offs, n_labels, label_size, root_of, off_of, root_size):
         root_size[r] += label_size[lbl]
 
 
+@numba.njit(cache=True, nogil=True)
+def _rank_components(root_size, root_of, min_component, comp_of, sizes):
+    """Final components: the roots of at least ``min_component`` pixels, numbered 1, 2, ... by
+    decreasing size (ties: the lower root first). ``comp_of`` gets every provisional label's
+    component (0: dropped), ``sizes[c]`` the pixels of component c (``sizes[0]`` 0).
+    Returns (n_components, pixels of the dropped roots)."""
+    n_roots = root_size.size
+    keep = np.empty(n_roots, np.int64)
+    n_keep = 0
+    dropped = 0
+    for r in range(n_roots):
+        if root_size[r] >= min_component:
+            keep[n_keep] = r
+            n_keep += 1
+        else:
+            dropped += root_size[r]
+    keep = keep[:n_keep]
+    keep = keep[np.argsort(-root_size[keep], kind="mergesort")]  # stable
+    comp_of_root = np.zeros(n_roots, np.int32)
+    sizes[0] = 0
+    for k in range(n_keep):
+        comp_of_root[keep[k]] = k + 1
+        sizes[k + 1] = root_size[keep[k]]
+    for lbl in range(n_roots):
+        comp_of[lbl] = comp_of_root[root_of[lbl]]
+    comp_of[0] = 0
+    return n_keep, dropped
+
+
 # --------------------------------------------------------------------------- stage 3
 
 
@@ -723,10 +753,17 @@ class _Regions(NamedTuple):
     sizes: np.ndarray  # (n_components + 1,) int64, pixels per component before the drops at cuts and borders
 
 
-def _diamond(r: int) -> np.ndarray:
-    """(2r+1, 2r+1) uint8 structuring element of the pixels within Manhattan distance r."""
-    i, j = np.mgrid[-r:r + 1, -r:r + 1]
-    return (np.abs(i) + np.abs(j) <= r).astype(np.uint8)
+def _manhattan_dilate(src: np.ndarray, r: int, dst: np.ndarray) -> np.ndarray:
+    """``dst`` = ``src`` (uint8) dilated by the diamond of the pixels within Manhattan distance ``r``
+    (> 0), nothing from outside the image: ``r`` passes of the 3x3 cross (the diamond is their
+    Minkowski sum; OpenCV's cross passes take about 0.7x the time of one pass of the diamond)."""
+    return cv2.dilate(src, _cross(), dst=dst, iterations=r, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+
+
+@functools.cache
+def _cross() -> np.ndarray:
+    """The 3x3 cross structuring element (uint8), built once."""
+    return cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
 
 
 def _check_settings(settings: UnwrapSettings) -> None:
@@ -770,7 +807,7 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
                   settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi)
     r = settings.cut_margin
     if r > 0:
-        near_pad = cv2.dilate(cut_pad, _diamond(r), dst=ws.near_pad)
+        near_pad = _manhattan_dilate(cut_pad, r, ws.near_pad)
     else:
         near_pad = cut_pad
     lab_pad, ord_pad = ws.lab_pad, ws.ord_pad
@@ -788,25 +825,22 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     g_rej, m = _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, grown_pad,
                      settings.max_growth, ws.rest, n_rest, ws.c_p, ws.c_q, ws.depth, ws.queued, ws.nxt)
     # components by size; the small ones are dropped
-    keep = np.flatnonzero(root_size >= settings.min_component)
-    keep = keep[np.argsort(-root_size[keep], kind="stable")]
-    comp_of_root = np.zeros(n_labels + 1, np.int32)
-    comp_of_root[keep] = np.arange(1, keep.size + 1, dtype=np.int32)
-    comp_of = comp_of_root[root_of]
-    comp_of[0] = 0
-    n_dropped = int(root_size.sum() - root_size[keep].sum())
-    if m and keep.size > 1:
+    comp_of = np.empty(n_labels + 1, np.int32)
+    sizes = np.empty(n_labels + 1, np.int64)
+    n_comp, n_dropped = _rank_components(root_size, root_of, settings.min_component, comp_of, sizes)
+    n_dropped = int(n_dropped)
+    if m and n_comp > 1:
         n_dropped += _drop_at_contacts(lab_pad, grown_pad, comp_of, ws.c_p, ws.c_q, m, r + 1)
     use_drop = settings.cut_drop_radius >= 0
     drop_pad = np.bitwise_and(cut_pad, _PHASE_CUT, out=ws.drop_pad)  # texture cuts sit on real surface
     if settings.cut_drop_radius > 0:
-        drop_pad = cv2.dilate(drop_pad, _diamond(settings.cut_drop_radius), dst=ws.near_pad)
+        drop_pad = _manhattan_dilate(drop_pad, settings.cut_drop_radius, ws.near_pad)
     n_dropped += _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, off_of, ws.comp_pad, lo, hi)
     if settings.erode_open_borders:
         n_dropped += _erode_open_borders(ws.comp_pad, qbin_pad, lo, hi, ws.grown_pad)
-    n_comp = int(keep.size)
+    n_comp = int(n_comp)
     return _Regions(ws.comp_pad, ord_pad, np.arange(n_comp + 1, dtype=np.int32), np.zeros(n_comp + 1, np.int32),
-                    n_comp, int(n_rej + g_rej), n_dropped, lo, hi, np.concatenate(([0], root_size[keep])))
+                    n_comp, int(n_rej + g_rej), n_dropped, lo, hi, sizes[:n_comp + 1].copy())
 
 
 def infer_ordering(wrapped_phase: np.ndarray, valid: np.ndarray) -> int:

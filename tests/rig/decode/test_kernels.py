@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from rig.decode._kernels import store_fence, stream_copy, stream_fill
-from rig.decode.decoder import _cloud_kernel
+from rig.decode.decoder import _NO_SHIFT, _cloud_kernel
 from rig.decode.triangulate import PhaseToDepth, triangulate
 
 
@@ -125,8 +125,9 @@ def test_the_cloud_kernel_triangulates_the_anchored_component(calibration, spec,
     wrapped = np.full((h, w), 7.0, np.float32)
     quality = np.full((h, w), 7.0, np.float32)
     mask = np.ones((h, w), bool)
-    n_points, n_other = _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, 1, offset, ptd.table, float(spec.pitch),
-                                      row_lo, row_hi, xyz, absolute, wrapped, quality, mask)
+    n_points, n_other = _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, 1, offset, np.full(1, _NO_SHIFT, np.int32),
+                                      ptd.table, float(spec.pitch), row_lo, row_hi, xyz, absolute, wrapped, quality,
+                                      mask)
     expected_phase = np.where(comp == 1, phi + 2 * np.pi * (ord_pad[1:-1, 1:-1] + offset), np.nan)
     expected_xyz = triangulate(ptd, expected_phase)
     expected_mask = np.isfinite(expected_xyz).all(axis=-1)
@@ -140,6 +141,37 @@ def test_the_cloud_kernel_triangulates_the_anchored_component(calibration, spec,
     # float32 Horner against the float64 reference: well under a micrometre per mm of depth
     assert np.abs(xyz[mask] - expected_xyz[mask]).max() < 1e-5 * np.abs(expected_xyz[mask]).max()
     assert math.isclose(float(np.nanmax(xyz[..., 2])), float(np.nanmax(expected_xyz[..., 2])), rel_tol=1e-5)
+
+
+def test_the_cloud_kernel_folds_the_shifted_components_into_the_anchored_one(calibration, spec):
+    """Component 2 with its orders 5 fringes off (its own frame) and ``shift[2] = 5``: triangulated as
+    part of component 1, exactly as if its pixels had been relabelled; a component beyond ``shift``
+    (3) and one marked _NO_SHIFT count as other pixels."""
+    rng = np.random.default_rng(12)
+    ptd, phi_pad, mod_pad, comp_pad, ord_pad, offset, row_lo, row_hi, phi, comp = _cloud_case(
+        calibration, spec, slice(150, 181), slice(101, 238), rng)
+    h, w = phi.shape
+    merged_comp = np.where(comp_pad == 2, 1, comp_pad).astype(np.int32)  # the relabelled reference
+    shifted_ord = np.where(comp_pad == 2, ord_pad - 5, ord_pad).astype(np.int32)
+    comp_3 = comp_pad.copy()
+    comp_3[1:-1, 1:-1][(comp == 1) & (rng.random((h, w)) < 0.1)] = 3
+
+    def cloud(c_pad, o_pad, shift):
+        out = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w), np.float32),
+               np.empty((h, w), np.float32), np.empty((h, w), bool))
+        n = _cloud_kernel(phi_pad, mod_pad, c_pad, o_pad, 1, offset, shift, ptd.table, float(spec.pitch), row_lo,
+                          row_hi, *out)
+        return n, out
+
+    (n_ref, other_ref), ref = cloud(merged_comp, ord_pad, np.full(1, _NO_SHIFT, np.int32))
+    (n_fold, other_fold), folded = cloud(comp_pad, shifted_ord, np.array([_NO_SHIFT, _NO_SHIFT, 5], np.int32))
+    assert other_ref == 0 and other_fold == 0 and n_fold == n_ref > 0.5 * (comp > 0).sum()
+    for a, b in zip(ref, folded):
+        assert np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+    (n3, other3), _ = cloud(comp_3, shifted_ord, np.array([_NO_SHIFT, _NO_SHIFT, 5], np.int32))
+    (n_none, other_none), _ = cloud(comp_pad, shifted_ord, np.array([_NO_SHIFT, _NO_SHIFT, _NO_SHIFT], np.int32))
+    assert other3 == (comp_3 == 3).sum() > 0 and n3 < n_ref
+    assert other_none == (comp == 2).sum()
 
 
 @pytest.mark.parametrize("per_pixel_scale", [False, True])

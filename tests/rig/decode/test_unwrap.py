@@ -157,3 +157,38 @@ def test_the_tip_of_a_one_pixel_spur_needs_a_straight_continuation(excess, kept)
     assert bool(r.labels[tip] == 1) is kept
     if kept:
         assert abs(u[tip] + 2 * np.pi * off[0] - truth[tip]) < 1e-4
+
+
+@pytest.mark.parametrize("radius", [1, 2, 3])
+def test_the_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_radius(radius):
+    """Known answer: the pixels at taxicab distance <= radius of a cut pixel, image borders included
+    (nothing dilates in from outside the image)."""
+    from scipy import ndimage
+
+    from rig.decode.unwrap import _manhattan_dilate
+
+    rng = np.random.default_rng(radius)
+    cut = (rng.random((60, 80)) < 0.01).astype(np.uint8)
+    cut[0, 5] = cut[59, 79] = cut[30, 0] = 1  # on the borders and in a corner
+    before = cut.copy()
+    distance = ndimage.distance_transform_cdt(cut == 0, metric="taxicab")
+    out = np.full_like(cut, 7)
+    result = _manhattan_dilate(cut, radius, out)
+    assert result is out
+    np.testing.assert_array_equal(out, (distance <= radius).astype(np.uint8))
+    np.testing.assert_array_equal(cut, before)
+
+
+def test_components_are_numbered_by_decreasing_size_and_small_roots_dropped():
+    """Known answer: roots of >= min_component pixels become 1, 2, ... by size, ties in root order;
+    every provisional label follows its root; the dropped roots' pixels are counted."""
+    from rig.decode.unwrap import _rank_components
+
+    root_size = np.array([0, 5, 300, 250, 300, 0, 0], np.int64)  # labels 5, 6 point at roots 2 and 1
+    root_of = np.array([0, 1, 2, 3, 4, 2, 1], np.int32)
+    comp_of = np.full(7, -9, np.int32)
+    sizes = np.full(7, -9, np.int64)
+    n, dropped = _rank_components(root_size, root_of, 200, comp_of, sizes)
+    assert (n, dropped) == (3, 5)
+    np.testing.assert_array_equal(comp_of, [0, 0, 1, 3, 2, 1, 0])
+    np.testing.assert_array_equal(sizes[:4], [0, 300, 300, 250])
