@@ -705,9 +705,23 @@ def _blob_enclosed(q0, mark, hole, stack, floor, cf, qf, uf, members, base, size
     return ok
 
 
+@numba.njit(inline="always", cache=True, nogil=True)
+def _reliable_needed(edge_links, dark_links, n_open, n_dark):
+    """Reliable links to the anchored components that a piece beside a way to another surface needs
+    (``n_open`` edges to unreliable pixels that are no island, ``n_dark`` to pixels without light): at
+    least ``edge_links`` / ``dark_links``, and at least as many as such edges; 0 elsewhere."""
+    need = 0
+    if n_open > 0:
+        need = max(edge_links, n_open)
+    if n_dark > 0:
+        need = max(need, max(dark_links, n_dark))
+    return need
+
+
 @numba.njit(cache=True, nogil=True)
 def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, max_jump, ordering, max_hole,
-                min_links, hole_buf, stack_buf, members_buf, lo, hi, max_blob, frame, multi):
+                min_links, hole_buf, stack_buf, members_buf, lo, hi, max_blob, frame, multi, edge_links, dark_links,
+                between_links, strong_links):
     """Order the usable pixels left out inside one anchored component, piece by piece (see
     :func:`fill_holes`). Returns the number of pixels filled."""
     hp, wp = phi.shape
@@ -731,6 +745,10 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
     rel = np.empty(cap, np.int32)  # order of each member in its piece's frame
     state = np.empty(cap, np.int8)  # per piece
     witness = np.empty(cap, np.uint8)  # per piece: its own frame is consistent (its links can be checked)
+    n_dark = np.empty(cap, np.int32)  # per piece: its edges to pixels darker than min_dn (nothing there)
+    n_open = np.empty(cap, np.int32)  # per piece: its edges to usable, unreliable pixels that are no island
+    n_target = np.empty(cap, np.int32)  # per piece: its links to the target
+    n_reliable = np.empty(cap, np.int32)  # per piece: those of them across an edge the unwrapping trusts
     offset = np.empty(cap, np.int32)  # per piece: order in the target's frame - order in the piece's
     link_a = np.empty(4 * cap, np.int32)
     link_b = np.empty(4 * cap, np.int32)  # _TARGET: the anchored component
@@ -761,6 +779,7 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
             top += 1
             target = 0
             ok = True
+            between = False  # touches anchored components of two surfaces (the face and a neck behind a shadow)
             while top > 0:
                 top -= 1
                 p = stack[top]
@@ -772,6 +791,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                             target = c
                         if kind[c] != _ANCHORED or (c != target and not multi):
                             ok = False  # touches two components, or one without fringe order
+                        elif c != target:
+                            between = True
                     elif qf[q] != 255 and nf[q] == 0 and hole[q] == 0:
                         g += 1
                         hole[q] = g
@@ -793,6 +814,10 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                 n_pieces += 1
                 state[pc] = _OPEN
                 witness[pc] = 1
+                n_dark[pc] = 0
+                n_open[pc] = 0
+                n_target[pc] = 0
+                n_reliable[pc] = 0
                 piece[k0] = pc
                 rel[k0] = 0
                 top = 0
@@ -831,17 +856,21 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                         if cf[q] != 0:
                             continue
                         if af[q] < min_dn:
-                            state[pc] = _REFUSED  # beside nothing (a silhouette): it may reach another surface
+                            n_dark[pc] += 1  # beside nothing (a silhouette): it may reach another surface
                         elif qf[q] == 255 and uf[q] != 0:
                             # beside a usable pixel of a steep or broken phase: the piece may reach another
-                            # surface there, its links can't vouch for its order; unless that pixel's blob is
-                            # an island inside this hole and the component (a crease, the line of the lips)
+                            # surface there, unless that pixel's blob is an island inside this hole and the
+                            # component (a crease, the line of the lips)
                             if hole[q] == 0 and n_blobs < cap:
                                 n_blobs += 1
                                 enclosed[n_blobs] = _blob_enclosed(q, -n_blobs, hole, stack, top, cf, qf, uf,
                                                                    members, base, size, target, wp, max_blob)
                             if hole[q] >= 0 or enclosed[-hole[q]] == 0:
-                                state[pc] = _REFUSED
+                                n_open[pc] += 1
+            # between two surfaces a piece beside a way out may span both (a reliable-looking path through
+            # the dim crease under the jaw): it needs more links
+            open_links = max(edge_links, between_links) if between else edge_links
+            out_links = max(dark_links, between_links) if between else dark_links
             # links: every edge from a piece to the target or to another piece whose wrapped step is
             # small (and along rows not against the ordering); inside a piece such an edge must agree
             n_links = 0
@@ -856,6 +885,12 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                         if s != _UNREL:
                             link_a[n_links] = a
                             link_b[n_links] = _TARGET
+                            n_target[a] += 1
+                            # no jump, ordering or shading step (a shading step may be a depth step of a
+                            # whole fringe: the jaw line over the neck)
+                            st = krf[p] if t == 0 else (krf[q] if t == 1 else (kdf[p] if t == 2 else kdf[q]))
+                            if st != _UNREL:
+                                n_reliable[a] += 1
                             link_d[n_links] = of[q] + frame[cf[q]] - frame[target] - rel[k] - s
                             n_links += 1
                         continue
@@ -875,6 +910,11 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                     link_b[n_links] = b
                     link_d[n_links] = rel[kq] - rel[k] - s
                     n_links += 1
+            # a piece beside a way out without enough reliable links is refused (a doubtful place: the
+            # pieces beside it need two sources)
+            for pc in range(n_pieces):
+                if n_reliable[pc] < _reliable_needed(open_links, out_links, n_open[pc], n_dark[pc]):
+                    state[pc] = _REFUSED
             for pc in range(n_pieces + 1):
                 start[pc] = 0
             for e in range(n_links):
@@ -956,7 +996,7 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                             conflict = True
                 # beside a refused piece (a doubtful place), a piece needs the word of two sources
                 for pc in range(n_pieces):
-                    if state[pc] == _KEPT and sources[pc] < 2:
+                    if state[pc] == _KEPT and sources[pc] < 2 and n_target[pc] < strong_links:
                         _, _, _, _, beside = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
                         if beside:
                             state[pc] = _REFUSED
@@ -977,7 +1017,8 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
                anchored: np.ndarray, ordering: int, max_jump: float = 2.0, max_hole: int = 16000, max_open: int = 2000,
                min_links: int = 2, min_dn: float = 3.0, component_sizes: np.ndarray | None = None, scratch=None,
                row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None,
-               offsets: np.ndarray | None = None) -> int:
+               offsets: np.ndarray | None = None, edge_links: int = 4, dark_links: int = 16,
+               between_links: int = 32, strong_links: int = 16) -> int:
     """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component.
 
     A *hole* is a 4-connected set of reliable pixels (``qbin_pad`` != 255, the unwrapping's
@@ -996,27 +1037,44 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     not against the ``ordering``); it gives the piece's order offset.
 
     * Refused outright: a piece with a residue, or with a small-step edge inside it that disagrees
-      with its orders; a piece beside a pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: a
-      silhouette) or beside a usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep
-      or broken phase). There the piece may reach another surface (the neck behind the jaw line, one
-      fringe off and invisible in the phase), so its links can't vouch for its order. Except beside
-      an *island* of unreliable pixels: a 4-connected blob of at most 400 usable, unreliable pixels
-      outside every component whose every neighbour is a pixel of the hole or of the anchored
-      component (a crease, the line of the lips: no way to another surface through it).
+      with its orders; a piece beside a *way out* that its reliable links don't outweigh. A way out
+      is an edge to a pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: a silhouette) or to
+      a usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep or broken phase):
+      there the piece may reach another surface (the neck behind the jaw line, one fringe off and
+      invisible in the phase), and its links may agree on the wrong order. A *reliable link* is one
+      to the anchored component(s) across an edge the unwrapping trusts (``kr_pad`` / ``kd_pad`` !=
+      100: no shading step either, which is what separates the neck from the jaw). Such a piece is
+      refused unless it has at least as many reliable links as edges to ways out, and at least
+      ``dark_links`` (beside darkness) or ``edge_links`` (beside unreliable pixels); in a hole that
+      touches anchored components of two surfaces (with ``offsets``: the face and a neck behind the
+      chin's shadow), where a piece may span both through the dim crease under the jaw, at least
+      ``between_links``. A mixed pixel or a thin strip along the silhouette has few reliable links, a
+      piece of the surface is joined to the component along more of its border than it meets the way
+      out. Unreliable pixels of an *island* are no way out: a 4-connected blob of at most 400 usable,
+      unreliable pixels outside every component whose every neighbour is a pixel of the hole or of
+      the anchored component (a crease, the line of the lips: no way to another surface through it).
     * Kept: a piece whose links to the component and to kept pieces, at least ``min_links`` of them,
       all give one offset; refused when they give two.
     * Checked: every link between kept pieces and the component must agree; the kept pieces around
       a refused piece without residue must imply one offset for it; a kept piece linked to a refused
       one (a doubtful place) must have had its offset from two sources (the component, kept pieces),
-      not from one neighbour alone. Where not, the kept pieces involved are refused and the rest is
-      decided again.
+      or from at least ``strong_links`` links to the component, not from one neighbour alone. Where
+      not, the kept pieces involved are refused and the rest is decided again.
 
     So the filled pixels agree with every small-step edge among them and to the component. Measured
-    on the simulated faces (43 poses and frames of the tracker's subject, 30 under a projector gamma):
-    no wrong fringe order, 1-5 % more of the lit pixels than the all-or-nothing filling; the islands
-    of unreliable pixels another 0-2.7 % (the lips at 950 mm, the far eye at a yaw). What this
-    cannot see: a piece on another surface whose every link to the component and to its kept
-    neighbours crosses a jump of a whole fringe (its links then agree on the wrong order).
+    on the simulated faces (43 poses and frames of the tracker's subject, 30 under a projector gamma,
+    78 more random poses): no wrong fringe order that the unwrapping did not already have, 1-5 % more
+    of the lit pixels than the all-or-nothing filling; the islands of unreliable pixels another
+    0-2.7 % (the lips at 950 mm, the far eye at a yaw); weighing the reliable links of the pieces
+    beside ways out instead of refusing them all another 0.1-4 % (the cheek between the nose's shadow
+    and the silhouette at a yaw of -30 deg: 93.9 -> 97.8 %, the jaw line, the far silhouette). What
+    failed: counting every link (not only reliable ones) and no edges to ways out, with 2 links beside
+    unreliable pixels (single mixed pixels at the jaw line one fringe off) or 8 beside darkness (a strip
+    along the top of the head); ``between_links`` 8 or 12 (a 64-pixel piece with 12 reliable links,
+    across the crease under the jaw). ``edge_links`` 2, ``dark_links`` 8 and ``between_links`` 16 still
+    gave none. What this cannot see: a piece on another surface whose every link to the component and
+    to its kept neighbours crosses a jump of a whole fringe (its links then agree on the wrong order),
+    across edges that the unwrapping trusts, more of them than it has edges to ways out.
 
     Works in place on the decoder's padded scratch arrays: kept pixels get the component's label in
     ``comp_pad`` and their order in its frame in ``ord_pad``; nothing else changes. Returns the
@@ -1034,6 +1092,9 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     if max_hole < 1 or max_open < 0 or min_links < 1:
         raise DecodeError(f"max_hole, max_open, min_links: expected >= 1, >= 0, >= 1, got {max_hole}, {max_open}, "
                           f"{min_links}")
+    if min(edge_links, dark_links, between_links, strong_links) < 1:
+        raise DecodeError(f"edge_links, dark_links, between_links, strong_links: expected >= 1 each, got {edge_links}, "
+                          f"{dark_links}, {between_links}, {strong_links}")
     shape = np.shape(phi_pad)
     for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
                       ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
@@ -1065,4 +1126,5 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
         row_hi = np.full(hp, wp - 1, np.int64)
     return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad,
                            ord_pad, kind, float(max_jump), int(ordering), int(max_hole), int(min_links), hole, stack,
-                           members, row_lo, row_hi, 400, frame, offsets is not None))
+                           members, row_lo, row_hi, 400, frame, offsets is not None, int(edge_links),
+                           int(dark_links), int(between_links), int(strong_links)))

@@ -72,21 +72,21 @@ def test_anchor_settings_are_checked():
 
 TIMES = [0.0, 1 / 120, 2 / 120]
 
-#: Head poses of the coverage check, and a floor for the coverage of the lit pixels: measured 0.942-0.959
-#: with the neck anchored through the chin's shadow and the eyes and lips filled in piece by piece
-#: (0.931-0.948 with the all-or-nothing hole filling, 0.72-0.92 with the marker's component alone,
-#: Decoder(anchor=None)); each floor is about half a percent under that pose's figure. The issue's 95 % is
-#: not reached at every pose yet: the rest is the grazing sides of the head and the bands along the jaw
-#: line and the nostrils.
+#: Head poses of the coverage check, and a floor for the coverage of the lit pixels: measured 0.960-0.976
+#: with the neck anchored through the chin's shadow and the eyes, lips and the bands along the silhouettes
+#: and the jaw line filled in piece by piece (0.954-0.963 when every piece beside a silhouette or an
+#: unreliable pixel was refused, 0.931-0.948 with the all-or-nothing hole filling, 0.72-0.92 with the
+#: marker's component alone, Decoder(anchor=None)); each floor is about half a percent under that pose's
+#: figure. The rest is the grazing sides of the head (fringes too faint) and the pixels beside phase cuts.
 POSES = {
-    "frontal": ({}, 0.95),
-    "yaw +10 roll +8": ({"yaw_deg": 10, "roll_deg": 8}, 0.94),
-    "at 950 mm": ({"distance_mm": 950}, 0.95),
-    "yaw -20 pitch -8": ({"yaw_deg": -20, "pitch_deg": -8}, 0.95),
-    "yaw 10 pitch -8": ({"yaw_deg": 10, "pitch_deg": -8}, 0.94),
-    "yaw 20 pitch -10": ({"yaw_deg": 20, "pitch_deg": -10}, 0.935),
-    "at 750 mm": ({"distance_mm": 750}, 0.95),
-    "yaw 15 pitch -5 roll 10": ({"yaw_deg": 15, "pitch_deg": -5, "roll_deg": 10}, 0.935),
+    "frontal": ({}, 0.96),
+    "yaw +10 roll +8": ({"yaw_deg": 10, "roll_deg": 8}, 0.955),
+    "at 950 mm": ({"distance_mm": 950}, 0.955),
+    "yaw -20 pitch -8": ({"yaw_deg": -20, "pitch_deg": -8}, 0.97),
+    "yaw 10 pitch -8": ({"yaw_deg": 10, "pitch_deg": -8}, 0.96),
+    "yaw 20 pitch -10": ({"yaw_deg": 20, "pitch_deg": -10}, 0.955),
+    "at 750 mm": ({"distance_mm": 750}, 0.96),
+    "yaw 15 pitch -5 roll 10": ({"yaw_deg": 15, "pitch_deg": -5, "roll_deg": 10}, 0.96),
 }
 
 
@@ -264,6 +264,9 @@ def test_fill_holes_checks_its_arrays():
     with pytest.raises(DecodeError, match="min_links"):
         fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
                    ws.near_pad, reg.lab_pad, reg.ord_pad, np.ones(reg.n_components + 1, bool), 1, min_links=0)
+    with pytest.raises(DecodeError, match="between_links"):
+        fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+                   ws.near_pad, reg.lab_pad, reg.ord_pad, np.ones(reg.n_components + 1, bool), 1, between_links=0)
 
 
 def _crease_scene(reach_background):
@@ -345,3 +348,39 @@ def test_a_hole_between_two_anchored_components_is_filled_in_one_frame_with_thei
     with pytest.raises(DecodeError, match="offsets"):
         fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
                    ws.near_pad, reg.lab_pad.copy(), reg.ord_pad.copy(), anchored, 1, offsets=offsets[1:])
+
+
+@pytest.mark.parametrize("opening, filled_expected", [(31, True), (20, False)])
+def test_a_piece_beside_the_silhouette_is_filled_when_joined_along_more_than_it_meets_nothing(opening,
+                                                                                             filled_expected):
+    """The band the unwrapping leaves along a silhouette (here: a 31 x 10 patch of the surface taken out
+    of the component, touching the background along 31 rows, walled off by a line of unusable pixels but
+    for an opening). Joined to the component by reliable edges (no jump, ordering or shading step) along
+    all 31 rows, more than its 31 edges to nothing and at least ``dark_links`` (16), it is filled with its
+    true orders; through a 20-pixel opening (more links than ``dark_links``, fewer than its edges to
+    nothing) it might be another surface that reaches round the silhouette, and is left out."""
+    x = np.arange(W, dtype=np.float64)[None, :].repeat(H, 0)
+    y = np.arange(H, dtype=np.float64)[:, None].repeat(W, 1)
+    phase = 0.26 * x + 0.002 * (y - 60) ** 2 + 1.0
+    background = x >= 200
+    patch = (y >= 40) & (y <= 70) & (x >= 190) & ~background
+    wall = ((y >= 39) & (y <= 71) & (x == 189)) | (((y == 39) | (y == 71)) & (x >= 189) & ~background)
+    wall &= ~((x == 189) & (y >= 40) & (y < 40 + opening))
+    average = np.where(background, 0.0, 60.0).astype(np.float32)
+    rng = np.random.default_rng(11)
+    wrapped = np.angle(np.exp(1j * (phase + rng.normal(0, 0.03, phase.shape)))).astype(np.float32)
+    ws, reg = _unwrapped(wrapped, ~background & ~wall, average)
+    target = int(reg.lab_pad[10 + 1, 10 + 1])
+    labels = reg.lab_pad[1:-1, 1:-1]
+    k = np.rint((phase - wrapped - 2 * np.pi * reg.ord_pad[1:-1, 1:-1]) / (2 * np.pi))
+    k_target = int(np.median(k[labels == target]))
+    labels[patch] = 0  # (a view: the pixels the unwrapping left out along the silhouette)
+    assert target > 0 and (labels[~patch & ~background & ~wall] == target).mean() > 0.97
+    n, comp, order = _fill(ws, reg, average, target)
+    filled = (comp == target) & (labels == 0)
+    if filled_expected:
+        assert filled[patch].mean() > 0.99
+    else:
+        assert not (filled & patch).any()
+    err = wrapped + 2 * np.pi * (order + k_target) - phase
+    assert np.abs(err[comp == target]).max() < np.pi

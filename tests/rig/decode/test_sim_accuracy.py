@@ -105,6 +105,10 @@ def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, 
     neck = np.zeros(seen.shape, bool)
     neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
     face_lit = truth.lit & ~neck
-    # the neck, with its own crosses where the chin casts no shadow on it: 0.89 (yaw +20) to 0.98 measured
-    assert (m & truth.lit & neck).sum() >= 0.85 * (truth.lit & neck).sum(), "the neck is left out"
-    assert (m & face_lit).sum() >= 0.92 * face_lit.sum()  # measured 0.929 (yaw -30) to 0.962 (frontal)
+    # the neck, with its own crosses where the chin casts no shadow on it: 0.930 (yaw +20) to 0.984 measured
+    assert (m & truth.lit & neck).sum() >= 0.90 * (truth.lit & neck).sum(), "the neck is left out"
+    assert (m & face_lit).sum() >= 0.95 * face_lit.sum()  # measured 0.951 (700 mm) to 0.987 (yaw +30)
+    # the figure: the points cover 95 % of the pixels that both devices see, measured 0.952 (yaw
+    # +20, 700 mm) to 0.986 (yaw +30); 0.936 (yaw +20) to 0.972 when every piece of a hole beside a
+    # silhouette or an unreliable pixel was refused (fill_holes)
+    assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
