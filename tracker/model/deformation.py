@@ -33,6 +33,7 @@ paper's 17 smile parameters with brows, eyelids, the nose and the jaw's forward 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numba
@@ -138,11 +139,18 @@ DEFAULT_PARAMETERS: tuple[ParameterSpec, ...] = (
 
 
 def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
-    """(3, 3) rotation by ``angle`` radians about the unit ``axis`` (Rodrigues)."""
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    k = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * (k @ k)
+    """(3, 3) rotation by ``angle`` radians about the ``axis`` (normalized here; Rodrigues,
+    ``R = cos I + sin [a]x + (1 - cos) a a^T``)."""
+    x, y, z = (float(v) for v in np.asarray(axis, dtype=np.float64).reshape(3))
+    n = math.sqrt(x * x + y * y + z * z)
+    x, y, z = x / n, y / n, z / n
+    c, s = math.cos(angle), math.sin(angle)
+    t = 1.0 - c
+    # scalar arithmetic: the global stage builds these ~40 times a frame, where NumPy's overhead on 3x3
+    # arrays cost ~1.5 ms
+    return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
+                     [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
+                     [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])
 
 
 def face_frame(points: dict[int, np.ndarray]) -> np.ndarray:

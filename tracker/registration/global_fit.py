@@ -27,8 +27,10 @@ import numpy as np
 import scipy.sparse as sp
 
 from tracker.model.deformation import FaceModel
+from tracker.registration.ffd import _texture_forces
 from tracker.registration.rigid import huber_weights, rotation_from_vector
 from tracker.registration.surface import ScanSurface, closest_points
+from tracker.registration.texture import TextureTerm
 
 __all__ = ["GlobalResult", "fit_global"]
 
@@ -63,7 +65,8 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
                site_weights: np.ndarray | None = None, site_normals: np.ndarray | None = None,
                max_iter: int = 15, step: float = 1.0, max_distance: float = 8.0, huber_mm: float = 1.0,
                tol: float = 1e-3, rigid: bool = True, levenberg: float = 1e-3, exact: bool = False,
-               site_correction: bool = False) -> GlobalResult:
+               site_correction: bool = False, texture: TextureTerm | None = None, texture_level: int = 0,
+               texture_max_view_deg: float = 90.0, texture_every: int = 1) -> GlobalResult:
     """Track the global parameters (and rigid pose) of the face model onto a scan.
 
     Parameters
@@ -90,6 +93,20 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     exact : bool, closest points by the k-d tree (see :func:`closest_points`)
     site_correction : bool, the sites are the first K fine vertices: add the model's fine-level
         correction there (:meth:`FaceModel.site_correction`)
+    texture : TextureTerm, optional
+        The photometric term on the sites (``texture.index`` must be ``0..K-1``, ``carried`` (L, K)): each
+        site's linearised brightness-constancy residual against its first-frame texture, on pyramid level
+        ``texture_level``, adds a row ``g_i^T R J_i`` (``g_i`` the tangential texture gradient, per mm)
+        to the generalized force, the texture samples together weighing ``texture.weight`` times the
+        geometric ones (as in :func:`tracker.registration.local_registration`). It sees what the
+        distance to the scan can't: the skin's motion along the surface (the mouth corners' in a smile),
+        and it holds the parameters to the first frame's texture, so they can't drift.
+    texture_level : int, pyramid level of the texture term (0: the most blurred)
+    texture_max_view_deg : float, degrees, texture samples seen more obliquely are left out
+    texture_every : int, the texture term is sampled and linearised (residuals, rows, their normal
+        matrix) on the first Euler step and every ``texture_every`` steps after; in between, each site's
+        residual is carried by its linearisation, ``r + g . (x - x_sampled)``, and the rows are kept
+        (Gauss-Newton on a fixed linearisation, as Lucas-Kanade's)
 
     Returns
     -------
@@ -104,6 +121,13 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     k_sites = site_matrix.shape[0]
     prior = np.ones(k_sites) if site_weights is None else np.asarray(site_weights, dtype=np.float64)
     n_rigid = 6 if rigid else 0
+    if texture is not None:
+        tidx = np.asarray(texture.index)
+        if tidx.shape != (k_sites,) or not np.array_equal(tidx, np.arange(k_sites)):
+            raise ValueError(f"texture: expected the sites 0..{k_sites - 1} as its index, got {tidx.shape} indices")
+        lev = min(int(texture_level), texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
+        t_carried = np.ascontiguousarray(texture.carried[lev], dtype=np.float64)
+        t_min_cos = float(np.cos(np.deg2rad(texture_max_view_deg)))
     converged = False
     rms, inlier_fraction = np.inf, 0.0
     n_iter = 0
@@ -137,6 +161,26 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
         damping[n_rigid:] = kappa
         # Generalized force (sum J^T f) plus the internal elastic force.
         force = aw.T @ res
+        if texture is not None:
+            if (n_iter - 1) % texture_every == 0:
+                # sample and linearise: the residuals, their rows g_i^T dx_i/d(pose, q) and the normal matrix
+                g_all, minus_r_all, gamma_all, _ = _texture_forces(texture, surface, x, lev, t_carried,
+                                                                   min_cos=t_min_cos,
+                                                                   reliability=texture.reliability)
+                t_rows = np.flatnonzero(gamma_all > 0)
+                g_t, x_t, minus_r0 = g_all[t_rows], x[t_rows], minus_r_all[t_rows]
+                cols_t = [np.einsum("ki,kip->kp", g_t @ r, js[t_rows])]
+                if rigid:
+                    cols_t = [np.cross(x_t - centroid, g_t), g_t] + cols_t
+                a_t = np.concatenate(cols_t, axis=1)
+                at_w = a_t * gamma_all[t_rows][:, None]
+                h_t = at_w.T @ a_t
+            if len(t_rows):
+                # the residuals carried by their linearisation to where the sites are now
+                minus_r = minus_r0 - np.einsum("ki,ki->k", g_t, x[t_rows] - x_t)
+                scale = texture.weight * float(w.sum()) / len(t_rows)
+                h = h + scale * h_t
+                force = force + scale * (at_w.T @ minus_r)
         force[n_rigid:] -= kappa * q
         m = h + np.diag(damping + levenberg * np.diag(h).mean() * 1e-2 + 1e-9)
         q_dot = np.linalg.solve(m, force)

@@ -14,6 +14,14 @@ subdivided (with the fine-level lip weights), initializes the fine mesh; the loc
 starts from the model (parameters and pose) of the last good frame, not from
 the previous local deformation, so local errors don't accumulate.
 
+What pins a vertex's meaning to the first frame is the texture: with a
+texture, both the global stage (on the coarse sites) and the local one
+compare each vertex's first-frame texture with the frame's. In the global
+stage it fixes the parameters' motion along the surface, which the distance
+to the scan can't see (the mouth corners' slide in a smile), so the model
+that every frame starts from holds to the first frame instead of carrying
+the last frame's error on.
+
 A frame whose residual is far above its neighbours' (or with too few
 inliers) is re-run from the rigid stage with a wider search from the neutral
 parameters; if that doesn't bring it back it is flagged ``failed``, its
@@ -40,7 +48,7 @@ from tracker.registration.ffd import local_registration, texture_residual
 from tracker.registration.global_fit import fit_global
 from tracker.registration.rigid import rigid_icp, umeyama
 from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
-from tracker.registration.texture import TextureTerm, sample_texture, texture_pyramid, vertex_pixels
+from tracker.registration.texture import EdgeStretch, TextureTerm, sample_texture, texture_pyramid, vertex_pixels
 
 __all__ = ["TrackerConfig", "FrameResult", "Tracker", "LandmarkError", "track_sequence", "TrackingResult"]
 
@@ -107,6 +115,23 @@ class TrackerConfig(BaseModel):
                                                           "and it would pull the skin the wrong way. None: off")
     texture_constancy_memory: float = Field(0.7, ge=0.0, lt=1.0, description="share of the last mean the next "
                                             "frame's keeps (an exponential mean of the squared residuals)")
+    texture_stretch_scale: PositiveFloat | None = Field(0.3, description="in the local stage a vertex's texture "
+                                                        "samples also weigh 1 / (1 + (s / scale)^2), s the RMS "
+                                                        "stretch of its edges (tanh of the log of their length "
+                                                        "ratio: EdgeStretch) against the rest shape where "
+                                                        "the local stage starts (the model's prediction plus the "
+                                                        "carried correction): the carried texture is the first "
+                                                        "frame's blurred over 1-4 px, which no longer matches "
+                                                        "where the skin stretches across the blur (the mouth "
+                                                        "corners as the jaw opens: s ~ 0.6; a smile or raised "
+                                                        "brows: s < 0.2). None: off")
+    global_texture_weight: float = Field(0.5, ge=0.0, description="photometric term of the global stage (on "
+                                         "the coarse sites, against their first-frame texture) against its "
+                                         "geometric one (0: off)")
+    global_texture_level: int = Field(0, ge=0, description="texture pyramid level of the global stage's term")
+    global_texture_every: PositiveInt = Field(2, description="the global stage samples its texture term on the "
+                                              "first step and every this many steps after (in between: "
+                                              "its linearisation)")
     texture_robust: PositiveFloat = Field(0.1, description="residual scale of the photometric term's Cauchy weights")
     lip_separation_mm: PositiveFloat | None = Field(1.0, description="half width of the step across the mouth "
                                                     "line in the fine-level weights of the jaw and lip parameters "
@@ -238,6 +263,7 @@ class Tracker:
         self._state: _State | None = None
         self._frame = 0
         self._carried: np.ndarray | None = None
+        self._stretch: EdgeStretch | None = None  # the fine mesh's, against the subject's rest shape
         # texture vertices per local level: the fine mesh's vertices are ordered coarse nodes, then the
         # first subdivision's new ones, then the second's, so a prefix is a uniform subset
         n_levels = len(self.config.local_spacings_mm)
@@ -278,6 +304,13 @@ class Tracker:
         if constancy is None or scale is None:
             return None
         return 1.0 / (1.0 + constancy / scale ** 2)
+
+    def _stretch_reliability(self, fine_model: np.ndarray) -> np.ndarray | None:
+        """(Nf,) factor on each vertex's texture samples from the stretch of its edges (None: off)."""
+        scale = self.config.texture_stretch_scale
+        if scale is None or self._stretch is None:
+            return None
+        return 1.0 / (1.0 + (self._stretch.rms_stretch(fine_model) / scale) ** 2)
 
     def _texture_constancy(self, term: TextureTerm, surface: ScanSurface, fine_cam: np.ndarray,
                            constancy: np.ndarray | None) -> np.ndarray:
@@ -395,6 +428,7 @@ class Tracker:
         q0 = np.zeros(self.model.n_parameters)
         rms, inl = self._residual(surface, local.vertices)
         self._carried = self._carry_texture(surface, local.vertices, self._pyramid(xyz, texture))
+        self._stretch = EdgeStretch.from_mesh(self.model.fine_rest, self.template.fine_faces)
         self._state = _State(q=q0, rotation=rot, translation=tr, fine=local.vertices.copy())
         self._state.history = deque([rms], maxlen=cfg.failure_window)
         self._state.inliers = deque([inl], maxlen=cfg.failure_window)
@@ -428,10 +462,19 @@ class Tracker:
             converged["rigid"] = icp.converged
         t1 = time.perf_counter()
         if "global" in stages:
+            g_term = None
+            if (cfg.global_texture_weight > 0 and pyramid is not None and self._carried is not None
+                    and surface.grid is not None):
+                rel = self._texture_reliability(constancy)
+                g_term = TextureTerm(pyramid=pyramid, index=np.arange(nc), carried=self._carried[:, :nc],
+                                     weight=cfg.global_texture_weight, robust=cfg.texture_robust,
+                                     reliability=None if rel is None else rel[:nc])
             glob = fit_global(model, surface, q, rotation, translation, self._site_matrix, model.detail[:nc],
                               max_iter=cfg.global_iterations * (2 if wide else 1),
                               max_distance=cfg.global_max_distance_mm * (2.0 if wide else 1.0), tol=cfg.global_tol,
-                              rigid=cfg.global_rigid, site_correction=True)
+                              rigid=cfg.global_rigid, site_correction=True, texture=g_term,
+                              texture_level=cfg.global_texture_level, texture_max_view_deg=cfg.texture_max_view_deg,
+                              texture_every=cfg.global_texture_every)
             q, rotation, translation = glob.parameters, glob.rotation, glob.translation
             converged["global"] = glob.converged
         t2 = time.perf_counter()
@@ -450,9 +493,13 @@ class Tracker:
         new_constancy = constancy
         if "local" in stages:
             if term is not None:
+                reliability = self._texture_reliability(constancy)
+                stretch = self._stretch_reliability(fine_model)
+                if stretch is not None:
+                    reliability = stretch if reliability is None else reliability * stretch
                 term = TextureTerm(pyramid=pyramid, index=np.arange(len(fine_cam)), carried=self._carried,
                                    weight=cfg.texture_weight, robust=cfg.texture_robust,
-                                   counts=self._texture_counts, reliability=self._texture_reliability(constancy))
+                                   counts=self._texture_counts, reliability=reliability)
             local = local_registration(surface, fine_cam, np.arange(self._n_level1), cfg.local_spacings_mm,
                                        cfg.local_iterations, cfg.local_alpha, cfg.local_band_mm, texture=term,
                                        texture_max_view_deg=cfg.texture_max_view_deg)

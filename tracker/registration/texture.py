@@ -19,7 +19,10 @@ low-pass follows (the mouth corners as the jaw opens: the lips part and
 the corner creases). There the texture prefers a wrong position to the
 true one, so the tracker weighs each vertex's samples by how well its
 texture kept matching in the frames before (``reliability``, from
-:func:`tracker.registration.ffd.texture_residual` after each frame).
+:func:`tracker.registration.ffd.texture_residual` after each frame), and by
+how little the skin around it is stretched (:class:`EdgeStretch`): the
+carried texture is the first frame's blurred over 1-4 px, which no longer
+matches where the skin stretches across the blur.
 
 Vertex -> pixel: the fitted pinhole of the organized scan, corrected by the
 offset between the pinhole and the true pixel of the nearest kept scan
@@ -36,10 +39,11 @@ import cv2
 import numba
 import numpy as np
 
+from tracker.model.mesh import unique_edges
 from tracker.registration.surface import ScanSurface, projective_nearest
 
-__all__ = ["TexturePyramid", "TextureSamples", "TextureTerm", "VertexPixels", "texture_pyramid", "sample_texture",
-           "vertex_pixels"]
+__all__ = ["EdgeStretch", "TexturePyramid", "TextureSamples", "TextureTerm", "VertexPixels", "texture_pyramid",
+           "sample_texture", "vertex_pixels"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -105,6 +109,79 @@ class TextureTerm:
     robust: float = 0.1
     counts: tuple | None = None
     reliability: np.ndarray | None = None
+
+
+@numba.njit(cache=True, nogil=True)
+def _stretch_kernel(v, edges, rest_length, degree, out):
+    """Per vertex, the RMS over its edges of tanh(log(length / rest length)), into ``out``."""
+    out[:] = 0.0
+    for k in range(edges.shape[0]):
+        a, b = edges[k, 0], edges[k, 1]
+        dx = v[b, 0] - v[a, 0]
+        dy = v[b, 1] - v[a, 1]
+        dz = v[b, 2] - v[a, 2]
+        ratio2 = (dx * dx + dy * dy + dz * dz) / (rest_length[k] * rest_length[k])
+        # tanh(log r) = (r^2 - 1) / (r^2 + 1): log r for small stretches, bounded by 1, and no log to take
+        ts = (ratio2 - 1.0) / (ratio2 + 1.0)
+        out[a] += ts * ts
+        out[b] += ts * ts
+    for i in range(out.shape[0]):
+        if degree[i] > 0:
+            out[i] = np.sqrt(out[i] / degree[i])
+
+
+@dataclass(frozen=True, eq=False)
+class EdgeStretch:
+    """How much a mesh is stretched against its rest shape, per vertex (:meth:`rms_stretch`).
+
+    Build it once with :meth:`from_mesh`; each evaluation is then one pass over the edges (~0.5 ms
+    at 16K vertices).
+
+    Attributes
+    ----------
+    edges : (E, 2) int64, the mesh's unique edges
+    rest_length : (E,) float64, mm, their rest lengths (> 0)
+    degree : (N,) int64, how many edges each vertex has
+    """
+
+    edges: np.ndarray
+    rest_length: np.ndarray
+    degree: np.ndarray
+
+    @classmethod
+    def from_mesh(cls, rest_vertices: np.ndarray, faces: np.ndarray) -> "EdgeStretch":
+        """The gauge of a triangle mesh: ``rest_vertices`` (N, 3) mm, ``faces`` (F, 3) int."""
+        rest = np.asarray(rest_vertices, dtype=np.float64)
+        f = np.asarray(faces)
+        if rest.ndim != 2 or rest.shape[1] != 3 or not np.all(np.isfinite(rest)):
+            raise ValueError(f"rest_vertices: expected finite (N, 3) mm, got shape {rest.shape}")
+        if f.ndim != 2 or f.shape[1] != 3 or (f.size and (f.min() < 0 or f.max() >= len(rest))):
+            raise ValueError(f"faces: expected (F, 3) indices into the {len(rest)} vertices, got shape {f.shape}")
+        edges, _ = unique_edges(f)
+        length = np.linalg.norm(rest[edges[:, 1]] - rest[edges[:, 0]], axis=1)
+        if np.any(length <= 0):
+            raise ValueError(f"rest_vertices: expected no zero-length edges, got {int(np.sum(length <= 0))}")
+        degree = np.bincount(edges.ravel(), minlength=len(rest)).astype(np.int64)
+        for arr in (edges, length, degree):
+            arr.setflags(write=False)
+        return cls(edges=np.ascontiguousarray(edges), rest_length=length, degree=degree)
+
+    def rms_stretch(self, vertices: np.ndarray) -> np.ndarray:
+        """(N,) float64 in [0, 1]: per vertex, the RMS over its edges of ``tanh(log r)`` = ``(r^2 - 1) /
+        (r^2 + 1)``, ``r`` an edge's length over its rest length (0: only rigid motion; ~ ``|log r|`` for
+        small stretches; 0.6 where every edge doubled or halved; a vertex on no edge: 0).
+
+        Parameters
+        ----------
+        vertices : (N, 3) float, mm, the deformed mesh (any rigid pose)
+        """
+        v = np.ascontiguousarray(vertices, dtype=np.float64)
+        n_v = len(self.degree)
+        if v.shape != (n_v, 3):
+            raise ValueError(f"vertices: expected ({n_v}, 3), got shape {v.shape}")
+        out = np.empty(n_v)
+        _stretch_kernel(v, self.edges, self.rest_length, self.degree, out)
+        return out
 
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from tracker.evaluate import closest_points_on_mesh, marker_errors
-from tracker.registration import LandmarkError, ScanError, Tracker
-from tracker.synthetic import default_camera_matrix, make_sequence
+from tracker.registration import LandmarkError, ScanError, Tracker, TrackerConfig
+from tracker.synthetic import default_camera_matrix, landmarks_on_scan, make_sequence
 
 #: The issue's accuracy bar: marker RMS over each synthetic sequence.
 MARKER_RMS_MM = 0.5
@@ -56,6 +56,39 @@ def test_the_texture_term_recovers_what_geometry_alone_cannot():
     corners = [seq.marker_names.index(n) for n in ("mouth_corner_left", "mouth_corner_right")]
     assert with_texture.rms <= MARKER_RMS_MM
     assert np.all(with_texture.rms_per_marker[corners] < 0.5 * geometry_only.rms_per_marker[corners])
+
+
+def test_the_global_stage_s_texture_term_sees_the_mouth_corners_slide():
+    # in a smile the corners slide along the surface (up, out and back): the distance to the scan barely
+    # sees it, the first frame's texture at the coarse sites does (measured: corners 2.2 and 2.1 mm RMS with
+    # the term, 4.6 and 4.7 mm without)
+    seq = make_sequence("smile", 12, rng=12, period_frames=24)
+    corners = [seq.marker_names.index(n) for n in ("mouth_corner_left", "mouth_corner_right")]
+    rms = {}
+    for weight in (0.5, 0.0):
+        tracker = Tracker(config=TrackerConfig(global_texture_weight=weight))
+        scan = seq.scan(0)
+        frames = [tracker.initialize(scan.xyz, seq.landmarks(0), scan.texture)]
+        for t in range(1, seq.n_frames):
+            scan = seq.scan(t)
+            frames.append(tracker.track(scan.xyz, scan.texture, stages=("rigid", "global")))
+        assert not any(f.failed for f in frames)
+        rms[weight] = _errors(tracker, frames, seq).rms_per_marker[corners]
+    assert np.all(rms[0.5] < 0.6 * rms[0.0]), rms
+
+
+@pytest.mark.slow
+def test_a_fast_jaw_open_from_the_fringe_decode_within_half_a_millimetre():
+    # the full simulated rig (fringe images rendered and decoded), the jaw opening in 12 frames; the landmarks
+    # a detector would give (those with a scan point). Measured 0.416 mm (mouth_corner_left 1.07 mm RMS);
+    # before the global stage's texture term and the stretch weights: 0.543 mm (mouth_corner_left 1.35 mm)
+    seq = make_sequence("jaw_open", 12, rng=12, period_frames=24)
+    scans = [seq.fringe_scan(t) for t in range(seq.n_frames)]
+    tracker = Tracker()
+    frames = [tracker.initialize(scans[0].xyz, landmarks_on_scan(seq.landmarks(0), scans[0].xyz), scans[0].texture)]
+    frames += [tracker.track(s.xyz, s.texture) for s in scans[1:]]
+    assert not any(f.failed for f in frames)
+    assert _errors(tracker, frames, seq).rms <= MARKER_RMS_MM
 
 
 def test_the_local_stage_never_makes_the_markers_worse_than_the_global_stage():
@@ -147,15 +180,6 @@ def test_a_large_hole_is_tracked_or_flagged_never_silently_wrong():
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="measured (like for like, frames 16-59 vs 256-299): mouth_corner_left "
-                   "+0.21 mm (its mean 1.90 -> 2.11 mm), mouth_corner_right +0.02, lower_lip +0.03, all others "
-                   "within +-0.02 mm (before the texture's constancy weights: +0.56, 2.66 -> 3.23 mm; before the "
-                   "jaw's forward glide was a parameter: +0.50, 1.97 -> 2.47 mm). Not accumulated state (the rest "
-                   "shape and the fine-level lip weights are fixed after the first frame, the carried local "
-                   "correction decays by 0.9 a frame, the constancy mean by 0.7). The corner's fit (its mean error "
-                   "~2 mm here) is path- and noise-dependent: at the jaw's peaks the texture's constancy fails (the "
-                   "lips part, the corner creases) and the 4 mm FFD can't follow the ~2 mm wide step of the skin's "
-                   "motion")
 def test_no_marker_error_growth_over_300_frames():
     # Like for like: the expression repeats every 60 frames and the head path (+-10 degrees, +-20 mm) every
     # 120, so frames t and t + 240 show the same face in the same pose; only drift can make a marker's error
@@ -169,6 +193,8 @@ def test_no_marker_error_growth_over_300_frames():
     first = np.nanmean(err.error[16:60], axis=0)
     last = np.nanmean(err.error[256:300], axis=0)
     growth = dict(zip(err.names, np.round(last - first, 3).tolist()))
+    # measured: every marker within -0.037 (mouth_corner_left, its mean 1.36 -> 1.32 mm) .. +0.013 mm (before the
+    # global stage's texture term: mouth_corner_left +0.21 mm, its mean 1.90 -> 2.11 mm)
     assert np.all(last - first < 0.1), growth
 
 
