@@ -26,6 +26,10 @@ fringe order ``n`` per pixel, in three stages of one or two passes each:
      phase, but the two surfaces are shaded differently (the jaw line over the
      neck, a bust's silhouette against the wall). This test also cuts at albedo
      edges and folds (irises, nostrils, the mouth), which costs coverage there.
+     (``texture_valleys``) A pixel darker than both its neighbours above and
+     below by together more than the texture step cuts its vertical edges: a
+     slanted jaw line can show as a one-pixel dark line (grazing, mixed
+     pixels) whose two steps each pass the step test.
 
    The two pixels of an unreliable edge are *cut* pixels: phase cuts (jump,
    ordering) sit on a discontinuity, texture cuts on a shading step.
@@ -102,6 +106,12 @@ class UnwrapSettings(NamedTuple):
         (at a silhouette they see both surfaces); -1 keeps them all
     erode_open_borders : bool; leave out the pixels of a component next to a usable pixel that is
         not in it (where a region stops without a visible reason)
+    texture_valleys : bool; (with the texture test) a pixel darker than both its neighbours above and
+        below by together more than the texture step cuts its two vertical edges: a one-pixel dark
+        line along the rows (a grazing or mixed pixel on an occluding contour such as a slanted jaw
+        line) splits the shading step of the silhouette into two smaller steps that each pass the
+        step test. Only along the columns, where the ordering test can't see a discontinuity:
+        across the rows it does, and thin albedo lines there (lid, nostril folds) stay connected
     """
 
     max_jump: float = 2.0
@@ -116,6 +126,7 @@ class UnwrapSettings(NamedTuple):
     min_component: int = 200
     cut_drop_radius: int = 2
     erode_open_borders: bool = True
+    texture_valleys: bool = True
 
 
 class UnwrapResult(NamedTuple):
@@ -154,6 +165,18 @@ def _wr(d):
     return d - TWO_PI if d > PI else (d + TWO_PI if d < -PI else d)
 
 
+@numba.njit(inline="always", fastmath=True, cache=True)
+def _valley(a_before, a, a_after, texture_step, texture_min):
+    """1.0 when ``a`` lies below both its neighbours on a line, ``a_before`` and ``a_after`` (DN), by
+    together more than the texture step (``texture_step * max(a_before, a_after)``, at least
+    ``texture_min``), else 0.0: a one-pixel dark line, the two steps of a shading edge split
+    between its two sides."""
+    d1 = a_before - a
+    d2 = a_after - a
+    deep = d1 + d2 - max(texture_step * max(a_before, a_after), texture_min)
+    return np.float32(1.0) if min(min(d1, d2), deep) > np.float32(0.0) else np.float32(0.0)  # branch-free
+
+
 @numba.njit(cache=True, nogil=True)
 def _row_spans(valid_pad, lo, hi):
     """First and last usable column of each row (lo > hi for an empty row)."""
@@ -173,7 +196,7 @@ def _row_spans(valid_pad, lo, hi):
 
 
 @numba.njit(fastmath=True, cache=True, nogil=True)
-def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, ordering, ordering_c,
+def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, use_mod, ordering, ordering_c,
                   ordering_min, scale, max_jump, texture_step, texture_min, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi):
     """qbin (reliability bucket, 255: not unwrapped), kr / kd (order step to the right / below,
     _UNREL: unreliable) and cut flags, in one pass of branch-free row loops over the span of
@@ -211,6 +234,8 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, or
     tx_v = np.ones(wp, np.float32)
     us_prev = np.zeros(wp, np.float32)
     us_cur = np.zeros(wp, np.float32)
+    vv_prev = np.zeros(wp, np.float32)
+    vv_cur = np.zeros(wp, np.float32)
     bh_prev = np.zeros(wp, np.uint8)
     bh_cur = np.zeros(wp, np.uint8)
     bv_prev = np.zeros(wp, np.uint8)
@@ -322,8 +347,19 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, or
         if use_texture >= 1:
             ar = avg_pad[i]
             au = avg_pad[i - 1]
-            for j in range(ja, jb + u1):
-                tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
+            if valleys:  # and a pixel of a thin dark line along the rows (a valley) cuts both its vertical edges
+                ad = avg_pad[i + 1]
+                for j in range(ja, jb + u1):
+                    a = ar[j]
+                    a_u = au[j]
+                    a_d = ad[j]
+                    step = one if abs(a - a_u) <= max(tex * max(a, a_u), tmin) else zero
+                    v = _valley(a_u, a, a_d, tex, tmin)
+                    vv_cur[j] = v
+                    tx_v[j] = step * (one - max(vv_prev[j], v))
+            else:
+                for j in range(ja, jb + u1):
+                    tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
         kd = kd_pad[i - 1]
         for j in range(ja, jb + u1):
             both = us_prev[j] * us_cur[j]
@@ -341,6 +377,7 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, mod_pad, use_mod, or
         w1_prev, w1_cur = w1_cur, w1_prev
         w2_prev, w2_cur = w2_cur, w2_prev
         us_prev, us_cur = us_cur, us_prev
+        vv_prev, vv_cur = vv_cur, vv_prev
         bh_prev, bh_cur = bh_cur, bh_prev
         bv_prev, bv_cur = bv_cur, bv_prev
     cu = cut_pad[hp - 2]
@@ -801,7 +838,7 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     if not spans_ready:
         _row_spans(valid_pad, lo, hi)
     texture_code = 0 if avg_pad is None else (1 if settings.texture_vertical_only else 2)
-    _edges_kernel(phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code,
+    _edges_kernel(phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code, settings.texture_valleys,
                   phi_pad if mod_pad is None else mod_pad, mod_pad is not None, int(ordering), oc,
                   settings.ordering_min_step, scale, settings.max_jump, settings.texture_step,
                   settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi)

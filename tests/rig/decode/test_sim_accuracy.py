@@ -112,3 +112,30 @@ def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, 
     # +20, 700 mm) to 0.986 (yaw +30); 0.936 (yaw +20) to 0.972 when every piece of a hole beside a
     # silhouette or an unreliable pixel was refused (fill_holes)
     assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
+
+
+#: Poses (with their render seeds) where the jaw line, seen at a slant, is a whole fringe step with a
+#: one-pixel dark line between the chin and the neck whose two shading steps each pass the 20 % step
+#: test: the unwrapping joined the neck to the face one fringe off there (11,500 wrong pixels) until
+#: the texture test cut at such valleys (UnwrapSettings.texture_valleys).
+JAW_VALLEY_POSES = {
+    "random pose x33": ({"yaw_deg": 1.1041060479884592, "pitch_deg": -6.708669124225695,
+                         "roll_deg": 6.895877195182358, "distance_mm": 705.7797500937364}, 533),
+    "same pose rounded": ({"yaw_deg": 1.1, "pitch_deg": -6.7, "roll_deg": 6.9, "distance_mm": 706.0}, 1),
+}
+
+
+@pytest.mark.parametrize("case", list(JAW_VALLEY_POSES))
+def test_a_slanted_jaw_line_does_not_join_the_neck_one_fringe_off(case, face, renderer, decoder, spec):
+    kw, seed = JAW_VALLEY_POSES[case]
+    scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, **kw))
+    captured = renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=seed)
+    scan = decoder.decode(captured.images)
+    truth = captured.truth
+    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    m = scan.mask
+    assert not (m & ~truth.lit).any()
+    err = scan.absolute_phase[m] - _true_phase(truth, spec)[m]
+    assert np.abs(err).max() < np.pi, f"{int((np.abs(err) >= np.pi).sum())} pixels with a wrong fringe order"
+    # measured 0.954 and 0.956 (0.957 and 0.959 with the neck joined one fringe off)
+    assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()

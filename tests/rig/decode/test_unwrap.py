@@ -79,6 +79,34 @@ def test_a_whole_fringe_jump_at_a_shading_step_is_cut():
     assert set(r.labels[100][r.labels[100] > 0].tolist()).isdisjoint(r.labels[200][r.labels[200] > 0].tolist())
 
 
+@pytest.mark.parametrize("valleys", [True, False])
+def test_a_whole_fringe_jump_under_a_faint_one_pixel_dark_line_is_cut(valleys):
+    """A jaw line seen at a slant: both sides equally bright, the phase continuous (a jump of exactly
+    one fringe), only a one-pixel line 15 % darker than both sides between them. Each of its two
+    steps passes the 20 % step test; together they are deeper than the texture step, which cuts
+    (without the valley test the two surfaces are joined one fringe off)."""
+    truth, _ = _field(np.random.default_rng(6), noise=0.0)
+    below = np.arange(H)[:, None] >= 150
+    truth = truth + np.where(below, 2 * np.pi, 0.0)
+    rng = np.random.default_rng(7)
+    wrapped = np.angle(np.exp(1j * (truth + rng.normal(0, 0.03, truth.shape)))).astype(np.float32)
+    average = np.full((H, W), 80.0)
+    average[150] = 68.0  # the first row of the lower surface
+    average += rng.normal(0, 0.5, truth.shape)
+    settings = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, texture_valleys=valleys)
+    r = unwrap_phase(wrapped, average=average, ordering=1, settings=settings)
+    offsets = _offsets(r, truth, wrapped)
+    above_labels = set(r.labels[100][r.labels[100] > 0].tolist())
+    below_labels = set(r.labels[200][r.labels[200] > 0].tolist())
+    if valleys:
+        assert all(len(v) == 1 for v in offsets.values()), offsets
+        assert above_labels.isdisjoint(below_labels)
+        assert (r.labels > 0).sum() >= 0.95 * H * W
+    else:  # the failure the valley test removes
+        assert above_labels == below_labels and len(above_labels) == 1
+        assert len(offsets[above_labels.pop()]) == 2
+
+
 def test_every_reliable_edge_inside_a_component_is_consistent_around_a_phase_vortex():
     y, x = np.mgrid[0:H, 0:W].astype(np.float64)
     field = 0.3 * x + np.arctan2(y - 120, x - 160)  # a residue: no consistent unwrapping exists around it
