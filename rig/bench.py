@@ -11,7 +11,9 @@ kernels are numba without ``parallel``: numba's thread pool is never started,
 so ``NUMBA_NUM_THREADS`` plays no part; any thread would share the one CPU).
 ``sets_per_second`` is from the mean time of a set; the JSON also gives the
 median and the best, which a busy machine (other processes on the same CPU)
-moves apart from the mean.
+moves apart from the mean. OpenCV's sets are spread evenly among facetrack's,
+so both see the same states of the machine, and ``speedup_vs_opencv`` (the
+ratio of their mean speeds) holds when the absolute figures drift.
 
 * **facetrack**: :meth:`rig.decode.Decoder.decode` of the whole set (wrapped
   phase, quality, unwrapping, marker, absolute phase, triangulation to xyz),
@@ -172,14 +174,30 @@ def _measure_size(size, repeats: int, opencv_repeats: int, seed: int) -> dict:
     decoder = Decoder(calibration, spec)
     for _ in range(3):  # compile / warm the caches
         scan = decoder.decode(images)
+    _opencv_decode(images, spec)  # warm-up
+    # the OpenCV sets are spread evenly among facetrack's, so that both see the same states of a shared
+    # machine (its speed drifts over seconds) and their ratio holds even when the absolute figures move
+    block = max(1, -(-repeats // max(opencv_repeats, 1)))
     stage_sums: dict[str, float] = {}
-    per_set = []
-    for _ in range(repeats):
+    per_set, cv_times = [], []
+
+    def opencv_set():
+        t0 = time.perf_counter()
+        out = _opencv_decode(images, spec)
+        cv_times.append(time.perf_counter() - t0)
+        return out
+
+    cv_out = None
+    for i in range(repeats):
         t0 = time.perf_counter()
         scan, timings = decoder.decode_timed(images)
         per_set.append(time.perf_counter() - t0)
         for k, v in timings.items():
             stage_sums[k] = stage_sums.get(k, 0.0) + v
+        if (i + 1) % block == 0 and len(cv_times) < opencv_repeats:
+            cv_out = opencv_set()
+    while len(cv_times) < opencv_repeats:
+        cv_out = opencv_set()
     total = float(np.sum(per_set))
     m = scan.mask
     err = scan.absolute_phase[m] - truth[m]
@@ -197,12 +215,7 @@ def _measure_size(size, repeats: int, opencv_repeats: int, seed: int) -> dict:
         "marker_found": scan.status.marker_found,
         "points": int(scan.status.n_points),
     }
-    _opencv_decode(images, spec)  # warm-up
-    cv_times = []
-    for _ in range(opencv_repeats):
-        t0 = time.perf_counter()
-        wrapped, unwrapped, valid = _opencv_decode(images, spec)
-        cv_times.append(time.perf_counter() - t0)
+    wrapped, unwrapped, valid = cv_out if cv_out is not None else _opencv_decode(images, spec)
     cv = {"sets_per_second": opencv_repeats / float(np.sum(cv_times)),
           "ms_per_set_mean": 1e3 * float(np.mean(cv_times)), "repeats": opencv_repeats}
     cv.update(_opencv_errors(wrapped, unwrapped, valid, truth, lit))
@@ -230,6 +243,8 @@ def decode_benchmark(repeats: int = 200, sizes=((640, 480), (1280, 1024)), *, op
     if not sizes:
         raise ValueError("sizes: expected at least one (width, height)")
     n_cv = max(5, repeats // 20) if opencv_repeats is None else int(opencv_repeats)
+    if n_cv < 1:
+        raise ValueError(f"opencv_repeats: expected at least 1, got {opencv_repeats}")
     results = {}
     with _one_core() as cpu:
         for size in sizes:
@@ -260,6 +275,7 @@ def decode_benchmark(repeats: int = 200, sizes=((640, 480), (1280, 1024)), *, op
         "cores": 1,
         "sets_per_second": round(first["facetrack"]["sets_per_second"], 2),
         "opencv_sets_per_second": round(first["opencv"]["sets_per_second"], 2),
+        "speedup_vs_opencv": round(first["facetrack"]["sets_per_second"] / first["opencv"]["sets_per_second"], 2),
         "ms_per_set_mean": round(first["facetrack"]["ms_per_set_mean"], 3),
         "ms_per_set_median": round(first["facetrack"]["ms_per_set_median"], 3),
         "ms_per_set_best": round(first["facetrack"]["ms_per_set_best"], 3),

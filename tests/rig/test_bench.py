@@ -46,5 +46,11 @@ def test_the_benchmark_prints_a_table_and_a_json_last_line(capsys):
     assert summary == json.loads(json.dumps(result))
     for key in ("sets_per_second", "opencv_sets_per_second", "phase_rms_rad", "opencv_phase_rms_rad"):
         assert summary[key] > 0
+    assert summary["speedup_vs_opencv"] > 1  # it measured 8-9x
     assert summary["phase_rms_rad"] < 0.05 and summary["fringe_order_errors"] == 0
     assert summary["cores"] == 1 and set(summary["stages_ms"]) >= {"fringe", "unwrap", "marker", "triangulate"}
+
+
+def test_the_benchmark_needs_an_opencv_set():
+    with pytest.raises(ValueError, match="opencv_repeats"):
+        decode_benchmark(repeats=3, sizes=((640, 480),), opencv_repeats=0)
