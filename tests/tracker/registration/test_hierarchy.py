@@ -80,7 +80,9 @@ def test_the_global_stage_s_texture_term_sees_the_mouth_corners_slide():
 @pytest.mark.slow
 def test_a_fast_jaw_open_from_the_fringe_decode_within_half_a_millimetre():
     # the full simulated rig (fringe images rendered and decoded), the jaw opening in 12 frames; the landmarks
-    # a detector would give (those with a scan point). Measured 0.416 mm (mouth_corner_left 1.07 mm RMS);
+    # a detector would give (those with a scan point). Measured 0.477 mm (mouth_corner_left 1.30 mm RMS); 0.388
+    # on the scans of the decoder before its hole filling took ~2% more pixels (lips, silhouettes: those are
+    # 0.4 mm RMS from the truth), so this sequence is near the bar either way;
     # before the global stage's texture term and the stretch weights: 0.543 mm (mouth_corner_left 1.35 mm)
     seq = make_sequence("jaw_open", 12, rng=12, period_frames=24)
     scans = [seq.fringe_scan(t) for t in range(seq.n_frames)]
