@@ -10,9 +10,11 @@ then runs, on one core:
    (:mod:`rig.decode.fringe`);
 2. the unwrapping into components (:mod:`rig.decode.unwrap`);
 3. the marker search, which anchors one component
-   (:mod:`rig.decode.marker`); the fringe orders of the others from the
-   projector shadows and albedo edges between them and an anchored one, and
-   the pixels left out inside the anchored surface
+   (:mod:`rig.decode.marker`; when the main cross is not seen whole, e.g. on a
+   silhouette beyond 950 mm, the largest component on which a further cross is
+   seen whole, :func:`~rig.decode.marker.find_further_marker`); the fringe
+   orders of the others from the projector shadows and albedo edges between
+   them and an anchored one, and the pixels left out inside the anchored surface
    (:mod:`rig.decode.components`); components that can't be anchored are
    dropped, with the number of pixels lost in the status;
 4. one fused kernel: absolute phase, projector coordinate, depth and the
@@ -43,7 +45,7 @@ from rig.decode.errors import DecodeError, MarkerNotFoundError
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
 from rig.decode.geometric import geometric_constraint
 from rig.decode.lut import _correct_kernel, fit_table_scale, phase_error_table_of, texture_gain_table
-from rig.decode.marker import MarkerResult, anchor_with_crosses, find_marker, marker_search
+from rig.decode.marker import MarkerResult, anchor_with_crosses, find_further_marker, find_marker, marker_search
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
 from rig.patterns import PatternSpec
@@ -474,6 +476,16 @@ class Decoder:
         found = find_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad,
                             reg.ord_pad, reg.comp_of, reg.total_off, f.valid_pad) if reg.n_components else MarkerResult(
             False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
+        if not found.found and reg.n_components and self.anchor_settings is not None and self.marker.extra:
+            # the main cross not seen whole (on a silhouette at some distances): a further cross's
+            # component is the target, the others are linked to it as to the main cross's
+            further = find_further_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad,
+                                          self._workspace.valid_pad, reg.lab_pad, reg.ord_pad, reg.n_components,
+                                          reg.sizes)
+            if further.found:
+                warnings.append(f"the marker's main cross is not seen whole ({found.reason}); the absolute phase "
+                                f"comes from a further cross at ({further.pixel[0]:.1f}, {further.pixel[1]:.1f})")
+                found = further
         t3 = clock()
         component = found.component if found.found else 0
         n_anchored = 1 if found.found else 0

@@ -52,7 +52,12 @@ of the marker (a curve: the camera lens distorts it). The search:
    the main cross was found with (:func:`find_component_markers`); a cross found
    there gives the component its own fringe order, and the components linked to
    it theirs (:func:`anchor_with_crosses`). Two crosses, or a cross and the
-   links, that give one component different orders leave it out. On 34
+   links, that give one component different orders leave it out. When the main
+   cross itself is not seen whole (beyond about 950 mm it lands on the face's left
+   silhouette, where its vertical arm has no usable fringes), every component on a
+   further cross's curve is searched the same way, with the gamma unknown as for the
+   main cross, and the largest one a cross anchors takes the main cross's place
+   (:func:`find_further_marker`). On 34
    simulated head poses the right hypotheses on the neck scored 0.96-1.10, the
    wrong ones -0.10-0.32.
 """
@@ -78,7 +83,7 @@ _ALONG = 24
 
 __all__ = ["MarkerResult", "MarkerSearch", "CrossCurve", "marker_search", "find_marker", "modulation_ratio_model",
            "expected_marker_ratios", "GAMMA_RANGE", "ComponentMarkers", "find_component_markers", "CrossAnchoring",
-           "anchor_with_crosses", "VIA_CROSS"]
+           "anchor_with_crosses", "find_further_marker", "VIA_CROSS"]
 
 
 class MarkerResult(NamedTuple):
@@ -865,6 +870,71 @@ def find_component_markers(search: MarkerSearch, phase_to_depth: PhaseToDepth, p
         results.append(max(rs, key=lambda r: r.score))
     return ComponentMarkers(np.asarray(comps, np.int64), np.asarray(offsets, np.int64), tuple(results), n_searched,
                             n_conflicting)
+
+
+def find_further_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_pad: np.ndarray,
+                        mod_pad: np.ndarray, avg_pad: np.ndarray, valid_pad: np.ndarray, comp_pad: np.ndarray,
+                        ord_pad: np.ndarray, n_components: int, sizes: np.ndarray) -> MarkerResult:
+    """The absolute phase from a further cross when the main one is not seen whole.
+
+    At some distances the main cross falls on a silhouette (the projector axis sweeps across the
+    face with depth) and one of its arms off the surface, so :func:`find_marker` can't find it.
+    Every component of at least ``search.min_component`` pixels that a further cross's curve
+    crosses is searched for each further cross (:func:`find_marker`'s candidates, shape test,
+    ``min_score`` and ``min_margin``, restricted to the component; the search's projector gamma,
+    or the best of :data:`GAMMA_RANGE` when it has none). A component on which two crosses give
+    different offsets is left out; of the others, the largest is the target: the result is its
+    best-scored cross, with its offset and the gamma it was found with (the other components'
+    crosses are then checked against the links by :func:`anchor_with_crosses`).
+
+    Parameters
+    ----------
+    search, phase_to_depth : the decoder's
+    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, padded wrapped phase (rad), ``B``, ``A`` (DN)
+    valid_pad : (H+2, W+2) uint8, usable pixels
+    comp_pad, ord_pad : (H+2, W+2) int32, component (1 .. n_components, 0: none) and fringe order
+        of each pixel in its component's frame (not modified)
+    n_components : int
+    sizes : (n_components + 1,) int64, pixels of each component
+
+    Returns
+    -------
+    MarkerResult of the target component (``found`` False, with the reason, when no further cross
+    is found whole on any component)
+    """
+    n = int(n_components)
+    sizes = np.asarray(sizes)
+    if sizes.shape != (n + 1,):
+        raise DecodeError(f"sizes: expected ({n + 1},) component sizes, got shape {sizes.shape}")
+
+    def missing(why: str) -> MarkerResult:
+        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, why)
+
+    if not search.extra or n < 1:
+        return missing("the pattern has no further crosses" if not search.extra else "nothing could be unwrapped")
+    touched = np.zeros(n + 1, np.bool_)
+    for cross in search.extra:
+        _touched(cross.curve, comp_pad, valid_pad, n, touched)
+    touched[0] = False
+    wanted = np.flatnonzero(touched & (sizes >= search.min_component))
+    if wanted.size == 0:
+        return missing(f"no component of at least {search.min_component} px lies on a further cross's curve")
+    identity = np.arange(n + 1, dtype=np.int32)
+    no_offset = np.zeros(n + 1, np.int32)
+    found: dict[int, list[MarkerResult]] = {}
+    for c in wanted.tolist():
+        for cross in search.extra:
+            r = _find_cross(search, cross, phase_to_depth, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, identity,
+                            no_offset, valid_pad, None, int(c))
+            if r.found:
+                found.setdefault(int(c), []).append(r)
+    agreed = {c: rs for c, rs in found.items() if len({r.fringe_offset for r in rs}) == 1}
+    if not agreed:
+        why = ("further crosses give different fringe orders on one component" if found
+               else f"no further cross found on the {wanted.size} components on their curves")
+        return missing(why)
+    target = max(agreed, key=lambda c: int(sizes[c]))
+    return max(agreed[target], key=lambda r: r.score)
 
 
 class CrossAnchoring(NamedTuple):
