@@ -14,12 +14,9 @@ import pytest
 
 from rig.decode import DecodeError
 from rig.decode.marker import find_further_marker
-from rig.patterns import fringe_patterns
 from rig.sim.face import face_mesh
 from rig.sim.render import Renderer
-from rig.sim.scenes import face_scene, head_pose
-
-TIMES = [0.0, 1 / 120, 2 / 120]
+from tests.rig.decode.face_truth import capture_face, neck_pixels, wrong_orders
 
 #: Poses (with their render seeds) at which the main cross is not found (on the face's silhouette)
 #: and the forehead's cross is seen whole on the face
@@ -45,45 +42,31 @@ def renderer(calibration):
     return Renderer(calibration)
 
 
-def _capture(face, renderer, spec, kw, seed):
-    scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, **kw))
-    return scene, renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=seed)
-
-
-def _wrong_orders(scan, truth, spec):
-    m = scan.mask
-    true_phase = 2 * np.pi * truth.projector_uv[..., 0].astype(np.float64) / spec.pitch
-    return int((np.abs(scan.absolute_phase[m] - true_phase[m]) >= np.pi).sum())
-
-
 @pytest.mark.parametrize("case", list(FAR_POSES))
 def test_a_further_cross_anchors_the_face_when_the_main_one_is_on_its_silhouette(case, face, renderer, decoder, spec):
     kw, seed = FAR_POSES[case]
-    _, captured = _capture(face, renderer, spec, kw, seed)
+    _, captured = capture_face(face, renderer, spec, kw, seed)
     truth = captured.truth
     scan = decoder.decode(captured.images)
     assert scan.status.ok and scan.status.marker_found, scan.status.warnings
     assert any("main cross is not seen whole" in w for w in scan.status.warnings), scan.status.warnings
     m = scan.mask
     assert not (m & ~truth.lit).any()
-    assert _wrong_orders(scan, truth, spec) == 0
+    assert wrong_orders(scan, truth, spec) == 0
     # the figure: 95 % of the pixels both devices see; measured 0.956 and 0.960
     assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
 
 
 def test_the_reported_pose_decodes_the_neck_by_its_cross_and_flags_the_face(face, renderer, decoder, spec):
     kw, seed = REPORTED_POSE
-    scene, captured = _capture(face, renderer, spec, kw, seed)
+    scene, captured = capture_face(face, renderer, spec, kw, seed)
     truth = captured.truth
     scan = decoder.decode(captured.images)
     assert scan.status.ok and scan.status.marker_found, scan.status.warnings
     m = scan.mask
     assert not (m & ~truth.lit).any()
-    assert _wrong_orders(scan, truth, spec) == 0
-    geometry = renderer.geometry(scene.mesh_at(TIMES[1]))
-    seen = geometry.triangle >= 0
-    neck = np.zeros(seen.shape, bool)
-    neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
+    assert wrong_orders(scan, truth, spec) == 0
+    neck = neck_pixels(face, renderer, scene)
     assert (m & truth.lit & neck).sum() >= 0.90 * (truth.lit & neck).sum(), "the neck is left out"
     # what no cross anchors is left out, and said so (never a silent partial cloud)
     if (m & truth.lit).sum() < 0.95 * truth.lit.sum():
@@ -93,10 +76,10 @@ def test_the_reported_pose_decodes_the_neck_by_its_cross_and_flags_the_face(face
 
 def test_beyond_the_crosses_reach_the_scan_is_right_or_flagged(face, renderer, decoder, spec):
     # at 1100 mm every cross falls off the surfaces or on their silhouettes (measured: not found)
-    _, captured = _capture(face, renderer, spec, {"distance_mm": 1100.0}, 6100)
+    _, captured = capture_face(face, renderer, spec, {"distance_mm": 1100.0}, 6100)
     scan = decoder.decode(captured.images)
     if scan.status.marker_found:
-        assert _wrong_orders(scan, captured.truth, spec) == 0
+        assert wrong_orders(scan, captured.truth, spec) == 0
     else:
         assert not scan.status.ok and not scan.mask.any()
         assert "marker not found" in " ".join(scan.status.warnings)

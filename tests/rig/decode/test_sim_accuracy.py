@@ -11,18 +11,13 @@ import pytest
 from rig.patterns import fringe_patterns
 from rig.sim.face import face_mesh
 from rig.sim.render import Renderer
-from rig.sim.scenes import face_scene, head_pose, plane_scene, sphere_scene
-
-TIMES = [0.0, 1 / 120, 2 / 120]
+from rig.sim.scenes import plane_scene, sphere_scene
+from tests.rig.decode.face_truth import TIMES, capture_face, neck_pixels, true_phase, wrong_orders
 
 
 @pytest.fixture(scope="module")
 def renderer(calibration):
     return Renderer(calibration)
-
-
-def _true_phase(truth, spec):
-    return 2 * np.pi * truth.projector_uv[..., 0].astype(np.float64) / spec.pitch
 
 
 def _modulation(images):
@@ -68,7 +63,7 @@ def test_the_points_cover_the_lit_pixels_without_wrong_orders(scene_pair, decode
     assert scan.status.marker_found, scan.status.warnings
     assert (scan.mask & lit).sum() >= 0.95 * lit.sum(), name
     assert not (scan.mask & ~lit).any()
-    err = scan.absolute_phase[scan.mask] - _true_phase(a.truth, spec)[scan.mask]
+    err = scan.absolute_phase[scan.mask] - true_phase(a.truth, spec)[scan.mask]
     assert np.abs(err).max() < np.pi
 
 
@@ -87,23 +82,18 @@ FACE_POSES = {
 @pytest.mark.slow
 @pytest.mark.parametrize("pose", list(FACE_POSES))
 def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, spec):
-    scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, **FACE_POSES[pose]))
-    captured = renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=list(FACE_POSES).index(pose) + 1)
+    scene, captured = capture_face(face, renderer, spec, FACE_POSES[pose], list(FACE_POSES).index(pose) + 1)
     scan = decoder.decode(captured.images)
     truth = captured.truth
     assert scan.status.ok and scan.status.marker_found, scan.status.warnings
     m = scan.mask
     assert not (m & ~truth.lit).any()
-    err = scan.absolute_phase[m] - _true_phase(truth, spec)[m]
-    assert np.abs(err).max() < np.pi, f"{int((np.abs(err) >= np.pi).sum())} pixels with a wrong fringe order"
+    assert wrong_orders(scan, truth, spec) == 0
     depth = np.linalg.norm(scan.xyz[m].astype(np.float64) - truth.xyz[m], axis=1)
     assert np.sqrt(np.mean(depth ** 2)) < 0.5
     # coverage of the face itself: the neck behind the jaw line is another surface, which the
     # marker's main cross on the face can't anchor (the chin's shadow links it, or the neck crosses)
-    geometry = renderer.geometry(scene.mesh_at(TIMES[1]))
-    seen = geometry.triangle >= 0
-    neck = np.zeros(seen.shape, bool)
-    neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
+    neck = neck_pixels(face, renderer, scene)
     face_lit = truth.lit & ~neck
     # the neck, with its own crosses where the chin casts no shadow on it: 0.930 (yaw +20) to 0.984 measured
     assert (m & truth.lit & neck).sum() >= 0.90 * (truth.lit & neck).sum(), "the neck is left out"
@@ -128,14 +118,12 @@ JAW_VALLEY_POSES = {
 @pytest.mark.parametrize("case", list(JAW_VALLEY_POSES))
 def test_a_slanted_jaw_line_does_not_join_the_neck_one_fringe_off(case, face, renderer, decoder, spec):
     kw, seed = JAW_VALLEY_POSES[case]
-    scene = face_scene(face=face, pose=head_pose(head_center=face.head_center, **kw))
-    captured = renderer.render_set(scene, fringe_patterns(spec), TIMES, rng=seed)
+    _, captured = capture_face(face, renderer, spec, kw, seed)
     scan = decoder.decode(captured.images)
     truth = captured.truth
     assert scan.status.ok and scan.status.marker_found, scan.status.warnings
     m = scan.mask
     assert not (m & ~truth.lit).any()
-    err = scan.absolute_phase[m] - _true_phase(truth, spec)[m]
-    assert np.abs(err).max() < np.pi, f"{int((np.abs(err) >= np.pi).sum())} pixels with a wrong fringe order"
+    assert wrong_orders(scan, truth, spec) == 0
     # measured 0.954 and 0.956 (0.957 and 0.959 with the neck joined one fringe off)
     assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
