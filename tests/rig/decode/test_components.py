@@ -10,8 +10,6 @@ from rig.decode.components import AnchorSettings, anchor_components, fill_holes
 from rig.decode.errors import DecodeError
 from rig.decode.unwrap import _unwrap_regions
 from rig.patterns import MarkerSpec, PatternSpec, fringe_patterns
-from rig.sim.face import face_mesh
-from rig.sim.render import Renderer
 from rig.sim.scenes import face_scene, head_pose
 
 H, W = 120, 240
@@ -88,16 +86,6 @@ POSES = {
     "at 750 mm": ({"distance_mm": 750}, 0.96),
     "yaw 15 pitch -5 roll 10": ({"yaw_deg": 15, "pitch_deg": -5, "roll_deg": 10}, 0.96),
 }
-
-
-@pytest.fixture(scope="module")
-def face():
-    return face_mesh()
-
-
-@pytest.fixture(scope="module")
-def renderer(calibration):
-    return Renderer(calibration)
 
 
 @pytest.mark.slow

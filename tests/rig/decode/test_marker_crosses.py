@@ -16,22 +16,11 @@ import rig.decode.decoder as decoder_module
 from rig.decode import DecodeError, Decoder
 from rig.decode.marker import VIA_CROSS, anchor_with_crosses, find_component_markers, marker_search
 from rig.patterns import MarkerSpec, PatternSpec, fringe_patterns
-from rig.sim.face import face_mesh
 from rig.sim.render import Renderer, RenderSettings
 from rig.sim.scenes import face_scene, head_pose
 
 TIMES = [0.0, 1 / 120, 2 / 120]
 SINGLE = PatternSpec(marker=MarkerSpec(extra_centers=()))
-
-
-@pytest.fixture(scope="module")
-def face():
-    return face_mesh()
-
-
-@pytest.fixture(scope="module")
-def renderer(calibration):
-    return Renderer(calibration)
 
 
 def _capture(face, renderer, spec, rng, **pose):

@@ -14,8 +14,6 @@ import pytest
 
 from rig.decode import DecodeError
 from rig.decode.marker import find_further_marker
-from rig.sim.face import face_mesh
-from rig.sim.render import Renderer
 from tests.rig.decode.face_truth import capture_face, neck_pixels, wrong_orders
 
 #: Poses (with their render seeds) at which the main cross is not found (on the face's silhouette)
@@ -30,16 +28,6 @@ FAR_POSES = {
 #: neck's cross is seen whole
 REPORTED_POSE = ({"yaw_deg": -2.6043212265630586, "pitch_deg": 1.9721665362520788, "roll_deg": -4.31883039937342,
                   "distance_mm": 999.0969512078734}, 924)
-
-
-@pytest.fixture(scope="module")
-def face():
-    return face_mesh()
-
-
-@pytest.fixture(scope="module")
-def renderer(calibration):
-    return Renderer(calibration)
 
 
 @pytest.mark.parametrize("case", list(FAR_POSES))

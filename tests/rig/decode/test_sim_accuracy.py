@@ -9,15 +9,8 @@ import numpy as np
 import pytest
 
 from rig.patterns import fringe_patterns
-from rig.sim.face import face_mesh
-from rig.sim.render import Renderer
 from rig.sim.scenes import plane_scene, sphere_scene
 from tests.rig.decode.face_truth import TIMES, capture_face, neck_pixels, true_phase, wrong_orders
-
-
-@pytest.fixture(scope="module")
-def renderer(calibration):
-    return Renderer(calibration)
 
 
 def _modulation(images):
@@ -65,11 +58,6 @@ def test_the_points_cover_the_lit_pixels_without_wrong_orders(scene_pair, decode
     assert not (scan.mask & ~lit).any()
     err = scan.absolute_phase[scan.mask] - true_phase(a.truth, spec)[scan.mask]
     assert np.abs(err).max() < np.pi
-
-
-@pytest.fixture(scope="module")
-def face():
-    return face_mesh()
 
 
 FACE_POSES = {
