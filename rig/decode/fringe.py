@@ -148,10 +148,10 @@ def as_image_stack(images, n_images: int | None = None, name: str = "images") ->
 
 
 @numba.njit(inline="always", cache=True)
-def _row_span(val_row, sat_row, w):
-    """(first, last, n_valid, n_saturated) of one row's flags (first > last: no valid pixel). Apart
-    from the pixel loop, so that its float32 arithmetic vectorizes at full width (int64 counters and
-    min / max in it halved the vector width)."""
+def _row_span(val_row, sat_row, w, i, row_lo, row_hi):
+    """Store the padded span of image row ``i`` from its flags (``row_lo[i + 1]`` > ``row_hi[i + 1]``:
+    no valid pixel) and return (n_valid, n_saturated). Apart from the pixel loop, so that its float32
+    arithmetic vectorizes at full width (int64 counters and min / max in it halved the vector width)."""
     first = w
     last = -1
     for j in range(w):
@@ -167,7 +167,16 @@ def _row_span(val_row, sat_row, w):
     for j in range(w):
         n_valid += val_row[j]
         n_sat += sat_row[j]
-    return first, last, n_valid, n_sat
+    row_lo[i + 1] = first + 1 if last >= 0 else w + 2
+    row_hi[i + 1] = last + 1 if last >= 0 else w + 1
+    return n_valid, n_sat
+
+
+@numba.njit(inline="always", cache=True)
+def _empty_padding_rows(row_lo, row_hi, h, w):
+    """The padded span arrays' first and last rows (the padding): empty."""
+    row_lo[0] = row_lo[h + 1] = w + 2
+    row_hi[0] = row_hi[h + 1] = w + 1
 
 
 @numba.njit(fastmath=True, cache=True, nogil=True)
@@ -208,13 +217,10 @@ def _fringe3_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pad
             is_sat = max(i0, max(i1, i2)) >= sat
             val_row[j] = (b2 >= b2min) and not is_sat
             sat_row[j] = is_sat
-        first, last, nv, ns = _row_span(val_row, sat_row, w)
+        nv, ns = _row_span(val_row, sat_row, w, i, row_lo, row_hi)
         n_valid += nv
         n_sat += ns
-        row_lo[i + 1] = first + 1 if last >= 0 else w + 2
-        row_hi[i + 1] = last + 1 if last >= 0 else w + 1
-    row_lo[0] = row_lo[h + 1] = w + 2
-    row_hi[0] = row_hi[h + 1] = w + 1
+    _empty_padding_rows(row_lo, row_hi, h, w)
     return n_valid, n_sat
 
 
@@ -250,13 +256,10 @@ def _fringe_n_kernel(stack, pinv, min_b2, saturation, phi_pad, mod_pad, valid_pa
             is_sat = mx >= sat
             val_row[j] = (b2 >= b2min) and not is_sat
             sat_row[j] = is_sat
-        first, last, nv, ns = _row_span(val_row, sat_row, w)
+        nv, ns = _row_span(val_row, sat_row, w, i, row_lo, row_hi)
         n_valid += nv
         n_sat += ns
-        row_lo[i + 1] = first + 1 if last >= 0 else w + 2
-        row_hi[i + 1] = last + 1 if last >= 0 else w + 1
-    row_lo[0] = row_lo[h + 1] = w + 2
-    row_hi[0] = row_hi[h + 1] = w + 1
+    _empty_padding_rows(row_lo, row_hi, h, w)
     return n_valid, n_sat
 
 
