@@ -173,6 +173,19 @@ def face_frame(points: dict[int, np.ndarray]) -> np.ndarray:
     return np.stack([ex, ey, ez], axis=1)
 
 
+@numba.njit(inline="always", cache=True)
+def _pivot_rotation(x0, x1, x2, pivots, rotations, k, a0, a1, a2):
+    """Point ``x`` rotated by ``rotations[k]`` about ``pivots[k]``: its displacement ``o - r`` and the
+    rotation's velocity there ``a x o`` per unit angle (``r = x - pivot``, ``o = R r``, ``a`` the axis)."""
+    r0 = x0 - pivots[k, 0]
+    r1 = x1 - pivots[k, 1]
+    r2 = x2 - pivots[k, 2]
+    o0 = r0 * rotations[k, 0, 0] + r1 * rotations[k, 0, 1] + r2 * rotations[k, 0, 2]
+    o1 = r0 * rotations[k, 1, 0] + r1 * rotations[k, 1, 1] + r2 * rotations[k, 1, 2]
+    o2 = r0 * rotations[k, 2, 0] + r1 * rotations[k, 2, 1] + r2 * rotations[k, 2, 2]
+    return o0 - r0, o1 - r1, o2 - r2, a1 * o2 - a2 * o1, a2 * o0 - a0 * o2, a0 * o1 - a1 * o0
+
+
 @numba.njit(cache=True, nogil=True)
 def _evaluate_kernel(rest, q, weights, directions, pivots, rotate, rotations, active, offsets, with_jacobian, s, jac):
     """:meth:`FaceModel.evaluate` into ``s`` (the rest shape on entry) and ``jac`` (zero on entry): parameter
@@ -184,19 +197,14 @@ def _evaluate_kernel(rest, q, weights, directions, pivots, rotate, rotations, ac
             i = active[m]
             w = weights[k, i]
             if rotate[k]:
-                a0, a1, a2 = directions[k, 0, 0], directions[k, 0, 1], directions[k, 0, 2]
-                r0 = rest[i, 0] - pivots[k, 0]
-                r1 = rest[i, 1] - pivots[k, 1]
-                r2 = rest[i, 2] - pivots[k, 2]
-                o0 = r0 * rotations[k, 0, 0] + r1 * rotations[k, 0, 1] + r2 * rotations[k, 0, 2]
-                o1 = r0 * rotations[k, 1, 0] + r1 * rotations[k, 1, 1] + r2 * rotations[k, 1, 2]
-                o2 = r0 * rotations[k, 2, 0] + r1 * rotations[k, 2, 1] + r2 * rotations[k, 2, 2]
-                s[i, 0] += w * (o0 - r0)
-                s[i, 1] += w * (o1 - r1)
-                s[i, 2] += w * (o2 - r2)
-                c0 = w * (a1 * o2 - a2 * o1)
-                c1 = w * (a2 * o0 - a0 * o2)
-                c2 = w * (a0 * o1 - a1 * o0)
+                d0, d1, d2, v0, v1, v2 = _pivot_rotation(rest[i, 0], rest[i, 1], rest[i, 2], pivots, rotations, k,
+                                                         directions[k, 0, 0], directions[k, 0, 1], directions[k, 0, 2])
+                s[i, 0] += w * d0
+                s[i, 1] += w * d1
+                s[i, 2] += w * d2
+                c0 = w * v0
+                c1 = w * v1
+                c2 = w * v2
             else:
                 c0 = w * directions[k, i, 0]
                 c1 = w * directions[k, i, 1]
@@ -244,18 +252,14 @@ def _site_correction_kernel(n_sites, n_parameters, ks, offsets, rows, delta, poi
             at = slot[rows[m]]
             dl = delta[m]
             if rotate[k]:
-                r0 = points[m, 0] - pivots[k, 0]
-                r1 = points[m, 1] - pivots[k, 1]
-                r2 = points[m, 2] - pivots[k, 2]
-                o0 = r0 * rotations[k, 0, 0] + r1 * rotations[k, 0, 1] + r2 * rotations[k, 0, 2]
-                o1 = r0 * rotations[k, 1, 0] + r1 * rotations[k, 1, 1] + r2 * rotations[k, 1, 2]
-                o2 = r0 * rotations[k, 2, 0] + r1 * rotations[k, 2, 1] + r2 * rotations[k, 2, 2]
-                out[at, 0] += dl * (o0 - r0)
-                out[at, 1] += dl * (o1 - r1)
-                out[at, 2] += dl * (o2 - r2)
-                jac[at, 0, k] += dl * (a1 * o2 - a2 * o1)
-                jac[at, 1, k] += dl * (a2 * o0 - a0 * o2)
-                jac[at, 2, k] += dl * (a0 * o1 - a1 * o0)
+                d0, d1, d2, v0, v1, v2 = _pivot_rotation(points[m, 0], points[m, 1], points[m, 2], pivots, rotations,
+                                                         k, a0, a1, a2)
+                out[at, 0] += dl * d0
+                out[at, 1] += dl * d1
+                out[at, 2] += dl * d2
+                jac[at, 0, k] += dl * v0
+                jac[at, 1, k] += dl * v1
+                jac[at, 2, k] += dl * v2
             else:
                 out[at, 0] += dl * (q[k] * a0)
                 out[at, 1] += dl * (q[k] * a1)
