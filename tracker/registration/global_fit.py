@@ -27,10 +27,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from tracker.model.deformation import FaceModel
-from tracker.registration.ffd import _texture_forces
 from tracker.registration.rigid import huber_weights, rotation_from_vector
 from tracker.registration.surface import ScanSurface, closest_points
-from tracker.registration.texture import TextureTerm
+from tracker.registration.texture import TextureTerm, texture_forces
 
 __all__ = ["GlobalResult", "fit_global"]
 
@@ -164,7 +163,7 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
         if texture is not None:
             if (n_iter - 1) % texture_every == 0:
                 # sample and linearise: the residuals, their rows g_i^T dx_i/d(pose, q) and the normal matrix
-                g_all, minus_r_all, gamma_all, _ = _texture_forces(texture, surface, x, lev, t_carried,
+                g_all, minus_r_all, gamma_all, _ = texture_forces(texture, surface, x, lev, t_carried,
                                                                    min_cos=t_min_cos,
                                                                    reliability=texture.reliability)
                 t_rows = np.flatnonzero(gamma_all > 0)

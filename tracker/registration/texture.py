@@ -40,10 +40,10 @@ import numba
 import numpy as np
 
 from tracker.model.mesh import unique_edges
-from tracker.registration.surface import ScanSurface, projective_nearest
+from tracker.registration.surface import ScanSurface, nearest_in_window, projective_nearest
 
 __all__ = ["EdgeStretch", "TexturePyramid", "TextureSamples", "TextureTerm", "VertexPixels", "texture_pyramid",
-           "sample_texture", "vertex_pixels"]
+           "sample_texture", "texture_forces", "vertex_pixels"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -414,3 +414,91 @@ def vertex_pixels(surface: ScanSurface, points: np.ndarray, max_distance: float 
     jac[:, 1, 2] = -fy * x[:, 1] / z ** 2
     visible &= ~surface.border[idx]
     return VertexPixels(pixels=pix, jacobian=jac, visible=visible, normals=surface.normals[idx])
+
+
+@numba.njit(cache=True, nogil=True)
+def _texture_kernel(x, points, grid, grid_points, pixels, normals, border, fx, fy, cx, cy, stride, window, error_px,
+                    max_distance, img, gx, gy, col0, row0, carried, min_cos, g, r, ok):
+    """Per point: its pixel (pinhole + the offset at the nearest scan point, as :func:`vertex_pixels`), the
+    texture there (bilinear, as :func:`sample_texture`), the residual against ``carried`` and the texture
+    gradient in 3D (per mm) projected on the scan's tangent plane; none where the camera sees the nearest
+    scan point more obliquely than ``acos(min_cos)``."""
+    md2 = max_distance * max_distance
+    for i in range(x.shape[0]):
+        ok[i] = False
+        r[i] = 0.0
+        g[i, 0] = 0.0
+        g[i, 1] = 0.0
+        g[i, 2] = 0.0
+        px, py, pz = x[i, 0], x[i, 1], x[i, 2]
+        if not pz > 0 or not np.isfinite(carried[i]):
+            continue
+        br, bc, _ = nearest_in_window(px, py, pz, grid_points, fx, fy, cx, cy, stride, window, error_px, md2)
+        if br < 0:
+            continue
+        bi = grid[br, bc]
+        if border[bi]:
+            continue
+        nx_, ny_, nz_ = points[bi, 0], points[bi, 1], points[bi, 2]
+        if min_cos > 0.0:
+            view = -(normals[bi, 0] * nx_ + normals[bi, 1] * ny_ + normals[bi, 2] * nz_)
+            if view < min_cos * np.sqrt(nx_ * nx_ + ny_ * ny_ + nz_ * nz_):
+                continue
+        col = fx * px / pz + cx + (pixels[bi, 1] - (fx * nx_ / nz_ + cx)) - col0
+        row = fy * py / pz + cy + (pixels[bi, 0] - (fy * ny_ / nz_ + cy)) - row0
+        sampled, v, dcol, drow = bilinear_at(img, gx, gy, col, row)
+        if not sampled:
+            continue
+        # d pixel / d x of the pinhole, times the image gradient
+        g0 = dcol * fx / pz
+        g1 = drow * fy / pz
+        g2 = -(dcol * fx * px + drow * fy * py) / (pz * pz)
+        n0, n1, n2 = normals[bi, 0], normals[bi, 1], normals[bi, 2]
+        dn = g0 * n0 + g1 * n1 + g2 * n2
+        g0 -= dn * n0
+        g1 -= dn * n1
+        g2 -= dn * n2
+        if not (g0 * g0 + g1 * g1 + g2 * g2 > 0.0):
+            continue
+        g[i, 0] = g0
+        g[i, 1] = g1
+        g[i, 2] = g2
+        r[i] = v - carried[i]
+        ok[i] = True
+
+
+def texture_forces(term: TextureTerm, surface: ScanSurface, x: np.ndarray, level: int, carried: np.ndarray,
+                    max_distance: float = 2.0, min_cos: float = 0.0, reliability: np.ndarray | None = None):
+    """Per texture sample at ``x``: tangential 3D texture gradient (per mm), ``-residual`` and weight
+    (``carried``: the samples' first-frame texture on this level; none where the surface is seen more
+    obliquely than ``acos(min_cos)``): the linearised photometric term of the local registration
+    (:mod:`tracker.registration.ffd`) and of the global stage
+    (:func:`tracker.registration.global_fit.fit_global`).
+
+    Returns
+    -------
+    (g (N, 3) float64 per mm, minus_residual (N,) float64, weight (N,) float64, valid (N,) bool)
+    """
+    if surface.grid is None or surface.pixels is None:
+        raise ValueError("surface: expected an organized scan (a texture needs the pixel grid), got a point cloud")
+    lev = min(level, term.pyramid.n_levels - 1)
+    pts = np.ascontiguousarray(x, dtype=np.float64)
+    n = len(pts)
+    g = np.empty((n, 3))
+    r = np.empty(n)
+    ok = np.empty(n, dtype=np.bool_)
+    fx, fy, cx, cy = surface.projection
+    col0, row0 = term.pyramid.origin
+    _texture_kernel(pts, surface.points, surface.grid, surface.grid_points, surface.pixels, surface.normals,
+                    surface.border, float(fx), float(fy), float(cx), float(cy), surface.stride, 1,
+                    float(surface.pinhole_error_px), float(max_distance),
+                    term.pyramid.images[lev], term.pyramid.grad_x[lev], term.pyramid.grad_y[lev],
+                    float(col0), float(row0), np.ascontiguousarray(carried, dtype=np.float64), float(min_cos),
+                    g, r, ok)
+    g2 = np.einsum("ij,ij->i", g, g)
+    # the gradients' mean square normalizes the term; samples weigh into it as much as they count
+    rel = np.ones(n) if reliability is None else np.asarray(reliability, dtype=np.float64)
+    w_ok = np.where(ok, rel, 0.0)
+    mean_g2 = float((w_ok * g2).sum() / w_ok.sum()) if w_ok.sum() > 0 else 1.0
+    gamma = w_ok / (1.0 + (r / term.robust) ** 2) / mean_g2
+    return g, -r, gamma, ok
