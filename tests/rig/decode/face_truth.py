@@ -33,3 +33,11 @@ def neck_pixels(face, renderer, scene) -> np.ndarray:
     neck = np.zeros(seen.shape, bool)
     neck[seen] = face.regions["neck"][face.faces[geometry.triangle[seen]]].mean(axis=1) > 0.5
     return neck
+
+
+def assert_decoded_right(scan, truth, spec) -> None:
+    """The scan is made, from the marker, with points only where the projector lights the surface and
+    no fringe order wrong."""
+    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    assert not (scan.mask & ~truth.lit).any()
+    assert wrong_orders(scan, truth, spec) == 0

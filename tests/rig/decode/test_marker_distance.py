@@ -14,7 +14,7 @@ import pytest
 
 from rig.decode import DecodeError
 from rig.decode.marker import find_further_marker
-from tests.rig.decode.face_truth import capture_face, neck_pixels, wrong_orders
+from tests.rig.decode.face_truth import assert_decoded_right, capture_face, neck_pixels, wrong_orders
 
 #: Poses (with their render seeds) at which the main cross is not found (on the face's silhouette)
 #: and the forehead's cross is seen whole on the face
@@ -36,11 +36,9 @@ def test_a_further_cross_anchors_the_face_when_the_main_one_is_on_its_silhouette
     _, captured = capture_face(face, renderer, spec, kw, seed)
     truth = captured.truth
     scan = decoder.decode(captured.images)
-    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    assert_decoded_right(scan, truth, spec)
     assert any("main cross is not seen whole" in w for w in scan.status.warnings), scan.status.warnings
     m = scan.mask
-    assert not (m & ~truth.lit).any()
-    assert wrong_orders(scan, truth, spec) == 0
     # the figure: 95 % of the pixels both devices see; measured 0.956 and 0.960
     assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
 
@@ -50,10 +48,8 @@ def test_the_reported_pose_decodes_the_neck_by_its_cross_and_flags_the_face(face
     scene, captured = capture_face(face, renderer, spec, kw, seed)
     truth = captured.truth
     scan = decoder.decode(captured.images)
-    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    assert_decoded_right(scan, truth, spec)
     m = scan.mask
-    assert not (m & ~truth.lit).any()
-    assert wrong_orders(scan, truth, spec) == 0
     neck = neck_pixels(face, renderer, scene)
     assert (m & truth.lit & neck).sum() >= 0.90 * (truth.lit & neck).sum(), "the neck is left out"
     # what no cross anchors is left out, and said so (never a silent partial cloud)

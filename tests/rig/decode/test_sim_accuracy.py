@@ -10,7 +10,7 @@ import pytest
 
 from rig.patterns import fringe_patterns
 from rig.sim.scenes import plane_scene, sphere_scene
-from tests.rig.decode.face_truth import TIMES, capture_face, neck_pixels, true_phase, wrong_orders
+from tests.rig.decode.face_truth import TIMES, assert_decoded_right, capture_face, neck_pixels, true_phase
 
 
 def _modulation(images):
@@ -73,10 +73,8 @@ def test_face_no_wrong_fringe_order_marker_found(pose, face, renderer, decoder, 
     scene, captured = capture_face(face, renderer, spec, FACE_POSES[pose], list(FACE_POSES).index(pose) + 1)
     scan = decoder.decode(captured.images)
     truth = captured.truth
-    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    assert_decoded_right(scan, truth, spec)
     m = scan.mask
-    assert not (m & ~truth.lit).any()
-    assert wrong_orders(scan, truth, spec) == 0
     depth = np.linalg.norm(scan.xyz[m].astype(np.float64) - truth.xyz[m], axis=1)
     assert np.sqrt(np.mean(depth ** 2)) < 0.5
     # coverage of the face itself: the neck behind the jaw line is another surface, which the
@@ -109,9 +107,7 @@ def test_a_slanted_jaw_line_does_not_join_the_neck_one_fringe_off(case, face, re
     _, captured = capture_face(face, renderer, spec, kw, seed)
     scan = decoder.decode(captured.images)
     truth = captured.truth
-    assert scan.status.ok and scan.status.marker_found, scan.status.warnings
+    assert_decoded_right(scan, truth, spec)
     m = scan.mask
-    assert not (m & ~truth.lit).any()
-    assert wrong_orders(scan, truth, spec) == 0
     # measured 0.954 and 0.956 (0.957 and 0.959 with the neck joined one fringe off)
     assert (m & truth.lit).sum() >= 0.95 * truth.lit.sum()
