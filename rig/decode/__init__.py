@@ -10,6 +10,7 @@
 - :mod:`rig.decode.temporal`: marker-less sequences: fringe orders carried from frame to frame
 - :mod:`rig.decode.lut`: the phase-error look-up table and the projector's gamma (Zhang & Yau 2007)
 - :mod:`rig.decode.triangulate`: camera rays against the projector's surfaces of equal phase
+- :mod:`rig.decode.texture`: the texture inside the marker's crosses, as without them
 - :mod:`rig.decode.decoder`: :class:`Decoder`, all of it for one calibrated rig
 """
 

@@ -18,7 +18,9 @@ then runs, on one core:
    (:mod:`rig.decode.components`); components that can't be anchored are
    dropped, with the number of pixels lost in the status;
 4. one fused kernel: absolute phase, projector coordinate, depth and the
-   organized point cloud (:mod:`rig.decode.triangulate`).
+   organized point cloud (:mod:`rig.decode.triangulate`);
+5. the texture on the marker's crosses, made what it would have been without
+   them, from each point's projector pixel (:mod:`rig.decode.texture`).
 
 Content problems (all-dark or saturated images, no marker) give a Scan whose
 status says so (``status.ok`` False, no points) unless ``strict=True``, where
@@ -47,6 +49,7 @@ from rig.decode.geometric import geometric_constraint
 from rig.decode.lut import _correct_kernel, fit_table_scale, phase_error_table_of, texture_gain_table
 from rig.decode.marker import MarkerResult, anchor_with_crosses, find_further_marker, find_marker, marker_search
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
+from rig.decode.texture import correct_texture_in_place, cross_texture_model
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
 from rig.patterns import PatternSpec
 from rig.scan import Scan, ScanStatus
@@ -324,6 +327,7 @@ class Decoder:
         self.depth_range = self.phase_to_depth.depth_range
         self.ordering = ordering_sign(calibration, spec, self.depth_range)
         self._table = np.ascontiguousarray(self.phase_to_depth.table)
+        self._cross_texture = cross_texture_model(calibration, spec, self.depth_range, calibration.projector_gamma)
         w, h = calibration.camera_size
         self._workspace = Workspace(h, w)
         self._lock = threading.Lock()
@@ -385,6 +389,12 @@ class Decoder:
         n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, comp_pad, ord_pad, int(component), int(offset),
                                           shift, self._table, float(self.spec.pitch), ws.row_lo, ws.row_hi, *arrays)
         return CloudArrays(*arrays, int(n_points), int(n_other))
+
+    def _uncross(self, f, xyz: np.ndarray, absolute: np.ndarray) -> np.ndarray:
+        """The fringe kernel's texture (in place) with the marker's crosses taken out at the
+        triangulated pixels (:mod:`rig.decode.texture`)."""
+        correct_texture_in_place(f.texture, f.avg_pad, f.mod_pad, f.phi_pad, xyz, absolute, self._cross_texture)
+        return f.texture
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -524,8 +534,11 @@ class Decoder:
         t4 = clock()
         cloud = self._triangulate(f, reg.lab_pad, reg.ord_pad, component, found.fringe_offset, shift=shift)
         xyz, absolute, wrapped, quality, mask, n_points, n_other = cloud
+        t5 = clock()
+        texture = self._uncross(f, xyz, absolute)
         if timings is not None:
-            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, anchor=t4 - t3, triangulate=clock() - t4)
+            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=t3 - t2, anchor=t4 - t3, triangulate=t5 - t4,
+                           texture=clock() - t5)
         dropped_components = max(reg.n_components - n_anchored, 0)
         pixels_dropped = n_other
         if found.found:
@@ -545,8 +558,8 @@ class Decoder:
                             n_marker_anchored=0 if crosses is None else crosses.n_marker_anchored,
                             warnings=tuple(warnings))
         if not found.found:
-            return self._fail(status, f.texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
-        return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
+            return self._fail(status, texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
+        return Scan(xyz=xyz, texture=texture, quality=quality, mask=mask, wrapped_phase=wrapped,
                     absolute_phase=absolute, status=status)
 
     def _decode_geometric(self, f, warnings: list[str], timings, t0: float, t1: float, reg=None) -> Scan:
@@ -607,14 +620,16 @@ class Decoder:
         if n_unusable:
             warnings.append(f"{n_unusable} usable pixels see more than one fringe of the depth range along their "
                             "ray and are left out")
+        t3 = clock()
+        texture = self._uncross(f, xyz, absolute)
         if timings is not None:
-            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=0.0, triangulate=clock() - t2)
+            timings.update(fringe=t1 - t0, unwrap=t2 - t1, marker=0.0, triangulate=t3 - t2, texture=clock() - t3)
         status = ScanStatus(ok=n_points > 0, marker_found=False, n_points=int(n_points), n_usable=f.n_valid,
                             n_saturated=f.n_saturated, n_components=n_components,
                             n_components_dropped=dropped_components, pixels_dropped=pixels_dropped,
                             n_rejected=0 if reg is None else reg.n_rejected, warnings=tuple(warnings))
         if n_points == 0:
-            return self._fail(status, f.texture, wrapped, DecodeError,
+            return self._fail(status, texture, wrapped, DecodeError,
                               f"images: no pixel decodes inside the depth range {g.slab.depth_range} mm")
-        return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
+        return Scan(xyz=xyz, texture=texture, quality=quality, mask=mask, wrapped_phase=wrapped,
                     absolute_phase=absolute, status=status)

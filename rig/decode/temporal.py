@@ -381,8 +381,9 @@ class SequenceDecoder:
         status = ScanStatus(ok=n_points > 0, marker_found=False, n_points=int(n_points), n_usable=f.n_valid,
                             n_saturated=f.n_saturated, n_components=n_components, n_components_dropped=n_refused,
                             pixels_dropped=pixels_refused, n_rejected=n_rejected, warnings=tuple(warnings))
+        texture = d._uncross(f, xyz, absolute)
         if n_points == 0:
-            return d._fail(status, f.texture, wrapped, DecodeError,
+            return d._fail(status, texture, wrapped, DecodeError,
                            "images: no pixel has a clear fringe order from the previous set")
-        return Scan(xyz=xyz, texture=f.texture, quality=quality, mask=mask, wrapped_phase=wrapped,
+        return Scan(xyz=xyz, texture=texture, quality=quality, mask=mask, wrapped_phase=wrapped,
                     absolute_phase=absolute, status=status)
