@@ -477,13 +477,14 @@ def mouth_line_distance(fine: np.ndarray, points: dict[int, np.ndarray], frame: 
                                                                                                       np.ndarray]:
     """Signed distance of fine points below the mouth line, and how far inside its corners they lie.
 
-    The mouth line is the mean of the upper and lower inner-lip polylines (iBUG 61-65 and 61, 68-65), in
-    the face frame's (x, y) plane.
+    The mouth line is the mean of the upper and lower inner-lip polylines (iBUG 61-65 and 61, 68-65),
+    continued to the outer lip corners (the commissures, iBUG 49 and 55, where ``points`` has them: there
+    the lips meet), in the face frame's (x, y) plane; beyond its ends it runs on level.
 
     Parameters
     ----------
     fine : (N, 3) float, mm, model frame
-    points : iBUG number -> (3,) position (needs 61-68)
+    points : iBUG number -> (3,) position (needs 61-68; 49 and 55 optional)
     frame : (3, 3) face frame (columns x, y down, z)
 
     Returns
@@ -498,14 +499,18 @@ def mouth_line_distance(fine: np.ndarray, points: dict[int, np.ndarray], frame: 
     order = np.argsort(line[:, 0])
     lx, ly = line[order, 0], line[order, 1]
     p = np.asarray(fine, dtype=np.float64) @ frame
-    below = p[:, 1] - np.interp(p[:, 0], lx, ly)
     inside = np.minimum(p[:, 0] - lx[0], lx[-1] - p[:, 0])
+    if 49 in points and 55 in points:
+        ends = np.array([points[49], points[55]]) @ frame
+        ends = ends[np.argsort(ends[:, 0])]
+        lx, ly = np.r_[ends[0, 0], lx, ends[1, 0]], np.r_[ends[0, 1], ly, ends[1, 1]]
+    below = p[:, 1] - np.interp(p[:, 0], lx, ly)
     return below, inside
 
 
 def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest: np.ndarray | None = None,
                      detail: np.ndarray | None = None, mask_smoothing: int = 3,
-                     lip_separation_mm: float | None = 1.0) -> FaceModel:
+                     lip_separation_mm: float | None = 1.0, lip_corner_widening: float = 0.8) -> FaceModel:
     """Build the deformable model on a template.
 
     Parameters
@@ -521,12 +526,17 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
     lip_separation_mm : float or None
         Half width (mm) of the step across the mouth line in the fine-level weights of the parameters
         that act on one lip only (jaw and lower lip, or the upper lip): the lips separate there, which
-        the coarse weights (4.8 mm nodes, smoothed) and their subdivision can't follow. Between the
-        inner-lip corners (from 8 mm inside them, fading out 2 mm inside) and within ~10 mm of the line
-        (fading out from 4 mm), the fine weights are the step times the parameter's falloff; elsewhere
-        the subdivided coarse weights. The model's fine points (:meth:`FaceModel.fine`) and the global
-        fit's sites (:meth:`FaceModel.site_correction`) both carry them. None (or a template
-        without the inner-lip landmarks 61-68): subdivided coarse weights everywhere.
+        the coarse weights (4.8 mm nodes, smoothed) and their subdivision can't follow. The line runs
+        through the outer lip corners (:func:`mouth_line_distance`); between them, and up to ~10 mm
+        beyond them (fading out from 4 mm), within ~10 mm of the line (fading out from 4 mm past the
+        step's half width), the fine weights are the step times the parameter's falloff; elsewhere the
+        subdivided coarse weights. The model's fine points (:meth:`FaceModel.fine`) and the global
+        fit's sites (:meth:`FaceModel.site_correction`) both carry them. None (or a template without
+        the inner-lip landmarks 61-68): subdivided coarse weights everywhere.
+    lip_corner_widening : float
+        Growth of the step's half width beyond the outer lip corners (mm per mm): there the lips have
+        joined, and the skin beside the corners stretches over a widening band rather than separating
+        (0: the same step as between the corners).
 
     Returns
     -------
@@ -540,6 +550,9 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
         lacks.
     """
     params = tuple(parameters)
+    if not (isinstance(lip_corner_widening, (int, float)) and 0.0 <= lip_corner_widening < math.inf):
+        raise ValueError(f"lip_corner_widening: expected a finite number >= 0 (mm per mm), "
+                         f"got {lip_corner_widening!r}")
     nc, nf = template.n_coarse, template.n_fine
     e = template.coarse_vertices if rest is None else np.asarray(rest, dtype=np.float64)
     if e.shape != (nc, 3) or not np.all(np.isfinite(e)):
@@ -596,13 +609,21 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
         pivots[k] = centre + frame @ np.asarray(p.pivot, dtype=np.float64)
         active.append(np.flatnonzero(weights[k] > 1e-6))
     override = []
-    lips = {"upper_lip", "lower_lip"} <= set(region_index) and all(n in points for n in range(61, 69))
+    lips = {"upper_lip", "lower_lip"} <= set(region_index) and all(n in points for n in (49, 55, *range(61, 69)))
     if lip_separation_mm is not None and lips:
-        below, inside = mouth_line_distance(fine, points, frame)
-        step = _smoothstep(-lip_separation_mm, lip_separation_mm, below)
-        # full between the corners; towards them the subdivided weights take over (a step right up to the
-        # corners tracked them worse: there the lips join, and the skin beside them stretches)
-        blend = _smoothstep(2.0, 8.0, inside) * (1.0 - _smoothstep(4.0, 10.0, np.abs(below)))
+        below, _ = mouth_line_distance(fine, points, frame)
+        # full up to the outer lip corners, where the mouth line ends (the lower lip and the skin below the
+        # corners go with the mandible, the upper lip and the skin above them stay); beyond them the step
+        # widens (the skin stretches) and fades into the subdivided weights. A step that stopped short of
+        # the corners, at the inner-lip line's ends (5-6 mm inside them), left the corners on the smooth
+        # weights: the skin just below them followed a third of the jaw's motion where the lower lip
+        # beside them follows all of it.
+        corners = np.sort([float(points[49] @ frame[:, 0]), float(points[55] @ frame[:, 0])])
+        x = fine @ frame[:, 0]
+        beyond = np.maximum(np.maximum(corners[0] - x, x - corners[1]), 0.0)
+        half = lip_separation_mm + lip_corner_widening * beyond
+        step = _smoothstep(-half, half, below)
+        blend = (1.0 - _smoothstep(4.0, 10.0, beyond)) * (1.0 - _smoothstep(4.0 + half, 10.0 + half, np.abs(below)))
         rows = np.flatnonzero(blend > 0)
         sub = template.subdivision[rows]
         for k, p in enumerate(params):

@@ -136,6 +136,9 @@ class TrackerConfig(BaseModel):
     lip_separation_mm: PositiveFloat | None = Field(1.0, description="half width of the step across the mouth "
                                                     "line in the fine-level weights of the jaw and lip parameters "
                                                     "(the lips separate there); None: subdivided coarse weights")
+    lip_corner_widening: float = Field(0.8, ge=0.0, description="growth of that step's half width beyond the "
+                                       "outer lip corners, where the mouth line ends (mm per mm): the skin "
+                                       "beside the corners stretches over a widening band")
     offset_memory: float = Field(0.9, ge=0.0, le=1.0, description="share of the last frame's local correction "
                                  "the next frame starts from (texture tracking; < 1 forgets what the texture "
                                  "doesn't keep confirming, so it can't drift)")
@@ -250,7 +253,8 @@ class Tracker:
         self.config = TrackerConfig() if config is None else config
         self._parameters = tuple(parameters)
         self.model: FaceModel = build_face_model(self.template, self._parameters,
-                                                 lip_separation_mm=self.config.lip_separation_mm)
+                                                 lip_separation_mm=self.config.lip_separation_mm,
+                                                 lip_corner_widening=self.config.lip_corner_widening)
         nc = self.template.n_coarse
         s = self.template.subdivision
         self._site_matrix = s[:nc].tocsr()
@@ -394,7 +398,7 @@ class Tracker:
         # neck below the chin (the projector's shadow), and nothing else holds the jaw's glide there.
         first = tuple(p for p in self._parameters if p.name != "jaw_protrude")
         model = build_face_model(self.template, first, rest=self.template.coarse_vertices * sim.scale,
-                                 lip_separation_mm=cfg.lip_separation_mm)
+                                 lip_separation_mm=cfg.lip_separation_mm, lip_corner_widening=cfg.lip_corner_widening)
         q = np.zeros(model.n_parameters)
         sites = self._sites(model, q)
         icp = rigid_icp(surface, sites, rotation=sim.rotation, translation=sim.translation,
@@ -424,7 +428,8 @@ class Tracker:
         coarse_rest = spla.splu(sts).solve(np.asarray(s.T @ fine_rest))
         detail = fine_rest - np.asarray(s @ coarse_rest)
         self.model = build_face_model(self.template, self._parameters, rest=coarse_rest, detail=detail,
-                                      lip_separation_mm=cfg.lip_separation_mm)
+                                      lip_separation_mm=cfg.lip_separation_mm,
+                                      lip_corner_widening=cfg.lip_corner_widening)
         q0 = np.zeros(self.model.n_parameters)
         rms, inl = self._residual(surface, local.vertices)
         self._carried = self._carry_texture(surface, local.vertices, self._pyramid(xyz, texture))

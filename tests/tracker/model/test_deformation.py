@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from tracker.model import DEFAULT_PARAMETERS, build_face_model, generic_face
+from tracker.model.deformation import mouth_line_distance
 
 
 @pytest.fixture(scope="module")
@@ -97,8 +98,6 @@ def test_default_parameters_name_distinct_parameters():
 
 def _mouth_probe(model):
     """Fine vertices 10 mm off the mid-line, just above and just below the mouth line (1.5-3 mm)."""
-    from tracker.model.deformation import mouth_line_distance
-
     fine = model.fine_rest
     points = {n: fine[i] for n, i in model.template.landmarks.items()}
     below, inside = mouth_line_distance(fine, points, model.frame)
@@ -136,6 +135,67 @@ def test_the_upper_lip_raise_leaves_the_lower_lip():
     q[m.names.index("upper_lip_raise")] = 3.0
     d = np.linalg.norm(m.fine(q) - m.fine_rest, axis=1)
     assert np.median(d[below]) < 0.05 * np.median(d[above])
+
+
+def test_the_mouth_line_runs_through_the_outer_lip_corners(model):
+    fine = model.fine_rest
+    lm = model.template.landmarks
+    points = {n: fine[i] for n, i in lm.items()}
+    below, _ = mouth_line_distance(fine, points, model.frame)
+    # the commissures lie on it (the lips meet there), the lips' midpoints on either side of it
+    assert abs(below[lm[49]]) < 1e-9 and abs(below[lm[55]]) < 1e-9
+    assert below[lm[52]] < -3.0 and below[lm[58]] > 3.0
+    # without the outer corners the line ends on level at the inner-lip corners, 61 and 65
+    inner = {n: p for n, p in points.items() if n not in (49, 55)}
+    below_inner, _ = mouth_line_distance(fine, inner, model.frame)
+    assert abs(below_inner[lm[55]] - ((fine[lm[55]] - fine[lm[65]]) @ model.frame[:, 1])) < 1e-9
+
+
+def test_the_skin_below_the_mouth_corners_goes_with_the_jaw():
+    # the lower lip reaches the commissure: the skin just below the corners turns with the mandible, the
+    # skin just above them stays (measured at 0.15 rad: 6.96 and 0.02 mm; the subdivided coarse weights
+    # move them 3.68 and 1.55 mm)
+    sharp = build_face_model(generic_face())
+    smooth = build_face_model(generic_face(), lip_separation_mm=None)
+    fine = sharp.fine_rest
+    lm = sharp.template.landmarks
+    below, _ = mouth_line_distance(fine, {n: fine[i] for n, i in lm.items()}, sharp.frame)
+    x = fine @ sharp.frame[:, 0]
+    q = np.zeros(sharp.n_parameters)
+    q[sharp.names.index("jaw_open")] = 0.15
+    for n in (49, 55):
+        near = np.abs(x - x[lm[n]]) < 2.0
+        above = np.flatnonzero(near & (below < -1.5) & (below > -3.0))
+        under = np.flatnonzero(near & (below > 1.5) & (below < 3.0))
+        assert len(above) >= 2 and len(under) >= 2
+        d = np.linalg.norm(sharp.fine(q) - sharp.fine_rest, axis=1)
+        d_smooth = np.linalg.norm(smooth.fine(q) - smooth.fine_rest, axis=1)
+        assert np.median(d[above]) < 0.05 * np.median(d[under])
+        assert np.median(d[under]) > 1.5 * np.median(d_smooth[under])
+        assert np.median(d_smooth[above]) > 0.2 * np.median(d_smooth[under])
+
+
+def test_the_lip_step_widens_beyond_the_corners():
+    # 6 mm beside a corner, where the lips have joined, the skin 1-3 mm above the line's level goes part of
+    # the way with the skin 1-3 mm below it (measured: 0.27 of it, 0.07 without the widening)
+    ratios = {}
+    for widening in (0.0, 0.8):
+        m = build_face_model(generic_face(), lip_corner_widening=widening)
+        fine = m.fine_rest
+        lm = m.template.landmarks
+        below, _ = mouth_line_distance(fine, {n: fine[i] for n, i in lm.items()}, m.frame)
+        x = fine @ m.frame[:, 0]
+        q = np.zeros(m.n_parameters)
+        q[m.names.index("jaw_open")] = 0.15
+        d = np.linalg.norm(m.fine(q) - m.fine_rest, axis=1)
+        beside = np.abs(x - (x[lm[55]] + 6.0)) < 1.5
+        above = np.flatnonzero(beside & (below < -1.0) & (below > -3.0))
+        under = np.flatnonzero(beside & (below > 1.0) & (below < 3.0))
+        assert len(above) >= 2 and len(under) >= 2
+        ratios[widening] = np.median(d[above]) / np.median(d[under])
+    assert ratios[0.8] > 2.0 * ratios[0.0]
+    with pytest.raises(ValueError, match="lip_corner_widening"):
+        build_face_model(generic_face(), lip_corner_widening=-1.0)
 
 
 def test_the_fine_weights_keep_the_rest_shape_and_far_regions(model):

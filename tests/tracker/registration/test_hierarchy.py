@@ -48,6 +48,16 @@ def test_expression_markers_within_half_a_millimetre(kind):
     assert _errors(tracker, frames, seq).rms <= MARKER_RMS_MM
 
 
+def test_the_mouth_corners_follow_the_opening_jaw():
+    # the lower lip reaches the commissures: the skin at and just below the corners turns with the mandible
+    # (measured 0.44 and 0.69 mm RMS; with the lips' step stopping 5-6 mm short of the corners, where the
+    # model's weights follow a third of the jaw's motion: 1.03 and 0.62 mm)
+    seq = make_sequence("jaw_open", 12, rng=12, period_frames=24)
+    err = _errors(*_track(seq), seq)
+    corners = [seq.marker_names.index(n) for n in ("mouth_corner_left", "mouth_corner_right")]
+    assert np.all(err.rms_per_marker[corners] < 0.8), err.rms_per_marker[corners]
+
+
 def test_the_texture_term_recovers_what_geometry_alone_cannot():
     # the skin slides along the surface in a smile: only the texture shows where to
     seq = make_sequence("smile", 12, rng=12, period_frames=24)
