@@ -189,31 +189,37 @@ def _slope(phi, ordr, lab, i, j, di, dj, c):
 
 
 @numba.njit(inline="always", cache=True, nogil=True)
+def _exits(c_last, c, last, t, max_gap, exit_from, exit_to, mx):
+    """The exits of one step along a line from the labelled pixel at ``last`` (component ``c_last``;
+    ``last`` < 0: none) to the one at ``t`` (component ``c``): where the component changes, the end of
+    ``c_last``'s run and the start of ``c``'s, each with the component it meets within ``max_gap``
+    (0: none). Returns the updated count ``mx`` (the caller checks that two more fit)."""
+    if c_last != c:
+        near = last >= 0 and t - last - 1 <= max_gap
+        if c_last > 0:
+            exit_from[mx] = c_last
+            exit_to[mx] = c if near else 0
+            mx += 1
+        exit_from[mx] = c
+        exit_to[mx] = c_last if near else 0
+        mx += 1
+    return mx
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
 def _transition(phi, mod, avg, valid, lab, ordr, axis, line, last, t, c, max_gap, max_jump, lin_tol, shadow_min,
-                shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a, out_b, out_e, out_kind, exit_from,
-                exit_to, m, mx):
-    """The exits and the estimate of one step along a line, from the labelled pixel at ``last`` to
-    the one at ``t`` (component ``c``); axis 0: along row ``line``, 1: along column ``line``.
-    Returns the updated counts (m, mx)."""
+                shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a, out_b, out_e, out_kind, m):
+    """The estimate of one step along a line, from the labelled pixel at ``last`` to the one at ``t``
+    (component ``c``) across a gap of at most ``max_gap`` pixels; axis 0: along row ``line``, 1: along
+    column ``line``. Returns the updated count m. The evidence loop calls it only for a step between
+    two components across a gap (a few hundred on a face); the other steps (thousands) only record
+    their exits (:func:`_exits`): at each of them the set-up of this inlined body with its twenty array
+    arguments cost more than the step itself (0.45 of the sweep's 0.8 ms on a 640x480 face)."""
     cap = out_a.size
-    cap_x = exit_from.size
     di = 0 if axis == 0 else 1
     dj = 1 if axis == 0 else 0
     i = line if axis == 0 else t
     j = t if axis == 0 else line
-    if mx + 2 <= cap_x:
-        c_last = 0
-        if last >= 0:
-            c_last = lab[line, last] if axis == 0 else lab[last, line]
-        if c_last != c:
-            near = last >= 0 and t - last - 1 <= max_gap
-            if c_last > 0:
-                exit_from[mx] = c_last
-                exit_to[mx] = c if near else 0
-                mx += 1
-            exit_from[mx] = c
-            exit_to[mx] = c_last if near else 0
-            mx += 1
     if last >= 0 and t - last > 1 and t - last - 1 <= max_gap:
         ia = line if axis == 0 else last
         ja = last if axis == 0 else line
@@ -295,7 +301,7 @@ def _transition(phi, mod, avg, valid, lab, ordr, axis, line, last, t, c, max_gap
                 out_e[m] = e
                 out_kind[m] = kind
                 m += 1
-    return m, mx
+    return m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -306,34 +312,64 @@ def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shado
     the exits of the components: for every end of a component's run along a line, the component
     met within max_gap pixels beyond it (0: none, or the image border). Padded arrays (1-pixel
     border of unusable pixels); lo / hi: the first and last usable column of each padded row.
-    One sweep in memory order, rows and columns together. Returns (number of estimates, number of exits)."""
+    One sweep in memory order, rows and columns together: per row, a branch-free pass flags the
+    labelled pixels where a run along the row or the column starts or ends (the only places where
+    something happens), then the flagged ones are visited in order. Returns (number of estimates,
+    number of exits)."""
     hp, wp = phi.shape
+    cap = out_a.size
     cap_x = exit_from.size
     m = 0
     mx = 0
-    last_col = np.full(wp, -1, np.int64)
-    last_col_c = np.zeros(wp, np.int32)
+    last_col = np.full(wp, -1, np.int64)  # per column: the last row of a run along it (its end)
+    flag = np.zeros((wp + 7) // 8 * 8, np.uint8)
+    words = flag.view(np.uint64)
+    cols = np.uint8(1 if use_columns else 0)
+    u1 = np.uint64(1)
     for i in range(1, hp - 1):
-        last = -1
-        last_c = 0
+        last = -1  # the last pixel of a run along this row (its end)
         row = lab[i]
-        for j in range(max(lo[i], 1), min(hi[i], wp - 2) + 1):
-            c = row[j]
-            if c <= 0:
+        up = lab[i - 1]
+        down = lab[i + 1]
+        ja = max(lo[i], 1)
+        jb = min(hi[i], wp - 2) + 1
+        # 1: a run starts along the row, 2: one ends, 4: a run starts along the column, 8: one ends
+        for x in range(np.uint64(max(ja, 0)), np.uint64(max(jb, 0))):  # unsigned: no negative-index checks
+            c = row[x]
+            f = np.uint8(1 if c != row[x - u1] else 0) | np.uint8(2 if c != row[x + u1] else 0)
+            f |= cols * (np.uint8(4 if c != up[x] else 0) | np.uint8(8 if c != down[x] else 0))
+            flag[x] = f if c > 0 else np.uint8(0)
+        j = ja - 1
+        while j + 1 < jb:
+            j += 1
+            if j & 7 == 0 and j + 8 <= jb and words[j >> 3] == 0:  # eight pixels inside runs
+                j += 7
                 continue
-            if c != last_c or j - last > 1:  # inside a run: nothing to do
-                m, mx = _transition(phi, mod, avg, valid, lab, ordr, 0, i, last, j, c, max_gap, max_jump, lin_tol,
+            f = flag[j]
+            if f == 0:
+                continue
+            c = row[j]
+            if f & 1:
+                c_last = row[last] if last >= 0 else 0
+                if mx + 2 <= cap_x:
+                    mx = _exits(c_last, c, last, j, max_gap, exit_from, exit_to, mx)
+                if c_last != c and last >= 0 and 1 < j - last <= max_gap + 1 and m < cap:
+                    m = _transition(phi, mod, avg, valid, lab, ordr, 0, i, last, j, c, max_gap, max_jump, lin_tol,
                                     shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
-                                    out_b, out_e, out_kind, exit_from, exit_to, m, mx)
-            last = j
-            last_c = c
-            if use_columns:
-                if c != last_col_c[j] or i - last_col[j] > 1:
-                    m, mx = _transition(phi, mod, avg, valid, lab, ordr, 1, j, last_col[j], i, c, max_gap, max_jump,
-                                        lin_tol, shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run,
-                                        out_a, out_b, out_e, out_kind, exit_from, exit_to, m, mx)
+                                    out_b, out_e, out_kind, m)
+            if f & 2:
+                last = j
+            if f & 4:
+                up_last = last_col[j]
+                c_last = lab[up_last, j] if up_last >= 0 else 0
+                if mx + 2 <= cap_x:
+                    mx = _exits(c_last, c, up_last, i, max_gap, exit_from, exit_to, mx)
+                if c_last != c and up_last >= 0 and 1 < i - up_last <= max_gap + 1 and m < cap:
+                    m = _transition(phi, mod, avg, valid, lab, ordr, 1, j, up_last, i, c, max_gap, max_jump, lin_tol,
+                                    shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
+                                    out_b, out_e, out_kind, m)
+            if f & 8:
                 last_col[j] = i
-                last_col_c[j] = c
         if last >= 0 and mx < cap_x:
             exit_from[mx] = row[last]
             exit_to[mx] = 0
@@ -572,12 +608,27 @@ def _merge(comp_pad, ord_pad, target, shift, lo, hi):
     to its order (so that it is in the target's frame). Returns the number of pixels moved."""
     hp, wp = comp_pad.shape
     n = 0
+    other = np.zeros((wp + 7) // 8 * 8, np.uint8)  # per column of a row: a pixel of another component
+    words = other.view(np.uint64)
     for i in range(1, hp - 1):
         cr = comp_pad[i]
         orr = ord_pad[i]
-        for j in range(np.uint64(max(lo[i], 0)), np.uint64(max(hi[i] + 1, 0))):
+        ja = max(lo[i], 0)
+        jb = max(hi[i] + 1, 0)
+        # branch-free, then only those pixels (most are the target's), skipping eight at a time
+        for x in range(np.uint64(ja), np.uint64(jb)):  # unsigned: no negative-index checks
+            c = cr[x]
+            other[x] = np.uint8(1) if (c > 0) & (c != target) else np.uint8(0)
+        j = ja - 1
+        while j + 1 < jb:
+            j += 1
+            if j & 7 == 0 and j + 8 <= jb and words[j >> 3] == 0:
+                j += 7
+                continue
+            if other[j] == 0:
+                continue
             c = cr[j]
-            if c > 0 and c != target and shift[c] != _NO_SHIFT:
+            if shift[c] != _NO_SHIFT:
                 cr[j] = target
                 orr[j] += shift[c]
                 n += 1
@@ -736,8 +787,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
     kdf = kd.ravel()
     hole = hole_buf
     for i in range(1, hp - 1):  # usable pixels lie inside the row spans
-        for p in range(i * wp + max(lo[i], 0), i * wp + min(hi[i], wp - 1) + 1):
-            hole[p] = 0
+        for p in range(np.uint64(i * wp + max(lo[i], 0)), np.uint64(max(i * wp + min(hi[i], wp - 1) + 1, 0))):
+            hole[p] = 0  # (unsigned: no negative-index checks, a plain store loop)
     stack = stack_buf
     members = members_buf
     cap = members.size
@@ -763,9 +814,30 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
     n_blobs = 0
     n_filled = 0
     g = 0  # hole marks: members of a hole get consecutive numbers from its ``base``
+    first_open = kind.size  # the first open component (components >= it may be open)
+    for c in range(kind.size - 1, 0, -1):
+        if kind[c] == _FILLABLE:
+            first_open = c
+    seed = np.zeros((wp + 7) // 8 * 8, np.uint8)  # per column of a row: a hole may start there
+    words = seed.view(np.uint64)
     for i0 in range(1, hp - 1):
-        for p0 in range(i0 * wp + max(lo[i0], 1), i0 * wp + min(hi[i0], wp - 2) + 1):
-            if kind[cf[p0]] != _FILLABLE or qf[p0] == 255 or nf[p0] != 0 or hole[p0] != 0:
+        row0 = i0 * wp
+        ja = max(lo[i0], 1)
+        jb = min(hi[i0], wp - 2) + 1
+        # branch-free: the reliable pixels off the cuts outside every component or in one that may be
+        # open; only these can start a hole, the others (nearly all of a face) are skipped eight at a time
+        for x in range(np.uint64(max(ja, 0)), np.uint64(max(jb, 0))):  # unsigned: no negative-index checks
+            q = np.uint64(row0) + x
+            c = cf[q]
+            seed[x] = np.uint8(1) if ((c <= 0) | (c >= first_open)) & (qf[q] != 255) & (nf[q] == 0) else np.uint8(0)
+        j = ja - 1
+        while j + 1 < jb:
+            j += 1
+            if j & 7 == 0 and j + 8 <= jb and words[j >> 3] == 0:
+                j += 7
+                continue
+            p0 = row0 + j
+            if seed[j] == 0 or kind[cf[p0]] != _FILLABLE or hole[p0] != 0:  # (hole: in a hole found before)
                 continue
             # the hole: 4-connected reliable pixels outside every component (or in an open one), off the
             # phase cuts

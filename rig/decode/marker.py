@@ -471,6 +471,9 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
                 if not (phase == phase):
                     continue
             c = phase * pitch / (2 * math.pi)
+            # the phase gives the projector column (row) exactly: outside the box, no need to triangulate
+            if abs(c - (center_u if vertical else center_v)) > box:
+                continue
             row = table[i - 1, j - 1]
             cs = row[6]
             if cs == 0:
@@ -561,6 +564,17 @@ def _centre_ratio(x0, y0, hx, hy, mod_pad, avg_pad, lab_pad, comp_of, comp, vali
     if n_in < 3 or n_out < 8 or s_out <= 0:
         return np.nan
     return (s_in / n_in) / (s_out / n_out)
+
+
+@numba.njit(cache=True, nogil=True)
+def _centre_ratios(pos, half, comps, n, mod_pad, avg_pad, lab_pad, comp_of, valid_pad):
+    """(n,) float64: :func:`_centre_ratio` of the first ``n`` hypotheses (positions ``pos`` (., 2), window
+    half sizes ``half`` (., 2), components ``comps``), in one call."""
+    out = np.empty(n, np.float64)
+    for c in range(n):
+        out[c] = _centre_ratio(pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], mod_pad, avg_pad, lab_pad, comp_of,
+                               comps[c], valid_pad)
+    return out
 
 
 def modulation_ratio_model(levels: np.ndarray, pseudo_inverse: np.ndarray,
@@ -704,8 +718,7 @@ def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseTo
     ratios = np.full(n, np.nan)
     # prescreen: the cross's centre darkens B/A at every pose; test the full footprint of the
     # few candidates whose centre is darkest relative to their surroundings
-    pre = np.array([_centre_ratio(pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], mod_pad, avg_pad, lab_pad, comp_of,
-                                  comps[c], valid_pad) for c in range(n)])
+    pre = _centre_ratios(pos, half, comps, n, mod_pad, avg_pad, lab_pad, comp_of, valid_pad)
     tested = np.argsort(np.where(np.isfinite(pre), pre, np.inf))[:_N_TESTED]
     nb = _N_PHASE_BINS
     hist_in = np.zeros((2, nb))

@@ -427,6 +427,12 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
     n_rest = 0
     one = np.uint64(1)
     uwp = np.uint64(wp)
+    # the roots (and offsets) of the last pair of different labels met above and to the left: along
+    # the border between two provisional labels the same pair comes pixel after pixel, and the roots
+    # change only at a union
+    pair_u = np.int32(-1)
+    pair_l = np.int32(-1)
+    ru = rl = du = dl = 0
     for i in range(1, hp - 1):
         row = np.uint64(i * wp)
         start = row + np.uint64(max(lo[i], 1))
@@ -455,8 +461,10 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
                             n_rest += 1
                             continue
                     else:
-                        ru, du = _find(parent, offs, lu)
-                        rl, dl = _find(parent, offs, ll)
+                        if lu != pair_u or ll != pair_l:
+                            ru, du = _find(parent, offs, lu)
+                            rl, dl = _find(parent, offs, ll)
+                            pair_u, pair_l = lu, ll
                         if ru == rl:
                             if ou + du != op + dl:
                                 n_rej += 1
@@ -466,6 +474,7 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
                         else:
                             parent[ru] = rl
                             offs[ru] = op + dl - ou - du
+                            pair_u = -1  # the forest changed
                 lab[p] = ll
                 order[p] = op
                 label_size[ll] += 1

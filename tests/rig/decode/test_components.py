@@ -6,7 +6,7 @@ import pytest
 
 from rig.decode import FACE_UNWRAP, Decoder, UnwrapSettings, unwrap_phase
 from rig.decode._workspace import Workspace
-from rig.decode.components import AnchorSettings, anchor_components, fill_holes
+from rig.decode.components import AnchorSettings, _evidence, anchor_components, fill_holes
 from rig.decode.errors import DecodeError
 from rig.decode.unwrap import _unwrap_regions
 from rig.patterns import MarkerSpec, PatternSpec, fringe_patterns
@@ -120,6 +120,48 @@ def _albedo_scene(shape):
     average = np.where(dark, 25.0, 60.0).astype(np.float32)
     modulation = 0.75 * average
     return phase, wrapped, average, modulation
+
+
+@pytest.mark.parametrize("use_columns", [True, False])
+def test_the_evidence_sweep_gives_every_exit_and_the_true_offset_across_a_gap(use_columns):
+    """Known answer: a 20x20 component with a 4x4 island one unlabelled (usable) pixel inside it, the
+    island's orders two fringes off. Along each line (the rows, and with ``use_columns`` the columns):
+    the island's 8 run ends meet the component, the component's 8 run ends beside the gap meet the
+    island and its 40 outer ones nothing; each of the 8 steps across the gap estimates the island's
+    offset, +2 (-2 going back)."""
+    hp = wp = 32
+    x = np.arange(wp, dtype=np.float64)[None, :].repeat(hp, 0)
+    phase = 0.3 * x + 0.5  # along the rows; none along the columns
+    wrapped = np.angle(np.exp(1j * phase)).astype(np.float32)
+    order = np.rint((phase - wrapped) / (2 * np.pi)).astype(np.int32)
+    lab = np.zeros((hp, wp), np.int32)
+    lab[5:25, 5:25] = 1
+    lab[11:17, 11:17] = 0  # the gap
+    lab[12:16, 12:16] = 2
+    order = np.where(lab == 2, order - 2, np.where(lab == 1, order, 0)).astype(np.int32)
+    valid = np.zeros((hp, wp), np.uint8)
+    valid[5:25, 5:25] = 1
+    avg = np.where(valid > 0, 60.0, 0.0).astype(np.float32)
+    mod = 0.7 * avg
+    lo = np.full(hp, 5, np.int64)
+    hi = np.full(hp, 24, np.int64)
+    lo[[*range(5), *range(25, hp)]] = wp
+    hi[[*range(5), *range(25, hp)]] = -1
+    s = AnchorSettings()
+    cap = 4096
+    ea, eb, ek = np.empty(cap, np.int32), np.empty(cap, np.int32), np.empty(cap, np.int8)
+    ee = np.empty(cap, np.float64)
+    xf, xt = np.empty(2 * cap, np.int32), np.empty(2 * cap, np.int32)
+    m, mx = _evidence(wrapped, mod, avg, valid, lab, order, s.max_gap, s.max_jump, s.linear_tolerance,
+                      s.shadow_min_dn, s.shadow_ratio, 1, 1, s.sharp_ratio, s.min_shadow_px, use_columns, lo, hi,
+                      ea, eb, ee, ek, xf, xt)
+    lines = 2 if use_columns else 1  # rows, and columns
+    exits = {(int(a), int(b)): int(n) for (a, b), n in zip(*np.unique(np.stack([xf[:mx], xt[:mx]], 1), axis=0,
+                                                                     return_counts=True))}
+    assert exits == {(2, 1): 8 * lines, (1, 2): 8 * lines, (1, 0): 40 * lines}
+    assert m == 8 * lines
+    np.testing.assert_allclose(ee[:m], np.where(ea[:m] == 1, 2.0, -2.0), atol=1e-4)
+    assert set(zip(ea[:m].tolist(), eb[:m].tolist())) == {(1, 2), (2, 1)}
 
 
 @pytest.mark.parametrize("shape, anchored", [("ring", True), ("band", False)])
