@@ -10,7 +10,8 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["fast_atan2", "wrap_angle", "TWO_PI", "PI", "stream_fill", "stream_copy", "store_fence"]
+__all__ = ["fast_atan2", "wrap_angle", "project_distorted", "TWO_PI", "PI", "stream_fill", "stream_copy",
+           "store_fence"]
 
 PI = np.float32(math.pi)
 TWO_PI = np.float32(2 * math.pi)
@@ -23,6 +24,25 @@ _A2 = np.float32(0.19354031319815296)
 _A3 = np.float32(-0.1164262757908384)
 _A4 = np.float32(0.052647097189462456)
 _A5 = np.float32(-0.011719028829751225)
+
+
+@numba.njit(inline="always", cache=True)
+def project_distorted(x, y, z, rotation, translation, matrix, distortion):
+    """A camera-frame point (mm) in a device at ``rotation`` (3, 3), ``translation`` (3,) (its frame
+    ``rotation @ X + translation``) with the camera ``matrix`` (3, 3, skew included) and OpenCV's
+    ``distortion`` (5,) k1 k2 p1 p2 k3: ``(u, v, depth)``, the distorted pixel and the point's depth in
+    the device's frame (the pixel means nothing unless ``depth > 0``)."""
+    xp = rotation[0, 0] * x + rotation[0, 1] * y + rotation[0, 2] * z + translation[0]
+    yp = rotation[1, 0] * x + rotation[1, 1] * y + rotation[1, 2] * z + translation[1]
+    zp = rotation[2, 0] * x + rotation[2, 1] * y + rotation[2, 2] * z + translation[2]
+    xn = xp / zp
+    yn = yp / zp
+    k1, k2, p1, p2, k3 = distortion[0], distortion[1], distortion[2], distortion[3], distortion[4]
+    r2 = xn * xn + yn * yn
+    rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
+    yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
+    return matrix[0, 0] * xd + matrix[0, 1] * yd + matrix[0, 2], matrix[1, 1] * yd + matrix[1, 2], zp
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)

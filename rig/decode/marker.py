@@ -72,6 +72,7 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration
+from rig.decode._kernels import project_distorted
 from rig.decode.components import AnchorSettings, ComponentAnchors, anchor_components
 from rig.decode.errors import DecodeError
 from rig.decode.fringe import shift_pseudo_inverse
@@ -435,7 +436,6 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
     hist_in[:] = 0.0
     hist_out[:] = 0.0
     arm_sum[:] = 0.0
-    k1, k2, p1, p2, k3 = dist[0], dist[1], dist[2], dist[3], dist[4]
     sum_in = 0.0
     sum_out = 0.0
     n_in = 0
@@ -484,19 +484,7 @@ def _footprint_ratio(x0, y0, hx, hy, comp, k, phi_pad, lab_pad, ord_pad, comp_of
             z = (1 + row[4] * t) / (row[0] + t * (row[1] + t * (row[2] + t * row[3])))
             if not (z > 0):
                 continue
-            X = z * row[7]
-            Y = z * row[8]
-            xp = rot[0, 0] * X + rot[0, 1] * Y + rot[0, 2] * z + trans[0]
-            yp = rot[1, 0] * X + rot[1, 1] * Y + rot[1, 2] * z + trans[1]
-            zp = rot[2, 0] * X + rot[2, 1] * Y + rot[2, 2] * z + trans[2]
-            xn = xp / zp
-            yn = yp / zp
-            r2 = xn * xn + yn * yn
-            rad = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            xd = xn * rad + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-            yd = yn * rad + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-            u = kp[0, 0] * xd + kp[0, 1] * yd + kp[0, 2]
-            v = kp[1, 1] * yd + kp[1, 2]
+            u, v, _ = project_distorted(z * row[7], z * row[8], z, rot, trans, kp, dist)
             if vertical:
                 u = c  # the phase gives the column exactly; the projection gives the row
             else:

@@ -28,6 +28,7 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration
+from rig.decode._kernels import project_distorted
 from rig.decode.fringe import shift_pseudo_inverse
 from rig.patterns import Orientation, PatternSpec
 
@@ -151,7 +152,6 @@ def _uncross_kernel(texture, average, modulation, phase, xyz, absolute, centers,
     n_bins = levels.shape[2]
     bin_scale = n_bins / (2 * math.pi)
     coord_scale = pitch / (2 * math.pi)
-    k1, k2, p1, p2, k3 = distortion[0], distortion[1], distortion[2], distortion[3], distortion[4]
     reach = half_length + edge_width
     n = 0
     for c in range(centers.shape[0]):
@@ -162,19 +162,10 @@ def _uncross_kernel(texture, average, modulation, phase, xyz, absolute, centers,
                 a_phase = absolute[i, j]
                 if not abs(a_phase * coord_scale - c_along) < reach:  # NaN off the mask: skipped
                     continue
-                x, y, z = xyz[i, j, 0], xyz[i, j, 1], xyz[i, j, 2]
-                px = rotation[0, 0] * x + rotation[0, 1] * y + rotation[0, 2] * z + translation[0]
-                py = rotation[1, 0] * x + rotation[1, 1] * y + rotation[1, 2] * z + translation[1]
-                pz = rotation[2, 0] * x + rotation[2, 1] * y + rotation[2, 2] * z + translation[2]
-                if not pz > 0:
+                u, v, depth = project_distorted(xyz[i, j, 0], xyz[i, j, 1], xyz[i, j, 2], rotation, translation,
+                                                matrix, distortion)
+                if not depth > 0:
                     continue
-                xn, yn = px / pz, py / pz
-                r2 = xn * xn + yn * yn
-                radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-                xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-                yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-                u = matrix[0, 0] * xd + matrix[0, 1] * yd + matrix[0, 2]
-                v = matrix[1, 1] * yd + matrix[1, 2]
                 du, dv = u - cu, v - cv
                 share = max(_share(du, half_length, edge_width) * _share(dv, half_width, edge_width),
                             _share(du, half_width, edge_width) * _share(dv, half_length, edge_width))
