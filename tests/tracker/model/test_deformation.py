@@ -151,28 +151,37 @@ def test_the_mouth_line_runs_through_the_outer_lip_corners(model):
     assert abs(below_inner[lm[55]] - ((fine[lm[55]] - fine[lm[65]]) @ model.frame[:, 1])) < 1e-9
 
 
+def _jaw_motion(model, jaw: float = 0.15):
+    """(landmarks, distance below the mouth line, face-frame x, displacement (mm) of each fine point at ``jaw``)."""
+    fine = model.fine_rest
+    lm = model.template.landmarks
+    below, _ = mouth_line_distance(fine, {n: fine[i] for n, i in lm.items()}, model.frame)
+    q = np.zeros(model.n_parameters)
+    q[model.names.index("jaw_open")] = jaw
+    return lm, below, fine @ model.frame[:, 0], np.linalg.norm(model.fine(q) - fine, axis=1)
+
+
+def _medians_above_and_under(d, near, below, lo: float, hi: float):
+    """Median displacement of the points of ``near`` between lo and hi mm above / below the mouth line."""
+    above = np.flatnonzero(near & (below < -lo) & (below > -hi))
+    under = np.flatnonzero(near & (below > lo) & (below < hi))
+    assert len(above) >= 2 and len(under) >= 2
+    return np.median(d[above]), np.median(d[under])
+
+
 def test_the_skin_below_the_mouth_corners_goes_with_the_jaw():
     # the lower lip reaches the commissure: the skin just below the corners turns with the mandible, the
     # skin just above them stays (measured at 0.15 rad: 6.96 and 0.02 mm; the subdivided coarse weights
     # move them 3.68 and 1.55 mm)
-    sharp = build_face_model(generic_face())
-    smooth = build_face_model(generic_face(), lip_separation_mm=None)
-    fine = sharp.fine_rest
-    lm = sharp.template.landmarks
-    below, _ = mouth_line_distance(fine, {n: fine[i] for n, i in lm.items()}, sharp.frame)
-    x = fine @ sharp.frame[:, 0]
-    q = np.zeros(sharp.n_parameters)
-    q[sharp.names.index("jaw_open")] = 0.15
+    lm, below, x, d = _jaw_motion(build_face_model(generic_face()))
+    _, _, _, d_smooth = _jaw_motion(build_face_model(generic_face(), lip_separation_mm=None))
     for n in (49, 55):
         near = np.abs(x - x[lm[n]]) < 2.0
-        above = np.flatnonzero(near & (below < -1.5) & (below > -3.0))
-        under = np.flatnonzero(near & (below > 1.5) & (below < 3.0))
-        assert len(above) >= 2 and len(under) >= 2
-        d = np.linalg.norm(sharp.fine(q) - sharp.fine_rest, axis=1)
-        d_smooth = np.linalg.norm(smooth.fine(q) - smooth.fine_rest, axis=1)
-        assert np.median(d[above]) < 0.05 * np.median(d[under])
-        assert np.median(d[under]) > 1.5 * np.median(d_smooth[under])
-        assert np.median(d_smooth[above]) > 0.2 * np.median(d_smooth[under])
+        above, under = _medians_above_and_under(d, near, below, 1.5, 3.0)
+        above_smooth, under_smooth = _medians_above_and_under(d_smooth, near, below, 1.5, 3.0)
+        assert above < 0.05 * under
+        assert under > 1.5 * under_smooth
+        assert above_smooth > 0.2 * under_smooth
 
 
 def test_the_lip_step_widens_beyond_the_corners():
@@ -180,19 +189,9 @@ def test_the_lip_step_widens_beyond_the_corners():
     # the way with the skin 1-3 mm below it (measured: 0.27 of it, 0.07 without the widening)
     ratios = {}
     for widening in (0.0, 0.8):
-        m = build_face_model(generic_face(), lip_corner_widening=widening)
-        fine = m.fine_rest
-        lm = m.template.landmarks
-        below, _ = mouth_line_distance(fine, {n: fine[i] for n, i in lm.items()}, m.frame)
-        x = fine @ m.frame[:, 0]
-        q = np.zeros(m.n_parameters)
-        q[m.names.index("jaw_open")] = 0.15
-        d = np.linalg.norm(m.fine(q) - m.fine_rest, axis=1)
-        beside = np.abs(x - (x[lm[55]] + 6.0)) < 1.5
-        above = np.flatnonzero(beside & (below < -1.0) & (below > -3.0))
-        under = np.flatnonzero(beside & (below > 1.0) & (below < 3.0))
-        assert len(above) >= 2 and len(under) >= 2
-        ratios[widening] = np.median(d[above]) / np.median(d[under])
+        lm, below, x, d = _jaw_motion(build_face_model(generic_face(), lip_corner_widening=widening))
+        above, under = _medians_above_and_under(d, np.abs(x - (x[lm[55]] + 6.0)) < 1.5, below, 1.0, 3.0)
+        ratios[widening] = above / under
     assert ratios[0.8] > 2.0 * ratios[0.0]
     with pytest.raises(ValueError, match="lip_corner_widening"):
         build_face_model(generic_face(), lip_corner_widening=-1.0)
