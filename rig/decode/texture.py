@@ -154,13 +154,22 @@ def _uncross_kernel(texture, average, modulation, phase, xyz, absolute, centers,
     coord_scale = pitch / (2 * math.pi)
     reach = half_length + edge_width
     n = 0
+    near = np.zeros((w + 7) // 8 * 8, np.uint8)  # per column of a row: near the cross along the phase
+    words = near.view(np.uint64)
     for c in range(centers.shape[0]):
         c_along = centers[c, along]
         cu, cv = centers[c, 0], centers[c, 1]
         for i in range(rows[c, 0], rows[c, 1]):
-            for j in range(w):
-                a_phase = absolute[i, j]
-                if not abs(a_phase * coord_scale - c_along) < reach:  # NaN off the mask: skipped
+            row = absolute[i]
+            for j in range(w):  # branch-free, vectorized; NaN off the mask: not near
+                near[j] = np.uint8(1) if abs(row[j] * coord_scale - c_along) < reach else np.uint8(0)
+            j = -1
+            while j + 1 < w:
+                j += 1
+                if j & 7 == 0 and words[j >> 3] == 0:  # eight columns at a time off the cross
+                    j += 7
+                    continue
+                if near[j] == 0:
                     continue
                 u, v, depth = project_distorted(xyz[i, j, 0], xyz[i, j, 1], xyz[i, j, 2], rotation, translation,
                                                 matrix, distortion)

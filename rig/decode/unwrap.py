@@ -200,8 +200,8 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                   ordering_min, scale, max_jump, texture_step, texture_min, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi):
     """qbin (reliability bucket, 255: not unwrapped), kr / kd (order step to the right / below,
     _UNREL: unreliable) and cut flags, in one pass of branch-free row loops over the span of
-    usable pixels of each row (lo, hi from _row_spans).
-    kr_pad / kd_pad must come filled with _UNREL, qbin_pad with _INVALID, cut_pad with 0."""
+    usable pixels of each row (lo, hi from _row_spans); qbin / kr / kd are written whole (_INVALID /
+    _UNREL outside the spans). cut_pad must come filled with 0."""
     hp, wp = phi_pad.shape
     nb = N_BINS
     jump = np.float32(max_jump)
@@ -213,8 +213,12 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
     sc2 = np.float32(scale * scale * 4.0)
     one = np.float32(1.0)
     zero = np.float32(0.0)
+    u0 = np.uint64(0)
     u1 = np.uint64(1)
     u2 = np.uint64(2)
+    uwp = np.uint64(wp)
+    inv = np.uint8(_INVALID)
+    unrel = np.int8(_UNREL)
     half = np.float32(0.5)
     wh = np.zeros(wp, np.float32)
     wv_prev = np.zeros(wp, np.float32)
@@ -308,6 +312,10 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                     us_cur[j] = zero
                     bins[j] = np.float32(_INVALID)
         qr = qbin_pad[i]
+        for j in range(u0, ja):  # outside [ja, jb]: nothing usable
+            qr[j] = inv
+        for j in range(max(jb + u1, ja), uwp):
+            qr[j] = inv
         for j in range(ja, jb + u1):
             qr[j] = np.uint8(bins[j])
         jb2 = min(jb, np.uint64(wp - 3))
@@ -331,6 +339,10 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
             for j in range(ja, jb2 + u1):
                 tx_h[j] = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
         kr = kr_pad[i]
+        for j in range(u0, ja):
+            kr[j] = unrel
+        for j in range(max(jb2 + u1, ja), uwp):
+            kr[j] = unrel
         for j in range(ja, jb2 + u1):
             both = us_cur[j] * us_cur[j + u1]
             d = phr[j + u1] - phr[j]
@@ -361,6 +373,10 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                 for j in range(ja, jb + u1):
                     tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
         kd = kd_pad[i - 1]
+        for j in range(u0, ja):
+            kd[j] = unrel
+        for j in range(max(jb + u1, ja), uwp):
+            kd[j] = unrel
         for j in range(ja, jb + u1):
             both = us_prev[j] * us_cur[j]
             d = phr[j] - phu[j]
@@ -380,6 +396,12 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
         vv_prev, vv_cur = vv_cur, vv_prev
         bh_prev, bh_cur = bh_cur, bh_prev
         bv_prev, bv_cur = bv_cur, bv_prev
+    qbin_pad[0].fill(inv)
+    qbin_pad[hp - 1].fill(inv)
+    kr_pad[0].fill(unrel)
+    kr_pad[hp - 1].fill(unrel)
+    kd_pad[hp - 2].fill(unrel)
+    kd_pad[hp - 1].fill(unrel)
     cu = cut_pad[hp - 2]
     for j in range(1, wp - 1):
         cu[j] = bh_prev[j] | bh_prev[j - 1] | bv_prev[j]
@@ -412,8 +434,9 @@ def _find(parent, offs, x):
 def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, offs, label_size, rest, lo, hi):
     """Raster union-find of the core pixels (usable, not near a cut).
 
-    lab / ord get the provisional label and the order in its frame; parent / offs the label
-    forest; label_size the pixels per label; rest the usable pixels left out.
+    lab / ord get the provisional label and the order in its frame (lab: every pixel, 0 for none;
+    ord: the labelled ones); parent / offs the label forest; label_size the pixels per label; rest
+    the usable pixels left out.
     Returns (n_labels, n_rejected, n_rest)."""
     hp, wp = qbin_pad.shape
     qbin = qbin_pad.ravel()
@@ -433,11 +456,18 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
     pair_u = np.int32(-1)
     pair_l = np.int32(-1)
     ru = rl = du = dl = 0
+    lab_pad[0].fill(0)
+    lab_pad[hp - 1].fill(0)
     for i in range(1, hp - 1):
         row = np.uint64(i * wp)
         start = row + np.uint64(max(lo[i], 1))
-        stop = row + np.uint64(max(min(hi[i], wp - 2) + 1, 1))
+        stop = max(row + np.uint64(max(min(hi[i], wp - 2) + 1, 1)), start)
+        for p in range(row, start):  # outside the span: no label
+            lab[p] = 0
+        for p in range(stop, row + uwp):
+            lab[p] = 0
         for p in range(start, stop):  # unsigned: no negative-index checks
+            lab[p] = 0
             if qbin[p] == _INVALID:
                 continue
             if near[p] != 0:
@@ -704,17 +734,26 @@ def _drop_at_contacts(lab_pad, grown_pad, comp_of, c_p, c_q, n_contacts, radius)
 def _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, total_off, comp_pad, lo, hi):
     """Per pixel: the final component (comp_pad, 0: none) and the order in its frame (ord_pad);
     pixels flagged in drop_pad (near phase cuts: they may see both surfaces) are left out.
-    Returns the number of pixels dropped."""
+    Every pixel of comp_pad is written once: zero outside the row spans (no pixel is labelled
+    there), the component inside. Returns the number of pixels dropped."""
     hp, wp = lab_pad.shape
-    comp_pad.fill(0)
+    comp_pad[0].fill(0)
+    comp_pad[hp - 1].fill(0)
     n = 0
     for i in range(1, hp - 1):
         lr = lab_pad[i]
         orr = ord_pad[i]
         dr = drop_pad[i]
         cr = comp_pad[i]
-        for j in range(np.uint64(max(lo[i], 0)), np.uint64(max(hi[i] + 1, 0))):  # labelled pixels are usable
+        a = min(max(lo[i], 0), wp)
+        b = max(min(hi[i] + 1, wp), a)
+        for j in range(np.uint64(0), np.uint64(a)):  # unsigned: no negative-index checks
+            cr[j] = 0
+        for j in range(np.uint64(b), np.uint64(wp)):
+            cr[j] = 0
+        for j in range(np.uint64(a), np.uint64(b)):
             lp = lr[j]
+            c = 0
             if lp > 0:
                 c = comp_of[lp]
                 if c > 0 and use_drop and dr[j] != 0:
@@ -722,7 +761,7 @@ def _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, total_off, comp_pad
                     n += 1
                 if c > 0:
                     orr[j] += total_off[lp]
-                    cr[j] = c
+            cr[j] = c
     return n
 
 
@@ -838,9 +877,6 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     phi_pad, valid_pad = ws.phi_pad, ws.valid_pad
     scale = N_BINS / settings.max_curvature
     qbin_pad, kr_pad, kd_pad, cut_pad = ws.qbin_pad, ws.kr_pad, ws.kd_pad, ws.cut_pad
-    qbin_pad.fill(_INVALID)
-    kr_pad.fill(_UNREL)
-    kd_pad.fill(_UNREL)
     cut_pad.fill(0)
     oc = 4.0 * np.sqrt(2.0 / 3.0) * settings.ordering_noise_dn
     lo, hi = ws.row_lo, ws.row_hi
@@ -857,7 +893,6 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     else:
         near_pad = cut_pad
     lab_pad, ord_pad = ws.lab_pad, ws.ord_pad
-    lab_pad.fill(0)
     n_labels, n_rej, n_rest = _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, ws.parent,
                                             ws.offs, ws.label_size, ws.rest, lo, hi)
     root_of = np.empty(n_labels + 1, np.int32)
