@@ -9,13 +9,13 @@ texture term would take for a feature of the skin.
 Once a pixel is triangulated its projector point ``(u, v)`` is known
 (projecting its ``xyz``), and with it the share ``c`` of the pixel that lies on
 a cross (1 inside, 0 outside, a ramp of ``edge_width`` projector pixels across
-the cross's border). A pixel of reflectance ``L`` under ambient light ``a0``
-sees ``A = a0 + L a`` and ``B = L b``, with ``a`` and ``b`` the average and
-modulation of the emitted pattern levels (with the projector's gamma, at the
-pixel's phase), mixed by ``c`` between those of the fringes outside
-(``a_0, b_0``) and inside the cross. Its texture is made what it would have
-been without the cross: with ``texture = A + B g`` the convention outside
-(``g`` 1, or the gamma's gain ``T(phi)``), that is ``a0 + L (a_0 + b_0 g)``, so
+the cross's border). A pixel of reflectance ``L`` that sees ``D`` under the
+ambient light alone sees ``A = D + L a`` and ``B = L b``, with ``a`` and ``b``
+the average and modulation of the emitted pattern levels (with the projector's
+gamma, at the pixel's phase), mixed by ``c`` between those of the fringes
+outside (``a_0, b_0``) and inside the cross. Its texture is made what it would
+have been without the cross: with ``texture = A + B g`` the convention outside
+(``g`` 1, or the gamma's gain ``T(phi)``), that is ``D + L (a_0 + b_0 g)``, so
 ``A + B (a_0 - a) / b + (texture - A) b_0 / b``.
 """
 
