@@ -484,8 +484,8 @@ class Decoder:
         if self.geometric is not None:
             return self._decode_geometric(f, warnings, timings, t0, t1, reg)
         found = find_marker(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad,
-                            reg.ord_pad, reg.comp_of, reg.total_off, f.valid_pad) if reg.n_components else MarkerResult(
-            False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, "nothing could be unwrapped")
+                            reg.ord_pad, reg.comp_of, reg.total_off, f.valid_pad) if reg.n_components else \
+            MarkerResult.not_found("nothing could be unwrapped")
         if not found.found and reg.n_components and self.anchor_settings is not None and self.marker.extra:
             # the main cross not seen whole (on a silhouette at some distances): a further cross's
             # component is the target, the others are linked to it as to the main cross's

@@ -120,6 +120,11 @@ class MarkerResult(NamedTuple):
     expected_ratio: float = math.nan
     gamma: float = math.nan
 
+    @classmethod
+    def not_found(cls, reason: str, n_candidates: int = 0) -> "MarkerResult":
+        """No marker, for ``reason``, after testing ``n_candidates`` hypotheses (none scored)."""
+        return cls(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n_candidates, math.nan, reason)
+
 
 class CrossCurve(NamedTuple):
     """The epipolar curve of one cross of the marker.
@@ -698,8 +703,7 @@ def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseTo
     n = _curve_candidates(cross.curve, phi_pad, lab_pad, ord_pad, comp_of, total_off, cross.marker_phase,
                           pos, comps, ks, samples, valid_pad, vertical, int(only))
     if n == 0:
-        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan,
-                            "no unwrapped pixel along the marker's epipolar curve crosses the marker phase")
+        return MarkerResult.not_found("no unwrapped pixel along the marker's epipolar curve crosses the marker phase")
     # window size: the fronto-parallel box at the crossing's depth, enlarged for tilted surfaces
     idx = samples[:n]
     half = cross.half_extent[idx] * 1.6 + 4.0
@@ -728,8 +732,8 @@ def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseTo
         most = max(t[5] for t in measured)
         measured = [t[:5] for t in measured if t[5] >= _MIN_INSIDE_SHARE * most]
     if not measured:
-        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
-                            f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
+        return MarkerResult.not_found(f"none of the {n} candidate positions has enough unwrapped pixels around it "
+                                      "to test", n)
     if gammas is not None:
         return _decide(search, _best_gamma(search, tuple(gammas), measured, ratios, n), pos, ks, comps, ratios, n)
     if search.projector_gamma is not None:
@@ -778,8 +782,8 @@ def _decide(search: MarkerSearch, trial, pos: np.ndarray, ks: np.ndarray, comps:
     best_score = float(scores[best])
     pixel = (float(pos[best, 0]), float(pos[best, 1]))
     if not np.isfinite(best_score):
-        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, n, math.nan,
-                            f"none of the {n} candidate positions has enough unwrapped pixels around it to test")
+        return MarkerResult.not_found(f"none of the {n} candidate positions has enough unwrapped pixels around it "
+                                      "to test", n)
     margin_ok = not np.isfinite(runner) or best_score - runner >= search.min_margin
     gamma_note = (f"projector gamma {g:g}" if search.projector_gamma is not None
                   else f"projector gamma unknown, best fit {g:g}")
@@ -908,18 +912,15 @@ def find_further_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_
     if sizes.shape != (n + 1,):
         raise DecodeError(f"sizes: expected ({n + 1},) component sizes, got shape {sizes.shape}")
 
-    def missing(why: str) -> MarkerResult:
-        return MarkerResult(False, (math.nan, math.nan), math.nan, math.nan, 0, 0, 0, math.nan, why)
-
     if not search.extra or n < 1:
-        return missing("the pattern has no further crosses" if not search.extra else "nothing could be unwrapped")
-    touched = np.zeros(n + 1, np.bool_)
-    for cross in search.extra:
-        _touched(cross.curve, comp_pad, valid_pad, n, touched)
+        return MarkerResult.not_found("the pattern has no further crosses" if not search.extra
+                                      else "nothing could be unwrapped")
+    touched = _on_further_curves(search, comp_pad, valid_pad, n)
     touched[0] = False
     wanted = np.flatnonzero(touched & (sizes >= search.min_component))
     if wanted.size == 0:
-        return missing(f"no component of at least {search.min_component} px lies on a further cross's curve")
+        return MarkerResult.not_found(f"no component of at least {search.min_component} px lies on a further "
+                                      "cross's curve")
     identity = np.arange(n + 1, dtype=np.int32)
     no_offset = np.zeros(n + 1, np.int32)
     found: dict[int, list[MarkerResult]] = {}
@@ -933,7 +934,7 @@ def find_further_marker(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_
     if not agreed:
         why = ("further crosses give different fringe orders on one component" if found
                else f"no further cross found on the {wanted.size} components on their curves")
-        return missing(why)
+        return MarkerResult.not_found(why)
     target = max(agreed, key=lambda c: int(sizes[c]))
     return max(agreed[target], key=lambda r: r.score)
 
@@ -974,6 +975,15 @@ def _component_sizes(comp_pad, n, wanted):
         if 0 < c <= n and wanted[c]:
             sizes[c] += 1
     return sizes
+
+
+def _on_further_curves(search: MarkerSearch, comp_pad: np.ndarray, valid_pad: np.ndarray, n: int) -> np.ndarray:
+    """(n + 1,) bool: the components some further cross's curve crosses (:func:`_touched`), the only
+    ones a further cross can anchor."""
+    touched = np.zeros(n + 1, np.bool_)
+    for cross in search.extra:
+        _touched(cross.curve, comp_pad, valid_pad, n, touched)
+    return touched
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1033,12 +1043,8 @@ def anchor_with_crosses(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_
 
     Parameters
     ----------
-    search, phase_to_depth : the decoder's
-    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, padded wrapped phase (rad), ``B``, ``A`` (DN)
-    valid_pad : (H+2, W+2) uint8, usable pixels
-    comp_pad, ord_pad : (H+2, W+2) int32, component (1 .. n_components, 0: none) and fringe order
-        of each pixel in its component's frame (not modified)
-    n_components : int
+    search, phase_to_depth, phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, n_components :
+        as for :func:`find_further_marker`
     anchors : ComponentAnchors from the main cross's component
     main_component : int, the main cross's component
     gamma : float, the projector gamma the main cross was found with
@@ -1053,10 +1059,7 @@ def anchor_with_crosses(search: MarkerSearch, phase_to_depth: PhaseToDepth, phi_
     none = ComponentMarkers(np.zeros(0, np.int64), np.zeros(0, np.int64), (), 0, 0)
     if not search.extra or n < 2:
         return CrossAnchoring(anchors, none, 0, 0, 0)
-    # the components some further cross's curve crosses: the only ones a cross can anchor
-    touched = np.zeros(n + 1, np.bool_)
-    for cross in search.extra:
-        _touched(cross.curve, comp_pad, valid_pad, n, touched)
+    touched = _on_further_curves(search, comp_pad, valid_pad, n)
     touched[main_component] = False
     if not search.check_anchored:
         touched &= ~anchors.anchored
