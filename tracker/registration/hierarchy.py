@@ -457,6 +457,7 @@ class Tracker:
         nc = self.template.n_coarse
         t0 = time.perf_counter()
         converged = {}
+        rel = self._texture_reliability(constancy)  # the texture samples' weights, of both stages
         if "rigid" in stages:
             sites = self._sites(model, q)
             icp = rigid_icp(surface, sites, rotation=rotation, translation=translation, weights=self._rigid_weights,
@@ -470,7 +471,6 @@ class Tracker:
             g_term = None
             if (cfg.global_texture_weight > 0 and pyramid is not None and self._carried is not None
                     and surface.grid is not None):
-                rel = self._texture_reliability(constancy)
                 g_term = TextureTerm(pyramid=pyramid, index=np.arange(nc), carried=self._carried[:, :nc],
                                      weight=cfg.global_texture_weight, robust=cfg.texture_robust,
                                      reliability=None if rel is None else rel[:nc])
@@ -498,10 +498,10 @@ class Tracker:
         new_constancy = constancy
         if "local" in stages:
             if term is not None:
-                reliability = self._texture_reliability(constancy)
+                reliability = rel
                 stretch = self._stretch_reliability(fine_model)
                 if stretch is not None:
-                    reliability = stretch if reliability is None else reliability * stretch
+                    reliability = stretch if rel is None else rel * stretch
                 term = TextureTerm(pyramid=pyramid, index=np.arange(len(fine_cam)), carried=self._carried,
                                    weight=cfg.texture_weight, robust=cfg.texture_robust,
                                    counts=self._texture_counts, reliability=reliability)
