@@ -490,8 +490,9 @@ def mouth_line_distance(fine: np.ndarray, points: dict[int, np.ndarray], frame: 
     Returns
     -------
     below : (N,) float64, mm, face-frame y of a point minus the mouth line's at its x (> 0: lower lip side)
-    inside : (N,) float64, mm, face-frame x distance to the nearer corner (inner-lip corners 61 and 65),
-        positive between the corners, negative beyond them
+    inside : (N,) float64, mm, face-frame x distance to the nearer end of the line (the outer lip corners
+        49 and 55 where given, else the inner-lip corners 61 and 65), positive between them, negative
+        beyond them
     """
     up = np.array([points[n] for n in _INNER_UPPER]) @ frame
     lo = np.array([points[n] for n in _INNER_LOWER]) @ frame
@@ -499,12 +500,12 @@ def mouth_line_distance(fine: np.ndarray, points: dict[int, np.ndarray], frame: 
     order = np.argsort(line[:, 0])
     lx, ly = line[order, 0], line[order, 1]
     p = np.asarray(fine, dtype=np.float64) @ frame
-    inside = np.minimum(p[:, 0] - lx[0], lx[-1] - p[:, 0])
     if 49 in points and 55 in points:
         ends = np.array([points[49], points[55]]) @ frame
         ends = ends[np.argsort(ends[:, 0])]
         lx, ly = np.r_[ends[0, 0], lx, ends[1, 0]], np.r_[ends[0, 1], ly, ends[1, 1]]
     below = p[:, 1] - np.interp(p[:, 0], lx, ly)
+    inside = np.minimum(p[:, 0] - lx[0], lx[-1] - p[:, 0])
     return below, inside
 
 
@@ -611,16 +612,14 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
     override = []
     lips = {"upper_lip", "lower_lip"} <= set(region_index) and all(n in points for n in (49, 55, *range(61, 69)))
     if lip_separation_mm is not None and lips:
-        below, _ = mouth_line_distance(fine, points, frame)
+        below, inside = mouth_line_distance(fine, points, frame)
         # full up to the outer lip corners, where the mouth line ends (the lower lip and the skin below the
         # corners go with the mandible, the upper lip and the skin above them stay); beyond them the step
         # widens (the skin stretches) and fades into the subdivided weights. A step that stopped short of
         # the corners, at the inner-lip line's ends (5-6 mm inside them), left the corners on the smooth
         # weights: the skin just below them followed a third of the jaw's motion where the lower lip
         # beside them follows all of it.
-        corners = np.sort([float(points[49] @ frame[:, 0]), float(points[55] @ frame[:, 0])])
-        x = fine @ frame[:, 0]
-        beyond = np.maximum(np.maximum(corners[0] - x, x - corners[1]), 0.0)
+        beyond = np.maximum(-inside, 0.0)
         half = lip_separation_mm + lip_corner_widening * beyond
         step = _smoothstep(-half, half, below)
         blend = (1.0 - _smoothstep(4.0, 10.0, beyond)) * (1.0 - _smoothstep(4.0 + half, 10.0 + half, np.abs(below)))
