@@ -177,6 +177,16 @@ def _valley(a_before, a, a_after, texture_step, texture_min):
     return np.float32(1.0) if min(min(d1, d2), deep) > np.float32(0.0) else np.float32(0.0)  # branch-free
 
 
+@numba.njit(inline="always", cache=True)
+def _fill_outside(row, start, stop, value):
+    """``value`` into ``row`` before ``start`` and from ``stop`` on (unsigned indices; the span
+    [start, stop) is left as it is, an empty one when ``stop <= start``)."""
+    for j in range(np.uint64(0), start):
+        row[j] = value
+    for j in range(max(stop, start), np.uint64(row.size)):
+        row[j] = value
+
+
 @numba.njit(cache=True, nogil=True)
 def _row_spans(valid_pad, lo, hi):
     """First and last usable column of each row (lo > hi for an empty row)."""
@@ -213,10 +223,8 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
     sc2 = np.float32(scale * scale * 4.0)
     one = np.float32(1.0)
     zero = np.float32(0.0)
-    u0 = np.uint64(0)
     u1 = np.uint64(1)
     u2 = np.uint64(2)
-    uwp = np.uint64(wp)
     inv = np.uint8(_INVALID)
     unrel = np.int8(_UNREL)
     half = np.float32(0.5)
@@ -312,10 +320,7 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                     us_cur[j] = zero
                     bins[j] = np.float32(_INVALID)
         qr = qbin_pad[i]
-        for j in range(u0, ja):  # outside [ja, jb]: nothing usable
-            qr[j] = inv
-        for j in range(max(jb + u1, ja), uwp):
-            qr[j] = inv
+        _fill_outside(qr, ja, jb + u1, inv)  # outside [ja, jb]: nothing usable
         for j in range(ja, jb + u1):
             qr[j] = np.uint8(bins[j])
         jb2 = min(jb, np.uint64(wp - 3))
@@ -339,10 +344,7 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
             for j in range(ja, jb2 + u1):
                 tx_h[j] = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
         kr = kr_pad[i]
-        for j in range(u0, ja):
-            kr[j] = unrel
-        for j in range(max(jb2 + u1, ja), uwp):
-            kr[j] = unrel
+        _fill_outside(kr, ja, jb2 + u1, unrel)
         for j in range(ja, jb2 + u1):
             both = us_cur[j] * us_cur[j + u1]
             d = phr[j + u1] - phr[j]
@@ -373,10 +375,7 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                 for j in range(ja, jb + u1):
                     tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
         kd = kd_pad[i - 1]
-        for j in range(u0, ja):
-            kd[j] = unrel
-        for j in range(max(jb + u1, ja), uwp):
-            kd[j] = unrel
+        _fill_outside(kd, ja, jb + u1, unrel)
         for j in range(ja, jb + u1):
             both = us_prev[j] * us_cur[j]
             d = phr[j] - phu[j]
