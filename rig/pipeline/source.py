@@ -260,25 +260,29 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         capture.start()
         state = {"initialized": False, "n_scans": 0}
 
-        def handle(ps, host_time: float) -> None:
-            stats["sets"] += 1
-            if not config.track:
-                stats["untracked"] = stats.get("untracked", 0) + 1
-                if stats["sets"] % max(1, config.preview_every):
-                    return  # recording only: decode just what the preview shows
-                scan = decoder.decode(ps.images)
-                preview.publish({"set_index": int(ps.index), "host_time": host_time,
-                                 "n_points": int(scan.status.n_points)},
-                                {"texture": _preview_image(scan.texture),
-                                 "points": np.ascontiguousarray(scan.xyz[::8, ::8])})
-                stats.update(preview_published=preview.stats["published"], preview_dropped=preview.stats["dropped"])
-                return
+        def decode(ps):
             t0 = time.perf_counter()
             scan = decoder.decode(ps.images)
             decode_ms = 1e3 * (time.perf_counter() - t0)
             stats["decoded"] += 1
             stats["decode_ms"] += decode_ms
             stats["decode_failed"] += int(not scan.status.ok)
+            return scan, decode_ms
+
+        def handle(ps, host_time: float) -> None:
+            stats["sets"] += 1
+            if not config.track:
+                stats["untracked"] = stats.get("untracked", 0) + 1
+                if stats["sets"] % max(1, config.preview_every):
+                    return  # recording only: decode just what the preview shows
+                scan, _ = decode(ps)
+                preview.publish({"set_index": int(ps.index), "host_time": host_time,
+                                 "n_points": int(scan.status.n_points)},
+                                {"texture": _preview_image(scan.texture),
+                                 "points": np.ascontiguousarray(scan.xyz[::8, ::8])})
+                stats.update(preview_published=preview.stats["published"], preview_dropped=preview.stats["dropped"])
+                return
+            scan, decode_ms = decode(ps)
             set_time = float(np.mean(ps.timestamps)) + exposure_s / 2
             meta = {"set_index": int(ps.index), "set_time": set_time, "host_time": host_time,
                     "trigger_indices": [int(i) for i in ps.trigger_indices],

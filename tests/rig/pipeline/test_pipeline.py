@@ -126,6 +126,21 @@ def test_replay_gives_the_same_scans_and_meshes_as_the_live_session(live, tmp_pa
     assert s["drops"]["lossless"] == 0
 
 
+def test_a_record_only_session_counts_the_sets_it_decodes_for_the_preview(tmp_path):
+    """Without tracking only the previews' sets are decoded: those decodes are the session's
+    decoded sets (its decode rate and time), the others are recorded undecoded."""
+    p = Pipeline("simulated", n_sets=N_SETS, subject=SUBJECT, recording_path=tmp_path / "rec.h5", track=False,
+                 preview_every=2, seed=1)
+    events = _run(p)
+    s = p.status()
+    assert s["state"] == "finished", s["error"]
+    previews = [e for e in events if e.kind == "preview"]
+    assert s["sets"] == N_SETS and s["frames_recorded"] == 3 * N_SETS and s["results"] == 0
+    assert len(previews) == N_SETS // 2
+    assert s["decode_ms_mean"] is not None and s["decode_ms_mean"] > 0
+    assert s["decode_fps"] > 0 and s["decode_failed"] == 0
+
+
 def test_a_killed_worker_is_restarted_and_a_stopped_session_loses_nothing(tmp_path):
     """Capture until stopped; SIGKILL the worker after the second result; stop after the fourth."""
     p = Pipeline("simulated", n_sets=None, subject=SUBJECT, recording_path=tmp_path / "rec.h5",
