@@ -485,11 +485,11 @@ class Tracker:
         t2 = time.perf_counter()
         coarse = model.coarse(q)
         fine_model = np.asarray(self.template.subdivision @ coarse) + model.detail + model.fine_correction(q)
-        term = None
-        if "local" in stages and pyramid is not None and self._carried is not None and surface.grid is not None:
+        textured = ("local" in stages and pyramid is not None and self._carried is not None
+                    and surface.grid is not None)
+        if textured:
             # texture anchors the local stage to the first frame, so the last frame's local correction
             # (where the skin slid) is a safe start: it can't drift
-            term = True
             if offset is not None:
                 fine_model = fine_model + offset
         fine_cam = fine_model @ rotation.T + translation
@@ -497,7 +497,8 @@ class Tracker:
         new_offset = None
         new_constancy = constancy
         if "local" in stages:
-            if term is not None:
+            term = None
+            if textured:
                 reliability = rel
                 stretch = self._stretch_reliability(fine_model)
                 if stretch is not None:
