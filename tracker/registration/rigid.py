@@ -197,6 +197,20 @@ def _point_to_plane_system(x, normals, res, valid, prior, trim, huber_mm):
 
 
 @numba.njit(cache=True, nogil=True)
+def _pose_update(h, g, centroid, r, t, tol):
+    """Solve the point-to-plane system ``h delta = g`` for a small rotation about ``centroid`` and a
+    translation, and apply it to the pose (r, t). Returns (rotation, translation, converged): converged
+    when the update is below ``tol`` (mm and radians, the rotation weighted by 100 mm)."""
+    delta = np.linalg.solve(h, g)
+    dr = _rodrigues(delta[:3])
+    r = dr @ r
+    t = dr @ (t - centroid) + centroid + delta[3:]
+    size = np.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2) * 100.0 + np.sqrt(
+        delta[3] ** 2 + delta[4] ** 2 + delta[5] ** 2)
+    return r, t, size < tol * 10
+
+
+@numba.njit(cache=True, nogil=True)
 def _projective_icp(p, p_normals, r, t, prior, max_iter, max_distance, cos_min, trim, huber_mm, tol, points,
                     normals, border, grid_points, grid, fx, fy, cx, cy, stride, window, error_px):
     """:func:`rigid_icp`'s iterations on an organized scan (projective closest points), in one call.
@@ -231,15 +245,10 @@ def _projective_icp(p, p_normals, r, t, prior, max_iter, max_distance, cos_min, 
                                                                                huber_mm)
         if n_valid < 6:
             break
-        delta = np.linalg.solve(h, g)
-        dr = _rodrigues(delta[:3])
-        r = dr @ r
-        t = dr @ (t - centroid) + centroid + delta[3:]
+        r, t, converged = _pose_update(h, g, centroid, r, t, tol)
         rms = step_rms
         n_kept = n_inliers
-        if np.sqrt(delta[0] ** 2 + delta[1] ** 2 + delta[2] ** 2) * 100.0 + np.sqrt(
-                delta[3] ** 2 + delta[4] ** 2 + delta[5] ** 2) < tol * 10:
-            converged = True
+        if converged:
             break
     return r, t, rms, n_kept, n_iter, converged
 
@@ -309,14 +318,11 @@ def rigid_icp(surface: ScanSurface, points: np.ndarray, normals: np.ndarray | No
                                                                                float(trim), float(huber_mm))
         if n_valid < 6:
             break
-        delta = np.linalg.solve(h, g)
-        dr = rotation_from_vector(delta[:3])
-        r = dr @ r
-        t = dr @ (t - centroid) + centroid + delta[3:]
+        r, t, converged = _pose_update(h, g, centroid, r, t, float(tol))
+        converged = bool(converged)
         rms = float(step_rms)
         inlier_fraction = float(n_inliers / len(p))
-        if np.linalg.norm(delta[:3]) * 100.0 + np.linalg.norm(delta[3:]) < tol * 10:
-            converged = True
+        if converged:
             break
     return IcpResult(rotation=r, translation=t, rms=rms, inlier_fraction=inlier_fraction, n_iter=n_iter,
                      converged=converged)
