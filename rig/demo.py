@@ -118,14 +118,26 @@ class DemoReport:
 
 
 def _first_set(out: Path, subject: dict, seed: int) -> ScanAccuracy:
-    """One set of the subject at t = 0 through the simulated devices, decoded and compared with the truth."""
+    """One set of the subject at t = 0 through the simulated devices, decoded and compared with the
+    truth; then tracked (initialized on it and tracked once more), so that the decoder's and the
+    tracker's kernels are compiled and cached (once per install, about a minute on two cores) before
+    the live session, whose latency they would otherwise be."""
     from rig.pipeline.scene import subject_scene
     from rig.sim.devices import SimulatedRig
+    from tracker.registration.hierarchy import Tracker
+    from tracker.synthetic import landmarks_on_scan
+    from tracker.worker import tracking_texture
 
     spec = PatternSpec()
-    rig = SimulatedRig(subject_scene(subject), rng=seed)
+    scene = subject_scene(subject)
+    rig = SimulatedRig(scene, rng=seed)
     captured = rig.capture_set(spec=spec)
     scan = Decoder(rig.calibration, spec).decode(captured.images)
+    texture = tracking_texture(scan.xyz, scan.texture)
+    tracker = Tracker()
+    tracker.initialize(scan.xyz, landmarks_on_scan(scene.landmarks_at(float(np.mean(captured.timestamps))), scan.xyz),
+                       texture)
+    tracker.track(scan.xyz, texture)
     for k, image in enumerate(captured.images):
         cv2.imwrite(str(out / f"camera_{k:02d}.png"), image)
     save_calibration(rig.calibration, out / "calibration.yaml")
@@ -161,8 +173,11 @@ def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
     for name in ("recording.h5", "results.h5"):
         (out / name).unlink(missing_ok=True)  # the demo's own outputs of an earlier run
 
-    progress(f"rig demo: {n_sets} 3D frames ({3 * n_sets} camera frames, {seconds:g} s at 120 Hz) of a simulated "
-             "smile: capture + record, decode, stream, track live")
+    progress("rig demo: one set of a simulated smile captured, decoded and tracked here first (the first run after "
+             "an install compiles the kernels: about a minute)")
+    first = _first_set(out, subject, seed)
+    progress(f"rig demo: {n_sets} 3D frames ({3 * n_sets} camera frames, {seconds:g} s at 120 Hz) of the smile: "
+             "capture + record, decode, stream, track live")
     pipeline = Pipeline("simulated", n_sets=n_sets, subject=subject, clock="simulated",
                         recording_path=out / "recording.h5", results_path=out / "results.h5", seed=seed)
     pipeline.start()
@@ -189,7 +204,6 @@ def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
         rms, per_marker = errors.rms, dict(zip(errors.names, map(float, errors.rms_per_marker)))
     else:
         rms, per_marker = float("nan"), {}
-    first = _first_set(out, subject, seed)
 
     report = DemoReport(n_sets=n_sets, frames_recorded=int(status["frames_recorded"]), tracked=int(good.size),
                         failed=int(len(results.frame_index) - good.size), marker_rms_mm=float(rms),
