@@ -63,6 +63,7 @@ safeguards above close that gap on the simulated face and on real data.
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import cv2
@@ -207,11 +208,14 @@ def _row_spans(valid_pad, lo, hi):
 
 @numba.njit(fastmath=True, cache=True, nogil=True)
 def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, use_mod, ordering, ordering_c,
-                  ordering_min, scale, max_jump, texture_step, texture_min, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi):
+                  ordering_min, scale, max_jump, texture_step, texture_min, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi,
+                  row_cut):
     """qbin (reliability bucket, 255: not unwrapped), kr / kd (order step to the right / below,
     _UNREL: unreliable) and cut flags, in one pass of branch-free row loops over the span of
     usable pixels of each row (lo, hi from _row_spans); qbin / kr / kd are written whole (_INVALID /
-    _UNREL outside the spans). cut_pad must come filled with 0."""
+    _UNREL outside the spans), and so is cut_pad (0 outside the usable pixels); row_cut (hp,) gets
+    the cut flags of each row or-ed together. Returns the box of the spans, rows i0..i1 and columns
+    j0..j1 (i1 < i0: none)."""
     hp, wp = phi_pad.shape
     nb = N_BINS
     jump = np.float32(max_jump)
@@ -238,12 +242,13 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
     fu = np.zeros(wp, np.float32)
     fr = np.zeros(wp, np.float32)
     fd = np.zeros(wp, np.float32)
-    bins = np.zeros(wp, np.float32)
-    nk = np.zeros(wp, np.float32)
+    tips = np.zeros((wp + 7) // 8 * 8, np.uint8)  # spur tips (see below), read eight at a time
+    tips64 = tips.view(np.uint64)
+    u3 = np.uint64(3)
+    u8 = np.uint64(8)
     ok_h = np.zeros(wp, np.float32)
-    ok_v = np.zeros(wp, np.float32)
-    tx_h = np.ones(wp, np.float32)
-    tx_v = np.ones(wp, np.float32)
+    mod_ordering = ordering != 0 and use_mod
+    use_valleys = valleys and use_texture >= 1
     us_prev = np.zeros(wp, np.float32)
     us_cur = np.zeros(wp, np.float32)
     vv_prev = np.zeros(wp, np.float32)
@@ -255,32 +260,49 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
     for j in range(wp):
         fr[j] = np.float32(valid_pad[0, j])
         fd[j] = np.float32(valid_pad[1, j])
+    # the columns [ja, jb] (below) of the last two rows: us / bh / bv are zero outside them
+    pa = ua = u1
+    pb = ub = np.uint64(0)
     for i in range(1, hp - 1):
         phr = phi_pad[i]
         phd = phi_pad[i + 1]
         phu = phi_pad[i - 1]
         fu, fr, fd = fr, fd, fu
         vd = valid_pad[i + 1]
-        for j in range(wp):
+        # fd held row i - 2, whole: rewritten where row i + 1 or row i - 2 has valid pixels
+        ca = wp
+        cb = -1
+        if lo[i + 1] <= hi[i + 1]:
+            ca = lo[i + 1]
+            cb = hi[i + 1]
+        if i >= 2 and lo[i - 2] <= hi[i - 2]:
+            ca = min(ca, lo[i - 2])
+            cb = max(cb, hi[i - 2])
+        for j in range(np.uint64(max(ca, 0)), np.uint64(max(min(cb, wp - 1) + 1, 0))):
             fd[j] = np.float32(vd[j])
         # columns [a, b] hold every usable pixel of rows i - 1 .. i + 1; outside, the buffers of
         # this row are zero (usable and cut flags) or multiplied by zero validity
         # (unsigned column indices: numba then needs no negative-index checks and vectorizes)
         ja = np.uint64(max(1, min(lo[i - 1], min(lo[i], lo[i + 1])) - 1))
         jb = np.uint64(max(0, min(wp - 2, max(hi[i - 1], max(hi[i], hi[i + 1])) + 1)))
-        for j in range(wp):
+        for j in range(ua, ub + u1):  # these buffers held row i - 2 (written in its columns)
             us_cur[j] = zero
             bh_cur[j] = 0
             bv_cur[j] = 0
+        # wrapped steps along the row, down, and down the two diagonals
         for j in range(ja - u1, jb + u1):
-            wh[j] = _wr(phr[j + u1] - phr[j])
-        for j in range(ja - u1, jb + u2):
-            wv_cur[j] = _wr(phd[j] - phr[j])
-        for j in range(ja - u1, jb + u1):
-            w1_cur[j] = _wr(phd[j + u1] - phr[j])
+            p0 = phr[j]
+            wh[j] = _wr(phr[j + u1] - p0)
+            w1_cur[j] = _wr(phd[j + u1] - p0)
+        wv_cur[ja - u1] = _wr(phd[ja - u1] - phr[ja - u1])
         for j in range(ja, jb + u2):
-            w2_cur[j] = _wr(phd[j - u1] - phr[j])
+            p0 = phr[j]
+            wv_cur[j] = _wr(phd[j] - p0)
+            w2_cur[j] = _wr(phd[j - u1] - p0)
         # reliability buckets of row i: second differences along the row, column and diagonals
+        qr = qbin_pad[i]
+        _fill_outside(qr, ja, jb + u1, inv)  # outside [ja, jb]: nothing usable
+        n_tips = zero
         for j in range(ja, jb + u1):
             hh = wh[j] - wh[j - u1]
             vv = wv_cur[j] - wv_prev[j]
@@ -296,14 +318,22 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
             b = max(b, np.float32(nb // 2)) if n_ok < np.float32(3.5) else b  # borders come last
             b = np.float32(nb - 1) if n_ok < half else b
             usable = (b < np.float32(nb)) and fr[j] != zero
-            us_cur[j] = one if usable else zero
-            bins[j] = b if usable else np.float32(_INVALID)
-            nk[j] = n_ok
+            us = one if usable else zero
+            us_cur[j] = us
+            qr[j] = np.uint8(b if usable else np.float32(_INVALID))
+            tip = us if n_ok < half else zero
+            tips[j] = np.uint8(tip)
+            n_tips += tip
         # a pixel without a usable neighbour on both sides in any direction (the tip of a spur at a
         # silhouette) has no centred second difference: check the one-sided ones, where it has two
-        # usable pixels in a line (a mixed pixel of two surfaces there breaks the straight continuation)
-        for j in range(ja, jb + u1):
-            if nk[j] < half and us_cur[j] != zero:
+        # usable pixels in a line (a mixed pixel of two surfaces there breaks the straight continuation);
+        # they are few: found eight flags at a time
+        for w in range(ja >> u3, ((jb >> u3) + u1) if n_tips > zero else ja >> u3):
+            if tips64[w] == 0:
+                continue
+            for j in range(max(w << u3, ja), min((w << u3) + u8, jb + u1)):
+                if tips[j] == 0:
+                    continue
                 worst = np.float32(-1.0)
                 for di, dj in ((0, -1), (0, 1), (-1, 0), (1, 0)):
                     i1 = i + di
@@ -318,76 +348,72 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
                     worst = max(worst, abs(dd))
                 if worst >= zero and worst * worst * sc2 >= np.float32(nb * nb):
                     us_cur[j] = zero
-                    bins[j] = np.float32(_INVALID)
-        qr = qbin_pad[i]
-        _fill_outside(qr, ja, jb + u1, inv)  # outside [ja, jb]: nothing usable
-        for j in range(ja, jb + u1):
-            qr[j] = np.uint8(bins[j])
+                    qr[j] = inv
         jb2 = min(jb, np.uint64(wp - 3))
-        # horizontal edges of row i
-        for j in range(ja, jb2 + u1):
-            ok_h[j] = one if abs(wh[j]) <= jump else zero
-        if ordering != 0:
-            if use_mod:
-                for j in range(ja, jb2 + u1):
-                    b1 = max(mod_pad[i, j], np.float32(1e-3))
-                    b2 = max(mod_pad[i, j + u1], np.float32(1e-3))
-                    tol = max(omin, oc * np.sqrt(one / (b1 * b1) + one / (b2 * b2)))
-                    ok_h[j] = ok_h[j] if wh[j] * sgn >= -tol else zero
-            else:
-                for j in range(ja, jb2 + u1):
-                    ok_h[j] = ok_h[j] if wh[j] * sgn >= -omin else zero
-        for j in range(ja, jb2 + u1):
-            tx_h[j] = one
-        if use_texture >= 2:
-            ar = avg_pad[i]
+        # horizontal edges of row i, in one loop (the tests' flags: jump, ordering, texture; with
+        # the modulation, the noise-adaptive ordering test in ok_h first)
+        if mod_ordering:
             for j in range(ja, jb2 + u1):
-                tx_h[j] = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
+                ok_h[j] = one if abs(wh[j]) <= jump else zero
+                b1 = max(mod_pad[i, j], np.float32(1e-3))
+                b2 = max(mod_pad[i, j + u1], np.float32(1e-3))
+                tol = max(omin, oc * np.sqrt(one / (b1 * b1) + one / (b2 * b2)))
+                ok_h[j] = ok_h[j] if wh[j] * sgn >= -tol else zero
+        ar = avg_pad[i]
         kr = kr_pad[i]
         _fill_outside(kr, ja, jb2 + u1, unrel)
         for j in range(ja, jb2 + u1):
+            ok = one if abs(wh[j]) <= jump else zero
+            ok = ok if (ordering == 0) | (wh[j] * sgn >= -omin) else zero
+            ok = ok_h[j] if mod_ordering else ok
+            tx = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
+            tx = tx if use_texture >= 2 else one
             both = us_cur[j] * us_cur[j + u1]
             d = phr[j + u1] - phr[j]
             st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
-            good = both * ok_h[j] * tx_h[j] > half
+            good = both * ok * tx > half
             kr[j] = st if good else np.int8(_UNREL)
-            code = _PHASE_CUT if ok_h[j] < half else _TEXTURE_CUT
+            code = _PHASE_CUT if ok < half else _TEXTURE_CUT
             bh_cur[j] = code if (both > half and not good) else np.uint8(0)
-        # vertical edges between rows i - 1 and i
-        for j in range(ja, jb + u1):
-            ok_v[j] = one if abs(wv_prev[j]) <= jump else zero
-        for j in range(ja, jb + u1):
-            tx_v[j] = one
-        if use_texture >= 1:
-            ar = avg_pad[i]
-            au = avg_pad[i - 1]
-            if valleys:  # and a pixel of a thin dark line along the rows (a valley) cuts both its vertical edges
-                ad = avg_pad[i + 1]
-                for j in range(ja, jb + u1):
-                    a = ar[j]
-                    a_u = au[j]
-                    a_d = ad[j]
-                    step = one if abs(a - a_u) <= max(tex * max(a, a_u), tmin) else zero
-                    v = _valley(a_u, a, a_d, tex, tmin)
-                    vv_cur[j] = v
-                    tx_v[j] = step * (one - max(vv_prev[j], v))
-            else:
-                for j in range(ja, jb + u1):
-                    tx_v[j] = one if abs(ar[j] - au[j]) <= max(tex * max(ar[j], au[j]), tmin) else zero
+        # vertical edges between rows i - 1 and i, in one loop: jump and texture tests, and a pixel
+        # of a thin dark line along the rows (a valley) cuts both its vertical edges
+        au = avg_pad[i - 1]
+        ad = avg_pad[i + 1]
         kd = kd_pad[i - 1]
         _fill_outside(kd, ja, jb + u1, unrel)
         for j in range(ja, jb + u1):
+            ok = one if abs(wv_prev[j]) <= jump else zero
+            a = ar[j]
+            a_u = au[j]
+            a_d = ad[j]
+            step = one if abs(a - a_u) <= max(tex * max(a, a_u), tmin) else zero
+            v = _valley(a_u, a, a_d, tex, tmin)
+            v = v if use_valleys else zero
+            vv_cur[j] = v
+            tx = step * (one - max(vv_prev[j], v))  # (vv_prev is zero without valleys)
+            tx = tx if use_texture >= 1 else one
             both = us_prev[j] * us_cur[j]
             d = phr[j] - phu[j]
             st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
-            good = both * ok_v[j] * tx_v[j] > half
+            good = both * ok * tx > half
             kd[j] = st if good else np.int8(_UNREL)
-            code = _PHASE_CUT if ok_v[j] < half else _TEXTURE_CUT
+            code = _PHASE_CUT if ok < half else _TEXTURE_CUT
             bv_cur[j] = code if (both > half and not good) else np.uint8(0)
         # the cut flags of row i - 1 are complete now
         cu = cut_pad[i - 1]
-        for j in range(1, wp - 1):
-            cu[j] = bh_prev[j] | bh_prev[j - 1] | bv_prev[j] | bv_cur[j]
+        any_cut = np.uint8(0)
+        ca_ = max(min(pa, ja), u1)  # the flags are zero outside the columns of rows i - 1 and i
+        cb_ = min(max(pb, jb) + u1, np.uint64(wp - 2))
+        _fill_outside(cu, ca_, cb_ + u1, np.uint8(0))
+        for j in range(ca_, cb_ + u1):
+            c = bh_prev[j] | bh_prev[j - u1] | bv_prev[j] | bv_cur[j]
+            cu[j] = c
+            any_cut |= c
+        row_cut[i - 1] = any_cut
+        ua = pa
+        ub = pb
+        pa = ja
+        pb = jb
         wv_prev, wv_cur = wv_cur, wv_prev
         w1_prev, w1_cur = w1_cur, w1_prev
         w2_prev, w2_cur = w2_cur, w2_prev
@@ -402,8 +428,28 @@ def _edges_kernel(phi_pad, valid_pad, avg_pad, use_texture, valleys, mod_pad, us
     kd_pad[hp - 2].fill(unrel)
     kd_pad[hp - 1].fill(unrel)
     cu = cut_pad[hp - 2]
+    any_cut = np.uint8(0)
     for j in range(1, wp - 1):
-        cu[j] = bh_prev[j] | bh_prev[j - 1] | bv_prev[j]
+        c = bh_prev[j] | bh_prev[j - 1] | bv_prev[j]
+        cu[j] = c
+        any_cut |= c
+    row_cut[hp - 2] = any_cut
+    cut_pad[hp - 1].fill(0)
+    row_cut[hp - 1] = 0
+    for i in range(hp):
+        cut_pad[i, 0] = 0
+        cut_pad[i, wp - 1] = 0
+    i0 = hp
+    i1 = -1
+    j0 = wp
+    j1 = -1
+    for i in range(hp):
+        if lo[i] <= hi[i]:
+            i0 = min(i0, i)
+            i1 = i
+            j0 = min(j0, lo[i])
+            j1 = max(j1, hi[i])
+    return i0, i1, j0, j1
 
 
 # --------------------------------------------------------------------------- stage 2
@@ -433,9 +479,10 @@ def _find(parent, offs, x):
 def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, offs, label_size, rest, lo, hi):
     """Raster union-find of the core pixels (usable, not near a cut).
 
-    lab / ord get the provisional label and the order in its frame (lab: every pixel, 0 for none;
-    ord: the labelled ones); parent / offs the label forest; label_size the pixels per label; rest
-    the usable pixels left out.
+    lab / ord get the provisional label and the order in its frame (lab: 0 for none, written in
+    the row spans and one pixel around those of the rows above and below, the pixels that the
+    unwrapping reads; ord: the labelled ones); parent / offs the label forest; label_size the
+    pixels per label; rest the usable pixels left out.
     Returns (n_labels, n_rejected, n_rest)."""
     hp, wp = qbin_pad.shape
     qbin = qbin_pad.ravel()
@@ -461,9 +508,14 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
         row = np.uint64(i * wp)
         start = row + np.uint64(max(lo[i], 1))
         stop = max(row + np.uint64(max(min(hi[i], wp - 2) + 1, 1)), start)
-        for p in range(row, start):  # outside the span: no label
+        # no label outside the span, as far as it is read: one column beyond the spans of rows
+        # i - 1 .. i + 1 (the neighbours of their usable pixels; farther, lab is not written)
+        wa = min(lo[i - 1], min(lo[i], lo[i + 1])) - 1
+        wb = max(hi[i - 1] if lo[i - 1] <= hi[i - 1] else -1,
+                 max(hi[i] if lo[i] <= hi[i] else -1, hi[i + 1] if lo[i + 1] <= hi[i + 1] else -1)) + 1
+        for p in range(row + np.uint64(min(max(wa, 0), wp)), start):
             lab[p] = 0
-        for p in range(stop, row + uwp):
+        for p in range(stop, row + np.uint64(min(max(wb + 1, 0), wp))):
             lab[p] = 0
         for p in range(start, stop):  # unsigned: no negative-index checks
             lab[p] = 0
@@ -523,7 +575,10 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
 
 @numba.njit(cache=True, nogil=True)
 def _flatten(parent, offs, n_labels, label_size, root_of, off_of, root_size):
-    """Every provisional label's root and offset to it; pixels per root."""
+    """Every provisional label's root and offset to it; pixels per root (root_size, n_labels + 1
+    entries, zeroed here). root_of / off_of hold 2 (n_labels + 1) entries: label ``n_labels + 1 + r``
+    (a pixel grown from root r) maps to r and 0."""
+    root_size[:n_labels + 1] = 0
     root_of[0] = 0
     off_of[0] = 0
     for lbl in range(1, n_labels + 1):
@@ -531,13 +586,17 @@ def _flatten(parent, offs, n_labels, label_size, root_of, off_of, root_size):
         root_of[lbl] = r
         off_of[lbl] = d
         root_size[r] += label_size[lbl]
+    for lbl in range(n_labels + 1):
+        root_of[n_labels + 1 + lbl] = lbl
+        off_of[n_labels + 1 + lbl] = 0
 
 
 @numba.njit(cache=True, nogil=True)
 def _rank_components(root_size, root_of, min_component, comp_of, sizes):
     """Final components: the roots of at least ``min_component`` pixels, numbered 1, 2, ... by
     decreasing size (ties: the lower root first). ``comp_of`` gets every provisional label's
-    component (0: dropped), ``sizes[c]`` the pixels of component c (``sizes[0]`` 0).
+    component (0: dropped; labels ``root_of`` maps, the grown ones too), ``sizes[c]`` the pixels
+    of component c (``sizes[0]`` 0).
     Returns (n_components, pixels of the dropped roots)."""
     n_roots = root_size.size
     keep = np.empty(n_roots, np.int64)
@@ -556,7 +615,7 @@ def _rank_components(root_size, root_of, min_component, comp_of, sizes):
     for k in range(n_keep):
         comp_of_root[keep[k]] = k + 1
         sizes[k + 1] = root_size[keep[k]]
-    for lbl in range(n_roots):
+    for lbl in range(comp_of.size):
         comp_of[lbl] = comp_of_root[root_of[lbl]]
     comp_of[0] = 0
     return n_keep, dropped
@@ -566,12 +625,16 @@ def _rank_components(root_size, root_of, min_component, comp_of, sizes):
 
 
 @numba.njit(cache=True, nogil=True)
-def _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, grown_pad, max_depth,
-          rest, n_rest, c_p, c_q, depth, queued, nxt):
+def _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, max_depth, rest, n_rest,
+          grown_label, c_p, c_q, depth, queued, nxt):
     """Quality-guided, depth-limited growth of the core regions into the left-out pixels.
 
-    Grown pixels get their root's label and the order in the root's frame (lab = -1 marks a
-    rejected pixel). Contacts between different roots are recorded as pixel pairs (c_p, c_q).
+    Grown pixels get the label ``grown_label + root`` (their root's, told apart from the core
+    pixels: ``root_of`` / ``off_of`` map it to the root and 0) and the order in the root's frame
+    (lab = -1 marks a rejected pixel). Contacts between different roots are recorded as pixel pairs
+    (c_p, c_q). depth / queued / nxt need no clearing: they are read only where written (the
+    left-out pixels' queued flags first of all). The common cases run without branches (the
+    outcomes are unpredictable); the rare ones (disagreeing neighbours, contacts) take a branch.
     Returns (n_rejected, n_contacts)."""
     hp, wp = qbin_pad.shape
     qbin = qbin_pad.ravel()
@@ -579,125 +642,144 @@ def _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size
     kd = kd_pad.ravel()
     lab = lab_pad.ravel()
     order = ord_pad.ravel()
-    grown = grown_pad.ravel()
     nb = N_BINS
-    head = np.full(nb, -1, np.int32)
+    head = np.full(256, -1, np.int32)  # every uint8 bucket: the unusable one (255) is written, never used
     cur = nb
     cap = c_p.size
     m = 0
+    unrel = np.int8(_UNREL)
+    # unsigned pixel indices: numba then needs no negative-index checks
+    u1 = np.uint64(1)
+    uwp = np.uint64(wp)
     for t in range(n_rest):
-        p = rest[t]
-        if ((kr[p] != _UNREL and lab[p + 1] > 0) or (kr[p - 1] != _UNREL and lab[p - 1] > 0)
-                or (kd[p] != _UNREL and lab[p + wp] > 0) or (kd[p - wp] != _UNREL and lab[p - wp] > 0)):
-            b = qbin[p]
-            nxt[p] = head[b]
-            head[b] = p
-            queued[p] = 1
-            if b < cur:
-                cur = b
+        p = np.uint64(rest[t])
+        adjacent = (((kr[p] != unrel) & (lab[p + u1] > 0)) | ((kr[p - u1] != unrel) & (lab[p - u1] > 0))
+                    | ((kd[p] != unrel) & (lab[p + uwp] > 0)) | ((kd[p - uwp] != unrel) & (lab[p - uwp] > 0)))
+        b = qbin[p]
+        hb = head[b]
+        nxt[p] = hb  # p is in no queue yet
+        head[b] = np.int32(p) if adjacent else hb
+        queued[p] = np.uint8(adjacent)
+        cur = min(cur, np.int64(b)) if adjacent else cur
     n_rej = 0
+    far = max_depth + 1
     while True:
         while cur < nb and head[cur] == -1:
             cur += 1
         if cur >= nb:
             break
-        p = head[cur]
+        p = np.uint64(head[cur])
         head[cur] = nxt[p]
         queued[p] = 0
-        r0 = -1
-        o0 = 0
-        d0 = max_depth + 1
-        q0 = -1
-        bad = False
-        for t in range(4):
-            if t == 0:
-                q = p + 1
-                k = kr[p]
-                s = -1
-            elif t == 1:
-                q = p - 1
-                k = kr[p - 1]
-                s = 1
-            elif t == 2:
-                q = p + wp
-                k = kd[p]
-                s = -1
-            else:
-                q = p - wp
-                k = kd[p - wp]
-                s = 1
-            lq = lab[q]
-            if k == _UNREL or lq <= 0:
-                continue
-            rq = root_of[lq]
-            oq = order[q] + off_of[lq] + s * k
-            dq = np.int32(depth[q]) + 1
-            if dq < d0:
-                d0 = dq
-            if r0 < 0:
-                r0 = rq
-                o0 = oq
-                q0 = q
-            elif rq != r0:
-                bad = True
-                if m < cap:  # two regions meet through p
-                    c_p[m] = q0
-                    c_q[m] = q
-                    m += 1
-            elif oq != o0:
-                bad = True
-        if bad or r0 < 0:
+        # the unwrapped neighbours across reliable edges: right, left, below, above
+        qa = p + u1
+        qb = p - u1
+        qc = p + uwp
+        qd = p - uwp
+        ka = kr[p]
+        kb = kr[qb]
+        kc = kd[p]
+        kk = kd[qd]
+        la = lab[qa]
+        lb = lab[qb]
+        lc = lab[qc]
+        ld = lab[qd]
+        va = (ka != unrel) & (la > 0)
+        vb = (kb != unrel) & (lb > 0)
+        vc = (kc != unrel) & (lc > 0)
+        vd = (kk != unrel) & (ld > 0)
+        ia = np.uint64(max(la, 0))
+        ib = np.uint64(max(lb, 0))
+        ic = np.uint64(max(lc, 0))
+        id_ = np.uint64(max(ld, 0))
+        ra = root_of[ia]
+        rb = root_of[ib]
+        rc = root_of[ic]
+        rd = root_of[id_]
+        oa = order[qa] + off_of[ia] - ka
+        ob = order[qb] + off_of[ib] + kb
+        oc = order[qc] + off_of[ic] - kc
+        od = order[qd] + off_of[id_] + kk
+        da = np.int64(depth[qa]) + 1  # loads outside the selects (they stay branch-free then)
+        db = np.int64(depth[qb]) + 1
+        dc = np.int64(depth[qc]) + 1
+        dd = np.int64(depth[qd]) + 1
+        da = da if la >= grown_label else 1  # core pixels: depth 0
+        db = db if lb >= grown_label else 1
+        dc = dc if lc >= grown_label else 1
+        dd = dd if ld >= grown_label else 1
+        da = da if va else far
+        db = db if vb else far
+        dc = dc if vc else far
+        dd = dd if vd else far
+        d0 = min(min(da, db), min(dc, dd))
+        r0 = ra if va else (rb if vb else (rc if vc else (rd if vd else -1)))
+        o0 = oa if va else (ob if vb else (oc if vc else od))
+        differ = ((va & ((ra != r0) | (oa != o0))) | (vb & ((rb != r0) | (ob != o0)))
+                  | (vc & ((rc != r0) | (oc != o0))) | (vd & ((rd != r0) | (od != o0))))
+        if differ or r0 < 0:  # rejected; two regions meet through p where their roots differ
             n_rej += 1
             lab[p] = -1
+            q0 = qa if va else (qb if vb else (qc if vc else qd))
+            for t in range(4):
+                if t == 0:
+                    v, rq, q = va, ra, qa
+                elif t == 1:
+                    v, rq, q = vb, rb, qb
+                elif t == 2:
+                    v, rq, q = vc, rc, qc
+                else:
+                    v, rq, q = vd, rd, qd
+                if v and rq != r0 and m < cap:
+                    c_p[m] = np.int32(q0)
+                    c_q[m] = np.int32(q)
+                    m += 1
             continue
         if d0 > max_depth:
             continue  # too far from the core for now; a closer neighbour may queue it again
-        lab[p] = r0
+        lab[p] = grown_label + r0
         order[p] = o0
         depth[p] = d0
-        grown[p] = 1
         root_size[r0] += 1
         for t in range(4):
             if t == 0:
-                q = p + 1
-                k = kr[p]
-                s = 1
+                q = qa
+                k = ka
             elif t == 1:
-                q = p - 1
-                k = kr[p - 1]
-                s = -1
+                q = qb
+                k = kb
             elif t == 2:
-                q = p + wp
-                k = kd[p]
-                s = 1
+                q = qc
+                k = kc
             else:
-                q = p - wp
-                k = kd[p - wp]
-                s = -1
+                q = qd
+                k = kk
             lq = lab[q]
-            if lq > 0:
-                rq = root_of[lq]
-                if rq != r0 and m < cap:
-                    c_p[m] = p
-                    c_q[m] = q
-                    m += 1
-            elif lq == 0 and k != _UNREL and queued[q] == 0 and qbin[q] != _INVALID:
-                b = qbin[q]
-                nxt[q] = head[b]
-                head[b] = q
-                queued[q] = 1
-                if b < cur:
-                    cur = b
+            rq = root_of[np.uint64(max(lq, 0))]
+            if min(lq, abs(rq - r0)) > 0 and m < cap:  # lq > 0 and rq != r0 in one test (rare)
+                c_p[m] = np.int32(p)
+                c_q[m] = np.int32(q)
+                m += 1
+            b = np.uint64(qbin[q])
+            qq = queued[q]
+            push = (lq == 0) & (k != unrel) & (qq == 0) & (b != _INVALID)
+            hb = head[b]
+            nq = nxt[q]
+            nxt[q] = hb if push else nq
+            head[b] = np.int32(q) if push else hb
+            queued[q] = qq | np.uint8(push)
+            cb = min(np.uint64(cur), b)
+            cur = np.int64(cb) if push else cur
     return n_rej, m
 
 
 @numba.njit(cache=True, nogil=True)
-def _drop_at_contacts(lab_pad, grown_pad, comp_of, c_p, c_q, n_contacts, radius):
+def _drop_at_contacts(lab_pad, n_labels, comp_of, c_p, c_q, n_contacts, radius, lo, hi):
     """Where two different final components touch: drop both contact pixels and the grown
-    pixels within ``radius`` (Manhattan) of them. Returns the number of pixels dropped."""
+    pixels (labels > ``n_labels``, see _grow) within ``radius`` (Manhattan) of them (in the row spans
+    lo..hi: lab is not written far outside them). Returns the number of pixels dropped."""
     hp, wp = lab_pad.shape
     lab = lab_pad.ravel()
-    grown = grown_pad.ravel()
     dropped = 0
     for t in range(n_contacts):
         p = c_p[t]
@@ -720,13 +802,79 @@ def _drop_at_contacts(lab_pad, grown_pad, comp_of, c_p, c_q, n_contacts, radius)
                 span = radius - abs(di)
                 for dj in range(-span, span + 1):
                     jj = cj + dj
-                    if jj < 1 or jj >= wp - 1:
+                    if jj < max(lo[ii], 1) or jj > min(hi[ii], wp - 2):
                         continue
                     x = ii * wp + jj
-                    if lab[x] > 0 and (grown[x] != 0 or x == p or x == q):
+                    if lab[x] > 0 and (lab[x] > n_labels or x == p or x == q):
                         lab[x] = 0
                         dropped += 1
     return dropped
+
+
+@numba.njit(cache=True, nogil=True)
+def _dilate_cuts(cut_pad, row_cut, mask, radius, out, i0, i1, j0, j1, whole):
+    """``out`` = 1 at the pixels within Manhattan distance ``radius`` (>= 0) of a cut pixel with a
+    flag of ``mask`` (cut_pad & mask != 0), else 0, nothing from outside the image (as r passes of
+    the 3x3 cross would make it), in the box of rows i0..i1 and columns j0..j1 (clipped to the image);
+    ``whole``: every other pixel of out is set to 0, else left as it is. row_cut (hp,): the cut flags
+    of each row or-ed together (rows without a flag of mask are skipped).
+
+    Row by row: the horizontal dilations H_s (s = 0..radius) of the last 2 radius + 1 rows are kept
+    in a ring, and output row i is the or of H_(radius - |d|) of rows i + d, |d| <= radius (the
+    diamond is the union of these horizontal runs)."""
+    hp, wp = cut_pad.shape
+    rr = radius
+    nr = 1  # ring slots: a power of two >= 2 radius + 1 (row k in slot k & (nr - 1))
+    while nr < 2 * rr + 1:
+        nr *= 2
+    ring = np.zeros((nr, rr + 1, wp), np.uint8)
+    used = np.zeros(nr, np.bool_)  # the slot's row has a flag of mask
+    if whole:
+        out.ravel().fill(0)
+    i0 = max(i0, 0)
+    i1 = min(i1, hp - 1)
+    ja = np.uint64(max(j0, 0))
+    jb = np.uint64(max(min(j1, wp - 1) + 1, 0))
+    uw = np.uint64(wp)
+    u1 = np.uint64(1)
+    m8 = np.uint8(mask)
+    n_used = 0
+    for k in range(i0 - rr, i1 + rr + 1):
+        slot = (k - i0 + rr) & (nr - 1)
+        n_used -= np.int64(used[slot])
+        used[slot] = 0 <= k < hp and (row_cut[max(min(k, hp - 1), 0)] & m8) != 0
+        if used[slot]:
+            n_used += 1
+            h = ring[slot]
+            src = cut_pad[k]
+            h0 = h[0]
+            for j in range(uw):  # unsigned indices: no negative-index checks, vectorized
+                h0[j] = np.uint8(1) if (src[j] & m8) != 0 else np.uint8(0)
+            for t in range(1, rr + 1):
+                hq = h[t - 1]
+                ht = h[t]
+                ht[0] = hq[0] | hq[min(1, wp - 1)]
+                for j in range(u1, uw - u1):
+                    ht[j] = hq[j - u1] | hq[j] | hq[j + u1]
+                ht[wp - 1] = hq[max(wp - 2, 0)] | hq[wp - 1]
+        i = k - rr
+        if i < i0:
+            continue
+        orow = out[i]
+        if n_used == 0:
+            if not whole:
+                for j in range(ja, jb):
+                    orow[j] = 0
+            continue
+        c = i - i0 + rr
+        for j in range(ja, jb):
+            orow[j] = 0
+        for d in range(-rr, rr + 1):
+            sl = (c + d) & (nr - 1)
+            if used[sl]:
+                ht = ring[sl, rr - abs(d)]
+                for j in range(ja, jb):
+                    orow[j] |= ht[j]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -876,45 +1024,43 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     phi_pad, valid_pad = ws.phi_pad, ws.valid_pad
     scale = N_BINS / settings.max_curvature
     qbin_pad, kr_pad, kd_pad, cut_pad = ws.qbin_pad, ws.kr_pad, ws.kd_pad, ws.cut_pad
-    cut_pad.fill(0)
-    oc = 4.0 * np.sqrt(2.0 / 3.0) * settings.ordering_noise_dn
+    oc = 4.0 * math.sqrt(2.0 / 3.0) * settings.ordering_noise_dn
     lo, hi = ws.row_lo, ws.row_hi
     if not spans_ready:
         _row_spans(valid_pad, lo, hi)
     texture_code = 0 if avg_pad is None else (1 if settings.texture_vertical_only else 2)
-    _edges_kernel(phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code, settings.texture_valleys,
-                  phi_pad if mod_pad is None else mod_pad, mod_pad is not None, int(ordering), oc,
-                  settings.ordering_min_step, scale, settings.max_jump, settings.texture_step,
-                  settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad, lo, hi)
+    i0, i1, j0, j1 = _edges_kernel(
+        phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code, settings.texture_valleys,
+        phi_pad if mod_pad is None else mod_pad, mod_pad is not None, int(ordering), oc, settings.ordering_min_step,
+        scale, settings.max_jump, settings.texture_step, settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad,
+        lo, hi, ws.row_cut)
     r = settings.cut_margin
+    near_pad = cut_pad
     if r > 0:
-        near_pad = _manhattan_dilate(cut_pad, r, ws.near_pad)
-    else:
-        near_pad = cut_pad
+        near_pad = ws.near_pad
+        if i1 >= i0:  # only the box of the spans is read (and every cut pixel is in it)
+            _manhattan_dilate(cut_pad[i0:i1 + 1, j0:j1 + 1], r, near_pad[i0:i1 + 1, j0:j1 + 1])
     lab_pad, ord_pad = ws.lab_pad, ws.ord_pad
     n_labels, n_rej, n_rest = _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, ws.parent,
                                             ws.offs, ws.label_size, ws.rest, lo, hi)
-    root_of = np.empty(n_labels + 1, np.int32)
-    off_of = np.empty(n_labels + 1, np.int32)
-    root_size = np.zeros(n_labels + 1, np.int64)
+    # labels n_labels + 1 + r: pixels grown from root r
+    n_tab = n_labels + 1
+    root_of, off_of, root_size = ws.root_of[:2 * n_tab], ws.off_of[:2 * n_tab], ws.root_size[:n_tab]
     _flatten(ws.parent, ws.offs, n_labels, ws.label_size, root_of, off_of, root_size)
-    grown_pad = ws.grown_pad
-    grown_pad.fill(0)
-    ws.depth.fill(0)
-    ws.queued.fill(0)
-    g_rej, m = _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, grown_pad,
-                     settings.max_growth, ws.rest, n_rest, ws.c_p, ws.c_q, ws.depth, ws.queued, ws.nxt)
+    g_rej, m = _grow(qbin_pad, kr_pad, kd_pad, lab_pad, ord_pad, root_of, off_of, root_size, settings.max_growth,
+                     ws.rest, n_rest, n_labels + 1, ws.c_p, ws.c_q, ws.depth, ws.queued, ws.nxt)
     # components by size; the small ones are dropped
-    comp_of = np.empty(n_labels + 1, np.int32)
-    sizes = np.empty(n_labels + 1, np.int64)
+    comp_of, sizes = ws.comp_of[:2 * n_tab], ws.sizes[:n_tab]
     n_comp, n_dropped = _rank_components(root_size, root_of, settings.min_component, comp_of, sizes)
     n_dropped = int(n_dropped)
     if m and n_comp > 1:
-        n_dropped += _drop_at_contacts(lab_pad, grown_pad, comp_of, ws.c_p, ws.c_q, m, r + 1)
+        n_dropped += _drop_at_contacts(lab_pad, n_labels, comp_of, ws.c_p, ws.c_q, m, r + 1, lo, hi)
     use_drop = settings.cut_drop_radius >= 0
-    drop_pad = np.bitwise_and(cut_pad, _PHASE_CUT, out=ws.drop_pad)  # texture cuts sit on real surface
-    if settings.cut_drop_radius > 0:
-        drop_pad = _manhattan_dilate(drop_pad, settings.cut_drop_radius, ws.near_pad)
+    # the phase cuts (texture cuts sit on real surface), dilated by cut_drop_radius into near_pad
+    # (drop_pad is not written then), else into drop_pad
+    rd = max(settings.cut_drop_radius, 0)
+    drop_pad = ws.near_pad if rd > 0 else ws.drop_pad
+    _dilate_cuts(cut_pad, ws.row_cut, _PHASE_CUT, rd, drop_pad, i0 - rd, i1 + rd, j0 - rd, j1 + rd, True)
     n_dropped += _finalize(lab_pad, ord_pad, drop_pad, use_drop, comp_of, off_of, ws.comp_pad, lo, hi)
     if settings.erode_open_borders:
         n_dropped += _erode_open_borders(ws.comp_pad, qbin_pad, lo, hi, ws.grown_pad)

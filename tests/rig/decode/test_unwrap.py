@@ -207,6 +207,38 @@ def test_the_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_radius
     np.testing.assert_array_equal(cut, before)
 
 
+@pytest.mark.parametrize("radius", [0, 1, 2, 3, 4])
+def test_the_phase_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_radius(radius):
+    """Known answer: inside the box, 1 at the pixels within taxicab distance ``radius`` of a pixel with
+    a flag of the mask (cut pixels with other flags only don't count), image borders included; outside
+    the box, 0 (``whole``) or left as it was."""
+    from scipy import ndimage
+
+    from rig.decode.unwrap import _dilate_cuts
+
+    rng = np.random.default_rng(radius)
+    cut = np.where(rng.random((60, 80)) < 0.02, rng.integers(1, 4, (60, 80)), 0).astype(np.uint8)
+    cut[0, 5] = cut[59, 79] = cut[30, 0] = 1  # phase cuts on the borders and in a corner
+    before = cut.copy()
+    row_cut = np.bitwise_or.reduce(cut, axis=1)
+    distance = ndimage.distance_transform_cdt((cut & 1) == 0, metric="taxicab")
+    truth = (distance <= radius).astype(np.uint8)
+    out = np.full_like(cut, 7)
+    _dilate_cuts(cut, row_cut, 1, radius, out, 0, 59, 0, 79, True)
+    np.testing.assert_array_equal(out, truth)
+    out = np.full_like(cut, 7)
+    _dilate_cuts(cut, row_cut, 1, radius, out, 10, 40, 20, 50, False)  # a box: the rest is left alone
+    np.testing.assert_array_equal(out[10:41, 20:51], truth[10:41, 20:51])
+    inside = np.zeros(cut.shape, bool)
+    inside[10:41, 20:51] = True
+    assert (out[~inside] == 7).all()
+    out = np.full_like(cut, 7)
+    _dilate_cuts(cut, row_cut, 1, radius, out, 10, 40, 20, 50, True)
+    np.testing.assert_array_equal(out[10:41, 20:51], truth[10:41, 20:51])
+    assert (out[~inside] == 0).all()
+    np.testing.assert_array_equal(cut, before)
+
+
 def test_components_are_numbered_by_decreasing_size_and_small_roots_dropped():
     """Known answer: roots of >= min_component pixels become 1, 2, ... by size, ties in root order;
     every provisional label follows its root; the dropped roots' pixels are counted."""
