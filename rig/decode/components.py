@@ -64,6 +64,7 @@ from typing import NamedTuple
 import numba
 import numpy as np
 
+from rig.decode._kernels import trailing_zeros
 from rig.decode.errors import DecodeError
 from rig.decode.unwrap import _UNREL  # the unwrapping's code of an unreliable edge
 
@@ -326,6 +327,7 @@ def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shado
     words = flag.view(np.uint64)
     cols = np.uint8(1 if use_columns else 0)
     u1 = np.uint64(1)
+    u3 = np.uint64(3)
     for i in range(1, hp - 1):
         last = -1  # the last pixel of a run along this row (its end)
         row = lab[i]
@@ -333,43 +335,49 @@ def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shado
         down = lab[i + 1]
         ja = max(lo[i], 1)
         jb = min(hi[i], wp - 2) + 1
+        if ja >= jb:
+            continue  # (no usable pixel)
         # 1: a run starts along the row, 2: one ends, 4: a run starts along the column, 8: one ends
         for x in range(np.uint64(max(ja, 0)), np.uint64(max(jb, 0))):  # unsigned: no negative-index checks
             c = row[x]
             f = np.uint8(1 if c != row[x - u1] else 0) | np.uint8(2 if c != row[x + u1] else 0)
             f |= cols * (np.uint8(4 if c != up[x] else 0) | np.uint8(8 if c != down[x] else 0))
             flag[x] = f if c > 0 else np.uint8(0)
-        j = ja - 1
-        while j + 1 < jb:
-            j += 1
-            if j & 7 == 0 and j + 8 <= jb and words[j >> 3] == 0:  # eight pixels inside runs
-                j += 7
-                continue
-            f = flag[j]
-            if f == 0:
-                continue
-            c = row[j]
-            if f & 1:
-                c_last = row[last] if last >= 0 else 0
-                if mx + 2 <= cap_x:
-                    mx = _exits(c_last, c, last, j, max_gap, exit_from, exit_to, mx)
-                if c_last != c and last >= 0 and 1 < j - last <= max_gap + 1 and m < cap:
-                    m = _transition(phi, mod, avg, valid, lab, ordr, 0, i, last, j, c, max_gap, max_jump, lin_tol,
-                                    shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
-                                    out_b, out_e, out_kind, m)
-            if f & 2:
-                last = j
-            if f & 4:
-                up_last = last_col[j]
-                c_last = lab[up_last, j] if up_last >= 0 else 0
-                if mx + 2 <= cap_x:
-                    mx = _exits(c_last, c, up_last, i, max_gap, exit_from, exit_to, mx)
-                if c_last != c and up_last >= 0 and 1 < i - up_last <= max_gap + 1 and m < cap:
-                    m = _transition(phi, mod, avg, valid, lab, ordr, 1, j, up_last, i, c, max_gap, max_jump, lin_tol,
-                                    shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
-                                    out_b, out_e, out_kind, m)
-            if f & 8:
-                last_col[j] = i
+        # the flagged pixels in order: the set bytes of each word, lowest first (the bytes of the end
+        # words outside [ja, jb) hold earlier rows' flags: cleared)
+        for xs in range(ja & -8, ja):
+            flag[xs] = 0
+        for xs in range(jb, min((jb + 7) & -8, flag.size)):
+            flag[xs] = 0
+        for wi in range(ja >> 3, (jb + 7) >> 3):
+            w = words[wi]
+            while w != 0:
+                b = trailing_zeros(w) >> u3
+                f = np.uint8((w >> (b << u3)) & np.uint64(255))
+                w &= ~(np.uint64(255) << (b << u3))
+                j = wi * 8 + np.int64(b)
+                c = row[j]
+                if f & 1:
+                    c_last = row[last] if last >= 0 else 0
+                    if mx + 2 <= cap_x:
+                        mx = _exits(c_last, c, last, j, max_gap, exit_from, exit_to, mx)
+                    if c_last != c and last >= 0 and 1 < j - last <= max_gap + 1 and m < cap:
+                        m = _transition(phi, mod, avg, valid, lab, ordr, 0, i, last, j, c, max_gap, max_jump, lin_tol,
+                                        shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run, out_a,
+                                        out_b, out_e, out_kind, m)
+                if f & 2:
+                    last = j
+                if f & 4:
+                    up_last = last_col[j]
+                    c_last = lab[up_last, j] if up_last >= 0 else 0
+                    if mx + 2 <= cap_x:
+                        mx = _exits(c_last, c, up_last, i, max_gap, exit_from, exit_to, mx)
+                    if c_last != c and up_last >= 0 and 1 < i - up_last <= max_gap + 1 and m < cap:
+                        m = _transition(phi, mod, avg, valid, lab, ordr, 1, j, up_last, i, c, max_gap, max_jump,
+                                        lin_tol, shadow_min, shadow_ratio, ordering, shadow_side, sharp_ratio, min_run,
+                                        out_a, out_b, out_e, out_kind, m)
+                if f & 8:
+                    last_col[j] = i
         if last >= 0 and mx < cap_x:
             exit_from[mx] = row[last]
             exit_to[mx] = 0
@@ -464,6 +472,38 @@ def _tally(a, b, e, kind, want, tolerance, out_lo, out_hi, out_k, out_votes, out
     return n_pairs
 
 
+@numba.njit(cache=True, nogil=True)
+def _tally_kinds(a, b, e, kind, tolerance):
+    """:func:`_tally` of both kinds of evidence (_SURFACE, _SHADOW) in one call: (the number of pairs of each
+    (2,) int64, their low and high components, offsets, votes, runner-up votes and estimates outside the
+    tolerance (2, 6, m) int64, their median residuals (2, m) float64)."""
+    m = a.size
+    ints = np.empty((2, 6, m), np.int64)
+    med = np.empty((2, m), np.float64)
+    counts = np.empty(2, np.int64)
+    for want in range(2):
+        counts[want] = _tally(a, b, e, kind, want, tolerance, ints[want, 0], ints[want, 1], ints[want, 2],
+                              ints[want, 3], ints[want, 4], med[want], ints[want, 5])
+    return counts, ints, med
+
+
+@numba.njit(cache=True, nogil=True)
+def _enclosure(exit_from, exit_to, n):
+    """(n + 1, n + 1) float64: per component (row), the fraction of its exits that meet each component
+    (column; 0: none), from the exits of :func:`_evidence`."""
+    exits = np.zeros((n + 1, n + 1), np.float64)
+    for x in range(exit_from.size):
+        exits[exit_from[x], exit_to[x]] += 1.0
+    for a in range(n + 1):
+        total = 0.0
+        for b in range(n + 1):
+            total += exits[a, b]
+        total = max(total, 1.0)
+        for b in range(n + 1):
+            exits[a, b] = exits[a, b] / total
+    return exits
+
+
 def pair_links(estimates_a: np.ndarray, estimates_b: np.ndarray, estimates: np.ndarray, settings: AnchorSettings,
                kinds: np.ndarray | None = None, kind: int = 0) -> dict[tuple[int, int], tuple[int, int, int, float, int]]:
     """Per unordered component pair (low, high): (offset k_high - k_low, votes, runner-up votes,
@@ -547,12 +587,16 @@ def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndar
                           float(settings.shadow_ratio), int(ordering), int(shadow_side), float(settings.sharp_ratio),
                           int(settings.min_shadow_px), bool(settings.use_columns), row_lo, row_hi, ea, eb, ee, ek,
                           xf, xt)
-        ea, eb, ee, ek = ea[:m], eb[:m], ee[:m], ek[:m]
-        exits = np.bincount(xf[:mx].astype(np.int64) * (n + 1) + xt[:mx], minlength=(n + 1) ** 2)
-        exits = exits.reshape(n + 1, n + 1).astype(np.float64)
-        enclosure = exits / np.maximum(exits.sum(axis=1, keepdims=True), 1.0)
-        by_shadow = pair_links(ea, eb, ee, settings, ek, _SHADOW)
-        by_surface = pair_links(ea, eb, ee, settings, ek, _SURFACE)
+        enclosure = _enclosure(xf[:mx], xt[:mx], n)
+        # per unordered pair and kind of evidence, as pair_links gives them (one kernel call for both)
+        counts, ints, meds = _tally_kinds(ea[:m], eb[:m], ee[:m], ek[:m], float(settings.tolerance))
+        by_kind = []
+        for want in (_SHADOW, _SURFACE):
+            lo_, hi_, k_, votes_, runner_, n_out_ = ints[want, :, :counts[want]].tolist()
+            med_ = meds[want, :counts[want]].tolist()
+            by_kind.append({(lo_[i], hi_[i]): (k_[i] if votes_[i] else 0, votes_[i], runner_[i], med_[i], n_out_[i])
+                            for i in range(len(lo_))})
+        by_shadow, by_surface = by_kind
 
         def clear(link, min_votes):
             k, nv, runner, med, _ = link
@@ -648,12 +692,27 @@ def merge_anchored(comp_pad: np.ndarray, ord_pad: np.ndarray, anchors: Component
     ``row_hi``: the first and last usable column of each padded row. ``only_via``: fold only the
     components anchored through that kind of evidence (``anchors.via``). Returns the pixels moved.
     """
-    chosen = anchors.anchored if only_via is None else anchors.anchored & (anchors.via == only_via)
-    shift = np.where(chosen, anchors.offsets - anchors.offsets[target], _NO_SHIFT).astype(np.int32)
-    shift[target] = _NO_SHIFT
-    if not (shift != _NO_SHIFT).any():
+    shift, moving = _merge_shift(anchors.anchored, anchors.offsets, anchors.via, int(target),
+                                 0 if only_via is None else int(only_via), only_via is not None)
+    if not moving:
         return 0
     return int(_merge(comp_pad, ord_pad, int(target), shift, row_lo, row_hi))
+
+
+@numba.njit(cache=True, nogil=True)
+def _merge_shift(anchored, offsets, via, target, only_via, use_via):
+    """(n_components + 1,) int32 order shift of each component that :func:`merge_anchored` folds into
+    ``target`` (its offset minus the target's; _NO_SHIFT for the others and the target), and whether
+    there is any."""
+    shift = np.empty(anchored.size, np.int32)
+    moving = False
+    for c in range(anchored.size):
+        if anchored[c] and (not use_via or via[c] == only_via) and c != target:
+            shift[c] = offsets[c] - offsets[target]
+        else:
+            shift[c] = _NO_SHIFT
+        moving |= shift[c] != _NO_SHIFT
+    return shift, moving
 
 
 _TARGET = -1  # piece index of the anchored component in the links of fill_holes
@@ -670,17 +729,19 @@ def _step_order(pf, p, q, max_jump, ordering, sgn):
     """Order of q minus order of p across the edge p -> q from the wrapped step (``sgn`` +1: q is right
     of p, -1: left, 0: along a column); _UNREL when the step is too large or against the ordering."""
     d = pf[q] - pf[p]
-    d = d - _TWO_PI * math.floor(d / _TWO_PI + 0.5)
+    m = math.floor(d / _TWO_PI + 0.5)
+    d = d - _TWO_PI * m
     if abs(d) > max_jump or (ordering != 0 and sgn != 0 and d * ordering * sgn < -0.1):
         return _UNREL
-    return int(math.floor((pf[p] + d - pf[q]) / _TWO_PI + 0.5))
+    return -m  # = floor((pf[p] + d - pf[q]) / 2 pi + 0.5): pf[p] + d - pf[q] is -2 pi m but for rounding
 
 
 @numba.njit(inline="always", cache=True, nogil=True)
-def _implied(pc, start, csr, link_a, link_b, link_d, state, offset):
-    """The offsets that the target and the kept pieces imply for piece pc through its links:
-    (how many, the first, whether they all agree, how many sources give them (0, 1 or 2: more),
-    whether pc is linked to a refused piece)."""
+def _implied(pc, start, csr_other, csr_d, state, offset):
+    """The offsets that the target and the kept pieces imply for piece pc through its links (at
+    ``start[pc]`` .. ``start[pc + 1]`` of the CSR: the piece at the other end, ``csr_other``, and the
+    offset of pc minus that of the other, ``csr_d``): (how many, the first, whether they all agree, how
+    many sources give them (0, 1 or 2: more), whether pc is linked to a refused piece)."""
     n_known = 0
     value = 0
     agree = True
@@ -688,23 +749,16 @@ def _implied(pc, start, csr, link_a, link_b, link_d, state, offset):
     n_sources = 0
     beside_refused = False
     for x in range(start[pc], start[pc + 1]):
-        e = csr[x]
-        a = link_a[e]
-        b = link_b[e]
-        other = b if a == pc else a
-        if other != _TARGET and state[other] == _REFUSED:
-            beside_refused = True
-        if a == pc:
-            if b == _TARGET:
-                v = link_d[e]
-            elif state[b] == _KEPT:
-                v = offset[b] + link_d[e]
-            else:
-                continue
-        elif state[a] == _KEPT:
-            v = offset[a] - link_d[e]
+        other = csr_other[x]
+        if other == _TARGET:
+            v = csr_d[x]
         else:
-            continue
+            so = state[other]
+            if so == _REFUSED:
+                beside_refused = True
+            if so != _KEPT:
+                continue
+            v = offset[other] + csr_d[x]
         if n_known == 0:
             value = v
         elif v != value:
@@ -774,7 +828,12 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                 min_links, hole_buf, stack_buf, members_buf, lo, hi, max_blob, frame, multi, edge_links, dark_links,
                 between_links, strong_links):
     """Order the usable pixels left out inside one anchored component, piece by piece (see
-    :func:`fill_holes`). Returns the number of pixels filled."""
+    :func:`fill_holes`). Returns the number of pixels filled.
+
+    The search of a hole notes, per member, the members beside it (``nbr``); the pieces' search notes
+    the anchored pixels beside each member (``around``), so that the links need not look at the
+    full-image arrays again but for the phase and the orders. A hole of one piece (most of them) is
+    decided directly: what the general decision below comes to for it."""
     hp, wp = phi.shape
     cf = comp.ravel()
     of = ordr.ravel()
@@ -794,6 +853,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
     cap = members.size
     piece = np.empty(cap, np.int32)  # piece of each member
     rel = np.empty(cap, np.int32)  # order of each member in its piece's frame
+    nbr = np.empty(4 * cap, np.int32)  # at 4 k + t: the member beside member k in direction t (-1: none)
+    around = np.empty(cap, np.uint8)  # per member: bit t, an anchored pixel beside it in direction t
     state = np.empty(cap, np.int8)  # per piece
     witness = np.empty(cap, np.uint8)  # per piece: its own frame is consistent (its links can be checked)
     n_dark = np.empty(cap, np.int32)  # per piece: its edges to pixels darker than min_dn (nothing there)
@@ -806,7 +867,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
     link_d = np.empty(4 * cap, np.int32)  # offset[a] = offset[b] + link_d (offset[_TARGET] = 0)
     start = np.empty(cap + 1, np.int32)  # links of each piece (both ends), CSR
     fill = np.empty(cap, np.int32)
-    csr = np.empty(8 * cap, np.int32)  # link index
+    csr_other = np.empty(8 * cap, np.int32)  # per link of each piece (CSR): the piece at its other end
+    csr_d = np.empty(8 * cap, np.int64)  # and the offset of the piece minus that of the other (theirs: 0)
     queue = np.empty(cap, np.int32)  # pieces to decide (circular)
     queued = np.empty(cap, np.uint8)
     sources = np.empty(cap, np.uint8)  # per kept piece: how many sources (target, kept pieces) gave its offset
@@ -820,268 +882,341 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
             first_open = c
     seed = np.zeros((wp + 7) // 8 * 8, np.uint8)  # per column of a row: a hole may start there
     words = seed.view(np.uint64)
+    u3 = np.uint64(3)
     for i0 in range(1, hp - 1):
         row0 = i0 * wp
         ja = max(lo[i0], 1)
         jb = min(hi[i0], wp - 2) + 1
+        if ja >= jb:
+            continue  # (no usable pixel)
         # branch-free: the reliable pixels off the cuts outside every component or in one that may be
-        # open; only these can start a hole, the others (nearly all of a face) are skipped eight at a time
-        for x in range(np.uint64(max(ja, 0)), np.uint64(max(jb, 0))):  # unsigned: no negative-index checks
+        # open, in no hole found before (in rows above); only these can start a hole, the others (nearly
+        # all of a face) are passed over a word (eight pixels) at a time
+        for x in range(np.uint64(ja), np.uint64(jb)):  # unsigned: no negative-index checks
             q = np.uint64(row0) + x
             c = cf[q]
-            seed[x] = np.uint8(1) if ((c <= 0) | (c >= first_open)) & (qf[q] != 255) & (nf[q] == 0) else np.uint8(0)
-        j = ja - 1
-        while j + 1 < jb:
-            j += 1
-            if j & 7 == 0 and j + 8 <= jb and words[j >> 3] == 0:
-                j += 7
-                continue
-            p0 = row0 + j
-            if seed[j] == 0 or kind[cf[p0]] != _FILLABLE or hole[p0] != 0:  # (hole: in a hole found before)
-                continue
-            # the hole: 4-connected reliable pixels outside every component (or in an open one), off the
-            # phase cuts
-            g += 1
-            base = g
-            hole[p0] = g
-            members[0] = p0
-            size = 1
-            top = 0
-            stack[top] = p0
-            top += 1
-            target = 0
-            ok = True
-            between = False  # touches anchored components of two surfaces (the face and a neck behind a shadow)
-            while top > 0:
-                top -= 1
-                p = stack[top]
-                for t in range(4):
-                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
-                    c = cf[q]
-                    if kind[c] != _FILLABLE:
-                        if target == 0:
-                            target = c
-                        if kind[c] != _ANCHORED or (c != target and not multi):
-                            ok = False  # touches two components, or one without fringe order
-                        elif c != target:
-                            between = True
-                    elif qf[q] != 255 and nf[q] == 0 and hole[q] == 0:
-                        g += 1
-                        hole[q] = g
-                        if size < cap:
-                            members[size] = q
-                        size += 1
-                        stack[top] = q
-                        top += 1
-            if not ok or target == 0 or size > max_hole or size > cap:
-                continue
-            # pieces: the members joined by the unwrapping's reliable edges, each ordered in its own frame
-            for k in range(size):
-                piece[k] = -1
-            n_pieces = 0
-            for k0 in range(size):
-                if piece[k0] >= 0:
+            seed[x] = np.uint8(1) if (((c <= 0) | (c >= first_open)) & (qf[q] != 255) & (nf[q] == 0)
+                                      & (hole[q] == 0)) else np.uint8(0)
+        # the seeds in order: the set bytes of each word, lowest first (the bytes of the end words outside
+        # [ja, jb) hold earlier rows' seeds: cleared)
+        for xs in range(ja & -8, ja):
+            seed[xs] = 0
+        for xs in range(jb, min((jb + 7) & -8, seed.size)):
+            seed[xs] = 0
+        for wi in range(ja >> 3, (jb + 7) >> 3):
+            w = words[wi]
+            while w != 0:
+                b = trailing_zeros(w) >> u3
+                w &= ~(np.uint64(255) << (b << u3))
+                p0 = row0 + wi * 8 + np.int64(b)
+                if kind[cf[p0]] != _FILLABLE or hole[p0] != 0:  # (hole: in a hole found before)
                     continue
-                pc = n_pieces
-                n_pieces += 1
-                state[pc] = _OPEN
-                witness[pc] = 1
-                n_dark[pc] = 0
-                n_open[pc] = 0
-                n_target[pc] = 0
-                n_reliable[pc] = 0
-                piece[k0] = pc
-                rel[k0] = 0
+                # the hole: 4-connected reliable pixels outside every component (or in an open one), off the
+                # phase cuts
+                g += 1
+                base = g
+                hole[p0] = g
+                members[0] = p0
+                size = 1
                 top = 0
-                stack[top] = members[k0]
+                stack[top] = p0
                 top += 1
+                target = 0
+                ok = True
+                between = False  # touches anchored components of two surfaces (the face and a neck behind a shadow)
                 while top > 0:
                     top -= 1
                     p = stack[top]
-                    for t in range(4):
-                        if t == 0:
-                            q = p + 1
-                            st = krf[p]
-                        elif t == 1:
-                            q = p - 1
-                            st = krf[q]
-                        elif t == 2:
-                            q = p + wp
-                            st = kdf[p]
-                        else:
-                            q = p - wp
-                            st = kdf[q]
-                        kq = hole[q] - base
-                        if st == _UNREL or kq < 0 or kq >= size or members[kq] != q:
-                            continue  # (hole holds stale numbers outside the usable pixels)
-                        oq = rel[hole[p] - base] + (st if t == 0 or t == 2 else -st)
-                        if piece[kq] < 0:
-                            piece[kq] = pc
-                            rel[kq] = oq
-                            stack[top] = q
-                            top += 1
-                        elif rel[kq] != oq:
-                            state[pc] = _REFUSED  # a residue inside the piece
-                            witness[pc] = 0
+                    at = 4 * min(hole[p] - base, cap - 1)  # (the members beside each are noted; a hole too large
+                    # is skipped)
                     for t in range(4):
                         q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
-                        if cf[q] != 0:
-                            continue
-                        if af[q] < min_dn:
-                            n_dark[pc] += 1  # beside nothing (a silhouette): it may reach another surface
-                        elif qf[q] == 255 and uf[q] != 0:
-                            # beside a usable pixel of a steep or broken phase: the piece may reach another
-                            # surface there, unless that pixel's blob is an island inside this hole and the
-                            # component (a crease, the line of the lips)
-                            if hole[q] == 0 and n_blobs < cap:
-                                n_blobs += 1
-                                enclosed[n_blobs] = _blob_enclosed(q, -n_blobs, hole, stack, top, cf, qf, uf,
-                                                                   members, base, size, target, wp, max_blob)
-                            if hole[q] >= 0 or enclosed[-hole[q]] == 0:
-                                n_open[pc] += 1
-            # between two surfaces a piece beside a way out may span both (a reliable-looking path through
-            # the dim crease under the jaw): it needs more links
-            open_links = max(edge_links, between_links) if between else edge_links
-            out_links = max(dark_links, between_links) if between else dark_links
-            # links: every edge from a piece to the target or to another piece whose wrapped step is
-            # small (and along rows not against the ordering); inside a piece such an edge must agree
-            n_links = 0
-            for k in range(size):
-                p = members[k]
-                a = piece[k]
-                for t in range(4):
-                    q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
-                    sgn = 1 if t == 0 else (-1 if t == 1 else 0)
-                    if kind[cf[q]] == _ANCHORED:  # the target (or, with frame, another anchored one)
-                        s = _step_order(pf, p, q, max_jump, ordering, sgn)
-                        if s != _UNREL:
-                            link_a[n_links] = a
-                            link_b[n_links] = _TARGET
-                            n_target[a] += 1
-                            # no jump, ordering or shading step (a shading step may be a depth step of a
-                            # whole fringe: the jaw line over the neck)
-                            st = krf[p] if t == 0 else (krf[q] if t == 1 else (kdf[p] if t == 2 else kdf[q]))
-                            if st != _UNREL:
-                                n_reliable[a] += 1
-                            link_d[n_links] = of[q] + frame[cf[q]] - frame[target] - rel[k] - s
-                            n_links += 1
-                        continue
-                    kq = hole[q] - base
-                    if t == 1 or t == 3 or kq < 0 or kq >= size or members[kq] != q:
-                        continue  # each edge between members once (from its left or upper pixel)
-                    s = _step_order(pf, p, q, max_jump, ordering, sgn)
-                    if s == _UNREL:
-                        continue
-                    b = piece[kq]
-                    if b == a:
-                        if rel[kq] - rel[k] != s:
-                            state[a] = _REFUSED
-                            witness[a] = 0
-                        continue
-                    link_a[n_links] = a
-                    link_b[n_links] = b
-                    link_d[n_links] = rel[kq] - rel[k] - s
-                    n_links += 1
-            # a piece beside a way out without enough reliable links is refused (a doubtful place: the
-            # pieces beside it need two sources)
-            for pc in range(n_pieces):
-                if n_reliable[pc] < _reliable_needed(open_links, out_links, n_open[pc], n_dark[pc]):
-                    state[pc] = _REFUSED
-            for pc in range(n_pieces + 1):
-                start[pc] = 0
-            for e in range(n_links):
-                start[link_a[e] + 1] += 1
-                if link_b[e] >= 0:
-                    start[link_b[e] + 1] += 1
-            for pc in range(n_pieces):
-                start[pc + 1] += start[pc]
-                fill[pc] = start[pc]
-            for e in range(n_links):
-                csr[fill[link_a[e]]] = e
-                fill[link_a[e]] += 1
-                if link_b[e] >= 0:
-                    csr[fill[link_b[e]]] = e
-                    fill[link_b[e]] += 1
-            # a piece is kept when at least min_links links to the target and to kept pieces give one
-            # offset; one that gets two is refused. Then the checks (every one that fails refuses at
-            # least one kept piece, so this ends), and the pieces are decided again after a failure.
-            while True:
-                # breadth first from the pieces that touch the target
-                head = 0
-                n_queued = 0
-                for pc in range(n_pieces):
-                    if state[pc] == _KEPT:
-                        state[pc] = _OPEN
-                    queued[pc] = 0
-                for e in range(n_links):
-                    a = link_a[e]
-                    if link_b[e] == _TARGET and state[a] == _OPEN and queued[a] == 0:
-                        queue[head + n_queued] = a  # head is 0 here
-                        queued[a] = 1
-                        n_queued += 1
-                while n_queued > 0:
-                    pc = queue[head]
-                    head = head + 1 if head + 1 < n_pieces else 0
-                    n_queued -= 1
-                    queued[pc] = 0
-                    if state[pc] != _OPEN:
-                        continue
-                    n_known, value, agree, n_src, _ = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
-                    if not agree:
-                        state[pc] = _REFUSED
-                    elif n_known >= min_links:
-                        state[pc] = _KEPT
-                        offset[pc] = value
-                        sources[pc] = n_src
-                        for x in range(start[pc], start[pc + 1]):
-                            e = csr[x]
-                            other = link_b[e] if link_a[e] == pc else link_a[e]
-                            if other != _TARGET and state[other] == _OPEN and queued[other] == 0:
-                                tail = head + n_queued
-                                queue[tail - n_pieces if tail >= n_pieces else tail] = other
-                                queued[other] = 1
-                                n_queued += 1
-                conflict = False
-                for e in range(n_links):
-                    a = link_a[e]
-                    b = link_b[e]
-                    if state[a] != _KEPT or (b != _TARGET and state[b] != _KEPT):
-                        continue
-                    if offset[a] != (0 if b == _TARGET else offset[b]) + link_d[e]:
-                        conflict = True
-                        state[a] = _REFUSED
-                        if b != _TARGET:
-                            state[b] = _REFUSED
-                # a refused piece with a consistent frame is a witness: the target and the kept pieces
-                # around it must imply one offset for it (two mean a wrong link among theirs)
-                for pc in range(n_pieces):
-                    if state[pc] != _REFUSED or witness[pc] == 0:
-                        continue
-                    n_known, value, agree, _, _ = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
-                    if agree:
-                        continue
-                    for x in range(start[pc], start[pc + 1]):
-                        e = csr[x]
-                        other = link_b[e] if link_a[e] == pc else link_a[e]
-                        if other != _TARGET and state[other] == _KEPT:
-                            state[other] = _REFUSED
-                            conflict = True
-                # beside a refused piece (a doubtful place), a piece needs the word of two sources
-                for pc in range(n_pieces):
-                    if state[pc] == _KEPT and sources[pc] < 2 and n_target[pc] < strong_links:
-                        _, _, _, _, beside = _implied(pc, start, csr, link_a, link_b, link_d, state, offset)
-                        if beside:
-                            state[pc] = _REFUSED
-                            conflict = True
-                if not conflict:
-                    break
-            for k in range(size):
-                if state[piece[k]] == _KEPT:
+                        c = cf[q]
+                        kq = -1
+                        if kind[c] != _FILLABLE:
+                            if target == 0:
+                                target = c
+                            if kind[c] != _ANCHORED or (c != target and not multi):
+                                ok = False  # touches two components, or one without fringe order
+                            elif c != target:
+                                between = True
+                        elif qf[q] != 255 and nf[q] == 0:
+                            if hole[q] == 0:
+                                g += 1
+                                hole[q] = g
+                                kq = size
+                                if size < cap:
+                                    members[size] = q
+                                size += 1
+                                stack[top] = q
+                                top += 1
+                            else:
+                                kq = hole[q] - base
+                                if not (0 <= kq < size and kq < cap and members[kq] == q):
+                                    kq = -1  # (hole holds stale numbers outside the usable pixels)
+                        nbr[at + t] = kq
+                if not ok or target == 0 or size > max_hole or size > cap:
+                    continue
+                # is any member darker than min_dn (then the edges between members count as edges to darkness)?
+                dark_members = False
+                for k in range(size):
                     p = members[k]
-                    cf[p] = target
-                    of[p] = rel[k] + offset[piece[k]]
-                    n_filled += 1
+                    dark_members |= (cf[p] == 0) & (af[p] < min_dn)
+                # pieces: the members joined by the unwrapping's reliable edges, each ordered in its own frame;
+                # on the way, what lies beside each member (other members, the anchored components) is noted
+                # for the links
+                for k in range(size):
+                    piece[k] = -1
+                n_pieces = 0
+                for k0 in range(size):
+                    if piece[k0] >= 0:
+                        continue
+                    pc = n_pieces
+                    n_pieces += 1
+                    state[pc] = _OPEN
+                    witness[pc] = 1
+                    n_dark[pc] = 0
+                    n_open[pc] = 0
+                    n_target[pc] = 0
+                    n_reliable[pc] = 0
+                    piece[k0] = pc
+                    rel[k0] = 0
+                    top = 0
+                    stack[top] = k0
+                    top += 1
+                    while top > 0:
+                        top -= 1
+                        k = stack[top]
+                        p = members[k]
+                        rp = rel[k]
+                        nb = 0
+                        for t in range(4):
+                            if t == 0:
+                                q = p + 1
+                                st = krf[p]
+                            elif t == 1:
+                                q = p - 1
+                                st = krf[q]
+                            elif t == 2:
+                                q = p + wp
+                                st = kdf[p]
+                            else:
+                                q = p - wp
+                                st = kdf[q]
+                            kq = nbr[4 * k + t]
+                            if kq >= 0:
+                                if st != _UNREL:
+                                    oq = rp + (st if t == 0 or t == 2 else -st)
+                                    if piece[kq] < 0:
+                                        piece[kq] = pc
+                                        rel[kq] = oq
+                                        stack[top] = kq
+                                        top += 1
+                                    elif rel[kq] != oq:
+                                        state[pc] = _REFUSED  # a residue inside the piece
+                                        witness[pc] = 0
+                                if dark_members and cf[q] == 0 and af[q] < min_dn:
+                                    n_dark[pc] += 1
+                                continue
+                            c = cf[q]
+                            if c == 0:
+                                if af[q] < min_dn:
+                                    n_dark[pc] += 1  # beside nothing (a silhouette): it may reach another surface
+                                elif qf[q] == 255 and uf[q] != 0:
+                                    # beside a usable pixel of a steep or broken phase: the piece may reach another
+                                    # surface there, unless that pixel's blob is an island inside this hole and the
+                                    # component (a crease, the line of the lips)
+                                    if hole[q] == 0 and n_blobs < cap:
+                                        n_blobs += 1
+                                        enclosed[n_blobs] = _blob_enclosed(q, -n_blobs, hole, stack, top, cf, qf, uf,
+                                                                           members, base, size, target, wp, max_blob)
+                                    if hole[q] >= 0 or enclosed[-hole[q]] == 0:
+                                        n_open[pc] += 1
+                            elif kind[c] == _ANCHORED:
+                                nb |= 1 << t
+                        around[k] = nb
+                # between two surfaces a piece beside a way out may span both (a reliable-looking path through
+                # the dim crease under the jaw): it needs more links
+                open_links = max(edge_links, between_links) if between else edge_links
+                out_links = max(dark_links, between_links) if between else dark_links
+                # links: every edge from a piece to the target or to another piece whose wrapped step is
+                # small (and along rows not against the ordering); inside a piece such an edge must agree
+                n_links = 0
+                frame_t = frame[target]
+                for k in range(size):
+                    nb = around[k]
+                    p = members[k]
+                    a = piece[k]
+                    rk = rel[k]
+                    for t in range(4):
+                        if nb & (1 << t):  # the target (or, with frame, another anchored one)
+                            q = p + 1 if t == 0 else (p - 1 if t == 1 else (p + wp if t == 2 else p - wp))
+                            s = _step_order(pf, p, q, max_jump, ordering, 1 if t == 0 else (-1 if t == 1 else 0))
+                            if s != _UNREL:
+                                link_a[n_links] = a
+                                link_b[n_links] = _TARGET
+                                n_target[a] += 1
+                                # no jump, ordering or shading step (a shading step may be a depth step of a
+                                # whole fringe: the jaw line over the neck)
+                                st = krf[p] if t == 0 else (krf[q] if t == 1 else (kdf[p] if t == 2 else kdf[q]))
+                                if st != _UNREL:
+                                    n_reliable[a] += 1
+                                link_d[n_links] = of[q] + frame[cf[q]] - frame_t - rk - s
+                                n_links += 1
+                        elif (t == 0 or t == 2) and nbr[4 * k + t] >= 0:  # each edge between members once
+                            q = p + 1 if t == 0 else p + wp
+                            s = _step_order(pf, p, q, max_jump, ordering, 1 if t == 0 else 0)
+                            if s == _UNREL:
+                                continue
+                            kq = nbr[4 * k + t]
+                            b = piece[kq]
+                            if b == a:
+                                if rel[kq] - rk != s:
+                                    state[a] = _REFUSED
+                                    witness[a] = 0
+                                continue
+                            link_a[n_links] = a
+                            link_b[n_links] = b
+                            link_d[n_links] = rel[kq] - rk - s
+                            n_links += 1
+                # a piece beside a way out without enough reliable links is refused (a doubtful place: the
+                # pieces beside it need two sources)
+                for pc in range(n_pieces):
+                    if n_reliable[pc] < _reliable_needed(open_links, out_links, n_open[pc], n_dark[pc]):
+                        state[pc] = _REFUSED
+                if n_pieces == 1:
+                    # one piece (most holes): its links all go to the target; the decision below comes to
+                    # keeping it when it is open and has at least min_links links, all with one offset
+                    keep = state[0] == _OPEN and n_links >= min_links
+                    if keep:
+                        value = link_d[0]
+                        for e in range(1, n_links):
+                            if link_d[e] != value:
+                                keep = False
+                                break
+                        if keep:
+                            state[0] = _KEPT
+                            offset[0] = value
+                else:
+                    for pc in range(n_pieces + 1):
+                        start[pc] = 0
+                    for e in range(n_links):
+                        start[link_a[e] + 1] += 1
+                        if link_b[e] >= 0:
+                            start[link_b[e] + 1] += 1
+                    for pc in range(n_pieces):
+                        start[pc + 1] += start[pc]
+                        fill[pc] = start[pc]
+                    for e in range(n_links):
+                        a = link_a[e]
+                        b = link_b[e]
+                        csr_other[fill[a]] = b
+                        csr_d[fill[a]] = link_d[e]
+                        fill[a] += 1
+                        if b >= 0:
+                            csr_other[fill[b]] = a
+                            csr_d[fill[b]] = -np.int64(link_d[e])
+                            fill[b] += 1
+                    # a piece is kept when at least min_links links to the target and to kept pieces give one
+                    # offset; one that gets two is refused. Then the checks (every one that fails refuses at
+                    # least one kept piece, so this ends), and the pieces are decided again after a failure.
+                    # the pieces that touch the target, in the order of their first links to it
+                    touching = fill  # (free after the CSR)
+                    n_touching = 0
+                    for pc in range(n_pieces):
+                        queued[pc] = 0
+                    for e in range(n_links):
+                        a = link_a[e]
+                        if link_b[e] == _TARGET and queued[a] == 0:
+                            touching[n_touching] = a
+                            queued[a] = 1
+                            n_touching += 1
+                    while True:
+                        # breadth first from the pieces that touch the target
+                        head = 0
+                        n_queued = 0
+                        for pc in range(n_pieces):
+                            if state[pc] == _KEPT:
+                                state[pc] = _OPEN
+                            queued[pc] = 0
+                        for x in range(n_touching):
+                            a = touching[x]
+                            if state[a] == _OPEN:
+                                queue[n_queued] = a  # (head is 0 here)
+                                queued[a] = 1
+                                n_queued += 1
+                        while n_queued > 0:
+                            pc = queue[head]
+                            head = head + 1 if head + 1 < n_pieces else 0
+                            n_queued -= 1
+                            queued[pc] = 0
+                            if state[pc] != _OPEN:
+                                continue
+                            n_known, value, agree, n_src, _ = _implied(pc, start, csr_other, csr_d, state, offset)
+                            if not agree:
+                                state[pc] = _REFUSED
+                            elif n_known >= min_links:
+                                state[pc] = _KEPT
+                                offset[pc] = value
+                                sources[pc] = n_src
+                                for x in range(start[pc], start[pc + 1]):
+                                    other = csr_other[x]
+                                    if other != _TARGET and state[other] == _OPEN and queued[other] == 0:
+                                        tail = head + n_queued
+                                        queue[tail - n_pieces if tail >= n_pieces else tail] = other
+                                        queued[other] = 1
+                                        n_queued += 1
+                        conflict = False
+                        for e in range(n_links):
+                            a = link_a[e]
+                            b = link_b[e]
+                            if state[a] != _KEPT or (b != _TARGET and state[b] != _KEPT):
+                                continue
+                            if offset[a] != (0 if b == _TARGET else offset[b]) + link_d[e]:
+                                conflict = True
+                                state[a] = _REFUSED
+                                if b != _TARGET:
+                                    state[b] = _REFUSED
+                        # a refused piece with a consistent frame is a witness: the target and the kept pieces
+                        # around it must imply one offset for it (two mean a wrong link among theirs)
+                        for pc in range(n_pieces):
+                            if state[pc] != _REFUSED or witness[pc] == 0:
+                                continue
+                            n_known, value, agree, _, _ = _implied(pc, start, csr_other, csr_d, state, offset)
+                            if agree:
+                                continue
+                            for x in range(start[pc], start[pc + 1]):
+                                other = csr_other[x]
+                                if other != _TARGET and state[other] == _KEPT:
+                                    state[other] = _REFUSED
+                                    conflict = True
+                        # beside a refused piece (a doubtful place), a piece needs the word of two sources
+                        for pc in range(n_pieces):
+                            if state[pc] == _KEPT and sources[pc] < 2 and n_target[pc] < strong_links:
+                                _, _, _, _, beside = _implied(pc, start, csr_other, csr_d, state, offset)
+                                if beside:
+                                    state[pc] = _REFUSED
+                                    conflict = True
+                        if not conflict:
+                            break
+                for k in range(size):
+                    if state[piece[k]] == _KEPT:
+                        p = members[k]
+                        cf[p] = target
+                        of[p] = rel[k] + offset[piece[k]]
+                        n_filled += 1
     return n_filled
+
+
+@numba.njit(cache=True, nogil=True)
+def _kinds(anchored, sizes, max_open):
+    """(n_components + 1,) uint8 kind of each component in fill_holes: _ANCHORED, _FILLABLE (at most
+    ``max_open`` pixels, and index 0: no component) or _BLOCKING."""
+    kind = np.empty(anchored.size, np.uint8)
+    for c in range(anchored.size):
+        kind[c] = _ANCHORED if anchored[c] else (_FILLABLE if sizes[c] <= max_open else _BLOCKING)
+    kind[0] = _FILLABLE
+    return kind
 
 
 def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, valid_pad: np.ndarray,
@@ -1176,10 +1311,10 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     if component_sizes is None:
         component_sizes = np.bincount(np.asarray(comp_pad).ravel().clip(0), minlength=anchored.size)
     sizes = np.asarray(component_sizes)
-    if anchored.ndim != 1 or sizes.shape != anchored.shape:
+    if anchored.ndim != 1 or anchored.size == 0 or sizes.shape != anchored.shape:
         raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
                           f"{anchored.shape} and {sizes.shape}")
-    kind = np.where(anchored, _ANCHORED, np.where(sizes <= max_open, _FILLABLE, _BLOCKING)).astype(np.uint8)
+    kind = _kinds(anchored, sizes, int(max_open))
     if offsets is None:
         frame = np.zeros(anchored.size, np.int64)
     else:
@@ -1187,7 +1322,6 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
         if frame.shape != anchored.shape:
             raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
                               f"{frame.shape}")
-    kind[0] = _FILLABLE
     n = phi_pad.size
     if scratch is None:
         scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32))

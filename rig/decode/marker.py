@@ -992,9 +992,15 @@ def _touched(curve, comp_pad, valid_pad, n, out):
     x, y) and of the component pixels up to ``_ALONG`` rows above and below a usable pixel
     off the components there (the cross cut out of its surface)."""
     hp, wp = comp_pad.shape
+    x_last = -1
+    y_last = -1
     for s in range(curve.shape[0]):
         x = int(math.floor(curve[s, 0] + 0.5)) + 1
         y = int(math.floor(curve[s, 1] + 0.5)) + 1
+        if x == x_last and y == y_last:
+            continue  # (the samples are half a pixel apart: the pixel of the last one, marked already)
+        x_last = x
+        y_last = y
         if not (1 <= x < wp - 1 and 1 <= y < hp - 1):
             continue
         c = comp_pad[y, x]
