@@ -11,7 +11,7 @@ from numba import types
 from numba.extending import intrinsic
 
 __all__ = ["fast_atan2", "wrap_angle", "project_distorted", "TWO_PI", "PI", "stream_fill", "stream_copy",
-           "store_fence"]
+           "store_fence", "trailing_zeros"]
 
 PI = np.float32(math.pi)
 TWO_PI = np.float32(2 * math.pi)
@@ -173,3 +173,17 @@ def stream_copy(dst, start, src, src_start, n):
         k += per_line
     for m in range(k, n):
         dst[start + m] = src[src_start + m]
+
+
+@intrinsic
+def trailing_zeros(typingctx, value):
+    """The number of trailing zero bits of an integer (its bit width for 0): LLVM's ``cttz``, one
+    instruction (``tzcnt``) on x86."""
+    if not isinstance(value, types.Integer):
+        return None
+    sig = value(value)
+
+    def codegen(context, builder, signature, args):
+        return builder.cttz(args[0], ir.Constant(ir.IntType(1), 0))
+
+    return sig, codegen

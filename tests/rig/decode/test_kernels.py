@@ -11,7 +11,7 @@ import numba
 import numpy as np
 import pytest
 
-from rig.decode._kernels import store_fence, stream_copy, stream_fill
+from rig.decode._kernels import store_fence, stream_copy, stream_fill, trailing_zeros
 from rig.decode.decoder import _NO_SHIFT, _cloud_kernel
 from rig.decode.triangulate import PhaseToDepth, triangulate
 
@@ -26,6 +26,20 @@ def _fill(dst, start, stop, value):
 def _copy(dst, start, src, src_start, n):
     stream_copy(dst, start, src, src_start, n)
     store_fence()
+
+
+@numba.njit
+def _tz(x):
+    return trailing_zeros(x)
+
+
+def test_trailing_zeros_counts_the_low_zero_bits():
+    rng = np.random.default_rng(5)
+    words = [1, 2, 3, 8, 12, 1 << 40, 1 << 63, (1 << 64) - 1] + [int(v) for v in rng.integers(1, 2 ** 63, 200)]
+    for w in words:
+        expected = (w & -w).bit_length() - 1
+        assert _tz(np.uint64(w)) == expected, w
+    assert _tz(np.uint64(0)) == 64 and _tz(np.int32(0)) == 32
 
 
 RANGES = [(0, 0), (0, 1), (3, 5), (0, 16), (1, 17), (5, 300), (0, 1000), (7, 1000), (999, 1000), (13, 13)]
