@@ -134,21 +134,14 @@ def test_the_cloud_kernel_triangulates_the_anchored_component(calibration, spec,
     table.setflags(write=False)
     ptd = PhaseToDepth(table=table, depth_range=ptd.depth_range, pitch=ptd.pitch, fit_error_mm=ptd.fit_error_mm,
                        orientation=ptd.orientation)
-    # used outputs: an earlier set's points (stale values) in the columns its spans give, NaN / 0 beside
-    # them; the wrapped phase stale everywhere
-    span_lo = rng.integers(0, w // 2, h)
-    span_hi = span_lo + rng.integers(0, w // 2, h)
-    span_hi[::7] = span_lo[::7]  # rows without points
-    stale = np.arange(w)[None, :] >= span_lo[:, None]
-    stale &= np.arange(w)[None, :] < span_hi[:, None]
-    xyz = np.where(np.repeat(stale[..., None], 3, axis=2), np.float32(7.0), np.float32(np.nan)).astype(np.float32)
-    absolute = np.where(stale, np.float32(7.0), np.float32(np.nan)).astype(np.float32)
+    xyz = np.full((h, w, 3), 7.0, np.float32)  # stale values: all must be overwritten
+    absolute = np.full((h, w), 7.0, np.float32)
     wrapped = np.full((h, w), 7.0, np.float32)
-    quality = np.where(stale, np.float32(7.0), np.float32(0.0)).astype(np.float32)
-    mask = stale.copy()
+    quality = np.full((h, w), 7.0, np.float32)
+    mask = np.ones((h, w), bool)
     n_points, n_other = _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, 1, offset, np.full(1, _NO_SHIFT, np.int32),
                                       ptd.table, float(spec.pitch), row_lo, row_hi, xyz, absolute, wrapped, quality,
-                                      mask, span_lo, span_hi)
+                                      mask)
     expected_phase = np.where(comp == 1, phi + 2 * np.pi * (ord_pad[1:-1, 1:-1] + offset), np.nan)
     expected_xyz = triangulate(ptd, expected_phase)
     expected_mask = np.isfinite(expected_xyz).all(axis=-1)
@@ -162,13 +155,6 @@ def test_the_cloud_kernel_triangulates_the_anchored_component(calibration, spec,
     # float32 Horner against the float64 reference: well under a micrometre per mm of depth
     assert np.abs(xyz[mask] - expected_xyz[mask]).max() < 1e-5 * np.abs(expected_xyz[mask]).max()
     assert math.isclose(float(np.nanmax(xyz[..., 2])), float(np.nanmax(expected_xyz[..., 2])), rel_tol=1e-5)
-    # the spans now hold the new points' columns, for the next set into these outputs
-    for i in range(h):
-        j = np.flatnonzero(mask[i])
-        if j.size:
-            assert (span_lo[i], span_hi[i]) == (j[0], j[-1] + 1), i
-        else:
-            assert span_hi[i] <= span_lo[i], i
 
 
 def test_the_cloud_kernel_folds_the_shifted_components_into_the_anchored_one(calibration, spec):
@@ -185,10 +171,10 @@ def test_the_cloud_kernel_folds_the_shifted_components_into_the_anchored_one(cal
     comp_3[1:-1, 1:-1][(comp == 1) & (rng.random((h, w)) < 0.1)] = 3
 
     def cloud(c_pad, o_pad, shift):
-        out = (np.full((h, w, 3), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
-               np.empty((h, w), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), bool))
+        out = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w), np.float32),
+               np.empty((h, w), np.float32), np.empty((h, w), bool))
         n = _cloud_kernel(phi_pad, mod_pad, c_pad, o_pad, 1, offset, shift, ptd.table, float(spec.pitch), row_lo,
-                          row_hi, *out, np.zeros(h, np.int64), np.zeros(h, np.int64))
+                          row_hi, *out)
         return n, out
 
     (n_ref, other_ref), ref = cloud(merged_comp, ord_pad, np.full(1, _NO_SHIFT, np.int32))
