@@ -32,7 +32,6 @@ always raises.
 from __future__ import annotations
 
 import math
-import sys
 import threading
 import time
 from typing import NamedTuple
@@ -41,7 +40,7 @@ import numba
 import numpy as np
 
 from rig.calibration import Calibration, CalibrationError
-from rig.decode._kernels import store_fence, stream_copy
+from rig.decode._kernels import store_fence, stream_copy, stream_fill
 from rig.decode._workspace import Workspace
 from rig.decode.components import AnchorSettings, ComponentAnchors, anchor_components, fill_holes, merge_anchored
 from rig.decode.errors import DecodeError, MarkerNotFoundError
@@ -78,18 +77,16 @@ _NO_SHIFT = np.int32(-(2 ** 31))
 
 @numba.njit(fastmath=True, cache=True, nogil=True)
 def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift, table, pitch, row_lo, row_hi,
-                  xyz, absolute, wrapped, quality, mask, span_lo, span_hi):
+                  xyz, absolute, wrapped, quality, mask):
     """Absolute phase, depth and xyz of the anchored component; NaN / 0 elsewhere.
 
     ``comp_pad`` / ``ord_pad``: final component and fringe order of each (padded) pixel. ``shift``
     (int32, indexed by component): a component c with ``shift[c] != _NO_SHIFT`` is triangulated as
     part of ``component``, its orders ``ord + shift[c]`` in that frame (the fold of
     :func:`rig.decode.components.merge_anchored`, without a pass to relabel it). The outputs
-    (C-contiguous, :class:`_CloudBuffers`) hold NaN / 0 outside the columns ``span_lo[i]`` to
-    ``span_hi[i] - 1`` of each row ``i``, where an earlier set may have left points: those are reset,
-    the new points written, and the spans set to the new points' columns. The wrapped phase is
-    copied whole by streaming stores (:mod:`rig.decode._kernels`). Returns (n_points, n_other):
-    points made, unwrapped pixels of the other components."""
+    (C-contiguous) are first filled whole, one at a time, by streaming stores (NaN, 0, the wrapped
+    phase: :mod:`rig.decode._kernels`), then the points written over the row spans. Returns
+    (n_points, n_other): points made, unwrapped pixels of the other components."""
     h, w = wrapped.shape
     nan = np.float32(np.nan)
     two_pi = np.float32(2 * math.pi)
@@ -98,6 +95,14 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift,
     zero = np.float32(0.0)
     u1 = np.uint64(1)
     n_shift = shift.size
+    xyz_flat = xyz.reshape(-1)
+    stream_fill(xyz_flat, 0, xyz_flat.size, nan)
+    absolute_flat = absolute.reshape(-1)
+    stream_fill(absolute_flat, 0, absolute_flat.size, nan)
+    quality_flat = quality.reshape(-1)
+    stream_fill(quality_flat, 0, quality_flat.size, zero)
+    mask_flat = mask.reshape(-1).view(np.uint8)
+    stream_fill(mask_flat, 0, mask_flat.size, np.uint8(0))
     wrapped_flat = wrapped.reshape(-1)
     phi_flat = phi_pad.reshape(-1)
     wp = phi_pad.shape[1]
@@ -113,15 +118,6 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift,
         ar = absolute[i]
         qr = quality[i]
         mr = mask[i]
-        for j in range(span_lo[i], span_hi[i]):  # the points of the earlier set
-            xr[3 * j] = nan
-            xr[3 * j + 1] = nan
-            xr[3 * j + 2] = nan
-            ar[j] = nan
-            qr[j] = zero
-            mr[j] = False
-        first = w
-        last = -1
         ja = np.uint64(max(row_lo[i1] - 1, 0))
         jb = np.uint64(max(min(row_hi[i1], w), 0))
         cr = comp_pad[i1]
@@ -152,44 +148,7 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift,
                 qr[j] = mdr[j + u1]
                 mr[j] = True
                 n += 1
-                jj = np.int64(j)
-                first = min(first, jj)
-                last = jj
-        span_lo[i] = first
-        span_hi[i] = last + 1 if last >= 0 else first
     return n, n_other
-
-
-class _CloudBuffers:
-    """The five organized outputs of one set (xyz, absolute and wrapped phase, quality, mask), kept by
-    the decoder and used again once nobody else holds any of them: a scan's arrays are its own as long
-    as it (or any of its arrays, or a view of one) lives. ``span_lo`` / ``span_hi`` ((H,) int64): per
-    row, the columns that may hold points; NaN / 0 (the wrapped phase: anything) elsewhere.
-
-    A fresh set of outputs costs more than the decode's arithmetic around it: 7.6 MB at 640x480 to
-    fill with NaN / 0, where used ones need only their last points reset."""
-
-    __slots__ = ("arrays", "span_lo", "span_hi")
-
-    def __init__(self, h: int, w: int):
-        self.arrays = (np.full((h, w, 3), np.nan, np.float32), np.full((h, w), np.nan, np.float32),
-                       np.zeros((h, w), np.float32), np.zeros((h, w), np.float32), np.zeros((h, w), np.bool_))
-        self.span_lo = np.zeros(h, np.int64)
-        self.span_hi = np.zeros(h, np.int64)
-
-    def is_free(self) -> bool:
-        """No reference to any of the arrays but this object's."""
-        for a in self.arrays:
-            if sys.getrefcount(a) > _FREE_REFS:
-                return False
-        return True
-
-
-#: ``sys.getrefcount`` of an array of :class:`_CloudBuffers` in :meth:`~_CloudBuffers.is_free` that only
-#: the buffers hold: its tuple, the loop variable and the call's argument.
-_FREE_REFS = 3
-#: Output buffers a decoder keeps (a scan held by the caller keeps its own).
-_N_CLOUD_BUFFERS = 4
 
 
 def _fold_shifts(anchors: ComponentAnchors, target: int) -> np.ndarray:
@@ -371,7 +330,6 @@ class Decoder:
         self._cross_texture = cross_texture_model(calibration, spec, self.depth_range, calibration.projector_gamma)
         w, h = calibration.camera_size
         self._workspace = Workspace(h, w)
-        self._buffers: list[_CloudBuffers] = []
         self._lock = threading.Lock()
 
     def _init_phase_correction(self, mode: str) -> None:
@@ -417,35 +375,20 @@ class Decoder:
         int32, padded like the workspace), fringe order ``ord_pad + offset``, from the fringe kernel's
         padded arrays ``f`` (and the workspace's row spans). ``shift``: None, or the (n_components + 1,)
         int32 order shifts of the components folded into ``component``
-        (:func:`_fold_shifts`). The five outputs are free output buffers of the decoder
-        (:class:`_CloudBuffers`), or ``out``'s arrays are written again (a second pass over the same set)."""
+        (:func:`_fold_shifts`). The five outputs are allocated, or ``out``'s arrays are written again
+        (a second pass over the same set)."""
         if shift is None:
             shift = np.full(1, _NO_SHIFT, np.int32)
-        buffers = self._free_buffers() if out is None else self._buffers_of(out)
-        arrays = buffers.arrays
+        if out is None:
+            h, w = self.image_shape
+            arrays = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w), np.float32),
+                      np.empty((h, w), np.float32), np.empty((h, w), np.bool_))
+        else:
+            arrays = out[:5]
         ws = self._workspace
         n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, comp_pad, ord_pad, int(component), int(offset),
-                                          shift, self._table, float(self.spec.pitch), ws.row_lo, ws.row_hi, *arrays,
-                                          buffers.span_lo, buffers.span_hi)
+                                          shift, self._table, float(self.spec.pitch), ws.row_lo, ws.row_hi, *arrays)
         return CloudArrays(*arrays, int(n_points), int(n_other))
-
-    def _free_buffers(self) -> _CloudBuffers:
-        """Output buffers that no scan holds any more; new ones (in place of the oldest) when all are held."""
-        for buffers in self._buffers:
-            if buffers.is_free():
-                return buffers
-        if len(self._buffers) >= _N_CLOUD_BUFFERS:
-            self._buffers.pop(0)  # still held by its scan, which keeps it
-        buffers = _CloudBuffers(*self.image_shape)
-        self._buffers.append(buffers)
-        return buffers
-
-    def _buffers_of(self, cloud: CloudArrays) -> _CloudBuffers:
-        """The output buffers of ``cloud`` (from :meth:`_triangulate`), to be written again."""
-        for buffers in self._buffers:
-            if buffers.arrays[0] is cloud.xyz:
-                return buffers
-        raise DecodeError("out: expected the arrays of an earlier _triangulate of this decoder")
 
     def _uncross(self, f, xyz: np.ndarray, absolute: np.ndarray) -> np.ndarray:
         """The fringe kernel's texture (in place) with the marker's crosses taken out at the

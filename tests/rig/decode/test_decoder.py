@@ -65,33 +65,6 @@ def test_integer_float_and_list_inputs_decode_alike_and_are_not_modified(decoder
         assert np.nanmax(np.abs(a.xyz - other.xyz)) < 1e-3
 
 
-FIELDS = ("xyz", "texture", "quality", "mask", "wrapped_phase", "absolute_phase")
-
-
-def _same(a, b):
-    return all(np.array_equal(getattr(a, f), getattr(b, f), equal_nan=True) for f in FIELDS) and a.status == b.status
-
-
-def test_a_scan_keeps_its_arrays_while_later_sets_decode_into_recycled_ones(calibration, spec):
-    """The decoder reuses the outputs of scans nobody holds: a held scan (or one held array) is never
-    written again, and a decode into used outputs gives what a fresh decoder gives."""
-    plane = render(calibration, spec, SCENES["plane"], noise_sigma=1.0, rng=25).images
-    sphere = render(calibration, spec, SCENES["sphere"], noise_sigma=1.0, rng=26).images
-    fresh_sphere = Decoder(calibration, spec).decode(sphere)
-    decoder = Decoder(calibration, spec)
-    held = decoder.decode(plane)
-    copy = {f: getattr(held, f).copy() for f in FIELDS}
-    mask_only = decoder.decode(sphere).mask  # the scan dropped, one of its arrays kept
-    mask_copy = mask_only.copy()
-    for images in (sphere, plane, sphere, plane):  # the dropped scans' outputs serve the later ones
-        decoder.decode(images)
-    assert all(np.array_equal(getattr(held, f), copy[f], equal_nan=True) for f in FIELDS)
-    assert np.array_equal(mask_only, mask_copy)
-    again = decoder.decode(sphere)  # into outputs that last held the plane's points
-    assert _same(again, fresh_sphere)
-    assert not any(np.shares_memory(getattr(again, f), getattr(held, f)) for f in FIELDS)
-
-
 def test_pi_over_two_steps_decode(calibration):
     """Any known shifts decode, not only 2 pi / 3 (the bsc-hand captures step by pi / 2)."""
     quarter = PatternSpec(shifts=(0.0, np.pi / 2, np.pi))
