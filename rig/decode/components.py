@@ -305,6 +305,16 @@ def _transition(phi, mod, avg, valid, lab, ordr, axis, line, last, t, c, max_gap
     return m
 
 
+@numba.njit(inline="always", cache=True, nogil=True)
+def _clear_word_ends(flags, ja, jb):
+    """Zero the bytes of the 8-byte words of ``flags`` (uint8) that hold [ja, jb) but lie outside it:
+    they hold an earlier row's flags, and the set bytes of each word are visited by trailing zeros."""
+    for x in range(ja & -8, ja):
+        flags[x] = 0
+    for x in range(jb, min((jb + 7) & -8, flags.size)):
+        flags[x] = 0
+
+
 @numba.njit(cache=True, nogil=True)
 def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shadow_min, shadow_ratio, ordering,
               shadow_side, sharp_ratio, min_run, use_columns, lo, hi, out_a, out_b, out_e, out_kind, exit_from,
@@ -343,12 +353,8 @@ def _evidence(phi, mod, avg, valid, lab, ordr, max_gap, max_jump, lin_tol, shado
             f = np.uint8(1 if c != row[x - u1] else 0) | np.uint8(2 if c != row[x + u1] else 0)
             f |= cols * (np.uint8(4 if c != up[x] else 0) | np.uint8(8 if c != down[x] else 0))
             flag[x] = f if c > 0 else np.uint8(0)
-        # the flagged pixels in order: the set bytes of each word, lowest first (the bytes of the end
-        # words outside [ja, jb) hold earlier rows' flags: cleared)
-        for xs in range(ja & -8, ja):
-            flag[xs] = 0
-        for xs in range(jb, min((jb + 7) & -8, flag.size)):
-            flag[xs] = 0
+        # the flagged pixels in order: the set bytes of each word, lowest first
+        _clear_word_ends(flag, ja, jb)
         for wi in range(ja >> 3, (jb + 7) >> 3):
             w = words[wi]
             while w != 0:
@@ -897,12 +903,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
             c = cf[q]
             seed[x] = np.uint8(1) if (((c <= 0) | (c >= first_open)) & (qf[q] != 255) & (nf[q] == 0)
                                       & (hole[q] == 0)) else np.uint8(0)
-        # the seeds in order: the set bytes of each word, lowest first (the bytes of the end words outside
-        # [ja, jb) hold earlier rows' seeds: cleared)
-        for xs in range(ja & -8, ja):
-            seed[xs] = 0
-        for xs in range(jb, min((jb + 7) & -8, seed.size)):
-            seed[xs] = 0
+        # the seeds in order: the set bytes of each word, lowest first
+        _clear_word_ends(seed, ja, jb)
         for wi in range(ja >> 3, (jb + 7) >> 3):
             w = words[wi]
             while w != 0:
