@@ -521,16 +521,19 @@ def pair_links(estimates_a: np.ndarray, estimates_b: np.ndarray, estimates: np.n
     kk = np.zeros(a.size, np.int8) if kinds is None else np.ascontiguousarray(kinds, np.int8)
     want = 0 if kinds is None else int(kind)
     m = a.size
-    lo = np.empty(m, np.int64)
-    hi = np.empty(m, np.int64)
-    k = np.empty(m, np.int64)
-    votes = np.empty(m, np.int64)
-    runner = np.empty(m, np.int64)
+    ints = np.empty((6, m), np.int64)
     med = np.empty(m, np.float64)
-    n_out = np.empty(m, np.int64)
-    n = _tally(a, b, e, kk, want, float(settings.tolerance), lo, hi, k, votes, runner, med, n_out)
-    return {(int(lo[i]), int(hi[i])): (int(k[i]) if votes[i] else 0, int(votes[i]), int(runner[i]), float(med[i]),
-                                       int(n_out[i])) for i in range(n)}
+    n = _tally(a, b, e, kk, want, float(settings.tolerance), ints[0], ints[1], ints[2], ints[3], ints[4], med, ints[5])
+    return _links_of(ints[:, :n], med[:n])
+
+
+def _links_of(ints: np.ndarray, med: np.ndarray) -> dict[tuple[int, int], tuple[int, int, int, float, int]]:
+    """:func:`pair_links`' dictionary from :func:`_tally`'s outputs for its pairs: ``ints`` (6, n) int64
+    (low and high components, offsets, votes, runner-up votes, estimates outside the tolerance),
+    ``med`` (n,) float64 median residuals."""
+    lo, hi, k, votes, runner, n_out = ints.tolist()
+    med = med.tolist()
+    return {(lo[i], hi[i]): (k[i] if votes[i] else 0, votes[i], runner[i], med[i], n_out[i]) for i in range(len(lo))}
 
 
 def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndarray, valid_pad: np.ndarray,
@@ -596,13 +599,8 @@ def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndar
         enclosure = _enclosure(xf[:mx], xt[:mx], n)
         # per unordered pair and kind of evidence, as pair_links gives them (one kernel call for both)
         counts, ints, meds = _tally_kinds(ea[:m], eb[:m], ee[:m], ek[:m], float(settings.tolerance))
-        by_kind = []
-        for want in (_SHADOW, _SURFACE):
-            lo_, hi_, k_, votes_, runner_, n_out_ = ints[want, :, :counts[want]].tolist()
-            med_ = meds[want, :counts[want]].tolist()
-            by_kind.append({(lo_[i], hi_[i]): (k_[i] if votes_[i] else 0, votes_[i], runner_[i], med_[i], n_out_[i])
-                            for i in range(len(lo_))})
-        by_shadow, by_surface = by_kind
+        by_shadow, by_surface = (_links_of(ints[want, :, :counts[want]], meds[want, :counts[want]])
+                                 for want in (_SHADOW, _SURFACE))
 
         def clear(link, min_votes):
             k, nv, runner, med, _ = link
@@ -827,6 +825,115 @@ def _reliable_needed(edge_links, dark_links, n_open, n_dark):
     if n_dark > 0:
         need = max(need, max(dark_links, n_dark))
     return need
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
+def _decide_pieces(n_pieces, n_links, link_a, link_b, link_d, state, offset, sources, witness, n_target,
+                   min_links, strong_links, start, fill, csr_other, csr_d, queue, queued):
+    """:func:`_fill_holes`' decision for a hole of several pieces, in ``state`` (_KEPT or _REFUSED,
+    from _OPEN) and ``offset`` of each piece, from its links (``link_a``, ``link_b``, ``link_d``: see
+    there); ``start`` ... ``queued`` are work arrays (the links of each piece, both ends, as CSR)."""
+    for pc in range(n_pieces + 1):
+        start[pc] = 0
+    for e in range(n_links):
+        start[link_a[e] + 1] += 1
+        if link_b[e] >= 0:
+            start[link_b[e] + 1] += 1
+    for pc in range(n_pieces):
+        start[pc + 1] += start[pc]
+        fill[pc] = start[pc]
+    for e in range(n_links):
+        a = link_a[e]
+        b = link_b[e]
+        csr_other[fill[a]] = b
+        csr_d[fill[a]] = link_d[e]
+        fill[a] += 1
+        if b >= 0:
+            csr_other[fill[b]] = a
+            csr_d[fill[b]] = -np.int64(link_d[e])
+            fill[b] += 1
+    # a piece is kept when at least min_links links to the target and to kept pieces give one
+    # offset; one that gets two is refused. Then the checks (every one that fails refuses at
+    # least one kept piece, so this ends), and the pieces are decided again after a failure.
+    # the pieces that touch the target, in the order of their first links to it
+    touching = fill  # (free after the CSR)
+    n_touching = 0
+    for pc in range(n_pieces):
+        queued[pc] = 0
+    for e in range(n_links):
+        a = link_a[e]
+        if link_b[e] == _TARGET and queued[a] == 0:
+            touching[n_touching] = a
+            queued[a] = 1
+            n_touching += 1
+    while True:
+        # breadth first from the pieces that touch the target
+        head = 0
+        n_queued = 0
+        for pc in range(n_pieces):
+            if state[pc] == _KEPT:
+                state[pc] = _OPEN
+            queued[pc] = 0
+        for x in range(n_touching):
+            a = touching[x]
+            if state[a] == _OPEN:
+                queue[n_queued] = a  # (head is 0 here)
+                queued[a] = 1
+                n_queued += 1
+        while n_queued > 0:
+            pc = queue[head]
+            head = head + 1 if head + 1 < n_pieces else 0
+            n_queued -= 1
+            queued[pc] = 0
+            if state[pc] != _OPEN:
+                continue
+            n_known, value, agree, n_src, _ = _implied(pc, start, csr_other, csr_d, state, offset)
+            if not agree:
+                state[pc] = _REFUSED
+            elif n_known >= min_links:
+                state[pc] = _KEPT
+                offset[pc] = value
+                sources[pc] = n_src
+                for x in range(start[pc], start[pc + 1]):
+                    other = csr_other[x]
+                    if other != _TARGET and state[other] == _OPEN and queued[other] == 0:
+                        tail = head + n_queued
+                        queue[tail - n_pieces if tail >= n_pieces else tail] = other
+                        queued[other] = 1
+                        n_queued += 1
+        conflict = False
+        for e in range(n_links):
+            a = link_a[e]
+            b = link_b[e]
+            if state[a] != _KEPT or (b != _TARGET and state[b] != _KEPT):
+                continue
+            if offset[a] != (0 if b == _TARGET else offset[b]) + link_d[e]:
+                conflict = True
+                state[a] = _REFUSED
+                if b != _TARGET:
+                    state[b] = _REFUSED
+        # a refused piece with a consistent frame is a witness: the target and the kept pieces
+        # around it must imply one offset for it (two mean a wrong link among theirs)
+        for pc in range(n_pieces):
+            if state[pc] != _REFUSED or witness[pc] == 0:
+                continue
+            n_known, value, agree, _, _ = _implied(pc, start, csr_other, csr_d, state, offset)
+            if agree:
+                continue
+            for x in range(start[pc], start[pc + 1]):
+                other = csr_other[x]
+                if other != _TARGET and state[other] == _KEPT:
+                    state[other] = _REFUSED
+                    conflict = True
+        # beside a refused piece (a doubtful place), a piece needs the word of two sources
+        for pc in range(n_pieces):
+            if state[pc] == _KEPT and sources[pc] < 2 and n_target[pc] < strong_links:
+                _, _, _, _, beside = _implied(pc, start, csr_other, csr_d, state, offset)
+                if beside:
+                    state[pc] = _REFUSED
+                    conflict = True
+        if not conflict:
+            break
 
 
 @numba.njit(cache=True, nogil=True)
@@ -1100,107 +1207,8 @@ def _fill_holes(phi, avg, min_dn, qbin, usable, kr, kd, near, comp, ordr, kind, 
                             state[0] = _KEPT
                             offset[0] = value
                 else:
-                    for pc in range(n_pieces + 1):
-                        start[pc] = 0
-                    for e in range(n_links):
-                        start[link_a[e] + 1] += 1
-                        if link_b[e] >= 0:
-                            start[link_b[e] + 1] += 1
-                    for pc in range(n_pieces):
-                        start[pc + 1] += start[pc]
-                        fill[pc] = start[pc]
-                    for e in range(n_links):
-                        a = link_a[e]
-                        b = link_b[e]
-                        csr_other[fill[a]] = b
-                        csr_d[fill[a]] = link_d[e]
-                        fill[a] += 1
-                        if b >= 0:
-                            csr_other[fill[b]] = a
-                            csr_d[fill[b]] = -np.int64(link_d[e])
-                            fill[b] += 1
-                    # a piece is kept when at least min_links links to the target and to kept pieces give one
-                    # offset; one that gets two is refused. Then the checks (every one that fails refuses at
-                    # least one kept piece, so this ends), and the pieces are decided again after a failure.
-                    # the pieces that touch the target, in the order of their first links to it
-                    touching = fill  # (free after the CSR)
-                    n_touching = 0
-                    for pc in range(n_pieces):
-                        queued[pc] = 0
-                    for e in range(n_links):
-                        a = link_a[e]
-                        if link_b[e] == _TARGET and queued[a] == 0:
-                            touching[n_touching] = a
-                            queued[a] = 1
-                            n_touching += 1
-                    while True:
-                        # breadth first from the pieces that touch the target
-                        head = 0
-                        n_queued = 0
-                        for pc in range(n_pieces):
-                            if state[pc] == _KEPT:
-                                state[pc] = _OPEN
-                            queued[pc] = 0
-                        for x in range(n_touching):
-                            a = touching[x]
-                            if state[a] == _OPEN:
-                                queue[n_queued] = a  # (head is 0 here)
-                                queued[a] = 1
-                                n_queued += 1
-                        while n_queued > 0:
-                            pc = queue[head]
-                            head = head + 1 if head + 1 < n_pieces else 0
-                            n_queued -= 1
-                            queued[pc] = 0
-                            if state[pc] != _OPEN:
-                                continue
-                            n_known, value, agree, n_src, _ = _implied(pc, start, csr_other, csr_d, state, offset)
-                            if not agree:
-                                state[pc] = _REFUSED
-                            elif n_known >= min_links:
-                                state[pc] = _KEPT
-                                offset[pc] = value
-                                sources[pc] = n_src
-                                for x in range(start[pc], start[pc + 1]):
-                                    other = csr_other[x]
-                                    if other != _TARGET and state[other] == _OPEN and queued[other] == 0:
-                                        tail = head + n_queued
-                                        queue[tail - n_pieces if tail >= n_pieces else tail] = other
-                                        queued[other] = 1
-                                        n_queued += 1
-                        conflict = False
-                        for e in range(n_links):
-                            a = link_a[e]
-                            b = link_b[e]
-                            if state[a] != _KEPT or (b != _TARGET and state[b] != _KEPT):
-                                continue
-                            if offset[a] != (0 if b == _TARGET else offset[b]) + link_d[e]:
-                                conflict = True
-                                state[a] = _REFUSED
-                                if b != _TARGET:
-                                    state[b] = _REFUSED
-                        # a refused piece with a consistent frame is a witness: the target and the kept pieces
-                        # around it must imply one offset for it (two mean a wrong link among theirs)
-                        for pc in range(n_pieces):
-                            if state[pc] != _REFUSED or witness[pc] == 0:
-                                continue
-                            n_known, value, agree, _, _ = _implied(pc, start, csr_other, csr_d, state, offset)
-                            if agree:
-                                continue
-                            for x in range(start[pc], start[pc + 1]):
-                                other = csr_other[x]
-                                if other != _TARGET and state[other] == _KEPT:
-                                    state[other] = _REFUSED
-                                    conflict = True
-                        # beside a refused piece (a doubtful place), a piece needs the word of two sources
-                        for pc in range(n_pieces):
-                            if state[pc] == _KEPT and sources[pc] < 2 and n_target[pc] < strong_links:
-                                _, _, _, _, beside = _implied(pc, start, csr_other, csr_d, state, offset)
-                                if beside:
-                                    state[pc] = _REFUSED
-                                    conflict = True
-                        if not conflict:
-                            break
+                    _decide_pieces(n_pieces, n_links, link_a, link_b, link_d, state, offset, sources, witness,
+                                   n_target, min_links, strong_links, start, fill, csr_other, csr_d, queue, queued)
                 for k in range(size):
                     if state[piece[k]] == _KEPT:
                         p = members[k]
