@@ -1,0 +1,210 @@
+"""The fringe orders of the anchored components checked against every cross of the marker.
+
+Once a component has a fringe order, its pixels' absolute phases say which projector
+pixel each one sees: so the order predicts where every cross of the pattern's marker
+lands on it. Each cross whose predicted footprint the component shows whole (both arms,
+enough pixels around) is a test: with the right order the fringe modulation ``B / A``
+drops inside the footprint by the marker's contrast; with an order a fringe off the
+footprint holds no cross and the ratio stays near 1. :func:`cross_evidence` scores every
+(component, cross) pair in one pass over the image, with the footprint shape test of the
+marker search (:mod:`rig.decode.marker`: inside and around the footprint, each arm on
+its own, the projector's gamma in the expected ratios).
+
+A component with a cross *absent* where its order puts one has a wrong order somewhere:
+the unwrapping joined two surfaces across a depth step of a whole number of fringes, or
+a link or a cross gave it the wrong offset. Its crosses *confirmed* elsewhere say which
+part is right.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numba
+import numpy as np
+
+from rig.decode._kernels import project_distorted
+from rig.decode.errors import DecodeError
+from rig.decode.marker import MarkerSearch, expected_marker_ratios
+from rig.patterns import Orientation
+
+__all__ = ["CrossEvidence", "cross_evidence", "cross_lookup"]
+
+#: phase bins of the footprint statistics (as the marker search's)
+_N_BINS = 24
+#: fewest pixels of each arm, inside pixels and ring pixels of a testable footprint
+_MIN_ARM, _MIN_IN, _MIN_OUT = 6, 8, 20
+#: a footprint scoring at most this is a cross absent (0: no drop at all, 1: the marker's drop)
+ABSENT_SCORE = 0.3
+
+
+class CrossEvidence(NamedTuple):
+    """What the crosses say of each component's fringe order.
+
+    Attributes
+    ----------
+    score : (n_components + 1, n_crosses) float64, the footprint score of each cross on each
+        component (NaN where the component doesn't show it whole)
+    pixel : (n_components + 1, n_crosses, 2) float64, mean camera pixel (x, y) of each footprint
+    confirmed : (n_components + 1,) int64, crosses scoring at least the search's ``min_score``
+    absent : (n_components + 1,) int64, crosses scoring at most :data:`ABSENT_SCORE`
+    """
+
+    score: np.ndarray
+    pixel: np.ndarray
+    confirmed: np.ndarray
+    absent: np.ndarray
+
+
+def cross_lookup(search: MarkerSearch, projector_size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """``(grid, centres)``: (H_p, W_p) int16, the cross whose test box (the footprint and its ring)
+    holds each projector pixel (-1: none; the crosses stand apart, so at most one), and the (K, 2)
+    centres (u, v), the main cross first."""
+    w, h = projector_size
+    centres = np.array([search.center] + [c.center for c in search.extra], np.float64)
+    if len(centres) > np.iinfo(np.int16).max:
+        raise DecodeError(f"spec.marker: expected at most {np.iinfo(np.int16).max} crosses, got {len(centres)}")
+    grid = np.full((h, w), -1, np.int16)
+    box = _box(search.arm_length / 2)
+    for k, (u, v) in enumerate(centres):
+        u0, u1 = max(0, math.floor(u - box)), min(w - 1, math.ceil(u + box))
+        v0, v1 = max(0, math.floor(v - box)), min(h - 1, math.ceil(v + box))
+        grid[v0:v1 + 1, u0:u1 + 1] = k
+    return grid, centres
+
+
+def _box(half_len: float) -> float:
+    return half_len + 8.0
+
+
+@numba.njit(inline="always", cache=True, nogil=True)
+def _classify(du, dv, half_len, half_wid):
+    """1 inside the cross (away from its edges), 2 in its ring, 0 on its edges; the margins of
+    :func:`rig.decode.marker._footprint_ratio` (a camera pixel spans ~1 projector column, ~2 rows)."""
+    if (du <= half_wid - 1.0 and dv <= half_len - 1.5) or (dv <= half_wid - 1.5 and du <= half_len - 1.0):
+        return 1
+    if (du <= half_wid + 2.5 and dv <= half_len + 3.5) or (dv <= half_wid + 3.5 and du <= half_len + 2.5):
+        return 0
+    return 2
+
+
+@numba.njit(cache=True, nogil=True)
+def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, offsets, anchored, table, pitch, vertical, rot, trans,
+           matrix, distortion, grid, centres, half_len, half_wid, sums, hist_in, hist_out):
+    """One pass over the anchored components' pixels: for each (component, cross), in ``sums``
+    (.., 10): 0/1 the sum and count of B/A inside, 2/3 in the ring, 4/5 and 6/7 inside each arm
+    (horizontal with the centre, vertical), 8/9 the sums of the inside pixels' x and y; the phase
+    bins of the inside (per arm) and ring pixels in ``hist_in`` / ``hist_out``."""
+    hp, wp = phi_pad.shape
+    gh, gw = grid.shape
+    nb = hist_out.shape[2]
+    two_pi = 2.0 * math.pi
+    for i in range(1, hp - 1):
+        tab = table[i - 1]
+        for j in range(1, wp - 1):
+            c = comp_pad[i, j]
+            if c <= 0 or c >= anchored.size or not anchored[c] or avg_pad[i, j] <= 0:
+                continue
+            phase = phi_pad[i, j] + two_pi * (ord_pad[i, j] + offsets[c])
+            coord = phase * pitch / two_pi
+            row = tab[j - 1]
+            if row[6] == 0:
+                continue
+            t = (coord - row[5]) * row[6]
+            if abs(t) > 1.0:
+                continue
+            z = (1 + row[4] * t) / (row[0] + t * (row[1] + t * (row[2] + t * row[3])))
+            if not (z > 0):
+                continue
+            u, v, _ = project_distorted(z * row[7], z * row[8], z, rot, trans, matrix, distortion)
+            if vertical:
+                u = coord
+            else:
+                v = coord
+            iu = int(math.floor(u + 0.5))
+            iv = int(math.floor(v + 0.5))
+            if iu < 0 or iv < 0 or iu >= gw or iv >= gh:
+                continue
+            k = grid[iv, iu]
+            if k < 0:
+                continue
+            du = abs(u - centres[k, 0])
+            dv = abs(v - centres[k, 1])
+            where = _classify(du, dv, half_len, half_wid)
+            if where == 0:
+                continue
+            ratio = mod_pad[i, j] / avg_pad[i, j]
+            wrapped = phase - two_pi * math.floor(phase / two_pi + 0.5)
+            b = min(max(int((wrapped + math.pi) * (nb / two_pi)), 0), nb - 1)
+            s = sums[c, k]
+            if where == 1:
+                arm = 1 if dv > half_wid else 0
+                s[0] += ratio
+                s[1] += 1.0
+                s[4 + 2 * arm] += ratio
+                s[5 + 2 * arm] += 1.0
+                s[8] += j - 1
+                s[9] += i - 1
+                hist_in[c, k, arm, b] += 1.0
+            else:
+                s[2] += ratio
+                s[3] += 1.0
+                hist_out[c, k, b] += 1.0
+
+
+def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
+                   avg_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, offsets: np.ndarray,
+                   anchored: np.ndarray, gamma: float, lookup: tuple[np.ndarray, np.ndarray]) -> CrossEvidence:
+    """Score every cross on every anchored component at the place its fringe order puts the cross.
+
+    Parameters
+    ----------
+    search : MarkerSearch of the decoder (the crosses, the projector, the expected ratios)
+    table : (H, W, 9) float32, the decoder's phase-to-depth table
+    phi_pad, mod_pad, avg_pad : (H+2, W+2) float32, padded wrapped phase (rad), ``B`` and ``A`` (DN)
+    comp_pad, ord_pad : (H+2, W+2) int32, component of each pixel (0: none) and its fringe order in the
+        component's frame
+    offsets : (n_components + 1,) int, absolute phase = relative phase + 2 pi * offsets[c]
+    anchored : (n_components + 1,) bool, the components to test
+    gamma : float, the projector gamma the main cross was found with
+    lookup : :func:`cross_lookup` of the search
+
+    Returns
+    -------
+    CrossEvidence
+    """
+    n = len(anchored) - 1
+    grid, centres = lookup
+    k = len(centres)
+    sums = np.zeros((n + 1, k, 10))
+    hist_in = np.zeros((n + 1, k, 2, _N_BINS))
+    hist_out = np.zeros((n + 1, k, _N_BINS))
+    _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, np.asarray(offsets, np.int64),
+           np.asarray(anchored, np.bool_), table, float(search.pitch), search.orientation is Orientation.vertical,
+           search.R, np.asarray(search.T, np.float64).reshape(3), search.projector_matrix,
+           search.projector_distortion, grid, centres, search.arm_length / 2, search.arm_width / 2,
+           sums, hist_in, hist_out)
+    score = np.full((n + 1, k), np.nan)
+    pixel = np.full((n + 1, k, 2), np.nan)
+    testable = (sums[..., 1] >= _MIN_IN) & (sums[..., 3] >= _MIN_OUT) & \
+        (np.minimum(sums[..., 5], sums[..., 7]) >= _MIN_ARM)
+    for c, kk in zip(*np.nonzero(testable)):
+        s = sums[c, kk]
+        mean_out = s[2] / s[3]
+        if not mean_out > 0:
+            continue
+        r0, rm = expected_marker_ratios(hist_in[c, kk].sum(axis=0), hist_out[c, kk], mean_out, gamma, search)
+        if not r0 - rm > 1e-3:
+            continue
+        best = (r0 - s[0] / s[1] / mean_out) / (r0 - rm)
+        for arm in (0, 1):  # a cross darkens both its arms: each must dip on its own
+            a0, am = expected_marker_ratios(hist_in[c, kk, arm], hist_out[c, kk], mean_out, gamma, search)
+            if a0 - am > 1e-3:
+                best = min(best, (a0 - s[4 + 2 * arm] / s[5 + 2 * arm] / mean_out) / (a0 - am))
+        score[c, kk] = best
+        pixel[c, kk] = (s[8] / s[1], s[9] / s[1])
+    with np.errstate(invalid="ignore"):
+        confirmed = (score >= search.min_score).sum(axis=1)
+        absent = (score <= ABSENT_SCORE).sum(axis=1)
+    return CrossEvidence(score, pixel, confirmed.astype(np.int64), absent.astype(np.int64))
