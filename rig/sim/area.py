@@ -173,12 +173,12 @@ class AreaRenderer:
         """Noise standard deviation (DN) of integrated pixels of noiseless ``signal``, quantization included."""
         return self.fine.noise_std(signal, gain)
 
-    def _centres(self, fine: np.ndarray) -> np.ndarray:
+    def centre_values(self, fine: np.ndarray) -> np.ndarray:
         """(H, W, ...) the centre subpixel of each block of (H*S, W*S, ...) values."""
         s = self.factor
         return fine[s // 2::s, s // 2::s]
 
-    def _subpixels(self, fine: np.ndarray) -> np.ndarray:
+    def subpixel_values(self, fine: np.ndarray) -> np.ndarray:
         """(S*S, H, W, ...) from (H*S, W*S, ...) subpixel values."""
         s = self.factor
         h, w = self.image_shape
@@ -224,10 +224,10 @@ class AreaRenderer:
                     ref = g
         captured = self.expose(images, rng, gain)
         truth = GroundTruth(
-            xyz=self._centres(ref.xyz).astype(np.float32),
-            projector_uv=self._centres(ref.projector_uv).astype(np.float32),
-            seen=self._centres(ref.seen).copy(),
-            lit=self._centres(ref.lit).copy(),
+            xyz=self.centre_values(ref.xyz).astype(np.float32),
+            projector_uv=self.centre_values(ref.projector_uv).astype(np.float32),
+            seen=self.centre_values(ref.seen).copy(),
+            lit=self.centre_values(ref.lit).copy(),
             images=images,
             noise_std=self.noise_std(images, gain),
             times=times.copy(),
@@ -235,10 +235,10 @@ class AreaRenderer:
             static=bool(static),
         )
         return AreaRenderedSet(images=captured, truth=truth,
-                               triangle=self._centres(ref.triangle).copy(),
-                               barycentric=self._centres(ref.barycentric).astype(np.float32),
-                               subpixel_projector_uv=self._subpixels(ref.projector_uv.astype(np.float32)),
-                               subpixel_lit=self._subpixels(ref.lit), factor=self.factor)
+                               triangle=self.centre_values(ref.triangle).copy(),
+                               barycentric=self.centre_values(ref.barycentric).astype(np.float32),
+                               subpixel_projector_uv=self.subpixel_values(ref.projector_uv.astype(np.float32)),
+                               subpixel_lit=self.subpixel_values(ref.lit), factor=self.factor)
 
 
 class ExposureGain(NamedTuple):

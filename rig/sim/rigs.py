@@ -6,8 +6,8 @@ of real lab rigs:
 
 Geometry
     * the projector to the **left** of, to the **right** of, or **above** the
-      camera (one in three each), at a baseline of 100-300 mm, with a few
-      millimetres of offset across and along the camera's axis;
+      camera (one in three each), at a baseline of 100-300 mm, up to 8 mm off
+      the line across it and 15 mm along the camera's axis;
     * **convergence**: the projector is aimed (:func:`rig.calibration.look_at`)
       at a point on the camera's axis at the rig's *working distance*
       450-800 mm, jittered by up to 20 mm across, and turned about its own axis
@@ -150,7 +150,7 @@ def random_rig(rng=None, *, side: str | None = None) -> RandomRig:
     side = drawn_side if side is None else side
     baseline = float(g.uniform(100.0, 300.0))
     working = float(g.uniform(450.0, 800.0))
-    across, along = (float(x) for x in g.uniform(-15.0, 15.0, 2))
+    across, along = float(g.uniform(-8.0, 8.0)), float(g.uniform(-15.0, 15.0))
     if side == "right":
         eye = np.array([baseline, across, along])
     elif side == "left":
