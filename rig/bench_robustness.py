@@ -2,11 +2,13 @@
 
 ::
 
-    rig bench robustness [--cases N] [--seed S] [--cases-per-rig K] [--heads PATH] [--workers W] [--save DIR]
+    rig bench robustness [--cases N] [--seed S] [--cases-per-rig K] [--heads PATH] [--workers W]
+                         [--save DIR] [--only CASE ...]
 
-Every case is drawn from the seed (``numpy.random.SeedSequence(seed)``, one
-child per rig and one per case, so a case is the same whatever the number of
-workers):
+Every case is drawn from the seed (``numpy.random.SeedSequence(seed, spawn_key=...)``:
+one stream per rig, ``(rig,)``, and one per case, ``(rig, case number)``), so a
+case is the same whatever the number of workers, and ``--only`` runs (and
+``--save`` writes) a chosen one of a run:
 
 * **a rig** (:func:`rig.sim.rigs.random_rig`: projector left, right or above,
   baseline, convergence, lenses, gamma, blur, black level, room light, sensor
@@ -25,7 +27,7 @@ workers):
 * **the capture**: a three-step set rendered with integrating pixels
   (:class:`rig.sim.area.AreaRenderer`, 3 x 3 subpixels), the gain set by auto
   exposure (the 99th percentile of the lit face under full white at 220 DN,
-  gain 0.5-8), then the sensor's noise.
+  gain 0.5-8, the exposure shortened below gain 0.5), then the sensor's noise.
 
 Each set is decoded by ``rig.decode.Decoder(estimated_calibration, spec)``
 and scored against the simulator's truth, counting every pixel the decoder
@@ -375,9 +377,9 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
     model = HeadModel(heads_path)
     patterns = fringe_patterns(rig.spec)
     face = REGIONS.index("face")
-    for k, index in enumerate(case_indices):
+    for index in case_indices:
         t = time.perf_counter()
-        crng = np.random.default_rng(_seed(seed, rig_index, k))
+        crng = np.random.default_rng(_seed(seed, rig_index, index))
         identity = model.random_identity(crng)
         expression = draw_expression(model.expression_names, crng)
         placement = draw_placement(rig.working_distance_mm, crng)
@@ -387,7 +389,8 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
         region = pixel_regions(area.centre_values(g.triangle), area.centre_values(g.barycentric), head.faces,
                                head.region)
         exposure = exposure_gain(area.full_white(g), area.centre_values(g.lit) & (region == face))
-        rendered = area.render_set(scene, patterns, SET_TIMES, gain=exposure.gain, rng=crng)
+        exposure_us = rig.settings.reference_exposure_us * exposure.exposure_scale
+        rendered = area.render_set(scene, patterns, SET_TIMES, exposure_us=exposure_us, gain=exposure.gain, rng=crng)
         truth = CaseTruth.from_rendered(rendered, region, rig.spec)
         seconds["render"] += time.perf_counter() - t
         t = time.perf_counter()
@@ -405,6 +408,7 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
                   "yaw_deg": placement.yaw_deg, "pitch_deg": placement.pitch_deg, "roll_deg": placement.roll_deg,
                   "distance_mm": placement.distance_mm, "offset_mm": list(placement.offset_mm),
                   "expression": expression, "gain": exposure.gain, "gain_clipped": exposure.clipped,
+                  "exposure_us": exposure_us,
                   "skin_level_dn": exposure.level_dn, **asdict(score)}
         if save is not None:
             t = time.perf_counter()
@@ -434,7 +438,8 @@ def _case_line(c: dict, rig_describe: str) -> str:
         return f"{head} FAILED {c['failed']}"
     regions = ",".join(f"{k}:{v}" for k, v in c["wrong_by_region"].items())
     return (f"{head} yaw={c['yaw_deg']:+5.1f} pitch={c['pitch_deg']:+5.1f} roll={c['roll_deg']:+5.1f} "
-            f"d={c['distance_mm']:3.0f} gain={c['gain']:.2f}{'!' if c['gain_clipped'] else ''} "
+            f"d={c['distance_mm']:3.0f} gain={c['gain']:.2f}{'!' if c['gain_clipped'] else ''}"
+            f"{'' if c['exposure_us'] >= 7999 else ' exp=%.1fms' % (c['exposure_us'] / 1000)} "
             f"{'ok' if c['ok'] else 'NOT OK'} wrong={c['wrong_order_pixels']}"
             f"{' (' + regions + ')' if regions else ''} centre={c['wrong_order_pixels_centre']} "
             f"face={_fmt(c['face_coverage'], '.1f', 100, '%')} neck={_fmt(c['neck_coverage'], '.0f', 100, '%')} "
@@ -493,7 +498,7 @@ def summarize(rigs: list[dict], seconds: float, **settings) -> dict:
 
 
 def run_robustness(cases: int = 300, seed: int = 0, cases_per_rig: int = 10, heads_path=None, workers: int = 2,
-                   save=None, factor: int = 3, worst: int = 10, out=print) -> dict:
+                   save=None, factor: int = 3, worst: int = 10, only=None, out=print) -> dict:
     """Run the benchmark (module docstring) and print its report; returns the summary (the JSON line).
 
     Parameters
@@ -505,6 +510,7 @@ def run_robustness(cases: int = 300, seed: int = 0, cases_per_rig: int = 10, hea
     save : folder to write each case to, or None
     factor : subpixels per pixel along each axis (odd)
     worst : worst cases listed
+    only : None, or the numbers of the cases to run of the ``cases`` (each is drawn as in the whole run)
     out : print-like function of the report's lines
     """
     if not (isinstance(cases, int) and cases >= 1):
@@ -518,11 +524,18 @@ def run_robustness(cases: int = 300, seed: int = 0, cases_per_rig: int = 10, hea
         Path(save).mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     n_rigs = -(-cases // cases_per_rig)
+    chosen = set(range(cases))
+    if only is not None:
+        chosen = {int(i) for i in only}
+        if not chosen or not chosen <= set(range(cases)):
+            raise BenchError(f"--only: expected case numbers in 0..{cases - 1}, got {sorted(chosen)}")
     jobs = [{"seed": int(seed), "rig_index": r,
-             "case_indices": list(range(r * cases_per_rig, min(cases, (r + 1) * cases_per_rig))),
+             "case_indices": [i for i in range(r * cases_per_rig, min(cases, (r + 1) * cases_per_rig)) if i in chosen],
              "heads_path": path, "save": None if save is None else str(save), "factor": int(factor)}
             for r in range(n_rigs)]
-    out(f"rig bench robustness: {cases} cases on {n_rigs} random rigs (seed {seed}, {cases_per_rig} per rig), "
+    jobs = [j for j in jobs if j["case_indices"]]
+    n_rigs = len(jobs)
+    out(f"rig bench robustness: {len(chosen)} cases on {n_rigs} random rigs (seed {seed}, {cases_per_rig} per rig), "
         f"{workers} worker(s), {factor}x{factor} subpixels, estimated calibrations")
     results = []
 
@@ -632,6 +645,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2, help="processes (default 2; 1 runs in this process)")
     p.add_argument("--save", metavar="DIR", help="write each case (images, truth, calibration) to DIR/case_NNNN/")
     p.add_argument("--subpixels", type=int, default=3, help="subpixels per pixel along each axis, odd (default 3)")
+    p.add_argument("--only", metavar="CASE", type=int, action="append", default=None,
+                   help="run only this case of the --cases drawn (repeatable), e.g. to --save a worst case")
     p.set_defaults(func=robustness_command)
     return p
 
@@ -639,7 +654,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def robustness_command(args) -> int:
     """Run ``rig bench robustness``; bad arguments raise BenchError (a ValueError)."""
     run_robustness(cases=args.cases, seed=args.seed, cases_per_rig=args.cases_per_rig, heads_path=args.heads,
-                   workers=args.workers, save=args.save, factor=args.subpixels,
+                   workers=args.workers, save=args.save, factor=args.subpixels, only=args.only,
                    out=lambda line: print(line, flush=True))
     return 0
 

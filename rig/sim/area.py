@@ -31,7 +31,8 @@ Auto exposure
 :func:`exposure_gain` sets the camera gain as an operator does: the high
 percentile of the noiseless full-white image over a region (the lit skin of
 the face) is brought to a target level (220 DN by default), within the
-camera's gain range (0.5-8).
+camera's gain range (0.5-8); where even the lowest gain is too bright, the
+exposure is shortened.
 """
 
 from __future__ import annotations
@@ -242,24 +243,28 @@ class AreaRenderer:
 
 
 class ExposureGain(NamedTuple):
-    """The gain auto exposure chose.
+    """What auto exposure chose.
 
     Attributes
     ----------
     gain : float, the camera gain (within the range)
+    exposure_scale : float in (0, 1], the exposure time as a fraction of the one the level was measured
+        at: 1 unless even the lowest gain is too bright, when the exposure is shortened instead (a
+        frame at video rate can't be exposed longer than the reference 8 ms)
     level_dn : float, DN, the percentile of the full-white image at gain 1 (what was measured)
-    clipped : bool, the gain that reaches the target lies outside the range (the image is darker or
-        brighter than the target)
+    clipped : bool, the target is out of reach: the region is darker than the highest gain can lift
     """
 
     gain: float
+    exposure_scale: float
     level_dn: float
     clipped: bool
 
 
 def exposure_gain(full_white: np.ndarray, mask: np.ndarray, *, target_dn: float = 220.0, percentile: float = 99.0,
                   gain_range: tuple[float, float] = (0.5, 8.0)) -> ExposureGain:
-    """The camera gain that brings the brightest of ``mask`` to ``target_dn``.
+    """The camera gain (and, below the lowest gain, a shorter exposure) that brings the brightest of
+    ``mask`` to ``target_dn``.
 
     Parameters
     ----------
@@ -285,8 +290,8 @@ def exposure_gain(full_white: np.ndarray, mask: np.ndarray, *, target_dn: float 
         raise ValueError(f"percentile, target_dn: expected (0, 100] and > 0, got {percentile}, {target_dn}")
     values = full_white[mask]
     if values.size == 0 or not np.max(values) > 0:
-        return ExposureGain(high, 0.0, True)
+        return ExposureGain(high, 1.0, 0.0, True)
     level = float(np.percentile(values, percentile))
     wanted = target_dn / level
     gain = float(np.clip(wanted, low, high))
-    return ExposureGain(gain, level, bool(gain != wanted))
+    return ExposureGain(gain, min(1.0, wanted / low), level, bool(wanted > high))

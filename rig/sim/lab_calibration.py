@@ -169,8 +169,9 @@ def calibrate_rig(rig: RandomRig, rng=None, *, n_poses: int = 10, renderer: Area
         board = plane_scene(distance=d + dz, tilt_deg=tilt, size=(600.0, 500.0), albedo=0.6)
         g = area.geometry(board.mesh_at(0.0))
         white = area.full_white(g)
-        gain = exposure_gain(white, area.bin(g.lit.astype(np.float32)) > 0.99).gain
-        sets.append(area.render_set(board, spec_patterns, SET_TIMES, gain=gain, rng=gen).images)
+        exposure = exposure_gain(white, area.bin(g.lit.astype(np.float32)) > 0.99)
+        sets.append(area.render_set(board, spec_patterns, SET_TIMES, gain=exposure.gain, rng=gen,
+                                    exposure_us=settings.reference_exposure_us * exposure.exposure_scale).images)
     phase = calibrate_phase_error(sets, rig.spec)
     estimate = phase.apply_to(geometry.calibration)
     return RigCalibration(calibration=estimate, geometry=geometry, phase=phase, target=target,

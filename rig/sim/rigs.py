@@ -20,9 +20,10 @@ Geometry
       the same angle as 24 columns.
 
 Camera
-    640x480; ``fx`` such that a face 160 mm across fills 55-75 % of the
-    image's width at the working distance, kept within 1100-2200 px (``fy``
-    within 0.2 % of it); the principal point within about 12 px of the
+    640x480; ``fx`` such that a face 160 mm across fills 42-62 % of the
+    image's width at the working distance (the head from chin to hairline,
+    about 220 mm, 77-114 % of its height: the neck below the chin in view on
+    the wider ones), kept within 1100-2200 px (``fy`` within 0.2 % of it); the principal point within about 12 px of the
     centre; lens distortion ``k1`` in [-0.25, 0.05], ``k2`` in [-0.2, 0.3],
     ``p1, p2`` within +-1e-3 and ``k3 = 0`` (the lab's calibration fixes k3
     at 0, :mod:`rig.calibrate.solve`). Read noise 0.5-3 DN, 10-60 electrons
@@ -167,7 +168,7 @@ def random_rig(rng=None, *, side: str | None = None) -> RandomRig:
     angle = math.degrees(math.acos(float(np.clip(to_target @ from_projector, -1.0, 1.0))))
 
     w, h = CAMERA_SIZE
-    fx = float(np.clip(g.uniform(0.55, 0.75) * w * working / 160.0, 1100.0, 2200.0))
+    fx = float(np.clip(g.uniform(0.42, 0.62) * w * working / 160.0, 1100.0, 2200.0))
     fy = fx * float(1.0 + g.uniform(-0.002, 0.002))
     cx = (w - 1) / 2 + float(g.uniform(-12.0, 12.0))
     cy = (h - 1) / 2 + float(g.uniform(-10.0, 10.0))

@@ -138,11 +138,12 @@ def test_auto_exposure_brings_the_percentile_to_the_target():
     mask[:50] = True  # up to 60 DN
     g = exposure_gain(white, mask, target_dn=220.0, percentile=99.0)
     assert g.gain * np.percentile(white[mask], 99) == pytest.approx(220.0)
-    assert not g.clipped
+    assert g.exposure_scale == 1.0 and not g.clipped
     dark = exposure_gain(white * 0.01, mask)
-    assert dark.gain == 8.0 and dark.clipped
-    bright = exposure_gain(white * 100, mask)
-    assert bright.gain == 0.5 and bright.clipped
+    assert dark.gain == 8.0 and dark.exposure_scale == 1.0 and dark.clipped
+    bright = exposure_gain(white * 100, mask)  # the lowest gain, and the exposure shortened to reach 220 DN
+    assert bright.gain == 0.5 and not bright.clipped
+    assert bright.gain * bright.exposure_scale * np.percentile(100 * white[mask], 99) == pytest.approx(220.0)
     with pytest.raises(ValueError, match="mask"):
         exposure_gain(white, mask[:10])
 
