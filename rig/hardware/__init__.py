@@ -1,8 +1,9 @@
 """Hardware backends of the rig's devices (see :mod:`rig.devices` for the interface).
 
 - :mod:`rig.hardware.dlpc350`: the TI DLP LightCrafter 4500 (DLPC350
-  controller) over USB HID, with a hidapi transport and a fake one;
-  :mod:`rig.hardware.dlpc350_emulator` models the controller for tests.
+  controller) over USB HID: report framing, commands, status, the hidapi
+  transport, the command client, the projector, and a model of the
+  controller with an in-process transport to it (dry runs).
 - :mod:`rig.hardware.genicam`: GenICam cameras through harvesters and a
   GenTL producer (extra ``genicam``).
 - :mod:`rig.hardware.basler`: Basler cameras through pypylon (extra ``basler``).
@@ -14,6 +15,8 @@
   and the ``rig devices`` command.
 - :mod:`rig.hardware.factory`: the one place where a rig configuration
   (:mod:`rig.config`) becomes a projector and a camera.
+- :mod:`rig.hardware.testing`: test doubles (a DLPC350 transport with
+  faults to inject); runtime code doesn't import it.
 
 Nothing here imports a vendor library at import time: each backend imports
 its library when a device is made and says what to install when it is

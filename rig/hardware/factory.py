@@ -4,8 +4,8 @@ The rest of facetrack asks :func:`make_devices` for a :class:`RigDevices`
 and never asks which backend it got.
 
 Dry runs without hardware: ``projector.transport: emulated`` gives the
-DLPC350 driver on the fake HID transport with the emulated controller behind
-it (:class:`rig.hardware.dlpc350_emulator.EmulatedDLPC350`, its flash holding
+DLPC350 driver on an in-process transport with the emulated controller
+behind it (:class:`rig.hardware.dlpc350.EmulatedDLPC350`, its flash holding
 the configuration's patterns, TRIG_IN_1 pulsed by the host), and
 ``camera.device_class: BaslerCamEmu`` pylon's camera emulator (replaying
 ``camera.emulator_images``); :attr:`RigDevices.emulated_projector` is the
@@ -28,7 +28,7 @@ __all__ = ["RigDevices", "make_projector", "make_camera", "make_devices", "emula
 class RigDevices:
     """The rig's projector and camera (not yet connected).
 
-    ``emulated_projector``: the :class:`~rig.hardware.dlpc350_emulator.EmulatedDLPC350` behind the
+    ``emulated_projector``: the :class:`~rig.hardware.dlpc350.EmulatedDLPC350` behind the
     projector of ``projector.transport: emulated`` (None otherwise).
     """
 
@@ -46,7 +46,7 @@ def emulated_dlpc350(config: RigConfig, patterns=None):
     """
     import numpy as np  # noqa: PLC0415
 
-    from rig.hardware.dlpc350_emulator import EmulatedDLPC350  # noqa: PLC0415
+    from rig.hardware.dlpc350.emulator import EmulatedDLPC350  # noqa: PLC0415
     from rig.patterns import fringe_patterns, load_spec, pack_dlpc350  # noqa: PLC0415
 
     patterns = fringe_patterns(load_spec(config.patterns)) if patterns is None else np.asarray(patterns)
@@ -63,8 +63,8 @@ def make_projector(config: RigConfig, *, transport=None, video_output=None, trig
 
     Parameters
     ----------
-    transport : HidTransport for the DLPC350 (default hidapi; a
-        :class:`~rig.hardware.dlpc350.FakeHidTransport` for dry runs).
+    transport : HidTransport for the DLPC350 (default hidapi; an
+        :class:`~rig.hardware.dlpc350.EmulatedHidTransport` for dry runs).
     video_output : VideoOutput (default a framebuffer at ``projector.framebuffer``).
     trigger_in : callable pulsing the DLPC350's TRIG_IN_1 (software trigger mode).
     simulated_rig : the :class:`rig.sim.devices.SimulatedRig` of the simulated backend.
@@ -118,16 +118,16 @@ def make_devices(config: RigConfig, *, simulated_rig=None, patterns=None, **proj
     """Projector and camera of ``config``; the simulated ones share ``simulated_rig``.
 
     With ``projector.transport: emulated`` (and no ``transport`` option) the projector is the DLPC350 driver on
-    a :class:`~rig.hardware.dlpc350.FakeHidTransport` to an :func:`emulated_dlpc350` holding ``patterns``.
+    an :class:`~rig.hardware.dlpc350.EmulatedHidTransport` to an :func:`emulated_dlpc350` holding ``patterns``.
     """
     if config.projector.backend is ProjectorBackend.simulated:
         simulated_rig = _simulated(simulated_rig)
     emulated = None
     if config.projector.transport is ProjectorTransport.emulated and projector_options.get("transport") is None:
-        from rig.hardware.dlpc350 import FakeHidTransport  # noqa: PLC0415
+        from rig.hardware.dlpc350.emulator import EmulatedHidTransport  # noqa: PLC0415
 
         emulated = emulated_dlpc350(config, patterns)
-        projector_options = {**projector_options, "transport": FakeHidTransport(emulated, serial="emulated")}
+        projector_options = {**projector_options, "transport": EmulatedHidTransport(emulated, serial="emulated")}
         projector_options.setdefault("trigger_in", emulated.trigger_in)
     return RigDevices(make_projector(config, simulated_rig=simulated_rig, **projector_options),
                       make_camera(config, simulated_rig=simulated_rig), emulated)

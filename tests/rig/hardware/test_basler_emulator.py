@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 
 from rig.devices import Camera, CameraSettings, DeviceError, DeviceTimeout, PatternSequence, TriggerMode
-from rig.hardware.dlpc350 import DLPC350Projector, FakeHidTransport
-from rig.hardware.dlpc350_emulator import EmulatedDLPC350
+from rig.hardware.dlpc350 import DLPC350Projector
+from rig.hardware.dlpc350.emulator import EmulatedDLPC350
 from rig.hardware.errors import DeviceNotFound
+from rig.hardware.testing import FakeHidTransport
 from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 
 os.environ.setdefault("PYLON_CAMEMU", "1")  # before pylon's transport-layer factory is first made

@@ -8,13 +8,13 @@ from rig.hardware.dlpc350 import (
     Commands,
     DLPC350CommandError,
     DLPC350Projector,
-    FakeHidTransport,
     PatternSource,
     TriggerOutput,
     encode_request,
 )
-from rig.hardware.dlpc350_emulator import EmulatedDLPC350
+from rig.hardware.dlpc350.emulator import EmulatedDLPC350
 from rig.hardware.errors import DeviceNotFound
+from rig.hardware.testing import FakeHidTransport
 from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 
 PATTERNS = fringe_patterns(PatternSpec())  # (3, 1140, 912) uint8

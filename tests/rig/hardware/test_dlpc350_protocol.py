@@ -24,7 +24,6 @@ from rig.hardware.dlpc350 import (
     Commands,
     DLPC350CommandError,
     DLPC350ProtocolError,
-    FakeHidTransport,
     HardwareStatus,
     HidapiTransport,
     Leds,
@@ -41,6 +40,7 @@ from rig.hardware.dlpc350 import (
     encode_request,
 )
 from rig.hardware.errors import DeviceDisconnected, DeviceNotFound, DevicePermissionError
+from rig.hardware.testing import FakeHidTransport
 from rig.hardware.usb import NodeAccess
 
 CURTAIN = Command("curtain color (DLPC900 example)", 0x11, 0x00)

@@ -7,10 +7,11 @@ from rig.config import parse_rig_config
 from rig.devices import Camera, PatternSequence, Projector
 from rig.hardware.basler import BaslerCamera
 from rig.hardware.display import DisplayProjector
-from rig.hardware.dlpc350 import DLPC350Projector, FakeHidTransport, Leds, PatternSource
-from rig.hardware.dlpc350_emulator import EmulatedDLPC350
+from rig.hardware.dlpc350 import DLPC350Projector, Leds, PatternSource
+from rig.hardware.dlpc350.emulator import EmulatedDLPC350
 from rig.hardware.factory import make_devices
 from rig.hardware.genicam import GenICamCamera
+from rig.hardware.testing import FakeHidTransport
 from rig.hardware.uvc import UVCCamera
 from rig.sim.devices import SimulatedRig
 from rig.sim.scenes import plane_scene

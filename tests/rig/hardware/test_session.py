@@ -8,8 +8,9 @@ compared; then both show the same pattern sequence.
 import numpy as np
 
 from rig.devices import CameraSettings, DeviceError, PatternSequence, Projector, TriggerMode
-from rig.hardware.dlpc350 import DLPC350Projector, FakeHidTransport
-from rig.hardware.dlpc350_emulator import EmulatedDLPC350
+from rig.hardware.dlpc350 import DLPC350Projector
+from rig.hardware.dlpc350.emulator import EmulatedDLPC350
+from rig.hardware.testing import FakeHidTransport
 from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 from rig.sim.devices import SimulatedRig
 from rig.sim.scenes import plane_scene

@@ -96,7 +96,7 @@ def test_missing_emulator_folder_names_the_field(tmp_path):
 
 def test_emulated_projector_holds_the_patterns_in_flash(tmp_path, monkeypatch):
     from rig.hardware.dlpc350 import DLPC350Projector
-    from rig.hardware.dlpc350_emulator import EmulatedDLPC350
+    from rig.hardware.dlpc350.emulator import EmulatedDLPC350
     from rig.hardware.factory import make_devices
     from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 

@@ -1,8 +1,10 @@
-"""A model of the DLPC350 controller at the USB HID level, for tests and dry runs.
+"""A model of the DLPC350 controller at the USB HID level, and the in-process transport to it.
 
-:class:`EmulatedDLPC350` answers the 64-byte reports that
-:class:`rig.hardware.dlpc350.FakeHidTransport` hands it, keeps the settings
-the host writes, and behaves as the Programmer's Guide (DLPU010) describes:
+:class:`EmulatedHidTransport` hands the host's reports to an
+:class:`EmulatedDLPC350` and returns its replies: the transport of the dry
+runs (``projector.transport: emulated`` in a rig configuration) and of the
+tests. The controller keeps the settings the host writes, and behaves as the
+Programmer's Guide (DLPU010) describes:
 
 - replies echo the flags (plus the error bit) and the sequence byte, and
   carry the data right after the 4-byte header; long replies continue in
@@ -29,26 +31,33 @@ closer than 230 µs but not equal.
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
 
-from rig.hardware.dlpc350 import (
-    BLACK_FILL_US,
-    DMD_SIZE,
+from rig.hardware.dlpc350.commands import Commands
+from rig.hardware.dlpc350.framing import (
     FLAG_ERROR,
     FLAG_READ,
     FLAG_REPLY,
-    MIN_EXPOSURE_US,
+    PRODUCT_ID,
     REPORT_SIZE,
-    Commands,
+    VENDOR_ID,
+    DLPC350ProtocolError,
+)
+from rig.hardware.dlpc350.registers import (
+    BLACK_FILL_US,
+    DMD_SIZE,
+    MIN_EXPOSURE_US,
     LutControl,
     LutTrigger,
     PatternLutEntry,
 )
+from rig.hardware.errors import DeviceDisconnected
 
-__all__ = ["EmulatedDLPC350", "ShownPattern"]
+__all__ = ["EmulatedDLPC350", "EmulatedHidTransport", "ShownPattern"]
 
 _SETTINGS_LOCKED_WHILE_RUNNING = {Commands.PATTERN_SOURCE.code, Commands.PATTERN_TRIGGER_MODE.code,
                                   Commands.EXPOSURE_FRAME_PERIOD.code, Commands.LUT_CONTROL.code,
@@ -70,7 +79,7 @@ class ShownPattern:
 
 
 class EmulatedDLPC350:
-    """The controller's state machine behind a fake HID transport.
+    """The controller's state machine behind an :class:`EmulatedHidTransport`.
 
     Parameters
     ----------
@@ -390,3 +399,71 @@ def _delays(data: bytes, n: int) -> bytes:
     if len(data) != n or data[0] > 1 or any(b > 0xD5 for b in data[1:]):
         raise ValueError("trigger output")
     return bytes(data)
+
+
+class EmulatedHidTransport:
+    """A :class:`~rig.hardware.dlpc350.transport.HidTransport` to an :class:`EmulatedDLPC350` in this process.
+
+    Each output report goes to ``device.handle``; the reports it answers are
+    read back in order. :meth:`reset` is the USB port reset that clears the
+    controller's hang (:meth:`EmulatedDLPC350.stop_answering`).
+
+    Parameters
+    ----------
+    device : EmulatedDLPC350, or any object with ``handle(report) -> list of reports`` and ``reset()``;
+        None: nothing answers.
+    serial : str or None, the USB serial number it reports in :attr:`description`.
+    """
+
+    _kind = "emulated"
+
+    def __init__(self, device, *, serial: str | None = None):
+        self.device = device
+        self.serial = serial
+        self._queued: deque[bytes] = deque()
+        self._open = False
+
+    @property
+    def description(self) -> str:
+        s = f" serial {self.serial}" if self.serial else ""
+        return f"DLPC350 (USB {VENDOR_ID:04x}:{PRODUCT_ID:04x}{s}, {self._kind})"
+
+    @property
+    def is_open(self) -> bool:
+        return self._open
+
+    def open(self) -> None:
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def _require_open(self) -> None:
+        if not self._open:
+            raise DeviceDisconnected(f"{self.description}: not open (unplugged?)")
+
+    def _queue(self, report: bytes) -> None:
+        self._queued.append(bytes(report).ljust(REPORT_SIZE, b"\x00"))
+
+    def write(self, report: bytes) -> None:
+        """Hand one output report (65 bytes: report ID 0 + 64) to the controller and queue its replies."""
+        self._require_open()
+        report = bytes(report)
+        if len(report) != REPORT_SIZE + 1 or report[0] != 0:
+            raise DLPC350ProtocolError(f"report: expected {REPORT_SIZE + 1} bytes starting with report ID 0, "
+                                       f"got {len(report)} bytes starting with {report[:1].hex()}")
+        if self.device is not None:
+            for r in self.device.handle(report[1:]):
+                self._queue(r)
+
+    def read(self, timeout_s: float) -> bytes | None:
+        """The next reply report (64 bytes), or None when the controller has nothing to say (no waiting)."""
+        self._require_open()
+        return self._queued.popleft() if self._queued else None
+
+    def reset(self) -> None:
+        """The USB port reset: the controller reboots, unread replies are lost, the transport is closed."""
+        self._open = False
+        self._queued.clear()
+        if self.device is not None:
+            self.device.reset()
