@@ -3,16 +3,18 @@
 A clock tells the time in seconds and sleeps. The simulated devices only
 ever look at time through their clock, so with :class:`SimulatedClock` a
 test runs as fast as the rendering allows and gives the same timestamps on
-every run.
+every run. :class:`ClockKind` names the two in configurations and on the
+command line, and :func:`make_clock` makes one from its name.
 """
 
 from __future__ import annotations
 
+import enum
 import math
 import time
 from typing import Protocol, runtime_checkable
 
-__all__ = ["Clock", "SimulatedClock", "RealTimeClock"]
+__all__ = ["Clock", "ClockKind", "SimulatedClock", "RealTimeClock", "make_clock"]
 
 
 @runtime_checkable
@@ -79,3 +81,29 @@ class RealTimeClock:
 
     def sleep(self, seconds: float) -> None:
         time.sleep(_check_seconds(seconds))
+
+
+class ClockKind(str, enum.Enum):
+    """Which clock the simulated rig runs on (its value is the name configurations and flags use)."""
+
+    simulated = "simulated"  #: :class:`SimulatedClock`: as fast as rendering goes, the same timestamps every run
+    realtime = "realtime"  #: :class:`RealTimeClock`: paced as the real rig (the projector's period)
+
+
+def make_clock(clock: Clock | ClockKind | str | None = None) -> Clock:
+    """A clock from its kind (``"simulated"``, ``"realtime"``); a Clock passes through, None is a new SimulatedClock.
+
+    Raises
+    ------
+    ValueError
+        ``clock`` names no :class:`ClockKind`.
+    """
+    if clock is None:
+        return SimulatedClock()
+    if isinstance(clock, Clock):
+        return clock
+    try:
+        kind = ClockKind(clock)
+    except ValueError:
+        raise ValueError(f"clock: expected a Clock or one of {[k.value for k in ClockKind]}, got {clock!r}") from None
+    return RealTimeClock() if kind is ClockKind.realtime else SimulatedClock()
