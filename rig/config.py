@@ -9,7 +9,7 @@ commented example. Errors name the field, what was expected and what came::
     projector.exposure_us (8333 µs), the camera would see the next pattern; got 9000.0
 
 The backends are chosen here and made in one place,
-:func:`rig.hardware.factory.make_devices`.
+:func:`rig.hardware.factory.open_devices`.
 """
 
 from __future__ import annotations

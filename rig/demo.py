@@ -122,15 +122,15 @@ def _first_set(out: Path, subject: dict, seed: int) -> ScanAccuracy:
     truth; then tracked (initialized on it and tracked once more), so that the decoder's and the
     tracker's kernels are compiled and cached (once per install, about a minute on two cores) before
     the live session, whose latency they would otherwise be."""
+    from rig.hardware.factory import open_devices
     from rig.pipeline.scene import subject_scene
-    from rig.sim.devices import SimulatedRig
     from tracker.registration.hierarchy import Tracker
     from tracker.synthetic import landmarks_on_scan
     from tracker.worker import tracking_texture
 
     spec = PatternSpec()
     scene = subject_scene(subject)
-    rig = SimulatedRig(scene, rng=seed)
+    rig = open_devices(None, scene=scene, rng=seed).simulated_rig
     captured = rig.capture_set(spec=spec)
     scan = Decoder(rig.calibration, spec).decode(captured.images)
     texture = tracking_texture(scan.xyz, scan.texture)

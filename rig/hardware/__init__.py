@@ -13,8 +13,9 @@
   framebuffer), for software-synchronized capture.
 - :mod:`rig.hardware.usb`: USB discovery, permissions and reset (pyusb),
   and the ``rig devices`` command.
-- :mod:`rig.hardware.factory`: the one place where a rig configuration
-  (:mod:`rig.config`) becomes a projector and a camera.
+- :mod:`rig.hardware.factory`: :func:`~rig.hardware.factory.open_devices`,
+  the one place where a rig configuration (:mod:`rig.config`) becomes a
+  projector and a camera, simulated or real.
 - :mod:`rig.hardware.testing`: test doubles (a DLPC350 transport with
   faults to inject); runtime code doesn't import it.
 

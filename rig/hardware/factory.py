@@ -1,7 +1,9 @@
 """The one place where a rig configuration becomes a projector and a camera.
 
-The rest of facetrack asks :func:`make_devices` for a :class:`RigDevices`
-and never asks which backend it got.
+The rest of facetrack asks :func:`open_devices` for a :class:`RigDevices`
+and never asks which backend it got: the simulated backends (the
+:class:`~rig.sim.devices.SimulatedRig` it builds, with the scene,
+calibration, clock and noise seed given), a real rig, or a dry run.
 
 Dry runs without hardware: ``projector.transport: emulated`` gives the
 DLPC350 driver on an in-process transport with the emulated controller
@@ -14,30 +16,86 @@ emulated controller (what it showed: ``.shown``).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import os
+from dataclasses import dataclass
 
 from rig.config import CameraBackend, ProjectorBackend, ProjectorTransport, RigConfig
 from rig.devices import Camera, Projector
+from rig.sim.clock import Clock, ClockKind, make_clock
 
-__all__ = ["RigDevices", "make_projector", "make_camera", "make_devices", "emulated_dlpc350"]
+__all__ = ["RigDevices", "open_devices"]
 
 
 @dataclass(frozen=True)
 class RigDevices:
     """The rig's projector and camera (not yet connected).
 
-    ``emulated_projector``: the :class:`~rig.hardware.dlpc350.EmulatedDLPC350` behind the
-    projector of ``projector.transport: emulated`` (None otherwise).
+    Attributes
+    ----------
+    projector : Projector
+    camera : Camera
+    emulated_projector : the :class:`~rig.hardware.dlpc350.EmulatedDLPC350` behind the projector of
+        ``projector.transport: emulated``, or None.
+    simulated_rig : the :class:`~rig.sim.devices.SimulatedRig` whose projector and camera these are
+        (simulated backends), or None.
     """
 
     projector: Projector
     camera: Camera
     emulated_projector: object = None
+    simulated_rig: object = None
 
 
-def emulated_dlpc350(config: RigConfig, patterns=None):
+def open_devices(config: RigConfig | None, *, scene=None, calibration=None,
+                 clock: Clock | ClockKind | str | None = None, rng=None, patterns=None,
+                 **projector_options) -> RigDevices:
+    """The projector and camera of ``config``, simulated or real, made but not connected.
+
+    Parameters
+    ----------
+    config : RigConfig, or None for the all-simulated default rig.
+    scene : Scene the simulated rig looks at (simulated backends: required).
+    calibration : Calibration of the simulated rig (default
+        :func:`rig.sim.calibration.simulated_calibration`; give the configuration's, loaded, to simulate that rig).
+    clock : Clock, or a :class:`~rig.sim.clock.ClockKind` name (``"simulated"``, ``"realtime"``), of the
+        simulated rig (default a new SimulatedClock).
+    rng : seed or Generator of the simulated sensor noise.
+    patterns : (N, 1140, 912) uint8, N a multiple of 3: what the emulated DLPC350 holds in flash
+        (``projector.transport: emulated``; default the fringe patterns of ``config.patterns``).
+    **projector_options : for the DLPC350 and display backends: ``transport`` (a
+        :class:`~rig.hardware.dlpc350.HidTransport`; default hidapi, or the emulated controller's),
+        ``video_output`` (default a framebuffer at ``projector.framebuffer``), ``trigger_in`` (a callable
+        pulsing TRIG_IN_1, software trigger mode).
+
+    The scene, calibration, clock and rng are the simulated rig's; the real backends don't take them.
+
+    Raises
+    ------
+    ValueError
+        The simulated backends without a scene; patterns that don't fit ``projector.flash_images``.
+    """
+    if config is None or config.projector.backend is ProjectorBackend.simulated:
+        rig = _simulated_rig(scene, calibration, clock, rng)
+        return RigDevices(rig.projector, rig.camera, simulated_rig=rig)
+    emulated = None
+    if config.projector.transport is ProjectorTransport.emulated and projector_options.get("transport") is None:
+        from rig.hardware.dlpc350.emulator import EmulatedHidTransport  # noqa: PLC0415
+
+        emulated = _emulated_dlpc350(config, patterns)
+        projector_options = {**projector_options, "transport": EmulatedHidTransport(emulated, serial="emulated")}
+        projector_options.setdefault("trigger_in", emulated.trigger_in)
+    return RigDevices(_projector(config, **projector_options), _camera(config), emulated)
+
+
+def _simulated_rig(scene, calibration, clock, rng):
+    if scene is None:
+        raise ValueError("scene: the simulated backends need the scene their projector and camera look at; got none")
+    from rig.sim.devices import SimulatedRig  # noqa: PLC0415 (the renderer: heavy, and a real rig needs none)
+
+    return SimulatedRig(scene, calibration=calibration, clock=make_clock(clock), rng=rng)
+
+
+def _emulated_dlpc350(config: RigConfig, patterns=None):
     """An emulated DLPC350 whose flash holds ``patterns`` at ``projector.flash_images``, three per image.
 
     Parameters
@@ -58,20 +116,9 @@ def emulated_dlpc350(config: RigConfig, patterns=None):
                                   for k in range(len(patterns) // 3)})
 
 
-def make_projector(config: RigConfig, *, transport=None, video_output=None, trigger_in=None, simulated_rig=None):
-    """The projector of ``config``.
-
-    Parameters
-    ----------
-    transport : HidTransport for the DLPC350 (default hidapi; an
-        :class:`~rig.hardware.dlpc350.EmulatedHidTransport` for dry runs).
-    video_output : VideoOutput (default a framebuffer at ``projector.framebuffer``).
-    trigger_in : callable pulsing the DLPC350's TRIG_IN_1 (software trigger mode).
-    simulated_rig : the :class:`rig.sim.devices.SimulatedRig` of the simulated backend.
-    """
+def _projector(config: RigConfig, *, transport=None, video_output=None, trigger_in=None):
+    """The DLPC350 or display projector of ``config`` (see :func:`open_devices` for the options)."""
     p = config.projector
-    if p.backend is ProjectorBackend.simulated:
-        return _simulated(simulated_rig).projector
     if video_output is None and p.framebuffer is not None:
         from rig.hardware.display import FramebufferOutput  # noqa: PLC0415
 
@@ -90,11 +137,9 @@ def make_projector(config: RigConfig, *, transport=None, video_output=None, trig
                             trigger_in=trigger_in, serial=p.serial, timeout_s=p.usb_timeout_s)
 
 
-def make_camera(config: RigConfig, *, simulated_rig=None):
-    """The camera of ``config`` (its vendor library is imported here, when it is needed)."""
+def _camera(config: RigConfig):
+    """The real camera of ``config`` (its vendor library is imported here, when it is needed)."""
     c, t = config.camera, config.trigger
-    if c.backend is CameraBackend.simulated:
-        return _simulated(simulated_rig).camera
     if c.backend is CameraBackend.basler:
         if c.device_class == "BaslerCamEmu":
             # pylon lists its emulator only when this is set before its transport-layer factory is first made
@@ -112,29 +157,3 @@ def make_camera(config: RigConfig, *, simulated_rig=None):
     from rig.hardware.uvc import UVCCamera  # noqa: PLC0415
 
     return UVCCamera(c.device, settle_s=t.settle_ms * 1e-3)
-
-
-def make_devices(config: RigConfig, *, simulated_rig=None, patterns=None, **projector_options) -> RigDevices:
-    """Projector and camera of ``config``; the simulated ones share ``simulated_rig``.
-
-    With ``projector.transport: emulated`` (and no ``transport`` option) the projector is the DLPC350 driver on
-    an :class:`~rig.hardware.dlpc350.EmulatedHidTransport` to an :func:`emulated_dlpc350` holding ``patterns``.
-    """
-    if config.projector.backend is ProjectorBackend.simulated:
-        simulated_rig = _simulated(simulated_rig)
-    emulated = None
-    if config.projector.transport is ProjectorTransport.emulated and projector_options.get("transport") is None:
-        from rig.hardware.dlpc350.emulator import EmulatedHidTransport  # noqa: PLC0415
-
-        emulated = emulated_dlpc350(config, patterns)
-        projector_options = {**projector_options, "transport": EmulatedHidTransport(emulated, serial="emulated")}
-        projector_options.setdefault("trigger_in", emulated.trigger_in)
-    return RigDevices(make_projector(config, simulated_rig=simulated_rig, **projector_options),
-                      make_camera(config, simulated_rig=simulated_rig), emulated)
-
-
-def _simulated(rig):
-    if rig is None:
-        raise ValueError("simulated_rig: the simulated backend needs the SimulatedRig (scene, calibration, clock) "
-                         "its projector and camera share; got none")
-    return rig

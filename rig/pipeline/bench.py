@@ -59,13 +59,13 @@ def render_recording(path, n_sets: int, subject: dict | None = None, seed: int =
     """
     from rig.capture import CaptureLoop
     from rig.devices import CameraSettings, PatternSequence
+    from rig.hardware.factory import open_devices
     from rig.patterns import PatternSpec
     from rig.pipeline.scene import subject_scene
     from rig.record import Recorder
-    from rig.sim.devices import SimulatedRig
 
     scene = subject_scene(subject)
-    rig = SimulatedRig(scene, rng=seed)
+    rig = open_devices(None, scene=scene, rng=seed).simulated_rig
     spec = PatternSpec()
     sequence = PatternSequence(exposure_us=8333, period_us=8333)
     camera = CameraSettings(exposure_us=8000.0)

@@ -2,7 +2,7 @@
 
 :func:`open_rig` reads a rig configuration (:func:`rig.config.load_rig_config`),
 loads its calibration and pattern specification, and makes its devices
-(:func:`rig.hardware.factory.make_devices`); :func:`rig_frames` runs a
+(:func:`rig.hardware.factory.open_devices`); :func:`rig_frames` runs a
 :class:`rig.capture.CaptureLoop` over them with the configuration's pattern
 sequence, camera settings and trigger wiring, and yields the camera frames to
 the same Recorder -> SetAssembler -> Decoder -> stream path as the simulated
@@ -96,22 +96,19 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     """
     from rig.calibration import load_calibration
     from rig.config import CameraBackend, load_rig_config
-    from rig.hardware.factory import make_devices
+    from rig.hardware.factory import open_devices
     from rig.patterns import fringe_patterns, load_spec
 
     config = load_rig_config(path)
     calibration = load_calibration(config.calibration)
     spec = load_spec(config.patterns)
-    scene = rig = None
+    scene = None
     if config.camera.backend is CameraBackend.simulated:
         from rig.pipeline.scene import subject_scene
-        from rig.sim.clock import RealTimeClock, SimulatedClock
-        from rig.sim.devices import SimulatedRig
 
         scene = subject_scene(dict(subject or {}))
-        rig = SimulatedRig(scene, calibration=calibration,
-                           clock=RealTimeClock() if clock == "realtime" else SimulatedClock(), rng=seed)
-    devices = make_devices(config, simulated_rig=rig, patterns=fringe_patterns(spec))
+    devices = open_devices(config, scene=scene, calibration=calibration, clock=clock, rng=seed,
+                           patterns=fringe_patterns(spec))
     sequence, camera_settings = config.pattern_sequence(), config.camera_settings()
     settings = {
         "source": "simulated" if scene is not None else "hardware",

@@ -192,13 +192,11 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         scene = None
         settings = {}
         if config.mode == "live":
+            from rig.hardware.factory import open_devices
             from rig.pipeline.scene import subject_scene
-            from rig.sim.clock import RealTimeClock, SimulatedClock
-            from rig.sim.devices import SimulatedRig
 
             scene = subject_scene(config.subject)
-            clock = RealTimeClock() if config.clock == "realtime" else SimulatedClock()
-            rig = SimulatedRig(scene, clock=clock, rng=config.seed)
+            rig = open_devices(None, scene=scene, clock=config.clock, rng=config.seed).simulated_rig
             calibration = rig.calibration
             spec = PatternSpec()
             settings = {"source": "simulated", "subject": scene.description, "seed": config.seed,

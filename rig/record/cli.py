@@ -55,33 +55,28 @@ def _simulated_scene(name: str, seed: int):
 def _record(args) -> int:
     from rig.calibration import load_calibration
     from rig.capture import CaptureLoop
+    from rig.hardware.factory import open_devices
     from rig.patterns import fringe_patterns, load_spec
     from rig.record.recording import Recorder, RecordingError
-    from rig.sim.clock import RealTimeClock
-    from rig.sim.devices import SimulatedRig
+    from rig.sim.clock import ClockKind
 
     if not args.seconds > 0:
         raise RecordingError(f"--seconds: expected a positive duration, got {args.seconds}")
-    clock = RealTimeClock() if args.realtime else None
+    clock = ClockKind.realtime if args.realtime else ClockKind.simulated
     if args.config:
         from rig.config import CameraBackend, load_rig_config
-        from rig.hardware.factory import make_devices
 
         config = load_rig_config(args.config)
         calibration = load_calibration(config.calibration)
         spec = load_spec(config.patterns)
-        rig = None
-        if config.camera.backend is CameraBackend.simulated:
-            rig = SimulatedRig(_simulated_scene(args.scene, args.seed), calibration=calibration, clock=clock,
-                               rng=args.seed)
-        devices = make_devices(config, simulated_rig=rig)
+        scene = _simulated_scene(args.scene, args.seed) if config.camera.backend is CameraBackend.simulated else None
+        devices = open_devices(config, scene=scene, calibration=calibration, clock=clock, rng=args.seed)
         sequence, camera_settings = config.pattern_sequence(), config.camera_settings()
-        projector, camera = devices.projector, devices.camera
     else:
-        rig = SimulatedRig(_simulated_scene(args.scene, args.seed), clock=clock, rng=args.seed)
-        calibration, spec = rig.calibration, load_spec(args.spec)
+        devices = open_devices(None, scene=_simulated_scene(args.scene, args.seed), clock=clock, rng=args.seed)
+        calibration, spec = devices.simulated_rig.calibration, load_spec(args.spec)
         sequence = camera_settings = None
-        projector, camera = rig.projector, rig.camera
+    rig, projector, camera = devices.simulated_rig, devices.projector, devices.camera
     loop = CaptureLoop(projector, camera, fringe_patterns(spec), sequence, camera_settings, spec, mode=args.mode)
     settings = {**loop.settings(), "command": "rig record",
                 "scene": args.scene if rig is not None else None, "seed": args.seed}

@@ -9,10 +9,11 @@ from rig.hardware.basler import BaslerCamera
 from rig.hardware.display import DisplayProjector
 from rig.hardware.dlpc350 import DLPC350Projector, Leds, PatternSource
 from rig.hardware.dlpc350.emulator import EmulatedDLPC350
-from rig.hardware.factory import make_devices
+from rig.hardware.factory import open_devices
 from rig.hardware.genicam import GenICamCamera
 from rig.hardware.testing import FakeHidTransport
 from rig.hardware.uvc import UVCCamera
+from rig.sim.clock import RealTimeClock
 from rig.sim.devices import SimulatedRig
 from rig.sim.scenes import plane_scene
 
@@ -26,7 +27,7 @@ def test_dlpc350_and_basler_from_the_configuration():
         "trigger": {"camera_line": "Line3", "activation": "FallingEdge", "delay_us": -1.072, "inverted": True},
     })
     device = EmulatedDLPC350()
-    devices = make_devices(config, transport=FakeHidTransport(device))
+    devices = open_devices(config, transport=FakeHidTransport(device))
     p, c = devices.projector, devices.camera
     assert isinstance(p, DLPC350Projector) and isinstance(p, Projector)
     assert (p.source, p.flash_images, p.bit_depth, p.leds) == (PatternSource.flash, (2, 3), 7, Leds.green)
@@ -41,7 +42,7 @@ def test_dlpc350_and_basler_from_the_configuration():
 def test_genicam_and_uvc_cameras(tmp_path):
     config = parse_rig_config({"calibration": "c.yaml", "projector": {"backend": "dlpc350"},
                                "camera": {"backend": "genicam", "gentl_producer": str(tmp_path / "p.cti")}})
-    cam = make_devices(config, transport=FakeHidTransport()).camera
+    cam = open_devices(config, transport=FakeHidTransport()).camera
     assert isinstance(cam, GenICamCamera) and cam.producer == tmp_path / "p.cti"
 
     class Out:
@@ -53,16 +54,30 @@ def test_genicam_and_uvc_cameras(tmp_path):
     config = parse_rig_config({"calibration": "c.yaml", "trigger": {"mode": "software", "settle_ms": 80},
                                "projector": {"backend": "display", "framebuffer": "/dev/fb1", "size": [800, 600]},
                                "camera": {"backend": "uvc", "device": 2}})
-    devices = make_devices(config, video_output=Out())
+    devices = open_devices(config, video_output=Out())
     assert isinstance(devices.projector, DisplayProjector) and devices.projector.size == (800, 600)
     assert isinstance(devices.camera, UVCCamera) and devices.camera.settle_s == pytest.approx(0.08)
 
 
 def test_the_simulated_backend_shares_one_rig():
-    rig = SimulatedRig(plane_scene(), rng=0)
     config = parse_rig_config({"calibration": "c.yaml"})
-    devices = make_devices(config, simulated_rig=rig)
+    scene, clock = plane_scene(), RealTimeClock()
+    devices = open_devices(config, scene=scene, clock=clock, rng=0)
+    rig = devices.simulated_rig
+    assert isinstance(rig, SimulatedRig) and devices.emulated_projector is None
     assert devices.projector is rig.projector and devices.camera is rig.camera
-    with pytest.raises(ValueError, match="simulated_rig"):
-        make_devices(config)
+    assert rig.scene is scene and rig.clock is clock
+    with pytest.raises(ValueError, match="scene"):
+        open_devices(config)
     assert config.pattern_sequence() == PatternSequence()
+
+
+def test_the_default_rig_is_the_simulated_one_as_the_simulator_builds_it():
+    scene = plane_scene()
+    devices = open_devices(None, scene=scene, rng=4)
+    direct = SimulatedRig(scene, rng=4)
+    assert devices.simulated_rig.clock.is_simulated and devices.simulated_rig.clock.now() == 0.0
+    np.testing.assert_array_equal(devices.simulated_rig.capture_set().images, direct.capture_set().images)
+    assert not open_devices(None, scene=scene, clock="realtime").simulated_rig.clock.is_simulated
+    with pytest.raises(ValueError, match="clock: expected a Clock or one of"):
+        open_devices(None, scene=scene, clock="wall")

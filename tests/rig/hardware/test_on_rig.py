@@ -78,9 +78,9 @@ def test_dlpc350_recovers_after_a_usb_reset(projector):
 @pytest.mark.slow
 def test_triggered_capture_has_no_lost_frames_and_the_projector_period(projector):
     config = _config()
-    from rig.hardware.factory import make_camera
+    from rig.hardware.factory import open_devices
 
-    camera = make_camera(config)
+    camera = open_devices(config).camera
     try:
         camera.connect()
     except Exception as exc:  # noqa: BLE001

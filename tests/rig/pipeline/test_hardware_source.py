@@ -97,11 +97,11 @@ def test_missing_emulator_folder_names_the_field(tmp_path):
 def test_emulated_projector_holds_the_patterns_in_flash(tmp_path, monkeypatch):
     from rig.hardware.dlpc350 import DLPC350Projector
     from rig.hardware.dlpc350.emulator import EmulatedDLPC350
-    from rig.hardware.factory import make_devices
+    from rig.hardware.factory import open_devices
     from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 
     monkeypatch.delenv("PYLON_CAMEMU", raising=False)
-    devices = make_devices(load_rig_config(write_rig_config(tmp_path)))
+    devices = open_devices(load_rig_config(write_rig_config(tmp_path)))
     assert isinstance(devices.projector, DLPC350Projector) and isinstance(devices.emulated_projector, EmulatedDLPC350)
     np.testing.assert_array_equal(devices.emulated_projector.flash[0], pack_dlpc350(fringe_patterns(PatternSpec())))
     camera = devices.camera
