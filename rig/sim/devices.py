@@ -33,6 +33,7 @@ import numpy as np
 
 from rig.calibration import Calibration
 from rig.devices import (
+    CameraBase,
     CameraSettings,
     ContextDevice,
     DeviceError,
@@ -286,12 +287,14 @@ class SimProjector(ContextDevice):
         return -1
 
 
-class SimCamera(ContextDevice):
+class SimCamera(CameraBase):
     """The simulated camera; implements :class:`rig.devices.Camera`.
 
     Its trigger input is wired to the projector's trigger output. An exposure
     can't start while the previous one and its readout (``readout_us``) are
-    still running: such a trigger is dropped (its index is skipped).
+    still running: such a trigger is dropped (its index is skipped). The
+    state checks (and their messages) are :class:`rig.devices.CameraBase`'s,
+    as for the hardware cameras.
     """
 
     def __init__(self, rig: "SimulatedRig", readout_us: float = 200.0, keep_truth: int = 64):
@@ -317,6 +320,10 @@ class SimCamera(ContextDevice):
         return self._connected
 
     @property
+    def is_acquiring(self) -> bool:
+        return self._running
+
+    @property
     def settings(self) -> CameraSettings | None:
         return self._settings
 
@@ -328,26 +335,11 @@ class SimCamera(ContextDevice):
             self.stop()
         self._connected = False
 
-    def _require(self, what: str) -> None:
-        if not self._connected:
-            raise DeviceError(f"camera: {what} needs a connected camera, call connect() first")
-
     def configure(self, settings: CameraSettings | None = None) -> None:
-        self._require("configure()")
-        if self._running:
-            raise DeviceError("camera: configure() while acquiring, call stop() first")
-        if settings is None:
-            settings = CameraSettings()
-        if not isinstance(settings, CameraSettings):
-            raise TypeError(f"settings: expected CameraSettings, got {type(settings).__name__}")
-        self._settings = settings
+        self._settings = self._checked_settings(settings)
 
     def start(self) -> None:
-        self._require("start()")
-        if self._settings is None:
-            raise DeviceError("camera: start() before configure()")
-        if self._running:
-            raise DeviceError("camera: start() while already acquiring")
+        self._check_start()
         self._running = True
         self._t_start = self._rig.clock.now()
         self._t_stop = math.inf
@@ -364,12 +356,7 @@ class SimCamera(ContextDevice):
 
     def trigger(self) -> None:
         """Start an exposure now (software trigger mode)."""
-        self._require("trigger()")
-        if not self._running:
-            raise DeviceError("camera: trigger() needs a started camera")
-        if self._settings.trigger_mode is not TriggerMode.software:
-            raise DeviceError(f"camera: trigger() in {self._settings.trigger_mode.value} mode, "
-                              "configure trigger_mode=software")
+        self._check_trigger()
         self._software_triggers.append(self._rig.clock.now())
 
     def truth(self, trigger_index: int) -> FrameTruth:
@@ -395,13 +382,11 @@ class SimCamera(ContextDevice):
         return t
 
     def read(self, timeout_s: float = 1.0) -> Frame:
-        """The next frame, exposing and rendering it; waits (on the rig's clock) up to ``timeout_s``."""
-        self._require("read()")
-        timeout_s = float(timeout_s)
-        if not (timeout_s >= 0 and math.isfinite(timeout_s)):
-            raise ValueError(f"timeout_s: expected a finite timeout >= 0, got {timeout_s}")
-        if not self._running and self._t_stop == math.inf:
-            raise DeviceError("camera: read() needs a started camera")
+        """The next frame, exposing and rendering it; waits (on the rig's clock) up to ``timeout_s``.
+
+        After :meth:`stop` the frames exposed before it can still be read.
+        """
+        timeout_s = self._checked_timeout(timeout_s, acquiring=self._running or self._t_stop != math.inf)
         clock = self._rig.clock
         deadline = clock.now() + timeout_s
         exposure_s = self._settings.exposure_us * 1e-6
@@ -520,7 +505,7 @@ class SimulatedRig:
         try:
             if self.projector.is_running:
                 self.projector.stop()
-            if self.camera._running:
+            if self.camera.is_acquiring:
                 self.camera.stop()
             self.projector.configure(patterns, seq)
             self.camera.configure(cam)
