@@ -30,8 +30,9 @@ window, or two frames of one pattern.
 
 from __future__ import annotations
 
+import enum
 from dataclasses import asdict, dataclass
-from typing import Literal, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -39,7 +40,12 @@ from rig.devices import Frame
 
 __all__ = ["PhaseSet", "CaptureStats", "SetAssembler", "AssemblerMode", "frames_for_sets"]
 
-AssemblerMode = Literal["set", "sliding"]
+
+class AssemblerMode(str, enum.Enum):
+    """How frames are grouped into sets (the value is the name configurations and flags use)."""
+
+    set = "set"  #: one set per pattern cycle
+    sliding = "sliding"  #: a set for every frame: the last ``window`` frames
 
 
 @dataclass(frozen=True, eq=False)
@@ -123,7 +129,8 @@ class SetAssembler:
     ----------
     n_patterns : int >= 3, patterns in the projector's cycle.
     shifts : (n_patterns,) float, rad, the phase shift of each pattern (``PatternSpec.shifts``).
-    mode : "set" (one set per cycle) or "sliding" (a set for every frame, of the last ``window``).
+    mode : AssemblerMode or its name: "set" (one set per cycle) or "sliding" (a set for every frame,
+        of the last ``window``).
     window : int, frames per set (default ``n_patterns``); "sliding" only, 3 <= window <= n_patterns.
     max_pending : int >= 1, reordering tolerance: a missing trigger index is given up once a
         frame ``max_pending`` indices later has arrived.
@@ -144,21 +151,23 @@ class SetAssembler:
     1
     """
 
-    def __init__(self, n_patterns: int, shifts: Sequence[float], mode: AssemblerMode = "set", *,
+    def __init__(self, n_patterns: int, shifts: Sequence[float], mode: AssemblerMode | str = AssemblerMode.set, *,
                  window: int | None = None, max_pending: int = 4, first_index: int | None = 0,
                  check_pattern_index: bool = True):
         n = _positive_int("n_patterns", n_patterns, 3)
         s = np.asarray(shifts, dtype=np.float64)
         if s.shape != (n,) or not np.all(np.isfinite(s)):
             raise ValueError(f"shifts: expected {n} finite phase shifts (rad), one per pattern, got {np.asarray(shifts).tolist()}")
-        if mode not in ("set", "sliding"):
-            raise ValueError(f"mode: expected 'set' or 'sliding', got {mode!r}")
+        try:
+            mode = AssemblerMode(mode)
+        except ValueError:
+            raise ValueError(f"mode: expected 'set' or 'sliding', got {mode!r}") from None
         if window is None:
             window = n
         window = _positive_int("window", window, 3)
         if window > n:
             raise ValueError(f"window: expected at most n_patterns ({n}) frames, got {window}")
-        if mode == "set" and window != n:
+        if mode is AssemblerMode.set and window != n:
             raise ValueError(f"window: 'set' mode takes whole cycles of {n} frames, got window {window}; "
                              "use mode='sliding' for shorter windows")
         self.n_patterns = n
@@ -188,16 +197,16 @@ class SetAssembler:
         self._first = first
         self._decided = first
         self._high = first - 1
-        self._next_group = first // self.n_patterns if self.mode == "set" else first + self.window - 1
+        self._next_group = first // self.n_patterns if self.mode is AssemblerMode.set else first + self.window - 1
 
     def _group_range(self, g: int) -> tuple[int, int]:
-        if self.mode == "set":
+        if self.mode is AssemblerMode.set:
             return g * self.n_patterns, (g + 1) * self.n_patterns
         return g - self.window + 1, g + 1
 
     def _groups_below(self, limit: int) -> int:
         """First group that has an index >= limit (all groups before it lie below ``limit``)."""
-        return limit // self.n_patterns if self.mode == "set" else limit
+        return limit // self.n_patterns if self.mode is AssemblerMode.set else limit
 
     @property
     def pending(self) -> int:
@@ -309,9 +318,9 @@ class SetAssembler:
         return PhaseSet(index=g, time=float(timestamps.mean()), **arrays)
 
 
-def frames_for_sets(n_sets: int | None, n_patterns: int, mode: AssemblerMode) -> int | None:
+def frames_for_sets(n_sets: int | None, n_patterns: int, mode: AssemblerMode | str) -> int | None:
     """Camera frames that give ``n_sets`` sets (None for None): ``n_sets * n_patterns`` in "set" mode,
     ``n_sets + n_patterns - 1`` in "sliding" mode, where every frame after the first cycle ends a set."""
     if n_sets is None:
         return None
-    return n_sets * n_patterns if mode == "set" else n_sets + n_patterns - 1
+    return n_sets * n_patterns if mode == AssemblerMode.set else n_sets + n_patterns - 1

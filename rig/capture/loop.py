@@ -75,7 +75,7 @@ class CaptureLoop:
     sequence : PatternSequence (default: 8333 µs exposure and period, internal timer, repeating).
     camera_settings : CameraSettings (default: 8000 µs, external trigger).
     spec : PatternSpec of the patterns (default ``PatternSpec()``); gives the phase shifts.
-    mode : "set" or "sliding" (see :class:`SetAssembler`).
+    mode : AssemblerMode or its name, "set" or "sliding" (see :class:`SetAssembler`).
     window : frames per set in "sliding" mode (default N).
     max_pending : reordering tolerance of the assembler, frames.
     read_timeout_s : default timeout of each camera read, s (device clock).
@@ -89,8 +89,8 @@ class CaptureLoop:
 
     def __init__(self, projector: Projector, camera: Camera, patterns: np.ndarray | None = None,
                  sequence: PatternSequence | None = None, camera_settings: CameraSettings | None = None,
-                 spec: PatternSpec | None = None, mode: AssemblerMode = "set", *, window: int | None = None,
-                 max_pending: int = 4, read_timeout_s: float = 1.0):
+                 spec: PatternSpec | None = None, mode: AssemblerMode | str = AssemblerMode.set, *,
+                 window: int | None = None, max_pending: int = 4, read_timeout_s: float = 1.0):
         for name, dev, proto in (("projector", projector, Projector), ("camera", camera, Camera)):
             if not isinstance(dev, proto):
                 raise TypeError(f"{name}: expected a rig.devices.{proto.__name__}, got {type(dev).__name__}")
@@ -125,11 +125,11 @@ class CaptureLoop:
         self.sequence = sequence
         self.camera_settings = camera_settings
         self.spec = spec
-        self.mode = mode
         self.read_timeout_s = float(read_timeout_s)
         self._assembler_args = dict(n_patterns=spec.n_patterns, shifts=spec.shifts, mode=mode, window=window,
                                     max_pending=max_pending, first_index=0)
         self.assembler = SetAssembler(**self._assembler_args)  # validates mode and window now
+        self.mode = self.assembler.mode
         self._opened: list = []
         self._running = False
         self._stop_requested = threading.Event()
@@ -273,7 +273,7 @@ class CaptureLoop:
             "camera": type(self.camera).__name__,
             "sequence": self.sequence.model_dump(mode="json"),
             "camera_settings": self.camera_settings.model_dump(mode="json"),
-            "mode": self.mode,
+            "mode": self.mode.value,
             "window": self.assembler.window,
             "n_patterns": self.spec.n_patterns,
         }

@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pytest
 
-from rig.capture import CaptureStats, PhaseSet, SetAssembler
+from rig.capture import AssemblerMode, CaptureStats, PhaseSet, SetAssembler
 from rig.devices import Frame
 
 SHIFTS3 = (-2 * math.pi / 3, 0.0, 2 * math.pi / 3)
@@ -233,3 +233,10 @@ def test_frames_for_sets_in_either_mode():
     # "set": each set takes its own cycle of three; "sliding": every frame after the first two ends a set
     assert frames_for_sets(4, 3, "set") == 12 and frames_for_sets(4, 3, "sliding") == 6
     assert frames_for_sets(None, 3, "set") is None
+    assert frames_for_sets(4, 3, AssemblerMode.set) == 12 and frames_for_sets(4, 3, AssemblerMode.sliding) == 6
+
+
+def test_the_mode_is_an_enum_named_by_its_string():
+    assert SetAssembler(3, SHIFTS3, "sliding").mode is AssemblerMode.sliding
+    assert SetAssembler(3, SHIFTS3).mode is AssemblerMode.set and AssemblerMode.set == "set"
+    assert SetAssembler(3, SHIFTS3, AssemblerMode.sliding).mode is AssemblerMode.sliding

@@ -114,6 +114,7 @@ def test_host_time_and_settings(scene):
     assert step.host_time > 1.7e9  # time.time(), s since 1970
     assert settings["sequence"]["period_us"] == 8333 and settings["camera_settings"]["trigger_mode"] == "external"
     assert settings["projector"] == "SimProjector" and settings["n_patterns"] == 3
+    assert type(settings["mode"]) is str and settings["mode"] == "set"  # a plain string in recordings
 
 
 def test_wrong_use_is_refused(scene):
