@@ -29,6 +29,7 @@ __all__ = [
     "CameraBackend",
     "ProjectorTransport",
     "PatternSourceName",
+    "SyncMode",
     "TriggerWiring",
     "ProjectorConfig",
     "CameraConfig",
@@ -65,6 +66,13 @@ class PatternSourceName(str, enum.Enum):
     video = "video"
 
 
+class SyncMode(str, enum.Enum):
+    """How the camera is synchronized with the projector (``trigger.mode``)."""
+
+    hardware = "hardware"  #: a cable from the projector's trigger output to the camera's trigger input
+    software = "software"  #: the host shows each pattern on a display, then takes a camera frame
+
+
 _LED_NAMES = Literal["red", "green", "blue", "yellow", "magenta", "cyan", "white"]
 
 
@@ -73,7 +81,7 @@ class TriggerWiring(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    mode: Literal["hardware", "software"] = Field("hardware", description=(
+    mode: SyncMode = Field(SyncMode.hardware, description=(
         "hardware: a cable from the projector's trigger output to the camera's trigger input; software: the "
         "projector is driven as a display and the camera synchronized in software (UVC cameras)"))
     projector_output: Literal["TRIG_OUT_1", "TRIG_OUT_2"] = Field("TRIG_OUT_1", description=(
@@ -193,13 +201,13 @@ class RigConfig(BaseModel):
         if simulated[0] != simulated[1]:
             raise ValueError(f"camera.backend: the simulated camera only sees the simulated projector (and back); "
                              f"got projector {p.backend.value} with camera {c.backend.value}")
-        if c.backend is CameraBackend.uvc and t.mode != "software":
+        if c.backend is CameraBackend.uvc and t.mode is not SyncMode.software:
             raise ValueError("trigger.mode: a UVC camera has no trigger input; expected software (projector driven "
                              "as a display), got hardware")
-        if t.mode == "software" and p.backend is not ProjectorBackend.display:
+        if t.mode is SyncMode.software and p.backend is not ProjectorBackend.display:
             raise ValueError(f"projector.backend: software-synchronized capture drives the projector as a display; "
                              f"expected display, got {p.backend.value}")
-        if p.backend is ProjectorBackend.display and t.mode != "software":
+        if p.backend is ProjectorBackend.display and t.mode is not SyncMode.software:
             raise ValueError("trigger.mode: a projector driven as a display has no trigger output; expected software, "
                              "got hardware")
         emulated = p.transport is ProjectorTransport.emulated
@@ -210,7 +218,7 @@ class RigConfig(BaseModel):
         if c.backend is CameraBackend.genicam and c.gentl_producer is None:
             raise ValueError("camera.gentl_producer: the genicam backend needs the camera maker's GenTL producer "
                              "(.cti file); got none")
-        if t.mode == "hardware" and t.projector_output == "TRIG_OUT_1" and c.exposure_us > p.exposure_us:
+        if t.mode is SyncMode.hardware and t.projector_output == "TRIG_OUT_1" and c.exposure_us > p.exposure_us:
             raise ValueError(f"camera.exposure_us: expected at most projector.exposure_us ({p.exposure_us} µs), the "
                              f"camera would see the next pattern; got {c.exposure_us}")
         return self
@@ -220,7 +228,7 @@ class RigConfig(BaseModel):
     @property
     def software_triggered(self) -> bool:
         """Both devices triggered by the host: software sync, or the emulated projector (no timer, no cable)."""
-        return self.trigger.mode == "software" or self.projector.transport is ProjectorTransport.emulated
+        return self.trigger.mode is SyncMode.software or self.projector.transport is ProjectorTransport.emulated
 
     def pattern_sequence(self, repeat: bool = True) -> PatternSequence:
         """The projector's sequence timing (its own timer; host-triggered in :attr:`software_triggered` rigs)."""

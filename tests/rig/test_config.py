@@ -10,6 +10,7 @@ from rig.config import (
     ProjectorBackend,
     RigConfig,
     RigConfigError,
+    SyncMode,
     load_rig_config,
     parse_rig_config,
 )
@@ -79,6 +80,7 @@ def test_a_uvc_rig_is_a_display_with_software_sync():
                                "camera": {"backend": "uvc", "device": 2}, "trigger": {"mode": "software"}})
     assert config.pattern_sequence().trigger_mode is TriggerMode.software
     assert config.camera_settings().trigger_mode is TriggerMode.software
+    assert config.trigger.mode is SyncMode.software and config.model_dump(mode="json")["trigger"]["mode"] == "software"
 
 
 def test_file_errors_name_the_file(tmp_path):
