@@ -122,10 +122,10 @@ def _first_set(out: Path, subject: dict, seed: int) -> ScanAccuracy:
     truth; then tracked (initialized on it and tracked once more), so that the decoder's and the
     tracker's kernels are compiled and cached (once per install, about a minute on two cores) before
     the live session, whose latency they would otherwise be."""
-    from rig.pipeline.scene import subject_scene
+    from rig.sim.sequence import subject_scene
     from rig.sim.devices import SimulatedRig
     from tracker.registration.hierarchy import Tracker
-    from tracker.synthetic import landmarks_on_scan
+    from rig.sim.subject import landmarks_on_scan
     from tracker.worker import tracking_texture
 
     spec = PatternSpec()
@@ -159,7 +159,7 @@ def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
     images, calibration, scan and depth map.
     """
     from rig.pipeline import Pipeline
-    from rig.pipeline.scene import subject_scene
+    from rig.sim.sequence import subject_scene
     from tracker.evaluate import marker_errors, write_figures
 
     if not (seconds > 0 and np.isfinite(seconds)):

@@ -1,7 +1,7 @@
 """``tracker bench``: speed and accuracy of the hierarchy, its ablations and peers, side by side.
 
 All methods run in the same process on the same synthetic sequences (direct
-sampled scans of :mod:`tracker.synthetic`: 0.5 mm lateral sampling, 0.2 mm
+sampled scans of :mod:`rig.sim.subject`: 0.5 mm lateral sampling, 0.2 mm
 depth noise, rigid head motion, expressions the model can't express
 exactly; or, with ``scans="fringe"``, scans of the full simulated rig:
 fringe images rendered and decoded). Scans are made before timing starts. The per-frame time of the
@@ -25,7 +25,7 @@ import numpy as np
 from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import Tracker, TrackerConfig
 from tracker.registration.rigid import umeyama
-from tracker.synthetic import landmarks_on_scan, make_sequence
+from rig.sim.subject import landmarks_on_scan, make_sequence
 
 __all__ = ["run_bench"]
 

@@ -163,7 +163,7 @@ def cmd_evaluate(args) -> int:
 
 
 def cmd_synth(args) -> int:
-    from tracker.synthetic import make_sequence
+    from rig.sim.subject import make_sequence
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

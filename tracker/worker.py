@@ -47,7 +47,7 @@ def tracking_texture(xyz: np.ndarray, texture: np.ndarray) -> np.ndarray:
 
     Returns
     -------
-    (H, W) float32 (the same as :meth:`tracker.synthetic.SyntheticSequence.fringe_scan` gives)
+    (H, W) float32 (the same as :meth:`rig.sim.subject.SyntheticSequence.fringe_scan` gives)
     """
     xyz = np.asarray(xyz)
     tex = np.asarray(texture, dtype=np.float32)

@@ -4,9 +4,9 @@
 - :mod:`rig.calibrate.capture`: the fringe sets per pose, projector coordinates of the corners
 - :mod:`rig.calibrate.refine`: corner refinement in a fronto-parallel view of the board
 - :mod:`rig.calibrate.solve`: camera, projector and stereo calibration, the file and the report
-- :mod:`rig.calibrate.cli`: the ``rig calibrate`` command (:func:`add_parser`)
 
-Simulated captures of the target come from :mod:`rig.sim.target`.
+The ``rig calibrate`` command is :mod:`rig.cli.calibrate`; simulated captures of the target
+come from :mod:`rig.sim.target`.
 """
 
 from rig.calibrate.capture import (CalibrationPatterns, CaptureError, PoseCapture, PoseMeasurement, PoseStatus,

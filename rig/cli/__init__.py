@@ -1,4 +1,4 @@
-"""The ``rig`` command.
+"""The ``rig`` command: the dispatcher, and one module per subcommand beside it.
 
 ``rig patterns``  write the projector images of one phase-shift set
 ``rig decode``    decode one set of camera images into a scan
@@ -13,6 +13,11 @@
 ``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 ``rig bench pipeline``  live pipeline: 3D frame rate, latency, drops, stream and recording rates
+
+The arguments and the handler of each larger subcommand live beside this module:
+:mod:`rig.cli.calibrate`, :mod:`rig.cli.calibrate_phase`, :mod:`rig.cli.record` (record, import,
+recording), :mod:`rig.cli.replay` and :mod:`rig.cli.serve`. A user error is a
+:class:`rig.cli.errors.CommandError`: one line on stderr, exit status 2.
 """
 
 from __future__ import annotations
@@ -21,11 +26,16 @@ import argparse
 import sys
 from pathlib import Path
 
-__all__ = ["main"]
+from rig.cli.calibrate import add_parser as add_calibrate_parser
+from rig.cli.calibrate_phase import add_parser as add_calibrate_phase_parser
+from rig.cli.errors import CommandError
+from rig.cli.record import add_parser as add_recording_parsers
+from rig.cli.replay import add_parser as add_replay_parser
+from rig.cli.serve import add_parser as add_serve_parser
+from rig.hardware.usb import add_devices_arguments, devices_command
+from rig.pipeline.bench import add_parser as add_pipeline_bench_parser
 
-
-class CommandError(Exception):
-    """A user error: printed as one line, exit status 2."""
+__all__ = ["main", "build_parser", "CommandError"]
 
 
 def cmd_patterns(args) -> int:
@@ -110,25 +120,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the subject and the simulated camera noise")
     p.set_defaults(func=cmd_demo)
 
-    from rig.hardware.usb import add_devices_arguments, devices_command
-
     p = sub.add_parser("devices", help="list the rig's USB devices and their permissions; reset a stuck projector")
     add_devices_arguments(p)
     p.set_defaults(func=devices_command)
-
-    from rig.calibrate.cli import add_parser as add_calibrate_parser
-    from rig.calibrate.phase_cli import add_parser as add_calibrate_phase_parser
-    from rig.pipeline.cli import add_parser as add_replay_parser
-    from rig.record.cli import add_parser as add_recording_parsers
-    from rig.service.cli import add_parser as add_serve_parser
 
     add_calibrate_parser(sub)
     add_calibrate_phase_parser(sub)
     add_recording_parsers(sub)
     add_replay_parser(sub)
     add_serve_parser(sub)
-
-    from rig.pipeline.bench import add_parser as add_pipeline_bench_parser
 
     p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
     benches = p.add_subparsers(dest="what", required=True)
@@ -151,7 +151,3 @@ def main(argv: list[str] | None = None) -> int:
     except (CommandError, CalibrationError, PatternSpecError, DecodeError, ScanFileError) as exc:
         print(f"rig {args.command}: {exc}", file=sys.stderr)
         return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

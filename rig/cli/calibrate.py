@@ -9,7 +9,6 @@ Three uses::
 The calibration file (shared/DESIGN.md keys plus the report keys) goes to
 ``--out``, the JSON report to ``--report`` (default: ``--out`` with ``.json``).
 A per-pose table is printed; leave out a bad pose with ``--exclude NAME``.
-The lead wires :func:`add_parser` into ``rig``'s sub-commands.
 """
 
 from __future__ import annotations

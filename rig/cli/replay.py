@@ -17,6 +17,8 @@ import argparse
 import time
 from pathlib import Path
 
+from rig.cli.errors import CommandError
+
 __all__ = ["add_parser", "cmd_replay"]
 
 
@@ -39,7 +41,6 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def cmd_replay(args) -> int:
     """Run the replay to its end, printing progress and the figures; 2 with a one-line message on bad input."""
-    from rig.cli import CommandError
     from rig.pipeline import Pipeline, PipelineError
     from rig.service.pipeline_controller import load_landmarks_file
 

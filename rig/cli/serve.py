@@ -1,10 +1,5 @@
 """``rig serve``: the REST service and the dashboard, under uvicorn.
 
-Wire it into the ``rig`` command with :func:`add_parser`::
-
-    from rig.service.cli import add_parser as add_serve_parser
-    add_serve_parser(sub)        # sub: the rig parser's subparsers
-
 It binds 127.0.0.1:8000 by default; any other address demands a token
 (``--token`` or the environment variable ``FACETRACK_TOKEN``), which every
 request must then carry. The dashboard is at ``http://HOST:PORT/`` (with
@@ -78,15 +73,3 @@ def cmd_serve(args) -> int:
     finally:
         sock.close()
     return 0
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m rig.service.cli serve ...`` (the same as ``rig serve``)."""
-    parser = argparse.ArgumentParser(prog="rig")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
-
-
-if __name__ == "__main__":
-    sys.exit(main())

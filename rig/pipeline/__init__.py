@@ -4,13 +4,13 @@
 - :mod:`rig.pipeline.source`: the decoder process;
 - :mod:`rig.pipeline.hardware`: its hardware source (the devices of a rig configuration through the capture loop);
 - :mod:`rig.pipeline.results`: the results file (tracked meshes, HDF5);
-- :mod:`rig.pipeline.scene`: the simulated moving subject (a synthetic smile played in time);
 - :mod:`rig.pipeline.bench`: ``rig bench pipeline``.
+
+The ``rig replay`` command is :mod:`rig.cli.replay`.
 """
 
 from rig.pipeline.pipeline import Event, Pipeline, PipelineError, Subscription
 from rig.pipeline.results import ResultsError, ResultsWriter, TrackedResults, load_results
-from rig.pipeline.scene import SequenceScene, subject_scene
 
 __all__ = ["Pipeline", "PipelineError", "Event", "Subscription", "ResultsWriter", "ResultsError", "TrackedResults",
-           "load_results", "SequenceScene", "subject_scene"]
+           "load_results"]

@@ -60,7 +60,7 @@ def render_recording(path, n_sets: int, subject: dict | None = None, seed: int =
     from rig.capture import CaptureLoop
     from rig.devices import CameraSettings, PatternSequence
     from rig.patterns import PatternSpec
-    from rig.pipeline.scene import subject_scene
+    from rig.sim.sequence import subject_scene
     from rig.record import Recorder
     from rig.sim.devices import SimulatedRig
 

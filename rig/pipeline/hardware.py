@@ -85,7 +85,7 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     Parameters
     ----------
     path : the rig configuration (YAML/JSON)
-    subject : dict, the simulated subject (:func:`rig.pipeline.scene.subject_scene`), simulated backends only
+    subject : dict, the simulated subject (:func:`rig.sim.sequence.subject_scene`), simulated backends only
     clock : "simulated" or "realtime", simulated backends only
     seed : int, simulated sensor noise
 
@@ -104,7 +104,7 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     spec = load_spec(config.patterns)
     scene = rig = None
     if config.camera.backend is CameraBackend.simulated:
-        from rig.pipeline.scene import subject_scene
+        from rig.sim.sequence import subject_scene
         from rig.sim.clock import RealTimeClock, SimulatedClock
         from rig.sim.devices import SimulatedRig
 

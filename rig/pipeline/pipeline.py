@@ -114,7 +114,7 @@ class Pipeline:
         ``camera.device_class: BaslerCamEmu`` for dry runs). Tracking needs ``landmarks`` unless its backends are
         the simulated ones; without landmarks record with ``track=False``.
     n_sets : int, live: 3D frames to capture (None: until :meth:`stop`)
-    subject : dict, live: the simulated subject (:func:`rig.pipeline.scene.subject_scene`; default a smile)
+    subject : dict, live: the simulated subject (:func:`rig.sim.sequence.subject_scene`; default a smile)
     clock : "simulated" (as fast as rendering goes) or "realtime" (the projector's period)
     recording_path : path or None, live: record the raw frames here (HDF5, rig.record layout)
     results_path : path or None, write the tracked meshes here (:mod:`rig.pipeline.results`)

@@ -48,7 +48,7 @@ class SourceConfig:
     events : str, the service's event endpoint
     preview : str, the service's preview endpoint
     mode : "live" (the simulated rig), "hardware" (the devices of ``rig_config``) or "replay" (a recording)
-    subject : dict, live: the simulated subject (:func:`rig.pipeline.scene.subject_scene`)
+    subject : dict, live: the simulated subject (:func:`rig.sim.sequence.subject_scene`)
     n_sets : int, live: 3D frames to capture (None: until stopped)
     clock : "simulated" (as fast as rendering goes) or "realtime" (paced at the projector's period)
     seed : int, the simulated sensor's noise
@@ -192,7 +192,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         scene = None
         settings = {}
         if config.mode == "live":
-            from rig.pipeline.scene import subject_scene
+            from rig.sim.sequence import subject_scene
             from rig.sim.clock import RealTimeClock, SimulatedClock
             from rig.sim.devices import SimulatedRig
 
@@ -224,7 +224,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             recording = Recording.open(config.replay_path)
             calibration, spec, settings = recording.calibration, recording.spec, dict(recording.settings)
             if config.landmarks == "scene" and settings.get("subject"):
-                from rig.pipeline.scene import subject_scene
+                from rig.sim.sequence import subject_scene
 
                 scene = subject_scene(settings["subject"])
             recorder = None
@@ -292,7 +292,7 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
             if not state["initialized"]:
                 lm = landmarks
                 if lm is None and scan.status.ok:
-                    from tracker.synthetic import landmarks_on_scan
+                    from rig.sim.subject import landmarks_on_scan
 
                     lm = landmarks_on_scan(scene.landmarks_at(set_time), scan.xyz)
                 if not scan.status.ok or not lm or len(lm) < 6:

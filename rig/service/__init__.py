@@ -6,6 +6,6 @@
 * :mod:`rig.service.store`: sessions on disk, indexed in SQLite
 * :mod:`rig.service.results`: the results file and the downloads made from it
 * :mod:`rig.service.live`: live events to the browsers (Server-Sent Events)
-* :mod:`rig.service.server`, :mod:`rig.service.cli`: uvicorn and the ``rig serve`` command
+* :mod:`rig.service.server`: uvicorn (the ``rig serve`` command is :mod:`rig.cli.serve`)
 * ``static/``: the dashboard (hand-written HTML, CSS and JavaScript; no external code)
 """

@@ -1,7 +1,7 @@
 """The FastAPI service: sessions, runs, status, results, live events and the dashboard.
 
 ``create_app(data_dir, token=None, controller=None)`` builds the app; the
-``rig serve`` command (:mod:`rig.service.cli`) runs it under uvicorn. The
+``rig serve`` command (:mod:`rig.cli.serve`) runs it under uvicorn. The
 endpoints (all documented in ``/openapi.json``, browsable at ``/docs``):
 
 =======  ==========================================  ====================================

@@ -90,7 +90,7 @@ def add_subject_markers(results_path: str | Path, subject: dict) -> int:
     """
     import h5py
 
-    from rig.pipeline.scene import subject_scene
+    from rig.sim.sequence import subject_scene
     from tracker.evaluate import attach_markers, marker_positions
 
     with h5py.File(results_path, "a") as f:
@@ -302,7 +302,7 @@ class PipelineController:
     ----------
     clock : "realtime" (the projector's period: 120 camera frames/s, as the real rig) or
         "simulated" (as fast as rendering goes)
-    subject : dict, the simulated subject (:func:`rig.pipeline.scene.subject_scene`; default a smile)
+    subject : dict, the simulated subject (:func:`rig.sim.sequence.subject_scene`; default a smile)
     seed : int, simulated sensor noise
     n_sets : int or None, live runs end after this many 3D frames (None: on stop or ``duration_s``)
     options : further keyword arguments of ``Pipeline`` (heartbeat_timeout_s, max_restarts, window, ...)

@@ -1,7 +1,7 @@
 """A simulated subject for the live rig: a synthetic expression sequence played in time.
 
 :class:`SequenceScene` is a :class:`rig.sim.scenes.Scene` whose ``mesh_at(t)``
-follows a :class:`tracker.synthetic.SyntheticSequence` (a smile, by default)
+follows a :class:`rig.sim.subject.SyntheticSequence` (a smile, by default)
 at ``frame_rate`` sequence frames per second: at time ``t`` the subject is
 between frames ``floor(f)`` and ``floor(f) + 1`` of the sequence, ``f = (t - start_time) * frame_rate``,
 its vertices linearly interpolated (so within a phase-shift set the face
@@ -24,6 +24,7 @@ from typing import Mapping
 import numpy as np
 
 from rig.sim.scenes import Mesh
+from rig.sim.subject import make_sequence
 
 __all__ = ["SequenceScene", "subject_scene", "SUBJECT_DEFAULTS"]
 
@@ -37,7 +38,7 @@ class SequenceScene:
 
     Parameters
     ----------
-    sequence : tracker.synthetic.SyntheticSequence
+    sequence : rig.sim.subject.SyntheticSequence
     frame_rate : float, sequence frames per second (40: one frame per 3D frame of a 120 Hz, 3-step rig)
     start_time : float, s, rig-clock time of the sequence's frame 0
     description : optional mapping kept as :attr:`description` (what :func:`subject_scene` was given)
@@ -115,7 +116,7 @@ def subject_scene(description: Mapping | None = None) -> SequenceScene:
     Parameters
     ----------
     description : mapping with any of :data:`SUBJECT_DEFAULTS`: ``kind`` (an expression of
-        :data:`tracker.synthetic.EXPRESSION_KINDS`), ``n_frames``, ``seed`` (the subject and its
+        :data:`rig.sim.subject.EXPRESSION_KINDS`), ``n_frames``, ``seed`` (the subject and its
         head path), ``frame_rate`` (frames/s), ``period_frames`` (of the expression),
         ``start_time`` (s), ``head_motion``, ``resolution_mm``.
 
@@ -123,8 +124,6 @@ def subject_scene(description: Mapping | None = None) -> SequenceScene:
     -------
     SequenceScene (its ``description`` holds the completed description)
     """
-    from tracker.synthetic import make_sequence
-
     d = dict(SUBJECT_DEFAULTS)
     given = dict(description or {})
     unknown = set(given) - set(d)

@@ -1,4 +1,4 @@
-"""Synthetic subjects and scans with ground truth, for tests and benchmarks.
+"""The simulated subject: synthetic faces performing expressions, and their scans, with ground truth.
 
 Subjects are the parametric faces of :mod:`rig.sim.face` (other shapes than the
 tracker's generic face: identity variation), performing expression sequences
@@ -29,7 +29,9 @@ from functools import cached_property
 import numba
 import numpy as np
 
+from rig.patterns import PatternSpec
 from rig.sim.face import FaceIdentity, FaceMesh, SurfacePoints, expression_displacement, face_mesh
+from rig.sim.scenes import Mesh, MeshScene
 
 __all__ = [
     "SyntheticScan",
@@ -334,19 +336,10 @@ class SyntheticSequence:
             frame); ``texture`` (H, W) float32, the decoded texture scaled to
             [0, 1] (NaN where invalid); ``triangle`` all -1 (the decoder doesn't
             know it); ``message`` the decoder's warnings.
-
-        Raises
-        ------
-        RuntimeError
-            When the simulated rig or the decoder isn't available.
         """
-        try:
-            from rig.decode import Decoder
-            from rig.patterns import PatternSpec
-            from rig.sim.devices import SimulatedRig
-            from rig.sim.scenes import Mesh, MeshScene
-        except ImportError as exc:
-            raise RuntimeError(f"fringe_scan: the simulated rig (rig.sim, rig.decode) is not available: {exc}") from exc
+        from rig.decode import Decoder  # the decoder and the renderer: heavy, and direct scans don't need them
+        from rig.sim.devices import SimulatedRig
+
         spec = PatternSpec() if spec is None else spec
         mesh = Mesh(vertices=self.vertices(t), faces=self.face.faces, albedo=self.skin_albedo)
         rig = SimulatedRig(MeshScene(mesh), calibration=calibration, rng=(self.seed, t, 7))

@@ -11,7 +11,7 @@ import pytest
 import zmq
 
 from rig.stream import EventReceiver, decode, encode
-from tracker.synthetic import make_sequence
+from rig.sim.subject import make_sequence
 from tracker.worker import tracking_texture
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from rig.calibrate.capture import CalibrationPatterns, CaptureError, calibration_pattern_images, save_captures
-from rig.calibrate.cli import add_parser
+from rig.cli.calibrate import add_parser
 from rig.calibration import load_calibration
 
 

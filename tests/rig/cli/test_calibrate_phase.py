@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from rig.calibrate.phase_cli import add_parser
+from rig.cli.calibrate_phase import add_parser
 from rig.calibration import load_calibration, save_calibration
 from rig.decode import DecodeError, Decoder, analyze_fringes
 from rig.demo import scan_accuracy

@@ -10,7 +10,7 @@ import pytest
 
 from rig.record import Recording
 from rig.record.bench import record_benchmark
-from rig.record.cli import add_parser
+from rig.cli.record import add_parser
 
 
 def run(argv) -> int:

@@ -84,8 +84,8 @@ def first_frame_landmarks(recording: dict) -> dict:
     """The subject's true landmarks at the first set's time, those on its scan (a landmark detector's answer)."""
     from rig.decode import Decoder
     from rig.patterns import PatternSpec
-    from rig.pipeline.scene import subject_scene
-    from tracker.synthetic import landmarks_on_scan
+    from rig.sim.sequence import subject_scene
+    from rig.sim.subject import landmarks_on_scan
 
     scan = Decoder(simulated_calibration(), PatternSpec()).decode(recording["frames"][:3])
     assert scan.status.ok
@@ -198,7 +198,7 @@ def test_a_timed_recording_on_the_emulated_rig_stops_the_devices_after_its_durat
                                            r"got '99'"),
 ])
 def test_rig_serve_names_the_bad_option(tmp_path, capsys, args, message):
-    from rig.service.cli import main
+    from rig.cli import main
 
     save_calibration(simulated_calibration(), tmp_path / "cal.yaml")
     (tmp_path / "bad.yaml").write_text("projector: {backend: dlpc350, transport: emulated}\n"

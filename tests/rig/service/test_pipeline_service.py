@@ -34,7 +34,7 @@ def _listen(url: str, kinds: dict, stop: threading.Event) -> None:
 
 
 def test_live_tracking_recording_downloads_and_replay(tmp_path):
-    from rig.pipeline.scene import subject_scene
+    from rig.sim.sequence import subject_scene
     from tracker.evaluate import marker_errors
 
     controller = PipelineController(clock="simulated", n_sets=N_SETS)

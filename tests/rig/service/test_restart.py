@@ -159,7 +159,7 @@ def test_unusable_data_folder_is_a_clear_error(tmp_path):
 
 
 def test_the_serve_command_reports_an_unusable_data_folder(tmp_path, capsys):
-    from rig.service.cli import main
+    from rig.cli import main
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -184,7 +184,7 @@ def test_a_data_folder_that_stops_taking_writes_gives_507(tmp_path):
 
 
 def test_rig_serve_command_runs_the_service(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "rig.service.cli", "serve", "--port", "0", "--data-dir",
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "serve", "--port", "0", "--data-dir",
                              str(tmp_path / "d"), "--log-level", "warning"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

@@ -63,7 +63,7 @@ def test_bind_rule():
 
 
 def test_serve_refuses_a_public_address_without_a_token(tmp_path, capsys, monkeypatch):
-    from rig.service.cli import main
+    from rig.cli import main
 
     monkeypatch.delenv("FACETRACK_TOKEN", raising=False)
     assert main(["serve", "--host", "0.0.0.0", "--port", "0", "--data-dir", str(tmp_path / "d")]) == 2

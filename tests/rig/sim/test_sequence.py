@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from rig.pipeline.scene import SequenceScene, subject_scene
-from tracker.synthetic import make_sequence
+from rig.sim.sequence import SequenceScene, subject_scene
+from rig.sim.subject import make_sequence
 
 
 @pytest.fixture(scope="module")

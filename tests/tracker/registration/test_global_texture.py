@@ -5,7 +5,7 @@ import pytest
 
 from tracker.registration import Tracker, fit_global, prepare_scan
 from tracker.registration.texture import TextureTerm, texture_pyramid
-from tracker.synthetic import make_sequence
+from rig.sim.subject import make_sequence
 
 
 @pytest.fixture(scope="module")

@@ -5,7 +5,7 @@ import pytest
 
 from tracker.model import generic_face
 from tracker.registration import prepare_scan, rigid_icp, rotation_from_vector, umeyama
-from tracker.synthetic import sample_scan
+from rig.sim.subject import sample_scan
 
 
 def _placed_face():

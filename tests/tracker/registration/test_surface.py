@@ -6,7 +6,7 @@ import pytest
 from tracker.model import generic_face
 from tracker.registration import ScanError, closest_points, prepare_scan
 from tracker.registration.surface import projective_nearest
-from tracker.synthetic import sample_scan
+from rig.sim.subject import sample_scan
 
 
 @pytest.fixture(scope="module")
