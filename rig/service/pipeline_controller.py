@@ -46,6 +46,7 @@ from pathlib import Path
 import numpy as np
 
 from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RunStatus
+from rig.service.errors import ServiceError
 
 __all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers", "load_landmarks_file"]
 
@@ -363,8 +364,6 @@ def default_controller(rig_config: Path | None = None, clock: str = "realtime",
     clock : "realtime" or "simulated", the simulated rig's pace (see :class:`PipelineController`)
     landmarks : path of the first frame's landmarks JSON, for tracking from the rig
     """
-    from rig.service.app import ServiceError
-
     try:
         from rig.pipeline import Pipeline  # noqa: F401 (the check that it imports)
     except ImportError as exc:

@@ -14,6 +14,8 @@ import socket
 
 import uvicorn
 
+from rig.service.errors import ServiceError
+
 __all__ = ["is_loopback", "check_bind", "ServiceServer", "make_server"]
 
 
@@ -29,8 +31,6 @@ def is_loopback(host: str) -> bool:
 
 def check_bind(host: str, token: str | None) -> None:
     """Raise ServiceError unless binding to ``host`` with ``token`` is allowed."""
-    from rig.service.app import ServiceError
-
     if not host:
         raise ServiceError("host: expected an address to bind to, got an empty string")
     if not is_loopback(host) and not token:
@@ -63,8 +63,6 @@ def make_server(app, host: str = "127.0.0.1", port: int = 8000, log_level: str =
         sock.bind((host.strip("[]"), port))
     except OSError as exc:
         sock.close()
-        from rig.service.app import ServiceError
-
         raise ServiceError(f"--host {host} --port {port}: can't bind: {exc.strerror or exc}") from exc
     sock.listen(128)
     sock.set_inheritable(True)

@@ -282,24 +282,29 @@ class SessionStore:
                     self._db.execute("DELETE FROM sessions WHERE name = ?", (gone,))
                 for name, record in on_disk.items():
                     if SessionState(record["state"]) in ACTIVE_STATES:
-                        folder = self.sessions_dir / name
-                        last = max(p.stat().st_mtime for p in folder.iterdir() if p.is_file())
-                        was = record["state"]
-                        record["state"] = SessionState.interrupted.value
-                        record["error"] = (f"interrupted: the service stopped while this session was {was}; "
-                                           "its files hold what was written before that")
-                        for run in record["runs"]:
-                            if run.get("outcome") is None:
-                                run["outcome"] = "interrupted"
-                                run["ended"] = last
-                                run["error"] = "interrupted: the service stopped during the run"
-                        self._write_record(record)
-                        self.interrupted_at_open.append(name)
+                        self._mark_interrupted(record)
                     self._index(record)
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
+
+    def _mark_interrupted(self, record: dict) -> None:
+        """A session the service stopped during (its record says it was running): interrupted, on disk too."""
+        name = record["name"]
+        folder = self.sessions_dir / name
+        last = max(p.stat().st_mtime for p in folder.iterdir() if p.is_file())
+        was = record["state"]
+        record["state"] = SessionState.interrupted.value
+        record["error"] = (f"interrupted: the service stopped while this session was {was}; "
+                           "its files hold what was written before that")
+        for run in record["runs"]:
+            if run.get("outcome") is None:
+                run["outcome"] = "interrupted"
+                run["ended"] = last
+                run["error"] = "interrupted: the service stopped during the run"
+        self._write_record(record)
+        self.interrupted_at_open.append(name)
 
     def _row_to_session(self, row) -> Session:
         name, description, created, state, error, runs = row

@@ -15,7 +15,8 @@ import h5py
 import httpx
 import pytest
 
-from rig.service.app import ServiceError, create_app
+from rig.service.app import create_app
+from rig.service.errors import ServiceError
 from tests.rig.service.conftest import LiveServer, wait_for
 from tests.rig.service.fakes import FakeController, surface
 

@@ -5,7 +5,8 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from rig.service.app import ServiceError, create_app
+from rig.service.app import create_app
+from rig.service.errors import ServiceError
 from rig.service.server import check_bind, is_loopback
 from tests.rig.service.conftest import LiveServer, wait_for
 from tests.rig.service.fakes import FakeController

@@ -1,0 +1,8 @@
+"""The service's routers, one per resource: sessions, their control (runs and status), their files, live events."""
+
+from rig.service.routers.control import router as control
+from rig.service.routers.events import router as events
+from rig.service.routers.files import router as files
+from rig.service.routers.sessions import router as sessions
+
+__all__ = ["sessions", "control", "files", "events"]

@@ -1,0 +1,151 @@
+"""``/api/sessions/{name}/...``: start and stop a session's runs (record, track, replay), and its status.
+
+One run at a time: the rig has one camera, and a replay takes the machine's cores.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, Body, HTTPException
+
+from rig.service.controller import ControllerError, Job, JobKind
+from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
+from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_507, http_error
+from rig.service.live import SessionSink
+from rig.service.models import (RecordRequest, ReplayRequest, RunKind, RunRecord, Session, SessionState, Status,
+                                TrackRequest)
+from rig.service.state import ActiveRun, ServiceState
+from rig.service.store import RECORDING_NAME, RESULTS_NAME, StoreError
+
+__all__ = ["router"]
+
+router = APIRouter(prefix="/api/sessions/{name}", tags=["control"], responses={**ERR_401, **ERR_404, **ERR_409})
+
+_ACTIVE_STATE = {RunKind.record: SessionState.recording, RunKind.track: SessionState.tracking,
+                 RunKind.replay: SessionState.replaying}
+
+
+def _replay_source(state: ServiceState, session: Session, source: str | None):
+    """The recording a replay into ``session`` plays: its own, or session ``source``'s (409 when it has none)."""
+    source_name = source or session.name
+    src = session if source_name == session.name else session_or_404(state, source_name)
+    if src.recording is None:
+        raise HTTPException(409, f"session {source_name!r}: has no recording to replay")
+    if src.recording.n_frames == 0:
+        raise HTTPException(409, f"session {source_name!r}: its recording holds no frame")
+    return state.store.session_dir(source_name) / RECORDING_NAME
+
+
+def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, duration_s: float | None,
+         realtime: bool, mode: str, source: str | None, overwrite: bool) -> Job:
+    """The controller's job for a new run of ``session``; 409 when the session's files are in the way."""
+    name = session.name
+    folder = state.store.session_dir(name)
+    recording_path = folder / RECORDING_NAME if record else None
+    results_path = folder / RESULTS_NAME if kind in (RunKind.track, RunKind.replay) else None
+    source_path = _replay_source(state, session, source) if kind is RunKind.replay else None
+    if recording_path is not None and session.recording is not None:
+        raise HTTPException(409, f"session {name!r}: has a recording already ({session.recording.n_frames} "
+                            "frames); create a new session to record again")
+    if results_path is not None and session.results is not None and not overwrite:
+        hint = "; replay with overwrite=true to replace them" if kind is RunKind.replay else \
+            "; create a new session, or replay its recording with overwrite=true"
+        raise HTTPException(409, f"session {name!r}: has tracked results already{hint}")
+    if results_path is not None and overwrite:
+        with contextlib.suppress(FileNotFoundError):
+            results_path.unlink()
+    return Job(session=name, kind=JobKind(kind.value), session_dir=folder, recording_path=recording_path,
+               results_path=results_path, source_recording=source_path, duration_s=duration_s,
+               realtime=realtime, mode=mode)
+
+
+def _start(state: ServiceState, name: str, kind: RunKind, *, record: bool, duration_s: float | None = None,
+           realtime: bool = False, mode: str = "set", source: str | None = None, overwrite: bool = False) -> Session:
+    with state.run_lock:
+        session = session_or_404(state, name)
+        if state.active:
+            other = next(iter(state.active.values()))
+            which = "this session" if other.session == name else f"session {other.session!r}"
+            raise HTTPException(409, f"the rig is busy: {which} is running a {other.kind.value} run; stop it first")
+        job = _job(state, session, kind, record=record, duration_s=duration_s, realtime=realtime, mode=mode,
+                   source=source, overwrite=overwrite)
+        state.hub.forget(name)
+        sink = SessionSink(state.hub, name)
+        try:
+            run = state.controller.start(job, sink)
+        except ControllerError as exc:
+            raise HTTPException(409, f"session {name!r}: can't start the {kind.value} run: {exc}") from exc
+        state.active[name] = ActiveRun(name, kind, run, sink, time.time())
+        try:
+            session = state.store.update(name, state=_ACTIVE_STATE[kind], error=None,
+                                         new_run=RunRecord(kind=kind, started=time.time(),
+                                                           source=source if kind is RunKind.replay else None))
+        except StoreError as exc:
+            run.stop()
+            run.wait(10.0)
+            state.active.pop(name, None)
+            raise http_error(exc) from exc
+        state.hub.publish(name, "session", session.model_dump(mode="json"))
+        return session
+
+
+def _stop(state: ServiceState, session: Session, kind: RunKind | None, wait_s: float = 30.0) -> Session:
+    name = session.name
+    active = state.active.get(name)
+    if active is None or (kind is not None and active.kind is not kind):
+        what = "anything" if kind is None else {RunKind.record: "recording", RunKind.track: "tracking"}[kind]
+        raise HTTPException(409, f"session {name!r}: is not {what} (state {session.state.value})")
+    active.stop_requested = True
+    active.run.stop()
+    active.run.wait(wait_s)
+    if not active.run.done():
+        return state.store.get(name)  # still closing its files; the monitor records the end
+    return state.finish(active)
+
+
+@router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_507},
+             summary="Record raw fringe frames from the rig into the session's recording.h5")
+def start_recording(name: NameParam, state: StateDep,
+                    body: Annotated[RecordRequest | None, Body()] = None) -> Session:
+    body = body or RecordRequest()
+    return _start(state, name, RunKind.record, record=True, duration_s=body.duration_s)
+
+
+@router.post("/recording/stop", response_model=Session, summary="Stop recording (the file is closed when it returns)")
+def stop_recording(session: SessionDep, state: StateDep) -> Session:
+    return _stop(state, session, RunKind.record)
+
+
+@router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_507},
+             summary="Live capture, decode and tracking (and recording, unless record=false)")
+def start_tracking(name: NameParam, state: StateDep,
+                   body: Annotated[TrackRequest | None, Body()] = None) -> Session:
+    body = body or TrackRequest()
+    return _start(state, name, RunKind.track, record=body.record, duration_s=body.duration_s, mode=body.mode)
+
+
+@router.post("/tracking/stop", response_model=Session, summary="Stop live tracking")
+def stop_tracking(session: SessionDep, state: StateDep) -> Session:
+    return _stop(state, session, RunKind.track)
+
+
+@router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_507},
+             summary="Replay a recording (this session's or another's) through decode, stream and track")
+def replay(name: NameParam, state: StateDep, body: Annotated[ReplayRequest | None, Body()] = None) -> Session:
+    body = body or ReplayRequest()
+    return _start(state, name, RunKind.replay, record=False, realtime=body.realtime, mode=body.mode,
+                  source=body.source, overwrite=body.overwrite)
+
+
+@router.post("/stop", response_model=Session, summary="Stop whatever the session runs")
+def stop(session: SessionDep, state: StateDep) -> Session:
+    return _stop(state, session, None)
+
+
+@router.get("/status", response_model=Status,
+            summary="Frame rate, drops, latency and tracker residuals of the session's run")
+def status(session: SessionDep, state: StateDep) -> Status:
+    return state.status_of(session.name)
