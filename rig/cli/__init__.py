@@ -29,6 +29,7 @@ from pathlib import Path
 from rig.cli.calibrate import add_parser as add_calibrate_parser
 from rig.cli.calibrate_phase import add_parser as add_calibrate_phase_parser
 from rig.cli.errors import CommandError
+from rig.cli.images import write_numbered_pngs
 from rig.cli.record import add_parser as add_recording_parsers
 from rig.cli.replay import add_parser as add_replay_parser
 from rig.cli.serve import add_parser as add_serve_parser
@@ -44,12 +45,8 @@ def cmd_patterns(args) -> int:
     from rig.patterns import fringe_patterns, load_spec, pack_dlpc350
 
     spec = load_spec(args.spec)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     patterns = fringe_patterns(spec)
-    for k, image in enumerate(patterns):
-        if not cv2.imwrite(str(out / f"{k:02d}.png"), image):
-            raise CommandError(f"--out {out}: could not write {k:02d}.png")
+    out = write_numbered_pngs(patterns, args.out, "--out", CommandError)
     if args.dlpc350:
         if spec.n_patterns != 3:
             raise CommandError(f"--dlpc350: packs exactly 3 patterns, the specification has {spec.n_patterns}")

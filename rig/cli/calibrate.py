@@ -16,6 +16,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from rig.cli.images import write_numbered_pngs
+
 __all__ = ["add_parser", "calibrate_command"]
 
 
@@ -50,8 +52,6 @@ def _table(result) -> str:
 
 def calibrate_command(args) -> int:
     """Run ``rig calibrate``; errors are raised as CalibrationError (rig's main prints them)."""
-    import cv2
-
     from rig.calibrate.capture import (CaptureError, calibration_pattern_images, load_captures, load_patterns,
                                        save_captures)
     from rig.calibrate.solve import calibrate_captures, save_result
@@ -59,12 +59,8 @@ def calibrate_command(args) -> int:
 
     patterns = load_patterns(args.patterns)
     if args.write_patterns:
-        out = Path(args.write_patterns)
-        out.mkdir(parents=True, exist_ok=True)
         images = calibration_pattern_images(patterns)
-        for k, image in enumerate(images):
-            if not cv2.imwrite(str(out / f"{k:02d}.png"), image):
-                raise CaptureError(f"--write-patterns {out}: could not write {k:02d}.png")
+        out = write_numbered_pngs(images, args.write_patterns, "--write-patterns", CaptureError)
         print(f"wrote {len(images)} projector images of {patterns.width}x{patterns.height} to {out}")
         return 0
     if not args.out:
