@@ -76,6 +76,80 @@ def _load_resume(path) -> dict | None:
         return {k: np.array(z[k], dtype=np.float64) for k in ("parameters", "rotation", "translation", "fine_vertices")}
 
 
+def _track(tracker, landmarks, xyz, texture, resume_state):
+    """Initialize a new tracker on a scan with ``landmarks``, or track the scan with the current one.
+
+    Returns ``(tracker, frame, message)``: the tracker to go on with (None after a failed
+    initialization), the tracked frame (None when the scan gave none) and why not.
+    """
+    from tracker.registration.hierarchy import LandmarkError, Tracker
+    from tracker.registration.surface import ScanError
+
+    init = landmarks is not None
+    frame = None
+    message = ""
+    try:
+        if init:
+            tracker = Tracker()
+            frame = tracker.initialize(xyz, landmarks, texture)
+            if resume_state is not None:
+                tracker.resume(*(resume_state[k] for k in ("parameters", "rotation", "translation", "fine_vertices")))
+        elif tracker is None:
+            message = "not initialized: no scan with landmarks came first"
+        else:
+            frame = tracker.track(xyz, texture)
+    except (LandmarkError, ScanError) as exc:
+        message = f"initialization failed: {exc}" if init else str(exc)
+        if init:
+            tracker = None
+    return tracker, frame, message
+
+
+class _Worker:
+    """The worker's tracking state: one scan message in, one result (meta, arrays) out."""
+
+    def __init__(self, generation: int, delay_s: float, resume_state: dict | None, stats: dict):
+        self.generation, self.delay_s, self.resume_state, self.stats = int(generation), delay_s, resume_state, stats
+        self.tracker = None
+        self.faces_sent = False
+
+    def result(self, msg) -> tuple[dict, dict]:
+        """Track the scan of ``msg``; the result's meta and arrays (wire format of :mod:`rig.stream.wire`)."""
+        self.stats["received"] += 1
+        t0 = time.perf_counter()
+        xyz = msg.arrays["xyz"]
+        crc = zlib.crc32(xyz.data) & 0xFFFFFFFF
+        texture = tracking_texture(xyz, msg.arrays["texture"])
+        landmarks = _landmarks(msg.meta)
+        self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, self.resume_state)
+        if self.delay_s > 0:
+            time.sleep(self.delay_s)
+        meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),
+                "host_time": float(msg.meta["host_time"]), "generation": self.generation,
+                "scan_seq": msg.seq, "scan_crc32": crc, "init": landmarks is not None, "scan_ok": bool(msg.meta["ok"]),
+                "worker_ms": 1e3 * (time.perf_counter() - t0)}
+        if frame is None:
+            self.stats["failed"] += 1
+            meta.update(failed=True, recovered=False, residual_rms_mm=None, inlier_fraction=0.0,
+                        message=message, frame=-1, timing_ms={})
+            return meta, {"fine_vertices": np.zeros((0, 3), np.float32), "parameters": np.zeros(0)}
+        self.stats["tracked"] += 1
+        self.stats["failed"] += int(frame.failed)
+        meta.update(failed=bool(frame.failed), recovered=bool(frame.recovered),
+                    residual_rms_mm=float(frame.residual_rms_mm),
+                    inlier_fraction=float(frame.inlier_fraction), message=frame.message,
+                    frame=int(frame.index), timing_ms=dict(frame.timing_ms))
+        arrays = {"fine_vertices": frame.fine_vertices, "coarse_vertices": frame.coarse_vertices,
+                  "parameters": np.asarray(frame.parameters, np.float64),
+                  "rotation": np.asarray(frame.rotation, np.float64),
+                  "translation": np.asarray(frame.translation, np.float64)}
+        if not self.faces_sent:
+            arrays["faces"] = self.tracker.template.fine_faces.astype(np.int32)
+            meta["parameter_names"] = list(self.tracker.model.names)
+            self.faces_sent = True
+        return meta, arrays
+
+
 def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0.5, generation: int = 0,
                idle_timeout_s: float | None = None, delay_s: float = 0.0, parent_pid: int | None = None,
                resume: str | None = None) -> int:
@@ -97,16 +171,13 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
     import zmq
 
     from rig.stream import ChannelClosed, EventSender, HeartbeatThread, ScanClient, process_alive
-    from tracker.registration.hierarchy import LandmarkError, Tracker
-    from tracker.registration.surface import ScanError
 
     parent = os.getppid() if parent_pid is None else int(parent_pid)
     resume_state = _load_resume(resume)
     context = zmq.Context()
     stats = {"received": 0, "tracked": 0, "failed": 0, "malformed": 0, "generation": int(generation)}
     beat = HeartbeatThread(context, results, "worker", heartbeat_s, stats=lambda: stats).start()
-    tracker: Tracker | None = None
-    faces_sent = False
+    worker = _Worker(generation, delay_s, resume_state, stats)
     try:
         with ScanClient(context, scans, window) as client, EventSender(context, results, timeout_s=60.0) as events:
             while True:
@@ -122,56 +193,7 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
                     if msg.meta.get("command") == "stop":
                         break
                     continue
-                stats["received"] += 1
-                t0 = time.perf_counter()
-                xyz = msg.arrays["xyz"]
-                crc = zlib.crc32(xyz.data) & 0xFFFFFFFF
-                texture = tracking_texture(xyz, msg.arrays["texture"])
-                landmarks = _landmarks(msg.meta)
-                init = landmarks is not None
-                frame = None
-                message = ""
-                try:
-                    if init:
-                        tracker = Tracker()
-                        frame = tracker.initialize(xyz, landmarks, texture)
-                        if resume_state is not None:
-                            tracker.resume(*(resume_state[k] for k in (
-                                "parameters", "rotation", "translation", "fine_vertices")))
-                    elif tracker is None:
-                        message = "not initialized: no scan with landmarks came first"
-                    else:
-                        frame = tracker.track(xyz, texture)
-                except (LandmarkError, ScanError) as exc:
-                    message = f"initialization failed: {exc}" if init else str(exc)
-                    if init:
-                        tracker = None
-                if delay_s > 0:
-                    time.sleep(delay_s)
-                meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),
-                        "host_time": float(msg.meta["host_time"]), "generation": int(generation),
-                        "scan_seq": msg.seq, "scan_crc32": crc, "init": init, "scan_ok": bool(msg.meta["ok"]),
-                        "worker_ms": 1e3 * (time.perf_counter() - t0)}
-                if frame is None:
-                    stats["failed"] += 1
-                    meta.update(failed=True, recovered=False, residual_rms_mm=None, inlier_fraction=0.0,
-                                message=message, frame=-1, timing_ms={})
-                    arrays = {"fine_vertices": np.zeros((0, 3), np.float32), "parameters": np.zeros(0)}
-                else:
-                    stats["tracked"] += 1
-                    stats["failed"] += int(frame.failed)
-                    meta.update(failed=bool(frame.failed), recovered=bool(frame.recovered),
-                                residual_rms_mm=float(frame.residual_rms_mm),
-                                inlier_fraction=float(frame.inlier_fraction), message=frame.message,
-                                frame=int(frame.index), timing_ms=dict(frame.timing_ms))
-                    arrays = {"fine_vertices": frame.fine_vertices, "coarse_vertices": frame.coarse_vertices,
-                              "parameters": np.asarray(frame.parameters, np.float64),
-                              "rotation": np.asarray(frame.rotation, np.float64),
-                              "translation": np.asarray(frame.translation, np.float64)}
-                    if not faces_sent:
-                        arrays["faces"] = tracker.template.fine_faces.astype(np.int32)
-                        meta["parameter_names"] = list(tracker.model.names)
-                        faces_sent = True
+                meta, arrays = worker.result(msg)
                 try:
                     events.send("result", meta, arrays)
                 except ChannelClosed:
@@ -181,7 +203,6 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
         beat.stop()
         context.term()
     return 0
-
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
