@@ -31,7 +31,7 @@ class RecordBenchmark:
     raw_mb_per_s : MB/s (1e6 bytes) the camera produces at ``rate_hz``.
     write_mb_per_s : MB/s the recorder sustained, from the first write to the file closed
         (and fsync'ed, with ``fsync``).
-    ratio : ``write_mb_per_s / raw_mb_per_s``; the issue asks for at least 2.
+    ratio : ``write_mb_per_s / raw_mb_per_s``; at least 2 leaves the recorder room beside the camera.
     frames_per_s : frames the recorder took per second.
     plain_file_mb_per_s : MB/s of the same bytes written to a plain binary file (the peer).
     fsync : whether both timings include getting the data to the disk.

@@ -149,8 +149,7 @@ class Recorder:
     Notes
     -----
     One thread writes. :meth:`write` copies the frame into the current block; writing and
-    flushing the block (about 5 ms for 30 frames of 640x480) happens in the :meth:`write`
-    that fills it.
+    flushing the block happens in the :meth:`write` that fills it.
     """
 
     def __init__(self, path: str | os.PathLike, calibration: Calibration, spec: PatternSpec,
