@@ -101,7 +101,7 @@ class DemoReport:
     tracked : 3D frames with a tracked mesh; failed: flagged as failed by the tracker
     marker_rms_mm : RMS over markers and tracked frames of the 3D marker error, mm
     marker_rms_per_marker_mm : {marker name: RMS, mm}
-    pipeline : the pipeline's final status (rig.pipeline.Pipeline.status())
+    pipeline : the pipeline's final status (``rig.pipeline.Pipeline.status().to_dict()``)
     first_set : ScanAccuracy of one set of the subject decoded against the truth
     wall_s : seconds the whole demo took
     """
@@ -120,23 +120,22 @@ class DemoReport:
 def _first_set(out: Path, subject: dict, seed: int) -> ScanAccuracy:
     """One set of the subject at t = 0 through the simulated devices, decoded and compared with the
     truth; then tracked (initialized on it and tracked once more), so that the decoder's and the
-    tracker's kernels are compiled and cached (once per install, about a minute on two cores) before
-    the live session, whose latency they would otherwise be."""
-    from rig.sim.sequence import subject_scene
+    tracker's kernels are compiled and cached (once per install) before the live session, whose
+    latency they would otherwise be."""
+    from rig.pipeline.simulated import SimulatedSubject
     from rig.sim.devices import SimulatedRig
     from tracker.registration.hierarchy import Tracker
-    from rig.sim.subject import landmarks_on_scan
     from tracker.worker import tracking_texture
 
     spec = PatternSpec()
-    scene = subject_scene(subject)
+    truth = SimulatedSubject(subject)
+    scene = truth.scene
     rig = SimulatedRig(scene, rng=seed)
     captured = rig.capture_set(spec=spec)
     scan = Decoder(rig.calibration, spec).decode(captured.images)
     texture = tracking_texture(scan.xyz, scan.texture)
     tracker = Tracker()
-    tracker.initialize(scan.xyz, landmarks_on_scan(scene.landmarks_at(float(np.mean(captured.timestamps))), scan.xyz),
-                       texture)
+    tracker.initialize(scan.xyz, truth.landmarks_on_scan(float(np.mean(captured.timestamps)), scan.xyz), texture)
     tracker.track(scan.xyz, texture)
     for k, image in enumerate(captured.images):
         cv2.imwrite(str(out / f"camera_{k:02d}.png"), image)
@@ -159,7 +158,7 @@ def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
     images, calibration, scan and depth map.
     """
     from rig.pipeline import Pipeline
-    from rig.sim.sequence import subject_scene
+    from rig.pipeline.simulated import SimulatedSubject
     from tracker.evaluate import marker_errors, write_figures
 
     if not (seconds > 0 and np.isfinite(seconds)):
@@ -186,40 +185,38 @@ def run_demo(out: Path, seconds: float = 2.0, seed: int = 0,
         now = time.perf_counter()
         if now - last >= 5.0:
             s = pipeline.status()
-            progress(f"  {s['state']}: {s['frames_recorded']} frames recorded, {s['sets']} sets decoded, "
-                     f"{s['results']} tracked")
+            progress(f"  {s.state}: {s.frames_recorded} frames recorded, {s.sets} sets decoded, {s.results} tracked")
             last = now
     status = pipeline.status()
-    if status["state"] != "finished":
-        raise RuntimeError(f"rig demo: the pipeline {status['state']}: {status['error']}")
+    if status.state != "finished":
+        raise RuntimeError(f"rig demo: the pipeline {status.state}: {status.error}")
     results = pipeline.results()
     np.savez_compressed(out / "meshes.npz", vertices=results.vertices.astype(np.float32), faces=results.faces)
 
-    scene = subject_scene(subject)
+    truth = SimulatedSubject(subject)
     good = np.flatnonzero(np.isfinite(results.vertices).all(axis=(1, 2)))
     if good.size:
-        truth = np.stack([scene.markers_at(float(t)) for t in results.set_time[good]])
-        errors = marker_errors(results.vertices[good], results.faces, truth, scene.marker_names)
+        markers = truth.markers_at(results.set_time[good])
+        errors = marker_errors(results.vertices[good], results.faces, markers, truth.marker_names)
         write_figures(out / "report", errors, title="rig demo, live smile")
         rms, per_marker = errors.rms, dict(zip(errors.names, map(float, errors.rms_per_marker)))
     else:
         rms, per_marker = float("nan"), {}
 
-    report = DemoReport(n_sets=n_sets, frames_recorded=int(status["frames_recorded"]), tracked=int(good.size),
+    report = DemoReport(n_sets=n_sets, frames_recorded=int(status.frames_recorded), tracked=int(good.size),
                         failed=int(len(results.frame_index) - good.size), marker_rms_mm=float(rms),
-                        marker_rms_per_marker_mm=per_marker, pipeline=status, first_set=first,
+                        marker_rms_per_marker_mm=per_marker, pipeline=status.to_dict(), first_set=first,
                         wall_s=time.perf_counter() - started)
     (out / "report.json").write_text(json.dumps(asdict(report), indent=2, default=float))
 
-    drops = status["drops"]
-    progress(f"recorded        {report.frames_recorded} camera frames ({drops['capture_dropped']} dropped) "
+    drops, latency = status.drops, status.latency_ms
+    progress(f"recorded        {report.frames_recorded} camera frames ({drops.capture_dropped} dropped) "
              f"-> {out / 'recording.h5'}")
     progress(f"tracked         {report.tracked} of {n_sets} 3D frames ({report.failed} failed), lossless drops "
-             f"{drops['lossless']}, worker restarts {status['worker']['restarts']} -> {out / 'meshes.npz'}")
-    progress(f"rates           capture + decode {status['decode_fps']:.1f} sets/s (bound by rendering the simulated "
-             f"camera), tracking {status['fps']:.1f} frames/s; "
-             f"latency p50 {status['latency_ms']['p50'] or float('nan'):.0f} ms, "
-             f"p99 {status['latency_ms']['p99'] or float('nan'):.0f} ms")
+             f"{drops.lossless}, worker restarts {status.worker.restarts} -> {out / 'meshes.npz'}")
+    progress(f"rates           capture + decode {status.decode_fps:.1f} sets/s (bound by rendering the simulated "
+             f"camera), tracking {status.fps:.1f} frames/s; "
+             f"latency p50 {latency.p50 or float('nan'):.0f} ms, p99 {latency.p99 or float('nan'):.0f} ms")
     progress(f"marker error    {rms:.2f} mm RMS over {len(per_marker)} skin markers against their true paths "
              f"(worst: {max(per_marker, key=per_marker.get) if per_marker else '-'} "
              f"{max(per_marker.values()) if per_marker else float('nan'):.2f} mm) -> {out / 'report'}/*.png")

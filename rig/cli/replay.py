@@ -60,13 +60,13 @@ def cmd_replay(args) -> int:
     while not pipeline.wait(0.5):
         if time.monotonic() - last >= 5.0:
             s = pipeline.status()
-            print(f"  {s['state']}: {s['sets']} sets decoded, {s['results']} tracked", flush=True)
+            print(f"  {s.state}: {s.sets} sets decoded, {s.results} tracked", flush=True)
             last = time.monotonic()
     s = pipeline.status()
-    if s["state"] != "finished":
-        raise CommandError(f"the replay {s['state']}: {s['error']}")
-    residual = s["residual_rms_mm"]["median"]
-    print(f"replayed {recording}: {s['sets']} sets, {s['results']} tracked ({s['failed_frames']} failed), "
-          f"lossless drops {s['drops']['lossless']}, median residual "
-          f"{float('nan') if residual is None else residual:.3f} mm, tracking {s['fps']:.1f} frames/s -> {results}")
+    if s.state != "finished":
+        raise CommandError(f"the replay {s.state}: {s.error}")
+    residual = s.residual_rms_mm.median
+    print(f"replayed {recording}: {s.sets} sets, {s.results} tracked ({s.failed_frames} failed), "
+          f"lossless drops {s.drops.lossless}, median residual "
+          f"{float('nan') if residual is None else residual:.3f} mm, tracking {s.fps:.1f} frames/s -> {results}")
     return 0

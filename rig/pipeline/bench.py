@@ -9,8 +9,8 @@ What it measures, in order:
    consumer process that acks each at once (credit window 2), in MB/s.
 3. **The pipeline at 40 3D frames per second.** The simulated rig renders a
    synthetic smile through its device interface (projector, triggered camera),
-   recorded to a file. Rendering a camera frame takes ~0.13 s on this machine,
-   so it can't run at 120 Hz: the frames are rendered first, on the simulated
+   recorded to a file. Rendering a camera frame takes much longer than a camera
+   period, so it can't run at 120 Hz: the frames are rendered first, on the simulated
    clock, with their 120 Hz timestamps, and then played into the pipeline at
    that recorded timing (8.33 ms per camera frame: 40 sets/s). From there on it
    is the live path: capture thread -> set assembler -> decoder -> lossless
@@ -60,11 +60,11 @@ def render_recording(path, n_sets: int, subject: dict | None = None, seed: int =
     from rig.capture import CaptureLoop
     from rig.devices import CameraSettings, PatternSequence
     from rig.patterns import PatternSpec
-    from rig.sim.sequence import subject_scene
+    from rig.pipeline.simulated import SimulatedSubject
     from rig.record import Recorder
     from rig.sim.devices import SimulatedRig
 
-    scene = subject_scene(subject)
+    scene = SimulatedSubject(subject).scene
     rig = SimulatedRig(scene, rng=seed)
     spec = PatternSpec()
     sequence = PatternSequence(exposure_us=8333, period_us=8333)
@@ -149,7 +149,7 @@ def _session(recording: str, speed: float, results: str, timeout_s: float) -> di
         p.stop()
         p.wait(60)
     s = p.status()
-    r = p.results() if s["state"] == "finished" else None
+    r = p.results() if s.state == "finished" else None
     return {"status": s, "results": r}
 
 
@@ -180,17 +180,17 @@ def pipeline_benchmark(n_sets: int = 40, unloaded_sets: int = 0, unloaded_speed:
         log(f"pipeline at 40 3D frames/s (120 Hz camera timing), {n_sets} sets...")
         loaded = _session(rec, 1.0, str(Path(tmp) / "loaded.h5"), timeout_s=60 + 2.0 * n_sets)
         s = loaded["status"]
-        if s["state"] != "finished":
-            raise RuntimeError(f"the pipeline session failed: {s['error']}")
+        if s.state != "finished":
+            raise RuntimeError(f"the pipeline session failed: {s.error}")
         tracked = loaded["results"]
-        out.update(fps=s["fps"], capture_fps=s["capture_fps"] / 3.0,
-                   decode_ms=s["decode_ms_mean"],
-                   decode_fps_capacity=1e3 / s["decode_ms_mean"] if s["decode_ms_mean"] else None,
-                   latency_p50_ms=s["latency_ms"]["p50"], latency_p99_ms=s["latency_ms"]["p99"],
-                   dropped_lossless=s["drops"]["lossless"], dropped_capture=s["drops"]["capture_dropped"],
+        out.update(fps=s.fps, capture_fps=s.capture_fps / 3.0,
+                   decode_ms=s.decode_ms_mean,
+                   decode_fps_capacity=1e3 / s.decode_ms_mean if s.decode_ms_mean else None,
+                   latency_p50_ms=s.latency_ms.p50, latency_p99_ms=s.latency_ms.p99,
+                   dropped_lossless=s.drops.lossless, dropped_capture=s.drops.capture_dropped,
                    tracked_frames=int(len(tracked.frame_index)), failed_frames=int(tracked.failed.sum()),
                    residual_rms_mm_median=float(np.nanmedian(tracked.residual_rms_mm)),
-                   scan_mb_total=s["scan_mb"],
+                   scan_mb_total=s.scan_mb,
                    track_ms_median=float(np.nanmedian(tracked.track_ms[1:])) if len(tracked.track_ms) > 1 else None)
         log(f"  captured {out['capture_fps']:.1f} 3D frames/s, decoder capacity {out['decode_fps_capacity']:.0f}/s "
             f"({out['decode_ms']:.0f} ms), tracked {out['fps']:.1f} 3D frames/s "
@@ -207,11 +207,11 @@ def pipeline_benchmark(n_sets: int = 40, unloaded_sets: int = 0, unloaded_speed:
             us = un["status"]
             # after the first frame (the tracker's initialization, ~2 s) and the queue it leaves behind
             lat = un["results"].latency_ms[len(un["results"].latency_ms) // 2:] if un["results"] is not None else np.array([])
-            if us["state"] != "finished":
-                raise RuntimeError(f"the slow pipeline session failed: {us['error']}")
+            if us.state != "finished":
+                raise RuntimeError(f"the slow pipeline session failed: {us.error}")
             out.update(latency_unloaded_p50_ms=float(np.percentile(lat, 50)) if len(lat) else None,
                        latency_unloaded_p99_ms=float(np.percentile(lat, 99)) if len(lat) else None,
-                       unloaded_fps=40 * unloaded_speed, dropped_lossless_unloaded=us["drops"]["lossless"])
+                       unloaded_fps=40 * unloaded_speed, dropped_lossless_unloaded=us.drops.lossless)
             log(f"  latency without a queue (second half of the frames): p50 {out['latency_unloaded_p50_ms']:.0f} ms, "
                 f"p99 {out['latency_unloaded_p99_ms']:.0f} ms")
     return out

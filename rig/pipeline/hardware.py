@@ -49,7 +49,7 @@ class HardwareRig:
     calibration : rig.calibration.Calibration, the configuration's
     spec : rig.patterns.PatternSpec, the configuration's
     devices : rig.hardware.factory.RigDevices
-    scene : the simulated subject (simulated backends) or None
+    subject : rig.pipeline.simulated.SimulatedSubject, the simulated subject (simulated backends) or None
     settings : dict, JSON-ready, for the recording's ``rig_settings``
     """
 
@@ -58,12 +58,12 @@ class HardwareRig:
     calibration: object
     spec: object
     devices: object
-    scene: object
+    subject: object
     settings: dict
 
     @property
     def simulated(self) -> bool:
-        return self.scene is not None
+        return self.subject is not None
 
     def report(self) -> dict:
         """JSON-ready figures of the devices after the capture (the emulated projector's shown patterns)."""
@@ -85,7 +85,8 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     Parameters
     ----------
     path : the rig configuration (YAML/JSON)
-    subject : dict, the simulated subject (:func:`rig.sim.sequence.subject_scene`), simulated backends only
+    subject : dict, the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`),
+        simulated backends only
     clock : "simulated" or "realtime", simulated backends only
     seed : int, simulated sensor noise
 
@@ -102,13 +103,14 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     config = load_rig_config(path)
     calibration = load_calibration(config.calibration)
     spec = load_spec(config.patterns)
-    scene = rig = None
+    scene = rig = truth = None
     if config.camera.backend is CameraBackend.simulated:
-        from rig.sim.sequence import subject_scene
+        from rig.pipeline.simulated import SimulatedSubject
         from rig.sim.clock import RealTimeClock, SimulatedClock
         from rig.sim.devices import SimulatedRig
 
-        scene = subject_scene(dict(subject or {}))
+        truth = SimulatedSubject(subject)
+        scene = truth.scene
         rig = SimulatedRig(scene, calibration=calibration,
                            clock=RealTimeClock() if clock == "realtime" else SimulatedClock(), rng=seed)
     devices = make_devices(config, simulated_rig=rig, patterns=fringe_patterns(spec))
@@ -126,7 +128,7 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     if scene is not None:
         settings.update(subject=scene.description, seed=int(seed))
     return HardwareRig(config=config, path=str(path), calibration=calibration, spec=spec, devices=devices,
-                       scene=scene, settings=settings)
+                       subject=truth, settings=settings)
 
 
 def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) -> Iterator:

@@ -18,7 +18,7 @@ landmarks: it re-initializes) and every scan not acked, so no 3D frame is lost.
 
 :meth:`Pipeline.start` and :meth:`Pipeline.stop` return at once (usable from a
 web service's event loop or another thread); :meth:`Pipeline.status` is a
-plain dict; :meth:`Pipeline.subscribe` gives a queue of ``preview``,
+:class:`~rig.pipeline.status.PipelineStatus`; :meth:`Pipeline.subscribe` gives a queue of ``preview``,
 ``result`` and ``status`` events and :meth:`Pipeline.add_listener` a callback
 (called from the supervisor thread: keep it short).
 """
@@ -32,6 +32,7 @@ import queue
 import signal
 import subprocess
 import sys
+import tempfile
 import threading
 import time
 from collections import deque
@@ -40,11 +41,14 @@ from pathlib import Path
 from typing import Callable, Mapping
 
 import numpy as np
+import zmq
 
+from rig.pipeline.modes import Clock, SourceMode
+from rig.pipeline.results import ResultsWriter, load_results
+from rig.pipeline.status import DropFigures, LatencyFigures, PipelineStatus, ResidualFigures, WorkerFigures
+from rig.stream import EventReceiver, PreviewSubscriber
 
 __all__ = ["Pipeline", "PipelineError", "Event", "Subscription"]
-
-STATES = ("created", "starting", "running", "stopping", "finished", "failed")
 
 
 class PipelineError(RuntimeError):
@@ -57,8 +61,8 @@ class Event:
 
     kind : "preview" (data: set_index, host_time, n_points, texture (h, w) uint8, points (h', w', 3) float32
     mm subsampled scan), "result" (data: set_index, vertices (N, 3) float32 or None, faces on the first one,
-    residual_rms_mm, latency_ms, failed, recovered, generation, parameters), "status" (data: :meth:`Pipeline.status`),
-    "state" (data: {"state": ...}).
+    residual_rms_mm, latency_ms, failed, recovered, generation, parameters), "status" (data:
+    ``Pipeline.status().to_dict()``), "state" (data: {"state": ...}).
     """
 
     kind: str
@@ -114,8 +118,9 @@ class Pipeline:
         ``camera.device_class: BaslerCamEmu`` for dry runs). Tracking needs ``landmarks`` unless its backends are
         the simulated ones; without landmarks record with ``track=False``.
     n_sets : int, live: 3D frames to capture (None: until :meth:`stop`)
-    subject : dict, live: the simulated subject (:func:`rig.sim.sequence.subject_scene`; default a smile)
-    clock : "simulated" (as fast as rendering goes) or "realtime" (the projector's period)
+    subject : dict, live: the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`;
+        default a smile)
+    clock : Clock or its value: "simulated" (as fast as rendering goes) or "realtime" (the projector's period)
     recording_path : path or None, live: record the raw frames here (HDF5, rig.record layout)
     results_path : path or None, write the tracked meshes here (:mod:`rig.pipeline.results`)
     landmarks : mapping iBUG number -> [x, y, z] mm on the first frame, or "scene" (the simulated subject's truth)
@@ -134,14 +139,14 @@ class Pipeline:
     """
 
     def __init__(self, source: str = "simulated", *, n_sets: int | None = 10, subject: dict | None = None,
-                 clock: str = "simulated", recording_path=None, results_path=None, landmarks="scene",
+                 clock: Clock | str = Clock.simulated, recording_path=None, results_path=None, landmarks="scene",
                  mode: str = "set", realtime: bool = False, speed: float = 1.0, seed: int = 0, heartbeat_s: float = 0.5,
                  heartbeat_timeout_s: float = 5.0, worker_start_timeout_s: float = 60.0, max_restarts: int = 5,
                  window: int = 2, worker_delay_s: float = 0.0, preview_every: int = 1, drain: bool = True,
                  track: bool = True, rig_config=None):
         if mode not in ("set", "sliding"):
             raise PipelineError(f"mode: expected 'set' or 'sliding', got {mode!r}")
-        if clock not in ("simulated", "realtime"):
+        if clock not in tuple(Clock):
             raise PipelineError(f"clock: expected 'simulated' or 'realtime', got {clock!r}")
         if not (speed > 0 and math.isfinite(speed)):
             raise PipelineError(f"speed: expected a positive replay speed, got {speed}")
@@ -149,33 +154,19 @@ class Pipeline:
             raise PipelineError(f"n_sets: expected an int >= 1 or None, got {n_sets!r}")
         if not (landmarks == "scene" or isinstance(landmarks, Mapping)):
             raise PipelineError(f"landmarks: expected a mapping iBUG number -> [x, y, z] or 'scene', got {landmarks!r}")
-        if rig_config is not None and source != "hardware":
-            raise PipelineError(f"rig_config: only the 'hardware' source takes a rig configuration, source is "
-                                f"{source!r}")
-        if source == "simulated":
-            self.source_mode = "live"
-            replay_path = None
-        elif source == "hardware":
-            self.source_mode = "hardware"
-            replay_path = None
-            rig_config = self._check_rig_config(rig_config, landmarks, track)
-        else:
-            replay_path = Path(source)
-            if not replay_path.is_file():
-                raise PipelineError(f"source: expected 'simulated' or a recording file, {replay_path} does not exist")
-            self.source_mode = "replay"
+        self.source_mode, replay_path, rig_config = self._source_of(source, rig_config, landmarks, track)
         for name, p in (("recording_path", recording_path), ("results_path", results_path)):
             if p is not None and not Path(p).parent.is_dir():
                 raise PipelineError(f"{name}: the folder {Path(p).parent} does not exist")
-        if not track and (self.source_mode == "replay" or recording_path is None):
+        if not track and (self.source_mode is SourceMode.replay or recording_path is None):
             raise PipelineError("track: False records without tracking: it needs a live source (simulated or "
                                 "hardware) and a recording_path")
-        if recording_path is not None and self.source_mode == "replay":
+        if recording_path is not None and self.source_mode is SourceMode.replay:
             raise PipelineError("recording_path: a replay doesn't record again (the recording is its source)")
         self.recording_path = None if recording_path is None else str(recording_path)
         self.results_path = None if results_path is None else str(results_path)
         lm = landmarks if landmarks == "scene" else {str(k): [float(c) for c in v] for k, v in landmarks.items()}
-        self._config = dict(mode=self.source_mode, subject=dict(subject or {}), n_sets=n_sets, clock=clock, seed=int(seed),
+        self._config = dict(mode=self.source_mode, subject=dict(subject or {}), n_sets=n_sets, clock=Clock(clock), seed=int(seed),
                             recording_path=self.recording_path, replay_path=None if replay_path is None else str(replay_path),
                             rig_config=rig_config,
                             realtime=bool(realtime), speed=float(speed), assembler_mode=mode, landmarks=lm, preview_every=int(preview_every),
@@ -192,6 +183,7 @@ class Pipeline:
         self._stop_requested = threading.Event()
         self._source_proc = None
         self._source_ready = False
+        self._scans_endpoint: str | None = None  # the decoder's scan channel, once it is ready
         self._worker: subprocess.Popen | None = None
         self._subscriptions: list[Subscription] = []
         self._listeners: list[Callable[[Event], None]] = []
@@ -216,6 +208,21 @@ class Pipeline:
         self._t_end: float | None = None
         self._first_result: float | None = None
         self._done: dict | None = None
+
+    @classmethod
+    def _source_of(cls, source: str, rig_config, landmarks, track: bool) -> tuple[SourceMode, Path | None, str | None]:
+        """The source mode, the recording to replay and the checked rig configuration of ``source``."""
+        if rig_config is not None and source != "hardware":
+            raise PipelineError(f"rig_config: only the 'hardware' source takes a rig configuration, source is "
+                                f"{source!r}")
+        if source == "simulated":
+            return SourceMode.simulated, None, None
+        if source == "hardware":
+            return SourceMode.hardware, None, cls._check_rig_config(rig_config, landmarks, track)
+        replay_path = Path(source)
+        if not replay_path.is_file():
+            raise PipelineError(f"source: expected 'simulated' or a recording file, {replay_path} does not exist")
+        return SourceMode.replay, replay_path, None
 
     @staticmethod
     def _check_rig_config(rig_config, landmarks, track: bool) -> str:
@@ -302,14 +309,12 @@ class Pipeline:
 
     def results(self):
         """The results file's content (:class:`rig.pipeline.results.TrackedResults`), after the session."""
-        from rig.pipeline.results import load_results
-
         if self.results_path is None:
             raise PipelineError("results: this pipeline has no results_path")
         return load_results(self.results_path)
 
-    def status(self) -> dict:
-        """The session's live figures, a plain JSON-able dict."""
+    def status(self) -> PipelineStatus:
+        """The session's live figures."""
         with self._lock:
             s = dict(self._source_stats)
             w = dict(self._worker_stats)
@@ -321,53 +326,53 @@ class Pipeline:
             last_capture = s.get("last_capture") or 0.0
             cap_span = last_capture - started if started and last_capture else 0.0
             sent = int(s.get("sent", 0))
-            lossless_missing = max(0, sent - len(self._results)) if self._state in ("finished",) else None
-            untracked = int(s.get("untracked", 0))
-            return {
-                "state": self._state,
-                "error": self._error,
-                "source": self.source_mode,
-                "elapsed_s": elapsed,
-                "frames_captured": int(s.get("captured", 0)),
-                "frames_recorded": int(s.get("recorded", 0)),
-                "sets": int(s.get("sets", 0)),
-                "scans_sent": sent,
-                "untracked_sets": untracked,
-                "tracking": bool(self._config["track"]),
-                "results": len(self._results),
-                "failed_frames": self._n_failed,
-                "decode_failed": int(s.get("decode_failed", 0)),
-                "fps": (len(self._result_times) - 1) / span if span > 0 else 0.0,
-                "fps_recent": len(recent) / 2.0,
-                "capture_fps": (int(s.get("captured", 0)) / cap_span) if cap_span > 0 else 0.0,
-                "decode_fps": (int(s.get("decoded", 0)) / cap_span) if cap_span > 0 else 0.0,
-                "decode_ms_mean": (s.get("decode_ms", 0.0) / s["decoded"]) if s.get("decoded") else None,
-                "latency_ms": {"p50": _percentile(self._latencies, 50), "p99": _percentile(self._latencies, 99),
-                               "last": self._latencies[-1] if self._latencies else None},
-                "residual_rms_mm": {"last": self._residuals[-1] if self._residuals else None,
-                                    "median": _percentile(self._residuals, 50)},
-                "drops": {"capture_dropped": int(s.get("dropped", 0)), "duplicated": int(s.get("duplicated", 0)),
-                          "out_of_order": int(s.get("out_of_order", 0)),
-                          "incomplete_sets": int(s.get("incomplete_sets", 0)),
-                          "lossless": lossless_missing,
-                          "abandoned": int(s.get("abandoned", 0)),
-                          "skipped_before_init": int(s.get("skipped_before_init", 0)),
-                          "preview": int(self._preview_stats["dropped"]) + int(s.get("preview_dropped", 0)),
-                          "preview_queue": sum(sub.dropped for sub in self._subscriptions),
-                          "malformed": int(self._event_stats["malformed"]) + int(self._preview_stats["malformed"])
-                          + int(w.get("malformed", 0)) + int(s.get("malformed", 0)),
-                          "duplicate_results": self._n_duplicates},
-                "scan_mb": float(s.get("scan_bytes", 0)) / 1e6,
-                "backlog": int(s.get("backlog", 0)),
-                "unacked": int(s.get("unacked", 0)),
-                "resent": int(s.get("resent", 0)),
-                "worker": {"pid": self.worker_pid, "restarts": self._restarts, "pids": list(self._worker_pids),
-                           "stats": w},
-                "recording_path": self.recording_path,
-                "results_path": self.results_path,
-                # hardware source, after the capture: device figures (rig.pipeline.hardware.HardwareRig.report)
-                "hardware": s.get("hardware"),
-            }
+            return PipelineStatus(
+                state=self._state,
+                error=self._error,
+                source=self.source_mode,
+                elapsed_s=elapsed,
+                frames_captured=int(s.get("captured", 0)),
+                frames_recorded=int(s.get("recorded", 0)),
+                sets=int(s.get("sets", 0)),
+                scans_sent=sent,
+                untracked_sets=int(s.get("untracked", 0)),
+                tracking=bool(self._config["track"]),
+                results=len(self._results),
+                failed_frames=self._n_failed,
+                decode_failed=int(s.get("decode_failed", 0)),
+                fps=(len(self._result_times) - 1) / span if span > 0 else 0.0,
+                fps_recent=len(recent) / 2.0,
+                capture_fps=(int(s.get("captured", 0)) / cap_span) if cap_span > 0 else 0.0,
+                decode_fps=(int(s.get("decoded", 0)) / cap_span) if cap_span > 0 else 0.0,
+                decode_ms_mean=(s.get("decode_ms", 0.0) / s["decoded"]) if s.get("decoded") else None,
+                latency_ms=LatencyFigures(p50=_percentile(self._latencies, 50), p99=_percentile(self._latencies, 99),
+                                          last=self._latencies[-1] if self._latencies else None),
+                residual_rms_mm=ResidualFigures(last=self._residuals[-1] if self._residuals else None,
+                                                median=_percentile(self._residuals, 50)),
+                drops=self._drops(s, w, sent),
+                scan_mb=float(s.get("scan_bytes", 0)) / 1e6,
+                backlog=int(s.get("backlog", 0)),
+                unacked=int(s.get("unacked", 0)),
+                resent=int(s.get("resent", 0)),
+                worker=WorkerFigures(pid=self.worker_pid, restarts=self._restarts, pids=tuple(self._worker_pids),
+                                     stats=w),
+                recording_path=self.recording_path,
+                results_path=self.results_path,
+                hardware=s.get("hardware"),
+            )
+
+    def _drops(self, s: dict, w: dict, sent: int) -> DropFigures:
+        """The drop counts of the decoder's (``s``) and the worker's (``w``) stats and the service side's."""
+        return DropFigures(
+            capture_dropped=int(s.get("dropped", 0)), duplicated=int(s.get("duplicated", 0)),
+            out_of_order=int(s.get("out_of_order", 0)), incomplete_sets=int(s.get("incomplete_sets", 0)),
+            lossless=max(0, sent - len(self._results)) if self._state == "finished" else None,
+            abandoned=int(s.get("abandoned", 0)), skipped_before_init=int(s.get("skipped_before_init", 0)),
+            preview=int(self._preview_stats["dropped"]) + int(s.get("preview_dropped", 0)),
+            preview_queue=sum(sub.dropped for sub in self._subscriptions),
+            malformed=int(self._event_stats["malformed"]) + int(self._preview_stats["malformed"])
+            + int(w.get("malformed", 0)) + int(s.get("malformed", 0)),
+            duplicate_results=self._n_duplicates)
 
     # ---------------------------------------------------------------------------------------- internals
     def _set_state(self, state: str, error: str | None = None) -> None:
@@ -390,8 +395,6 @@ class Pipeline:
             cmd += ["--delay-s", str(self.worker_delay_s)]
         if self._last_good is not None:
             # a restarted worker carries on from the last frame tracked, not from the first frame's pose
-            import tempfile
-
             if self._tmp is None:
                 self._tmp = tempfile.TemporaryDirectory(prefix="facetrack-pipeline-")
             path = Path(self._tmp.name) / f"resume_{self._restarts}.npz"
@@ -409,14 +412,13 @@ class Pipeline:
             w.wait(timeout=10)
 
     def _supervise(self) -> None:
-        import zmq
-
-        from rig.pipeline.results import ResultsWriter
+        """The supervisor thread: start the decoder process, handle its events until it is done, end the session."""
+        # imported here, not with the package: the decoder process runs ``python -m rig.pipeline.source``, and
+        # runpy warns when the package's import has already imported the module it is about to run
         from rig.pipeline.source import SourceConfig
-        from rig.stream import EventReceiver, PreviewSubscriber
 
         context = zmq.Context()
-        writer = None
+        writer = events = previews = None
         try:
             events = EventReceiver(context)
             previews = PreviewSubscriber(context)
@@ -426,111 +428,132 @@ class Pipeline:
             config = SourceConfig(events=events.endpoint, preview=previews.endpoint, **self._config)
             self._source_proc = subprocess.Popen([sys.executable, "-m", "rig.pipeline.source",
                                                   json.dumps(asdict(config))], stdin=subprocess.DEVNULL)
-
-            poller = zmq.Poller()
-            poller.register(events.socket, zmq.POLLIN)
-            poller.register(previews.socket, zmq.POLLIN)
-            scans_endpoint = None
-            last_status = 0.0
-            finished = False
-            while not finished:
-                ready = dict(poller.poll(100))
-                if events.socket in ready:
-                    for _ in range(64):
-                        msg = events.recv(0)
-                        if msg is None:
-                            if not events.socket.poll(0):
-                                break
-                            continue
-                        if msg.kind == "result":
-                            self._on_result(msg, writer)
-                        elif msg.kind == "heartbeat":
-                            with self._lock:
-                                if msg.meta.get("role") == "worker":
-                                    if self._worker is not None and msg.meta.get("pid") == self._worker.pid:
-                                        self._last_worker_beat = time.monotonic()
-                                        self._worker_stats = dict(msg.meta.get("stats") or {})
-                                elif msg.meta.get("role") == "decoder":
-                                    self._source_stats.update(msg.meta.get("stats") or {})
-                        elif msg.kind == "control":
-                            command = msg.meta.get("command")
-                            if command == "ready" and scans_endpoint is None:
-                                scans_endpoint = str(msg.meta["scans"])
-                                self._source_ready = True
-                                self._signal_source()
-                                if self._config["track"]:
-                                    self._spawn_worker(scans_endpoint, events.endpoint)
-                                if not self._stop_requested.is_set():
-                                    self._set_state("running")
-                            elif command == "done":
-                                with self._lock:
-                                    self._source_stats.update(msg.meta.get("stats") or {})
-                                self._done = dict(msg.meta)
-                                finished = True
-                            elif command == "error":
-                                with self._lock:
-                                    self._source_stats.update(msg.meta.get("stats") or {})
-                                raise PipelineError(f"decoder process: {msg.meta.get('error')}")
-                        with self._lock:
-                            self._event_stats = dict(events.stats)
-                if previews.socket in ready:
-                    while True:
-                        msg = previews.recv(0)
-                        if msg is None:
-                            break
-                        self._emit(Event("preview", {**dict(msg.meta), "texture": np.array(msg.arrays["texture"]),
-                                                     "points": np.array(msg.arrays["points"]) if "points" in msg.arrays
-                                                     else None}))
-                    with self._lock:
-                        self._preview_stats = dict(previews.stats)
-                if finished:
-                    break
-                self._check_processes(scans_endpoint, events.endpoint)
-                now = time.monotonic()
-                if now - last_status > 0.5:
-                    last_status = now
-                    self._emit(Event("status", self.status()))
-            # The decoder is done and has told the worker to stop. The worker's last results come on
-            # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
-            # until the worker has exited and nothing more is queued.
-            deadline = time.monotonic() + 15.0
-            while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
-                self._read_results(events, writer, timeout_s=0.1)
-            if self._worker is not None and self._worker.poll() is None:
-                self._kill_worker()
-            while self._read_results(events, writer, timeout_s=0.2):
-                pass
-            try:
-                self._source_proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self._source_proc.kill()
-            if writer is not None:
-                writer.close()
-            self._t_end = time.time()
-            self._set_state("finished")
+            self._run_session(events, previews, writer)
+            self._end_session(events, writer)
         except Exception as exc:  # the session fails with the reason in its status; the thread ends
             self._t_end = time.time()
             self._set_state("failed", f"{type(exc).__name__}: {exc}")
         finally:
             self._kill_worker()
-            proc = self._source_proc
-            if proc is not None and proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(timeout=10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(timeout=5)
+            self._end_source()
             if writer is not None:
                 writer.close()
-            for name in ("events", "previews"):
-                sock = locals().get(name)
+            for sock in (events, previews):
                 if sock is not None:
                     sock.close()
             context.term()
             if self._tmp is not None:
                 self._tmp.cleanup()
-            self._emit(Event("status", self.status()))
+            self._emit(Event("status", self.status().to_dict()))
+
+    def _run_session(self, events, previews, writer) -> None:
+        """Handle events and previews, and watch the processes, until the decoder process is done."""
+        poller = zmq.Poller()
+        poller.register(events.socket, zmq.POLLIN)
+        poller.register(previews.socket, zmq.POLLIN)
+        last_status = 0.0
+        while True:
+            ready = dict(poller.poll(100))
+            finished = events.socket in ready and self._read_events(events, writer)
+            if previews.socket in ready:
+                self._read_previews(previews)
+            if finished:
+                return
+            self._check_processes(self._scans_endpoint, events.endpoint)
+            now = time.monotonic()
+            if now - last_status > 0.5:
+                last_status = now
+                self._emit(Event("status", self.status().to_dict()))
+
+    def _read_events(self, events, writer) -> bool:
+        """Handle up to 64 queued events (results, heartbeats, the decoder's control); True once it is done."""
+        finished = False
+        for _ in range(64):
+            msg = events.recv(0)
+            if msg is None:
+                if not events.socket.poll(0):
+                    break
+                continue
+            if msg.kind == "result":
+                self._on_result(msg, writer)
+            elif msg.kind == "heartbeat":
+                self._on_heartbeat(msg.meta)
+            elif msg.kind == "control":
+                finished = self._on_control(msg.meta, events.endpoint) or finished
+            with self._lock:
+                self._event_stats = dict(events.stats)
+        return finished
+
+    def _on_heartbeat(self, meta) -> None:
+        with self._lock:
+            if meta.get("role") == "worker":
+                if self._worker is not None and meta.get("pid") == self._worker.pid:
+                    self._last_worker_beat = time.monotonic()
+                    self._worker_stats = dict(meta.get("stats") or {})
+            elif meta.get("role") == "decoder":
+                self._source_stats.update(meta.get("stats") or {})
+
+    def _on_control(self, meta, events_endpoint: str) -> bool:
+        """The decoder process's ``ready`` (start the worker), ``done`` (True) or ``error`` (PipelineError)."""
+        command = meta.get("command")
+        if command == "ready" and self._scans_endpoint is None:
+            self._scans_endpoint = str(meta["scans"])
+            self._source_ready = True
+            self._signal_source()
+            if self._config["track"]:
+                self._spawn_worker(self._scans_endpoint, events_endpoint)
+            if not self._stop_requested.is_set():
+                self._set_state("running")
+        elif command == "done":
+            with self._lock:
+                self._source_stats.update(meta.get("stats") or {})
+            self._done = dict(meta)
+            return True
+        elif command == "error":
+            with self._lock:
+                self._source_stats.update(meta.get("stats") or {})
+            raise PipelineError(f"decoder process: {meta.get('error')}")
+        return False
+
+    def _read_previews(self, previews) -> None:
+        while (msg := previews.recv(0)) is not None:
+            self._emit(Event("preview", {**dict(msg.meta), "texture": np.array(msg.arrays["texture"]),
+                                         "points": np.array(msg.arrays["points"]) if "points" in msg.arrays
+                                         else None}))
+        with self._lock:
+            self._preview_stats = dict(previews.stats)
+
+    def _end_session(self, events, writer) -> None:
+        """After the decoder's ``done``: the worker's last results, both processes' exits, the results file closed."""
+        # The decoder is done and has told the worker to stop. The worker's last results come on
+        # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
+        # until the worker has exited and nothing more is queued.
+        deadline = time.monotonic() + 15.0
+        while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
+            self._read_results(events, writer, timeout_s=0.1)
+        if self._worker is not None and self._worker.poll() is None:
+            self._kill_worker()
+        while self._read_results(events, writer, timeout_s=0.2):
+            pass
+        try:
+            self._source_proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            self._source_proc.kill()
+        if writer is not None:
+            writer.close()
+        self._t_end = time.time()
+        self._set_state("finished")
+
+    def _end_source(self) -> None:
+        """SIGTERM the decoder process if it still runs (SIGKILL when it doesn't end within 10 s)."""
+        proc = self._source_proc
+        if proc is not None and proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=5)
 
     def _read_results(self, events, writer, timeout_s: float) -> int:
         """Handle the results queued on ``events`` (after the decoder's "done"); returns how many came."""

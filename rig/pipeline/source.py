@@ -16,25 +16,39 @@ method) runs:
   message on the lossless :class:`rig.stream.ScanServer` (waits for the
   worker's credit: backpressure) and a ``preview`` on the lossy publisher.
   The first scan with a point cloud carries the first frame's landmarks (given,
-  or from the simulated subject's truth, keeping those that lie on the scan);
+  or the simulated subject's true ones that lie on the scan:
+  :class:`rig.pipeline.simulated.SimulatedSubject`);
   scans before it are skipped and counted (the tracker can't use them).
 * a heartbeat thread reporting the counters to the service.
 
 At the end (the source ran out, or ``stop`` was set) it finishes what was
 captured (``drain``) or not (``abandoned`` counts the scans left), waits for the
 worker's acks, tells the worker to stop, and reports ``done``.
+
+The service process imports this module for :class:`SourceConfig`; what only
+the decoder process needs (the decoder, the recorder, the simulated rig or the
+devices of a source) is imported where a source is opened.
 """
 
 from __future__ import annotations
 
+import json
 import os
+import signal
+import sys
 import threading
 import time
 import traceback
 from collections import deque
 from dataclasses import dataclass, field
+from typing import Iterator
 
 import numpy as np
+import zmq
+
+from rig.pipeline.modes import Clock, SourceMode
+from rig.stream import (ChannelClosed, EventSender, HeartbeatThread, PreviewPublisher, ScanServer,
+                        process_alive)
 
 __all__ = ["SourceConfig", "run_source"]
 
@@ -47,10 +61,12 @@ class SourceConfig:
     ----------
     events : str, the service's event endpoint
     preview : str, the service's preview endpoint
-    mode : "live" (the simulated rig), "hardware" (the devices of ``rig_config``) or "replay" (a recording)
-    subject : dict, live: the simulated subject (:func:`rig.sim.sequence.subject_scene`)
+    mode : SourceMode (or its value): the simulated rig ("live"), the devices of ``rig_config`` ("hardware")
+        or a recording ("replay")
+    subject : dict, live: the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`)
     n_sets : int, live: 3D frames to capture (None: until stopped)
-    clock : "simulated" (as fast as rendering goes) or "realtime" (paced at the projector's period)
+    clock : Clock (or its value): "simulated" (as fast as rendering goes) or "realtime" (paced at the
+        projector's period)
     seed : int, the simulated sensor's noise
     recording_path : str or None, live: record the raw frames here
     replay_path : str, replay: the recording
@@ -70,10 +86,10 @@ class SourceConfig:
 
     events: str
     preview: str
-    mode: str = "live"
+    mode: SourceMode = SourceMode.simulated
     subject: dict = field(default_factory=dict)
     n_sets: int | None = 10
-    clock: str = "simulated"
+    clock: Clock = Clock.simulated
     seed: int = 0
     recording_path: str | None = None
     replay_path: str | None = None
@@ -90,6 +106,13 @@ class SourceConfig:
     drain: bool = True
     worker_wait_s: float = 120.0
     track: bool = True
+
+    def __post_init__(self):
+        if self.mode not in tuple(SourceMode):
+            raise ValueError(f"mode: expected 'live', 'hardware' or 'replay', got {self.mode!r}")
+        if self.clock not in tuple(Clock):
+            raise ValueError(f"clock: expected 'simulated' or 'realtime', got {self.clock!r}")
+        self.mode, self.clock = SourceMode(self.mode), Clock(self.clock)
 
 
 class _Capture(threading.Thread):
@@ -154,6 +177,235 @@ def _preview_image(texture: np.ndarray, step: int = 2) -> np.ndarray:
     return np.clip(t, 0, 255).astype(np.uint8)
 
 
+@dataclass
+class _Opened:
+    """A source opened in the decoder process: its frames, where they are recorded, what they are of."""
+
+    calibration: object
+    spec: object
+    settings: dict
+    frames: Iterator
+    recorder: object = None
+    subject: object = None  # the simulated subject (SimulatedSubject), whose truth gives the first landmarks
+    hardware: object = None  # the hardware source's rig (rig.pipeline.hardware.HardwareRig)
+
+
+def _recorder(config: SourceConfig, calibration, spec, settings: dict):
+    """The recorder of a live source with a recording path (None without one)."""
+    from rig.record import Recorder
+
+    return Recorder(config.recording_path, calibration, spec, settings) if config.recording_path else None
+
+
+def _open_simulated(config: SourceConfig, stop: threading.Event) -> _Opened:
+    """The simulated rig looking at the configuration's subject."""
+    from rig.patterns import PatternSpec
+    from rig.pipeline.simulated import SimulatedSubject
+    from rig.sim.clock import RealTimeClock, SimulatedClock
+    from rig.sim.devices import SimulatedRig
+
+    subject = SimulatedSubject(config.subject)
+    scene = subject.scene
+    clock = RealTimeClock() if config.clock is Clock.realtime else SimulatedClock()
+    rig = SimulatedRig(scene, clock=clock, rng=config.seed)
+    calibration = rig.calibration
+    spec = PatternSpec()
+    settings = {"source": "simulated", "subject": scene.description, "seed": config.seed,
+                "pattern_sequence": {"exposure_us": int(config.period_us), "period_us": int(config.period_us)},
+                "camera_settings": {"exposure_us": float(config.exposure_us), "trigger_mode": "external"},
+                "devices": {"projector": "SimProjector", "camera": "SimCamera"},
+                "assembler_mode": config.assembler_mode}
+    recorder = _recorder(config, calibration, spec, settings)
+    return _Opened(calibration, spec, settings, _live_frames(rig, spec, config, stop), recorder, subject)
+
+
+def _open_hardware(config: SourceConfig, stop: threading.Event) -> _Opened:
+    """The devices of the configuration's rig (its simulated backends look at the configuration's subject)."""
+    from rig.pipeline.hardware import open_rig, rig_frames
+
+    hardware = open_rig(config.rig_config, subject=config.subject, clock=config.clock, seed=config.seed)
+    settings = {**hardware.settings, "assembler_mode": config.assembler_mode}
+    recorder = _recorder(config, hardware.calibration, hardware.spec, settings)
+    frames = rig_frames(hardware, config.n_sets, config.assembler_mode, stop)
+    return _Opened(hardware.calibration, hardware.spec, settings, frames, recorder, hardware.subject, hardware)
+
+
+def _open_replay(config: SourceConfig) -> _Opened:
+    """The frames of the recording (its simulated subject too, when the first landmarks are to come from it)."""
+    from rig.pipeline.simulated import SimulatedSubject
+    from rig.record import Recording
+    from rig.record.replay import replay_frames
+
+    recording = Recording.open(config.replay_path)
+    settings = dict(recording.settings)
+    subject = None
+    if config.landmarks == "scene" and settings.get("subject"):
+        subject = SimulatedSubject(settings["subject"])
+    frames = (replay_frames(recording, realtime=True, speed=config.speed) if config.realtime
+              else replay_frames(recording))
+    return _Opened(recording.calibration, recording.spec, settings, frames, subject=subject)
+
+
+def _open_source(config: SourceConfig, stop: threading.Event) -> _Opened:
+    if config.mode is SourceMode.simulated:
+        return _open_simulated(config, stop)
+    if config.mode is SourceMode.hardware:
+        return _open_hardware(config, stop)
+    return _open_replay(config)
+
+
+class _Decoding:
+    """What the decode loop does with each phase-shift set: decode it, stream it to the worker, count.
+
+    The first scan streamed carries the first frame's landmarks (the tracker initializes on it);
+    scans before one with a point cloud and at least 6 landmarks on it are skipped and counted.
+    Without tracking, only the sets a preview shows are decoded.
+    """
+
+    def __init__(self, config: SourceConfig, decoder, server, preview, stats: dict, stop_event, exposure_s: float,
+                 subject):
+        self.config, self.decoder, self.server, self.preview = config, decoder, server, preview
+        self.stats, self.stop_event, self.exposure_s, self.subject = stats, stop_event, exposure_s, subject
+        self.landmarks = None if config.landmarks == "scene" else config.landmarks
+        self.initialized = False
+        self.n_scans = 0
+
+    def sync_channel_stats(self) -> None:
+        """The lossless channel's counters into the stats."""
+        self.stats.update(unacked=self.server.unacked, **{k: self.server.stats[k] for k in ("sent", "resent", "acked")})
+
+    def _decode(self, ps):
+        t0 = time.perf_counter()
+        scan = self.decoder.decode(ps.images)
+        decode_ms = 1e3 * (time.perf_counter() - t0)
+        self.stats["decoded"] += 1
+        self.stats["decode_ms"] += decode_ms
+        self.stats["decode_failed"] += int(not scan.status.ok)
+        return scan, decode_ms
+
+    def _publish_preview(self, ps, host_time: float, scan) -> None:
+        self.preview.publish({"set_index": int(ps.index), "host_time": host_time,
+                              "n_points": int(scan.status.n_points)},
+                             {"texture": _preview_image(scan.texture),
+                              "points": np.ascontiguousarray(scan.xyz[::8, ::8])})
+
+    def _preview_only(self, ps, host_time: float) -> None:
+        """Recording without tracking: decode just what the preview shows."""
+        self.stats["untracked"] = self.stats.get("untracked", 0) + 1
+        if self.stats["sets"] % max(1, self.config.preview_every):
+            return
+        scan, _ = self._decode(ps)
+        self._publish_preview(ps, host_time, scan)
+        self.stats.update(preview_published=self.preview.stats["published"],
+                          preview_dropped=self.preview.stats["dropped"])
+
+    def _first_landmarks(self, scan, set_time: float) -> dict | None:
+        """The landmarks to initialize the tracker on this scan: the given ones, or the subject's on the scan."""
+        if self.landmarks is None and scan.status.ok:
+            return self.subject.landmarks_on_scan(set_time, scan.xyz)
+        return self.landmarks
+
+    def handle(self, ps, host_time: float) -> None:
+        """One assembled set (``ps``, a :class:`rig.capture.PhaseSet`) read at ``host_time``."""
+        self.stats["sets"] += 1
+        if not self.config.track:
+            return self._preview_only(ps, host_time)
+        scan, decode_ms = self._decode(ps)
+        set_time = float(np.mean(ps.timestamps)) + self.exposure_s / 2
+        meta = {"set_index": int(ps.index), "set_time": set_time, "host_time": host_time,
+                "trigger_indices": [int(i) for i in ps.trigger_indices],
+                "timestamps": [float(t) for t in ps.timestamps], "ok": bool(scan.status.ok),
+                "n_points": int(scan.status.n_points), "decode_ms": decode_ms}
+        init = False
+        if not self.initialized:
+            lm = self._first_landmarks(scan, set_time)
+            if not scan.status.ok or not lm or len(lm) < 6:
+                self.stats["skipped_before_init"] += 1
+                return
+            meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
+            init = self.initialized = True
+        arrays = {"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality}  # xyz: NaN where invalid
+        try:
+            self.server.send_scan(meta, arrays, init=init, stop=self.stop_event if not self.config.drain else None)
+        except ChannelClosed:
+            self.stats["abandoned"] += 1
+            return
+        self.n_scans += 1
+        self.stats["scan_bytes"] += sum(a.nbytes for a in arrays.values())
+        if self.n_scans % max(1, self.config.preview_every) == 0:
+            self._publish_preview(ps, host_time, scan)
+        self.sync_channel_stats()
+        self.stats.update(preview_published=self.preview.stats["published"],
+                          preview_dropped=self.preview.stats["dropped"])
+
+    def _sync_assembler_stats(self, assembler) -> None:
+        self.stats.update({k: int(v) for k, v in _assembler_stats(assembler).items() if k in self.stats})
+
+    def run(self, capture: "_Capture", backlog: deque, assembler, local_stop: threading.Event, parent_pid) -> None:
+        """Decode the backlog until the capture is done (or, without ``drain``, stopped), then what the
+        assembler still holds.
+
+        Raises
+        ------
+        RuntimeError
+            The service process is gone (the capture is stopped first).
+        """
+        host_time = time.time()
+        while True:
+            if not local_stop.is_set() and self.stop_event.is_set():
+                local_stop.set()
+            if not process_alive(parent_pid):
+                local_stop.set()
+                raise RuntimeError("the service process is gone")
+            if not backlog:
+                if capture.done.is_set() and not backlog:
+                    break
+                self.server.poll(0.005)
+                self.sync_channel_stats()
+                continue
+            if local_stop.is_set() and not self.config.drain:
+                self.stats["abandoned"] += len(backlog)
+                backlog.clear()
+                continue
+            frame, host_time = backlog.popleft()
+            self.stats["backlog"] = len(backlog)
+            self.stats["last_capture"] = host_time
+            for ps in assembler.push(frame):
+                self.handle(ps, host_time)
+            self._sync_assembler_stats(assembler)
+        if hasattr(assembler, "finish"):
+            for ps in assembler.finish():
+                self.handle(ps, host_time)
+            self._sync_assembler_stats(assembler)
+
+
+def _wait_for_worker(config: SourceConfig, server, stop_event, parent_pid) -> None:
+    """Capture starts once a tracking worker is there (a session starts ready to track).
+
+    Raises
+    ------
+    RuntimeError
+        The service process is gone, or (unless stopped meanwhile) no worker came within ``worker_wait_s``.
+    """
+    deadline = time.monotonic() + config.worker_wait_s
+    while (config.track and not server.worker_connected and time.monotonic() < deadline
+           and not stop_event.is_set()):
+        server.poll(0.05)
+        if not process_alive(parent_pid):
+            raise RuntimeError("the service process is gone")
+    if not stop_event.is_set() and config.track and not server.worker_connected:
+        raise RuntimeError(f"no tracking worker connected within {config.worker_wait_s} s")
+
+
+def _new_stats() -> dict:
+    """The decoder process's counters, reported in its heartbeats and at the end."""
+    return {"captured": 0, "recorded": 0, "capture_waits": 0, "sets": 0, "decoded": 0, "decode_failed": 0,
+            "decode_ms": 0.0, "sent": 0, "resent": 0, "acked": 0, "unacked": 0, "backlog": 0,
+            "skipped_before_init": 0, "abandoned": 0, "preview_published": 0, "preview_dropped": 0,
+            "malformed": 0, "dropped": 0, "duplicated": 0, "out_of_order": 0, "incomplete_sets": 0,
+            "capture_started": 0.0, "last_capture": 0.0}
+
+
 def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) -> None:
     """The decoder process's main function.
 
@@ -163,198 +415,46 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
     stop_event : an Event (``is_set()``); set to stop capturing (the command sets it on SIGTERM)
     parent_pid : int or None; the process stops capturing when this process is gone
     """
-    import zmq
-
-    from rig.stream import ChannelClosed, EventSender, HeartbeatThread, PreviewPublisher, ScanServer, process_alive
-
     context = zmq.Context()
-    stats = {"captured": 0, "recorded": 0, "capture_waits": 0, "sets": 0, "decoded": 0, "decode_failed": 0,
-             "decode_ms": 0.0, "sent": 0, "resent": 0, "acked": 0, "unacked": 0, "backlog": 0,
-             "skipped_before_init": 0, "abandoned": 0, "preview_published": 0, "preview_dropped": 0,
-             "malformed": 0, "dropped": 0, "duplicated": 0, "out_of_order": 0, "incomplete_sets": 0,
-             "capture_started": 0.0, "last_capture": 0.0}
+    stats = _new_stats()
     events = EventSender(context, config.events, timeout_s=30.0)
     server = ScanServer(context, heartbeat_s=config.heartbeat_s)
     preview = PreviewPublisher(context, config.preview)
     beat = HeartbeatThread(context, config.events, "decoder", config.heartbeat_s, stats=lambda: stats).start()
     local_stop = threading.Event()
     capture = None
-    hardware = None
     try:
         events.send("control", {"command": "ready", "scans": server.endpoint, "pid": os.getpid()})
-        from rig.decode import Decoder
-        from rig.patterns import PatternSpec
-
         from rig.capture import SetAssembler
-        from rig.record import Recorder, Recording
-        from rig.record.replay import replay_frames
+        from rig.decode import Decoder
 
-        scene = None
-        settings = {}
-        if config.mode == "live":
-            from rig.sim.sequence import subject_scene
-            from rig.sim.clock import RealTimeClock, SimulatedClock
-            from rig.sim.devices import SimulatedRig
-
-            scene = subject_scene(config.subject)
-            clock = RealTimeClock() if config.clock == "realtime" else SimulatedClock()
-            rig = SimulatedRig(scene, clock=clock, rng=config.seed)
-            calibration = rig.calibration
-            spec = PatternSpec()
-            settings = {"source": "simulated", "subject": scene.description, "seed": config.seed,
-                        "pattern_sequence": {"exposure_us": int(config.period_us), "period_us": int(config.period_us)},
-                        "camera_settings": {"exposure_us": float(config.exposure_us), "trigger_mode": "external"},
-                        "devices": {"projector": "SimProjector", "camera": "SimCamera"},
-                        "assembler_mode": config.assembler_mode}
-            recorder = None
-            if config.recording_path:
-                recorder = Recorder(config.recording_path, calibration, spec, settings)
-            frames = _live_frames(rig, spec, config, local_stop)
-        elif config.mode == "hardware":
-            from rig.pipeline.hardware import open_rig, rig_frames
-
-            hardware = open_rig(config.rig_config, subject=config.subject, clock=config.clock, seed=config.seed)
-            calibration, spec, scene = hardware.calibration, hardware.spec, hardware.scene
-            settings = {**hardware.settings, "assembler_mode": config.assembler_mode}
-            recorder = None
-            if config.recording_path:
-                recorder = Recorder(config.recording_path, calibration, spec, settings)
-            frames = rig_frames(hardware, config.n_sets, config.assembler_mode, local_stop)
-        elif config.mode == "replay":
-            recording = Recording.open(config.replay_path)
-            calibration, spec, settings = recording.calibration, recording.spec, dict(recording.settings)
-            if config.landmarks == "scene" and settings.get("subject"):
-                from rig.sim.sequence import subject_scene
-
-                scene = subject_scene(settings["subject"])
-            recorder = None
-            frames = (replay_frames(recording, realtime=True, speed=config.speed) if config.realtime
-                      else replay_frames(recording))
-        else:
-            raise ValueError(f"mode: expected 'live', 'hardware' or 'replay', got {config.mode!r}")
-        exposure_s = float(settings.get("camera_settings", {}).get("exposure_us", config.exposure_us)) * 1e-6
-        decoder = Decoder(calibration, spec)
-        assembler = SetAssembler(spec.n_patterns, spec.shifts, mode=config.assembler_mode)
-        landmarks = None if config.landmarks == "scene" else config.landmarks
-        if landmarks is None and scene is None and config.track:
+        source = _open_source(config, local_stop)
+        exposure_s = float(source.settings.get("camera_settings", {}).get("exposure_us", config.exposure_us)) * 1e-6
+        decoder = Decoder(source.calibration, source.spec)
+        assembler = SetAssembler(source.spec.n_patterns, source.spec.shifts, mode=config.assembler_mode)
+        if config.landmarks == "scene" and source.subject is None and config.track:
             raise ValueError("landmarks: 'scene' needs a simulated subject (live, or a recording of one); "
                              "give the first frame's landmarks")
-        # capture starts once a tracking worker is there (a session starts ready to track)
-        deadline = time.monotonic() + config.worker_wait_s
-        while (config.track and not server.worker_connected and time.monotonic() < deadline
-               and not stop_event.is_set()):
-            server.poll(0.05)
-            if not process_alive(parent_pid):
-                raise RuntimeError("the service process is gone")
+        _wait_for_worker(config, server, stop_event, parent_pid)
         if stop_event.is_set():
-            frames = iter(())  # stopped before the capture began: nothing to capture
-            if recorder is not None:
-                recorder.close()
-                recorder = None
-        elif config.track and not server.worker_connected:
-            raise RuntimeError(f"no tracking worker connected within {config.worker_wait_s} s")
+            source.frames = iter(())  # stopped before the capture began: nothing to capture
+            if source.recorder is not None:
+                source.recorder.close()
+                source.recorder = None
         backlog: deque = deque()
         stats["capture_started"] = time.time()
         stats["scan_bytes"] = 0
-        capture = _Capture(frames, recorder, backlog, config.max_backlog, local_stop, stats)
+        capture = _Capture(source.frames, source.recorder, backlog, config.max_backlog, local_stop, stats)
         capture.start()
-        state = {"initialized": False, "n_scans": 0}
-
-        def decode(ps):
-            t0 = time.perf_counter()
-            scan = decoder.decode(ps.images)
-            decode_ms = 1e3 * (time.perf_counter() - t0)
-            stats["decoded"] += 1
-            stats["decode_ms"] += decode_ms
-            stats["decode_failed"] += int(not scan.status.ok)
-            return scan, decode_ms
-
-        def handle(ps, host_time: float) -> None:
-            stats["sets"] += 1
-            if not config.track:
-                stats["untracked"] = stats.get("untracked", 0) + 1
-                if stats["sets"] % max(1, config.preview_every):
-                    return  # recording only: decode just what the preview shows
-                scan, _ = decode(ps)
-                preview.publish({"set_index": int(ps.index), "host_time": host_time,
-                                 "n_points": int(scan.status.n_points)},
-                                {"texture": _preview_image(scan.texture),
-                                 "points": np.ascontiguousarray(scan.xyz[::8, ::8])})
-                stats.update(preview_published=preview.stats["published"], preview_dropped=preview.stats["dropped"])
-                return
-            scan, decode_ms = decode(ps)
-            set_time = float(np.mean(ps.timestamps)) + exposure_s / 2
-            meta = {"set_index": int(ps.index), "set_time": set_time, "host_time": host_time,
-                    "trigger_indices": [int(i) for i in ps.trigger_indices],
-                    "timestamps": [float(t) for t in ps.timestamps], "ok": bool(scan.status.ok),
-                    "n_points": int(scan.status.n_points), "decode_ms": decode_ms}
-            init = False
-            if not state["initialized"]:
-                lm = landmarks
-                if lm is None and scan.status.ok:
-                    from rig.sim.subject import landmarks_on_scan
-
-                    lm = landmarks_on_scan(scene.landmarks_at(set_time), scan.xyz)
-                if not scan.status.ok or not lm or len(lm) < 6:
-                    stats["skipped_before_init"] += 1
-                    return
-                meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
-                init = state["initialized"] = True
-            arrays = {"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality}  # xyz: NaN where invalid
-            try:
-                server.send_scan(meta, arrays, init=init, stop=stop_event if not config.drain else None)
-            except ChannelClosed:
-                stats["abandoned"] += 1
-                return
-            state["n_scans"] += 1
-            stats["scan_bytes"] += sum(a.nbytes for a in arrays.values())
-            if state["n_scans"] % max(1, config.preview_every) == 0:
-                preview.publish({"set_index": int(ps.index), "host_time": host_time,
-                                 "n_points": int(scan.status.n_points)},
-                                {"texture": _preview_image(scan.texture),
-                                 "points": np.ascontiguousarray(scan.xyz[::8, ::8])})
-            stats.update(unacked=server.unacked, preview_published=preview.stats["published"],
-                         preview_dropped=preview.stats["dropped"],
-                         **{k: server.stats[k] for k in ("sent", "resent", "acked")})
-
-        orphaned = False
-        host_time = time.time()
-        while True:
-            if not local_stop.is_set() and stop_event.is_set():
-                local_stop.set()
-            if not process_alive(parent_pid):
-                local_stop.set()
-                orphaned = True
-                break
-            if not backlog:
-                if capture.done.is_set() and not backlog:
-                    break
-                server.poll(0.005)
-                stats.update(unacked=server.unacked, **{k: server.stats[k] for k in ("sent", "resent", "acked")})
-                continue
-            if local_stop.is_set() and not config.drain:
-                stats["abandoned"] += len(backlog)
-                backlog.clear()
-                continue
-            frame, host_time = backlog.popleft()
-            stats["backlog"] = len(backlog)
-            stats["last_capture"] = host_time
-            for ps in assembler.push(frame):
-                handle(ps, host_time)
-            stats.update({k: int(v) for k, v in _assembler_stats(assembler).items() if k in stats})
-        if not orphaned and hasattr(assembler, "finish"):
-            for ps in assembler.finish():
-                handle(ps, host_time)
-            stats.update({k: int(v) for k, v in _assembler_stats(assembler).items() if k in stats})
-        if orphaned:
-            raise RuntimeError("the service process is gone")
+        work = _Decoding(config, decoder, server, preview, stats, stop_event, exposure_s, source.subject)
+        work.run(capture, backlog, assembler, local_stop, parent_pid)
         if capture.error:
             raise RuntimeError(capture.error)
-        if hardware is not None:
-            stats["hardware"] = hardware.report()
+        if source.hardware is not None:
+            stats["hardware"] = source.hardware.report()
         drained = server.drain(stop=None if config.drain else stop_event)
-        stats.update(unacked=server.unacked, malformed=server.stats["malformed"],
-                     **{k: server.stats[k] for k in ("sent", "resent", "acked")})
+        work.sync_channel_stats()
+        stats.update(malformed=server.stats["malformed"])
         server.send_control("stop")
         events.send("control", {"command": "done", "drained": drained, "stats": dict(stats)})
     except Exception as exc:  # the service must learn why the session failed; then the process ends
@@ -375,13 +475,8 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         context.term()
 
 
-
 def main(argv=None) -> int:
     """``python -m rig.pipeline.source CONFIG_JSON``: run the decoder process (SIGTERM stops the capture)."""
-    import json
-    import signal
-    import sys
-
     args = sys.argv[1:] if argv is None else argv
     if len(args) != 1:
         print("usage: python -m rig.pipeline.source CONFIG_JSON", file=sys.stderr)
@@ -404,6 +499,4 @@ def _assembler_stats(assembler) -> dict:
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main())

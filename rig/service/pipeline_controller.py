@@ -17,7 +17,7 @@ first frame's landmarks (``rig serve --landmarks LM.json``, the JSON of DESIGN.m
 mm); without them a tracking request is refused with 409 and recording (with its live preview) still works.
 Record-only runs never start a tracking worker (``track=False``), on any rig.
 
-What the adapter expects of ``rig.pipeline`` (the contract, as of issue 4):
+What the adapter expects of ``rig.pipeline`` (the contract):
 
 * ``Pipeline(source, *, n_sets, subject, clock, recording_path, results_path, landmarks, mode,
   realtime, seed, drain)``; ``source`` is ``"simulated"`` or a recording's path; ``start()`` and
@@ -26,10 +26,7 @@ What the adapter expects of ``rig.pipeline`` (the contract, as of issue 4):
   ``Event(kind, data)``: ``preview`` (``set_index``, ``texture`` (h, w) uint8, ``points``
   (h', w', 3) float32 mm or None) and ``result`` (``set_index``, ``vertices`` (N, 3) or None,
   ``faces`` (F, 3) on the first, ``residual_rms_mm``, ``inlier_fraction``, ``latency_ms``);
-* ``status()``: a dict with ``state``, ``error``, ``elapsed_s``, ``frames_captured``,
-  ``frames_recorded``, ``sets``, ``scans_sent``, ``results``, ``fps``, ``fps_recent``,
-  ``decode_fps``, ``latency_ms`` {p50, p99}, ``residual_rms_mm`` {last}, ``drops``
-  {capture_dropped, lossless, preview, preview_queue}, ``worker`` {restarts} (missing keys read as 0 / None);
+* ``status()``: a :class:`rig.pipeline.PipelineStatus` (``status`` events carry its ``to_dict()``);
 * the results file in the layout of :mod:`rig.pipeline.results` (``/vertices``, ``/faces``,
   ``/set_time``, ``/parameters`` + ``parameter_names``, ``/residual_rms_mm``, ...), and the
   recording's ``rig_settings`` attribute holding ``subject`` for a simulated subject.
@@ -45,6 +42,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rig.pipeline.modes import Clock
+from rig.pipeline.status import PipelineStatus
 from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RunStatus
 from rig.service.errors import ServiceError
 
@@ -91,7 +90,7 @@ def add_subject_markers(results_path: str | Path, subject: dict) -> int:
     """
     import h5py
 
-    from rig.sim.sequence import subject_scene
+    from rig.pipeline.simulated import SimulatedSubject
     from tracker.evaluate import attach_markers, marker_positions
 
     with h5py.File(results_path, "a") as f:
@@ -102,8 +101,8 @@ def add_subject_markers(results_path: str | Path, subject: dict) -> int:
         times = f["set_time"][()] if "set_time" in f else None
         if times is None:
             return 0
-        scene = subject_scene(subject)
-        truth = np.stack([scene.markers_at(float(t)) for t in times]).astype(np.float32)
+        truth_of = SimulatedSubject(subject)
+        truth = truth_of.markers_at(times).astype(np.float32)
         good = np.flatnonzero(np.isfinite(vertices).all(axis=(1, 2)))
         if good.size == 0:
             return 0
@@ -115,7 +114,7 @@ def add_subject_markers(results_path: str | Path, subject: dict) -> int:
             if name in f:
                 del f[name]
             f.create_dataset(name, data=data)
-        f.attrs["marker_names"] = json.dumps(list(scene.marker_names))
+        f.attrs["marker_names"] = json.dumps(list(truth_of.marker_names))
         return int(len(times))
 
 
@@ -139,7 +138,7 @@ def load_landmarks_file(path: str | Path) -> dict[int, list[float]]:
 class PipelineRun:
     """One run of the service on a :class:`rig.pipeline.Pipeline` (the Run protocol)."""
 
-    def __init__(self, job: Job, sink: LiveSink, *, clock: str, subject: dict | None, seed: int,
+    def __init__(self, job: Job, sink: LiveSink, *, clock: Clock, subject: dict | None, seed: int,
                  n_sets: int | None, options: dict, rig_config: Path | None = None, simulated_rig: bool = True,
                  landmarks: dict | None = None):
         from rig.pipeline import Pipeline, PipelineError
@@ -270,29 +269,25 @@ class PipelineRun:
                          inlier_fraction=self._inlier_fraction)
 
     @staticmethod
-    def _map(s: dict, running: bool, inlier_fraction: float | None = None) -> RunStatus:
-        drops = s.get("drops") or {}
-        latency = s.get("latency_ms") or {}
-        residual = s.get("residual_rms_mm") or {}
-        fps = s.get("fps_recent") if running else s.get("fps")
+    def _map(s: PipelineStatus, running: bool, inlier_fraction: float | None = None) -> RunStatus:
         return RunStatus(
             running=running,
-            elapsed_s=max(0.0, _num(s.get("elapsed_s")) or 0.0),
-            frames=int(s.get("frames_captured") or 0),
-            recorded_frames=int(s.get("frames_recorded") or 0),
-            scans=int(s.get("scans_sent") or s.get("sets") or 0),
-            tracked=int(s.get("results") or 0),
-            fps=max(0.0, _num(fps) or 0.0),
-            capture_fps=max(0.0, _num(s.get("decode_fps")) or 0.0),
-            dropped_frames=int(drops.get("capture_dropped") or 0),
-            dropped_preview=int(drops.get("preview") or 0) + int(drops.get("preview_queue") or 0),
-            dropped_lossless=int(drops.get("lossless") or 0),
-            latency_p50_ms=_num(latency.get("p50")),
-            latency_p99_ms=_num(latency.get("p99")),
-            residual_rms_mm=_num(residual.get("last")),
+            elapsed_s=max(0.0, _num(s.elapsed_s) or 0.0),
+            frames=s.frames_captured,
+            recorded_frames=s.frames_recorded,
+            scans=s.scans_sent or s.sets,
+            tracked=s.results,
+            fps=max(0.0, _num(s.fps_recent if running else s.fps) or 0.0),
+            capture_fps=max(0.0, _num(s.decode_fps) or 0.0),
+            dropped_frames=s.drops.capture_dropped,
+            dropped_preview=s.drops.preview + s.drops.preview_queue,
+            dropped_lossless=s.drops.lossless or 0,
+            latency_p50_ms=_num(s.latency_ms.p50),
+            latency_p99_ms=_num(s.latency_ms.p99),
+            residual_rms_mm=_num(s.residual_rms_mm.last),
             inlier_fraction=inlier_fraction,
-            worker_restarts=int((s.get("worker") or {}).get("restarts") or 0),
-            error=s.get("error") if s.get("state") == "failed" else None,
+            worker_restarts=s.worker.restarts,
+            error=s.error if s.state == "failed" else None,
         )
 
 
@@ -303,18 +298,19 @@ class PipelineController:
     ----------
     clock : "realtime" (the projector's period: 120 camera frames/s, as the real rig) or
         "simulated" (as fast as rendering goes)
-    subject : dict, the simulated subject (:func:`rig.sim.sequence.subject_scene`; default a smile)
+    subject : dict, the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`;
+        default a smile)
     seed : int, simulated sensor noise
     n_sets : int or None, live runs end after this many 3D frames (None: on stop or ``duration_s``)
     options : further keyword arguments of ``Pipeline`` (heartbeat_timeout_s, max_restarts, window, ...)
     """
 
-    def __init__(self, clock: str = "realtime", subject: dict | None = None, seed: int = 0,
+    def __init__(self, clock: Clock | str = Clock.realtime, subject: dict | None = None, seed: int = 0,
                  n_sets: int | None = None, rig_config: str | Path | None = None,
                  landmarks: dict | None = None, **options):
-        if clock not in ("realtime", "simulated"):
+        if clock not in tuple(Clock):
             raise ValueError(f"clock: expected 'realtime' or 'simulated', got {clock!r}")
-        self.clock = clock
+        self.clock = Clock(clock)
         self.subject = dict(subject or {})
         self.seed = int(seed)
         self.n_sets = n_sets
@@ -354,7 +350,7 @@ class PipelineController:
             run.wait(max(0.0, deadline - time.monotonic()))
 
 
-def default_controller(rig_config: Path | None = None, clock: str = "realtime",
+def default_controller(rig_config: Path | None = None, clock: Clock | str = Clock.realtime,
                        landmarks: Path | None = None) -> PipelineController:
     """The controller ``rig serve`` uses: the pipeline on the simulated rig, or on the devices of ``rig_config``.
 

@@ -146,7 +146,7 @@ def record(source, path, **kwargs):
     previews = {}
     while (event := sub.get(timeout=0)) is not None:
         previews[int(event.data["set_index"])] = event.data["points"]
-    return pipeline.status(), previews
+    return pipeline.status().to_dict(), previews
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +215,7 @@ def test_camera_of_the_wrong_size_names_the_field(emulator_present, tmp_path):
     pipeline = Pipeline("hardware", rig_config=config, n_sets=1, recording_path=tmp_path / "r.h5", track=False)
     pipeline.start()
     assert pipeline.wait(60)
-    status = pipeline.status()
+    status = pipeline.status().to_dict()
     assert status["state"] == "failed"
     assert "camera.size: the camera gives 320x240 images" in status["error"] and "640x480" in status["error"]
 

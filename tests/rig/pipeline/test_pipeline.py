@@ -73,7 +73,7 @@ def _offline(recording_path):
 
 def test_live_session_records_every_frame_and_tracks_every_set(live):
     p, events, d = live
-    s = p.status()
+    s = p.status().to_dict()
     assert s["state"] == "finished", s["error"]
     with Recording.open(d / "rec.h5") as rec:
         assert rec.complete and rec.n_frames == 3 * N_SETS
@@ -117,7 +117,7 @@ def test_replay_gives_the_same_scans_and_meshes_as_the_live_session(live, tmp_pa
     p, _, d = live
     replay = Pipeline(str(d / "rec.h5"), results_path=tmp_path / "replay.h5")
     _run(replay)
-    s = replay.status()
+    s = replay.status().to_dict()
     assert s["state"] == "finished", s["error"]
     a, b = p.results(), replay.results()
     assert b.frame_index.tolist() == a.frame_index.tolist()
@@ -132,7 +132,7 @@ def test_a_record_only_session_counts_the_sets_it_decodes_for_the_preview(tmp_pa
     p = Pipeline("simulated", n_sets=N_SETS, subject=SUBJECT, recording_path=tmp_path / "rec.h5", track=False,
                  preview_every=2, seed=1)
     events = _run(p)
-    s = p.status()
+    s = p.status().to_dict()
     assert s["state"] == "finished", s["error"]
     previews = [e for e in events if e.kind == "preview"]
     assert s["sets"] == N_SETS and s["frames_recorded"] == 3 * N_SETS and s["results"] == 0
@@ -161,7 +161,7 @@ def test_a_killed_worker_is_restarted_and_a_stopped_session_loses_nothing(tmp_pa
             p.stop()  # returns at once; the session drains what was captured
 
     _run(p, on_event=on_event)
-    s = p.status()
+    s = p.status().to_dict()
     assert killed and s["state"] == "finished", s["error"]
     assert s["worker"]["restarts"] == 1 and s["worker"]["pids"][0] == killed[0] and len(s["worker"]["pids"]) == 2
     n_sets = s["sets"]

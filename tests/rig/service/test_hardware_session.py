@@ -122,7 +122,7 @@ def test_tracking_session_on_the_fake_dlpc350_and_the_emulator_matches_the_simul
                 vertices = f["vertices"][()]
             out[name] = {"health": health, "session": session, "status": status, "vertices": vertices,
                          "recording": _read_recording(c.get(f"/api/sessions/{name}/recording.h5").content),
-                         "pipeline": controller._runs[-1].pipeline.status()}
+                         "pipeline": controller._runs[-1].pipeline.status().to_dict()}
 
     sim, hw = out["sim"], out["hw"]
     assert "rig configuration" in hw["health"]["controller"] and "dlpc350 (emulated)" in hw["health"]["controller"]
@@ -165,7 +165,7 @@ def test_without_landmarks_the_hardware_rig_records_and_refuses_to_track(emulato
         recording = _read_recording(c.get("/api/sessions/r/recording.h5").content)
     np.testing.assert_array_equal(recording["frames"], images)
     assert recording["triggers"].tolist() == list(range(6))
-    pipeline = controller._runs[-1].pipeline.status()
+    pipeline = controller._runs[-1].pipeline.status().to_dict()
     assert pipeline["tracking"] is False and pipeline["worker"]["pids"] == []  # record-only: no tracking worker
     assert pipeline["hardware"]["projector_shown"] == [0, 1, 2, 0, 1, 2]
 
@@ -185,7 +185,7 @@ def test_a_timed_recording_on_the_emulated_rig_stops_the_devices_after_its_durat
     assert recording["triggers"].tolist() == list(range(n))
     for k in range(n):  # the emulator's images in name order, starting over after the last
         np.testing.assert_array_equal(recording["frames"][k], images[k % 6])
-    report = controller._runs[-1].pipeline.status()["hardware"]
+    report = controller._runs[-1].pipeline.status().hardware
     assert report["projector_shown"] == [k % 3 for k in range(report["projector_shown_count"])]
     assert report["projector_shown_count"] == n  # one pattern per frame; nothing shown after the stop
 
