@@ -22,10 +22,10 @@ import time
 
 import numpy as np
 
+from rig.sim.subject import landmarks_on_scan, make_sequence
 from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import Tracker, TrackerConfig
 from tracker.registration.rigid import umeyama
-from rig.sim.subject import landmarks_on_scan, make_sequence
 
 __all__ = ["run_bench"]
 

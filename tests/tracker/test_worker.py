@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import zmq
 
-from rig.stream import EventReceiver, decode, encode
 from rig.sim.subject import make_sequence
+from rig.stream import EventReceiver, decode, encode
 from tracker.worker import tracking_texture
 
 ROOT = Path(__file__).resolve().parents[2]

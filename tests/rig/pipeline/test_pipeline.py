@@ -18,11 +18,11 @@ import pytest
 from rig.capture import SetAssembler
 from rig.decode import Decoder
 from rig.pipeline import Pipeline
-from rig.sim.sequence import subject_scene
 from rig.record import Recording
+from rig.sim.sequence import subject_scene
+from rig.sim.subject import landmarks_on_scan
 from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import track_sequence
-from rig.sim.subject import landmarks_on_scan
 from tracker.worker import tracking_texture
 
 pytestmark = pytest.mark.slow

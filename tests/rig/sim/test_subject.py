@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from rig.sim.subject import landmarks_on_scan, make_sequence
 from tracker.evaluate import closest_points_on_mesh, marker_errors
 from tracker.registration import Tracker
-from rig.sim.subject import landmarks_on_scan, make_sequence
 
 #: The issue's accuracy bar: marker RMS over each synthetic sequence.
 MARKER_RMS_MM = 0.5

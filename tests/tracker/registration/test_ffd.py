@@ -2,10 +2,10 @@
 
 import numpy as np
 
+from rig.sim.subject import sample_scan
 from tracker.model import generic_face
 from tracker.registration import control_lattice, lattice_weights, local_registration, prepare_scan
 from tracker.registration.ffd import evaluate_ffd
-from rig.sim.subject import sample_scan
 
 
 def test_bspline_weights_are_a_partition_of_unity_and_reproduce_linear_fields():

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from rig.sim.subject import make_sequence
 from tracker.registration import Tracker, fit_global, prepare_scan
 from tracker.registration.texture import TextureTerm, texture_pyramid
-from rig.sim.subject import make_sequence
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from rig.sim.subject import default_camera_matrix, landmarks_on_scan, make_sequence
 from tracker.evaluate import closest_points_on_mesh, marker_errors
 from tracker.registration import LandmarkError, ScanError, Tracker, TrackerConfig
-from rig.sim.subject import default_camera_matrix, landmarks_on_scan, make_sequence
 
 #: The issue's accuracy bar: marker RMS over each synthetic sequence.
 MARKER_RMS_MM = 0.5

@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from rig.sim.subject import sample_scan
 from tracker.model import generic_face
 from tracker.registration import prepare_scan, rigid_icp, rotation_from_vector, umeyama
-from rig.sim.subject import sample_scan
 
 
 def _placed_face():

@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
+from rig.sim.subject import sample_scan
 from tracker.model import generic_face
 from tracker.registration import ScanError, closest_points, prepare_scan
 from tracker.registration.surface import projective_nearest
-from rig.sim.subject import sample_scan
 
 
 @pytest.fixture(scope="module")
