@@ -83,7 +83,7 @@ class RealTimeClock:
         time.sleep(_check_seconds(seconds))
 
 
-class ClockKind(str, enum.Enum):
+class ClockKind(enum.StrEnum):
     """Which clock the simulated rig runs on (its value is the name configurations and flags use)."""
 
     simulated = "simulated"  #: :class:`SimulatedClock`: as fast as rendering goes, the same timestamps every run
