@@ -2,7 +2,7 @@
 
 :func:`open_rig` reads a rig configuration (:func:`rig.config.load_rig_config`),
 loads its calibration and pattern specification, and makes its devices
-(:func:`rig.hardware.factory.make_devices`); :func:`rig_frames` runs a
+(:func:`rig.hardware.factory.open_devices`); :func:`rig_frames` runs a
 :class:`rig.capture.CaptureLoop` over them with the configuration's pattern
 sequence, camera settings and trigger wiring, and yields the camera frames to
 the same Recorder -> SetAssembler -> Decoder -> stream path as the simulated
@@ -49,7 +49,7 @@ class HardwareRig:
     calibration : rig.calibration.Calibration, the configuration's
     spec : rig.patterns.PatternSpec, the configuration's
     devices : rig.hardware.factory.RigDevices
-    scene : the simulated subject (simulated backends) or None
+    subject : rig.pipeline.simulated.SimulatedSubject, the simulated subject (simulated backends) or None
     settings : dict, JSON-ready, for the recording's ``rig_settings``
     """
 
@@ -58,12 +58,12 @@ class HardwareRig:
     calibration: object
     spec: object
     devices: object
-    scene: object
+    subject: object
     settings: dict
 
     @property
     def simulated(self) -> bool:
-        return self.scene is not None
+        return self.subject is not None
 
     def report(self) -> dict:
         """JSON-ready figures of the devices after the capture (the emulated projector's shown patterns)."""
@@ -85,7 +85,8 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     Parameters
     ----------
     path : the rig configuration (YAML/JSON)
-    subject : dict, the simulated subject (:func:`rig.pipeline.scene.subject_scene`), simulated backends only
+    subject : dict, the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`),
+        simulated backends only
     clock : "simulated" or "realtime", simulated backends only
     seed : int, simulated sensor noise
 
@@ -96,22 +97,20 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     """
     from rig.calibration import load_calibration
     from rig.config import CameraBackend, load_rig_config
-    from rig.hardware.factory import make_devices
+    from rig.hardware.factory import open_devices
     from rig.patterns import fringe_patterns, load_spec
 
     config = load_rig_config(path)
     calibration = load_calibration(config.calibration)
     spec = load_spec(config.patterns)
-    scene = rig = None
+    scene = rig = truth = None
     if config.camera.backend is CameraBackend.simulated:
-        from rig.pipeline.scene import subject_scene
-        from rig.sim.clock import RealTimeClock, SimulatedClock
-        from rig.sim.devices import SimulatedRig
+        from rig.pipeline.simulated import SimulatedSubject
 
-        scene = subject_scene(dict(subject or {}))
-        rig = SimulatedRig(scene, calibration=calibration,
-                           clock=RealTimeClock() if clock == "realtime" else SimulatedClock(), rng=seed)
-    devices = make_devices(config, simulated_rig=rig, patterns=fringe_patterns(spec))
+        truth = SimulatedSubject(subject)
+        scene = truth.scene
+    devices = open_devices(config, scene=scene, calibration=calibration, clock=clock, rng=seed,
+                           patterns=fringe_patterns(spec))
     sequence, camera_settings = config.pattern_sequence(), config.camera_settings()
     settings = {
         "source": "simulated" if scene is not None else "hardware",
@@ -126,7 +125,7 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
     if scene is not None:
         settings.update(subject=scene.description, seed=int(seed))
     return HardwareRig(config=config, path=str(path), calibration=calibration, spec=spec, devices=devices,
-                       scene=scene, settings=settings)
+                       subject=truth, settings=settings)
 
 
 def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) -> Iterator:

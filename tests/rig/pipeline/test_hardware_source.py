@@ -96,12 +96,12 @@ def test_missing_emulator_folder_names_the_field(tmp_path):
 
 def test_emulated_projector_holds_the_patterns_in_flash(tmp_path, monkeypatch):
     from rig.hardware.dlpc350 import DLPC350Projector
-    from rig.hardware.dlpc350_emulator import EmulatedDLPC350
-    from rig.hardware.factory import make_devices
+    from rig.hardware.dlpc350.emulator import EmulatedDLPC350
+    from rig.hardware.factory import open_devices
     from rig.patterns import PatternSpec, fringe_patterns, pack_dlpc350
 
     monkeypatch.delenv("PYLON_CAMEMU", raising=False)
-    devices = make_devices(load_rig_config(write_rig_config(tmp_path)))
+    devices = open_devices(load_rig_config(write_rig_config(tmp_path)))
     assert isinstance(devices.projector, DLPC350Projector) and isinstance(devices.emulated_projector, EmulatedDLPC350)
     np.testing.assert_array_equal(devices.emulated_projector.flash[0], pack_dlpc350(fringe_patterns(PatternSpec())))
     camera = devices.camera
@@ -146,7 +146,7 @@ def record(source, path, **kwargs):
     previews = {}
     while (event := sub.get(timeout=0)) is not None:
         previews[int(event.data["set_index"])] = event.data["points"]
-    return pipeline.status(), previews
+    return pipeline.status().to_dict(), previews
 
 
 @pytest.fixture(scope="module")
@@ -215,7 +215,7 @@ def test_camera_of_the_wrong_size_names_the_field(emulator_present, tmp_path):
     pipeline = Pipeline("hardware", rig_config=config, n_sets=1, recording_path=tmp_path / "r.h5", track=False)
     pipeline.start()
     assert pipeline.wait(60)
-    status = pipeline.status()
+    status = pipeline.status().to_dict()
     assert status["state"] == "failed"
     assert "camera.size: the camera gives 320x240 images" in status["error"] and "640x480" in status["error"]
 

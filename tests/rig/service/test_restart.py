@@ -15,7 +15,8 @@ import h5py
 import httpx
 import pytest
 
-from rig.service.app import ServiceError, create_app
+from rig.service.app import create_app
+from rig.service.errors import ServiceError
 from tests.rig.service.conftest import LiveServer, wait_for
 from tests.rig.service.fakes import FakeController, surface
 
@@ -159,7 +160,7 @@ def test_unusable_data_folder_is_a_clear_error(tmp_path):
 
 
 def test_the_serve_command_reports_an_unusable_data_folder(tmp_path, capsys):
-    from rig.service.cli import main
+    from rig.cli import main
 
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -184,7 +185,7 @@ def test_a_data_folder_that_stops_taking_writes_gives_507(tmp_path):
 
 
 def test_rig_serve_command_runs_the_service(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "rig.service.cli", "serve", "--port", "0", "--data-dir",
+    proc = subprocess.Popen([sys.executable, "-m", "rig.cli", "serve", "--port", "0", "--data-dir",
                              str(tmp_path / "d"), "--log-level", "warning"], cwd=ROOT, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

@@ -5,7 +5,8 @@ from __future__ import annotations
 import httpx
 import pytest
 
-from rig.service.app import ServiceError, create_app
+from rig.service.app import create_app
+from rig.service.errors import ServiceError
 from rig.service.server import check_bind, is_loopback
 from tests.rig.service.conftest import LiveServer, wait_for
 from tests.rig.service.fakes import FakeController
@@ -63,7 +64,7 @@ def test_bind_rule():
 
 
 def test_serve_refuses_a_public_address_without_a_token(tmp_path, capsys, monkeypatch):
-    from rig.service.cli import main
+    from rig.cli import main
 
     monkeypatch.delenv("FACETRACK_TOKEN", raising=False)
     assert main(["serve", "--host", "0.0.0.0", "--port", "0", "--data-dir", str(tmp_path / "d")]) == 2
