@@ -13,6 +13,7 @@
 ``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 ``rig bench pipeline``  live pipeline: 3D frame rate, latency, drops, stream and recording rates
+``rig bench robustness``  the decoder on random real heads and rigs with the lab's calibration
 
 The arguments and the handler of each larger subcommand live beside this module:
 :mod:`rig.cli.calibrate`, :mod:`rig.cli.calibrate_phase`, :mod:`rig.cli.record` (record, import,
@@ -34,6 +35,8 @@ from rig.cli.record import add_parser as add_recording_parsers
 from rig.cli.replay import add_parser as add_replay_parser
 from rig.cli.serve import add_parser as add_serve_parser
 from rig.hardware.usb import add_devices_arguments, devices_command
+from rig.bench_robustness import BenchError
+from rig.bench_robustness import add_parser as add_robustness_bench_parser
 from rig.pipeline.bench import add_parser as add_pipeline_bench_parser
 
 __all__ = ["main", "build_parser", "CommandError"]
@@ -133,6 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=200, help="sets decoded per measurement")
     b.set_defaults(func=cmd_bench)
     add_pipeline_bench_parser(benches)
+    add_robustness_bench_parser(benches)
     return parser
 
 
@@ -145,6 +149,6 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (CommandError, CalibrationError, PatternSpecError, DecodeError, ScanFileError) as exc:
+    except (CommandError, CalibrationError, PatternSpecError, DecodeError, ScanFileError, BenchError) as exc:
         print(f"rig {args.command}: {exc}", file=sys.stderr)
         return 2
