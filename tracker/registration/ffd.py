@@ -36,6 +36,7 @@ using free-form deformations*, IEEE TMI 18(8), 1999.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -250,8 +251,18 @@ class _CompactLattice:
     n: int
 
 
-@numba.njit(cache=True, nogil=True)
-def _compact_kernel(bases, nx, ny, nz, halo):
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cover_support(used, x, y, z):
+    """Mark the 4 x 4 x 4 control points of the support whose first control point is (x, y, z)."""
+    for a in range(4):
+        for b in range(4):
+            for c in range(4):
+                used[x + a, y + b, z + c] = True
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _supports(bases, nx, ny, nz):
+    """(X, Y, Z) bool: the control points that the supports of first control indices ``bases`` reach."""
     cell = np.zeros((nx, ny, nz), np.bool_)
     for i in range(bases.shape[0]):
         cell[bases[i, 0], bases[i, 1], bases[i, 2]] = True
@@ -260,29 +271,45 @@ def _compact_kernel(bases, nx, ny, nz, halo):
         for y in range(ny):
             for z in range(nz):
                 if cell[x, y, z]:
-                    for a in range(4):
-                        for b in range(4):
-                            for c in range(4):
-                                used[x + a, y + b, z + c] = True
-    for _ in range(halo):
-        grown = used.copy()
-        for x in range(nx):
-            for y in range(ny):
-                for z in range(nz):
-                    if used[x, y, z]:
-                        if x > 0:
-                            grown[x - 1, y, z] = True
-                        if x < nx - 1:
-                            grown[x + 1, y, z] = True
-                        if y > 0:
-                            grown[x, y - 1, z] = True
-                        if y < ny - 1:
-                            grown[x, y + 1, z] = True
-                        if z > 0:
-                            grown[x, y, z - 1] = True
-                        if z < nz - 1:
-                            grown[x, y, z + 1] = True
-        used = grown
+                    _cover_support(used, x, y, z)
+    return used
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mark_neighbours(grown, x, y, z):
+    """Mark the 6 neighbours of (x, y, z) that lie on the lattice."""
+    nx, ny, nz = grown.shape
+    if x > 0:
+        grown[x - 1, y, z] = True
+    if x < nx - 1:
+        grown[x + 1, y, z] = True
+    if y > 0:
+        grown[x, y - 1, z] = True
+    if y < ny - 1:
+        grown[x, y + 1, z] = True
+    if z > 0:
+        grown[x, y, z - 1] = True
+    if z < nz - 1:
+        grown[x, y, z + 1] = True
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _dilate(used):
+    """``used`` grown by one ring (6-neighbour dilation)."""
+    nx, ny, nz = used.shape
+    grown = used.copy()
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                if used[x, y, z]:
+                    _mark_neighbours(grown, x, y, z)
+    return grown
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _number_points(used):
+    """The compact numbers of the ``used`` control points in C order (-1 elsewhere) and their count."""
+    nx, ny, nz = used.shape
     index = np.full((nx, ny, nz), -1, np.int64)
     n = 0
     for x in range(nx):
@@ -291,6 +318,14 @@ def _compact_kernel(bases, nx, ny, nz, halo):
                 if used[x, y, z]:
                     index[x, y, z] = n
                     n += 1
+    return index, n
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _neighbour_table(index, n):
+    """(n, 6) int64: the compact numbers of each point's 6 neighbours (+x, -x, +y, -y, +z, -z), the point
+    itself at the lattice's faces, -1 for a left-out one."""
+    nx, ny, nz = index.shape
     nb = np.empty((n, 6), np.int64)
     for x in range(nx):
         for y in range(ny):
@@ -304,7 +339,16 @@ def _compact_kernel(bases, nx, ny, nz, halo):
                 nb[j, 3] = index[x, y - 1, z] if y > 0 else j
                 nb[j, 4] = index[x, y, z + 1] if z < nz - 1 else j
                 nb[j, 5] = index[x, y, z - 1] if z > 0 else j
-    return index, nb, n
+    return nb
+
+
+@numba.njit(cache=True, nogil=True)
+def _compact_kernel(bases, nx, ny, nz, halo):
+    used = _supports(bases, nx, ny, nz)
+    for _ in range(halo):
+        used = _dilate(used)
+    index, n = _number_points(used)
+    return index, _neighbour_table(index, n), n
 
 
 def _compact_lattice(bases: np.ndarray, shape, halo: int) -> _CompactLattice:
@@ -548,6 +592,104 @@ def _largest_move(xa, pos, x):
     return np.sqrt(best)
 
 
+@dataclass(frozen=True, eq=False)
+class _Samples:
+    """The rows that the FFD moves and what they sample, the same on every level.
+
+    Attributes
+    ----------
+    points : (R, 3) float64, mm: the vertices, then a copy of each feature vertex (so that a feature vertex is
+        also a data sample)
+    n_vertices : int, the vertex rows come first
+    sample : (K,) int64, vertex rows of the data samples
+    sample_normals : (K, 3) float or None, their model normals
+    feature_rows : (L,) int64, rows of the features' copies
+    feature_targets : (L, 3) float64, mm, the features' scan positions
+    texture_index : (T,) int64, vertex rows of the texture samples (empty without the photometric term)
+    """
+
+    points: np.ndarray
+    n_vertices: int
+    sample: np.ndarray
+    sample_normals: np.ndarray | None
+    feature_rows: np.ndarray
+    feature_targets: np.ndarray
+    texture_index: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Options:
+    """The weights and tests of :func:`local_registration` that every level uses."""
+
+    alpha: float
+    beta: float
+    max_angle_deg: float
+    exact: bool
+    texture_max_view_deg: float
+
+
+@dataclass(frozen=True, eq=False)
+class _Level:
+    """The rows of one lattice level.
+
+    Attributes
+    ----------
+    active : (M,) int64, the rows this level samples (data, features, its prefix of texture vertices), in
+        lattice order: they follow the iterations
+    weights : LatticeWeights of ``active``
+    sample_pos, feature_pos : positions in ``active`` of the data samples and the features
+    texture_pos : positions in ``active`` of the texture samples, in image order
+    carried, reliability : the texture samples' carried texture on this level and their reliability (in
+        the order of ``texture_pos``; None without texture samples or reliabilities)
+    rest : vertex rows that take the level's deformation once, at its end
+    rest_weights : LatticeWeights of ``rest``, None when there are none
+    compact : the control points that ``active`` and ``rest`` reach, with the membrane's halo
+    """
+
+    active: np.ndarray
+    weights: LatticeWeights
+    sample_pos: np.ndarray
+    feature_pos: np.ndarray
+    texture_pos: np.ndarray
+    carried: np.ndarray | None
+    reliability: np.ndarray | None
+    rest: np.ndarray
+    rest_weights: LatticeWeights | None
+    compact: _CompactLattice
+
+    @property
+    def has_texture(self) -> bool:
+        return self.carried is not None
+
+
+class _RowTerms(NamedTuple):
+    """What each active row (lattice order) pulls with, rewritten by every iteration.
+
+    ``target`` (M, 3) mm and ``omega`` (M,): the data or feature pull and its weight; ``grad`` (M, 3) per mm,
+    ``rhs`` (M,) and ``gamma`` (M,): the photometric term's texture gradient, residual and weight.
+    """
+
+    target: np.ndarray
+    omega: np.ndarray
+    grad: np.ndarray
+    rhs: np.ndarray
+    gamma: np.ndarray
+
+    @classmethod
+    def zeros(cls, m: int) -> "_RowTerms":
+        return cls(np.zeros((m, 3)), np.zeros(m), np.zeros((m, 3)), np.zeros(m), np.zeros(m))
+
+
+@dataclass
+class _Progress:
+    """The figures of the last gradient step (all levels): :class:`LocalResult`'s."""
+
+    n_iter: int = 0
+    rms: float = np.inf
+    inlier_fraction: float = 0.0
+    moved: float = np.inf
+
+
 def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index: np.ndarray | None = None,
                        spacings=(16.0, 8.0, 4.0), iterations=(2, 2, 2), alpha: float = 0.05,
                        band=(6.0, 3.0, 2.0), feature_index: np.ndarray | None = None,
@@ -595,7 +737,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
 
     Notes
     -----
-    Cost: on each level only the vertices that level samples (data,
+    On each level only the vertices that level samples (data,
     features, its prefix of texture vertices) follow the iterations; the
     others get the level's deformation once, at its end (the same result).
     The lattice is held compact: only the control points that some vertex's
@@ -609,20 +751,49 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     x0 = np.asarray(vertices, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
         raise ValueError(f"vertices: expected (N, 3), got shape {x0.shape}")
+    levels = _check_levels(spacings, iterations, band)
+    samples = _samples(x0, sample_index, feature_index, feature_targets, vertex_normals, texture)
+    options = _Options(alpha=alpha, beta=beta, max_angle_deg=max_angle_deg, exact=exact,
+                       texture_max_view_deg=texture_max_view_deg)
+    pts = samples.points
+    cols = np.ascontiguousarray(x0.T)  # (reductions along contiguous rows, not down an (N, 3) array's columns)
+    lo = cols.min(axis=1) - 1.0
+    hi = cols.max(axis=1) + 1.0
+    disp = np.zeros((len(pts), 3))
+    progress = _Progress()
+    for level, (spacing, n_it, half_band) in enumerate(levels):
+        lv = _level_rows(samples, disp, surface, texture, level, control_lattice(lo, hi, spacing), n_it)
+        xa = _rows_sum(pts, disp, lv.active)  # the active rows' positions, moved in place by each step
+        theta = np.zeros((lv.compact.n, 3))
+        terms = _RowTerms.zeros(len(lv.active))
+        for _ in range(n_it):
+            theta = _gradient_step(surface, samples, lv, xa, theta, terms, half_band, options, texture, level,
+                                   progress)
+        _end_level(disp, lv, xa, pts, theta)
+    out = x0 + disp[:samples.n_vertices]
+    return LocalResult(vertices=out, rms=progress.rms, inlier_fraction=progress.inlier_fraction,
+                       n_iter=progress.n_iter, converged=bool(progress.moved < tol))
+
+
+def _check_levels(spacings, iterations, band) -> tuple[tuple[float, int, float], ...]:
+    """(spacing, iterations, band) per level, the three sequences checked for equal lengths."""
     spacings = tuple(float(s) for s in spacings)
     iterations = tuple(int(k) for k in iterations)
     band = tuple(float(b) for b in band)
     if not (len(spacings) == len(iterations) == len(band)):
         raise ValueError(f"spacings, iterations, band: expected equal lengths, got {len(spacings)}, "
                          f"{len(iterations)}, {len(band)}")
+    return tuple(zip(spacings, iterations, band))
+
+
+def _samples(x0: np.ndarray, sample_index, feature_index, feature_targets, vertex_normals,
+             texture: TextureTerm | None) -> _Samples:
+    """The checked sample, feature and texture rows of :func:`local_registration`'s arguments."""
     n_x = len(x0)
     sample = np.arange(n_x) if sample_index is None else np.asarray(sample_index, dtype=np.int64)
     if sample.ndim != 1 or (len(sample) and (sample.min() < 0 or sample.max() >= n_x)):
         raise ValueError(f"sample_index: expected indices into the {n_x} vertices, got {sample_index!r}")
-    has_features = feature_index is not None and len(feature_index) > 0
-    # rows of ``pts``: the vertices, then the features (their own copies, so that a feature vertex is
-    # also a data sample); the data and texture samples are vertex rows
-    if has_features:
+    if feature_index is not None and len(feature_index) > 0:
         fidx = np.asarray(feature_index, dtype=np.int64)
         ftarget = np.asarray(feature_targets, dtype=np.float64)
         if ftarget.shape != (len(fidx), 3):
@@ -632,123 +803,145 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         fidx = np.zeros(0, dtype=np.int64)
         ftarget = np.zeros((0, 3))
         pts = x0
-    n_f = len(fidx)
-    feature_rows = n_x + np.arange(n_f)
-    texture_counts = None
-    tidx = np.zeros(0, dtype=np.int64)
-    if texture is not None:
-        tidx = np.asarray(texture.index, dtype=np.int64)
-        if texture.carried.ndim != 2 or texture.carried.shape[1] != len(tidx):
-            raise ValueError(f"texture: expected carried values of shape (levels, {len(tidx)}), got "
-                             f"{texture.carried.shape}")
-        if len(tidx) and (tidx.min() < 0 or tidx.max() >= n_x):
-            raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
-        if texture.reliability is not None and np.shape(texture.reliability) != (len(tidx),):
-            raise ValueError(f"texture: expected a reliability per vertex, shape ({len(tidx)},), got "
-                             f"{np.shape(texture.reliability)}")
-        texture_counts = texture.counts
-    n_t = len(tidx)
-    cols = np.ascontiguousarray(x0.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
-    lo = cols.min(axis=1) - 1.0
-    hi = cols.max(axis=1) + 1.0
-    disp = np.zeros((len(pts), 3))
-    n_iter = 0
-    rms, inlier_fraction, moved = np.inf, 0.0, np.inf
+    tidx = np.zeros(0, dtype=np.int64) if texture is None else _check_texture(texture, n_x)
     sample_normals = None if vertex_normals is None else np.asarray(vertex_normals)[sample]
-    for level, (spacing, n_it, half_band) in enumerate(zip(spacings, iterations, band)):
-        lattice = control_lattice(lo, hi, spacing)
-        n_use = n_t if texture_counts is None else min(n_t, texture_counts[level])
-        # only the rows this level samples move during its iterations; the others get the level's
-        # deformation once, at its end
-        live_rows = np.zeros(len(pts), dtype=bool)
-        live_rows[sample] = True
-        live_rows[feature_rows] = True
-        live_rows[tidx[:n_use]] = True
-        active = np.flatnonzero(live_rows)
-        # rows in lattice order, so that the kernels walk the control points' memory in order
-        active, wts = _lattice_rows(pts, active, lattice)
-        where = np.full(len(pts), -1, dtype=np.int64)
-        where[active] = np.arange(len(active))
-        s_pos, f_pos = where[sample], where[feature_rows]
-        t_rows = tidx[:n_use]
-        carried_t = reliability_t = None
-        if texture is not None and n_use:
-            lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
-            carried_t = texture.carried[lev_c, :n_use]
-            if texture.reliability is not None:
-                reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
-            if surface.projection is not None:
-                # the texture samples in image order (bands of 8 rows), so that the texture kernel walks the
-                # images and the pixel grid in memory order
-                xt = _rows_sum(pts, disp, t_rows)
-                fx, fy, cx, cy = surface.projection
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
-                    col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
-                image_order = _image_order(band_row, col)
-                t_rows, carried_t = t_rows[image_order], np.ascontiguousarray(carried_t[image_order])
-                if reliability_t is not None:
-                    reliability_t = reliability_t[image_order]
-        t_pos = where[t_rows]
-        rest = np.flatnonzero(~live_rows[:n_x]) if n_it else np.zeros(0, dtype=np.int64)
-        w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
-        # the control points that this level's points reach (the rest included: they take the level's
-        # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
-        compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
-                                   lattice.shape, max(0, n_it - 2))
-        theta = np.zeros((compact.n, 3))
-        # per active row (lattice order): the data/feature pull and weight, the photometric terms
-        target = np.zeros((len(active), 3))
-        omega = np.zeros(len(active))
-        grad = np.zeros((len(active), 3))
-        rhs_t = np.zeros(len(active))
-        gamma_a = np.zeros(len(active))
-        xa = _rows_sum(pts, disp, active)  # the active rows' positions, moved in place by each step
-        for _ in range(n_it):
-            n_iter += 1
-            x = xa[s_pos]
-            c = closest_points(surface, x, sample_normals, max_distance=half_band + 2.0,
-                               max_angle_deg=max_angle_deg, exact=exact)
-            phi = c.signed_distance
-            ok = c.valid & (np.abs(phi) < half_band)
-            _set_pulls(target, omega, s_pos, ok, phi, c.normals)
-            if has_features:
-                target[f_pos] = ftarget - xa[f_pos]
-                omega[f_pos] = beta
-            if texture is not None and n_use:
-                # texture samples: a prefix of the texture vertices, denser on finer levels
-                g, rt, gamma, _ = texture_forces(texture, surface, xa[t_pos], level, carried_t,
-                                                  min_cos=np.cos(np.deg2rad(texture_max_view_deg)),
-                                                  reliability=reliability_t)
-                gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
-                grad[t_pos] = g
-                rhs_t[t_pos] = rt
-                gamma_a[t_pos] = gamma
-            acc = np.zeros((13, compact.n))
-            _accumulate_terms(wts.base, wts.weights, compact.index, target, omega, grad, rhs_t, gamma_a, acc)
-            num, den = np.ascontiguousarray(acc[:3].T), acc[3]
-            reg = alpha * max(float(den.max()), 1e-9)
-            rhs = np.empty_like(theta)
-            new_theta = np.empty_like(theta)
-            _membrane_step(theta, num, den, compact.neighbours, reg, rhs, new_theta)
-            if texture is not None and n_use:
-                _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
-                                     theta, new_theta)
-            delta = new_theta - theta
-            theta = new_theta
-            _evaluate_compact(wts.base, wts.weights, compact.index, delta, xa)
-            if ok.any():
-                rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
-            inlier_fraction = float(ok.mean())
-            moved = float(_largest_move(xa, s_pos, x))
-        _set_rows_difference(disp, active, xa, pts)
-        if w_rest is not None:
-            d_rest = np.zeros((len(rest), 3))
-            _evaluate_compact(w_rest.base, w_rest.weights, compact.index, theta, d_rest)
-            _add_rows(disp, rest, d_rest)
-    out = x0 + disp[:n_x]
-    return LocalResult(vertices=out, rms=rms, inlier_fraction=inlier_fraction, n_iter=n_iter,
-                       converged=bool(moved < tol))
+    return _Samples(points=pts, n_vertices=n_x, sample=sample, sample_normals=sample_normals,
+                    feature_rows=n_x + np.arange(len(fidx)), feature_targets=ftarget, texture_index=tidx)
+
+
+def _check_texture(texture: TextureTerm, n_x: int) -> np.ndarray:
+    """The texture term's vertex rows (K,) int64, its carried values and reliabilities checked against them."""
+    tidx = np.asarray(texture.index, dtype=np.int64)
+    if texture.carried.ndim != 2 or texture.carried.shape[1] != len(tidx):
+        raise ValueError(f"texture: expected carried values of shape (levels, {len(tidx)}), got "
+                         f"{texture.carried.shape}")
+    if len(tidx) and (tidx.min() < 0 or tidx.max() >= n_x):
+        raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
+    if texture.reliability is not None and np.shape(texture.reliability) != (len(tidx),):
+        raise ValueError(f"texture: expected a reliability per vertex, shape ({len(tidx)},), got "
+                         f"{np.shape(texture.reliability)}")
+    return tidx
+
+
+def _level_rows(samples: _Samples, disp: np.ndarray, surface: ScanSurface, texture: TextureTerm | None,
+                level: int, lattice: ControlLattice, n_it: int) -> _Level:
+    """The rows of ``level`` on ``lattice``: those that follow its ``n_it`` iterations (in lattice order, so
+    that the kernels walk the control points' memory in order) and the rest."""
+    pts, tidx = samples.points, samples.texture_index
+    n_use = len(tidx)
+    if texture is not None and texture.counts is not None:
+        n_use = min(n_use, texture.counts[level])
+    live_rows = np.zeros(len(pts), dtype=bool)
+    live_rows[samples.sample] = True
+    live_rows[samples.feature_rows] = True
+    live_rows[tidx[:n_use]] = True
+    active, wts = _lattice_rows(pts, np.flatnonzero(live_rows), lattice)
+    where = np.full(len(pts), -1, dtype=np.int64)
+    where[active] = np.arange(len(active))
+    t_rows, carried, reliability = _texture_rows(texture, surface, pts, disp, tidx[:n_use], level)
+    rest = np.flatnonzero(~live_rows[:samples.n_vertices]) if n_it else np.zeros(0, dtype=np.int64)
+    w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
+    # the control points that this level's points reach (the rest included: they take the level's
+    # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
+    compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
+                               lattice.shape, max(0, n_it - 2))
+    return _Level(active=active, weights=wts, sample_pos=where[samples.sample],
+                  feature_pos=where[samples.feature_rows], texture_pos=where[t_rows], carried=carried,
+                  reliability=reliability, rest=rest, rest_weights=w_rest, compact=compact)
+
+
+def _texture_rows(texture: TextureTerm | None, surface: ScanSurface, pts: np.ndarray, disp: np.ndarray,
+                  t_rows: np.ndarray, level: int):
+    """A level's texture samples ``t_rows`` with their carried texture and reliability, in image order (bands
+    of 8 rows, so that the texture kernel walks the images and the pixel grid in memory order) where the
+    surface has a pinhole projection. Without samples: ``t_rows`` and no carried texture (None)."""
+    if texture is None or not len(t_rows):
+        return t_rows, None, None
+    n_use = len(t_rows)
+    lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
+    carried_t = texture.carried[lev_c, :n_use]
+    reliability_t = None
+    if texture.reliability is not None:
+        reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
+    if surface.projection is None:
+        return t_rows, carried_t, reliability_t
+    xt = _rows_sum(pts, disp, t_rows)
+    fx, fy, cx, cy = surface.projection
+    with np.errstate(divide="ignore", invalid="ignore"):
+        band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
+        col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
+    image_order = _image_order(band_row, col)
+    if reliability_t is not None:
+        reliability_t = reliability_t[image_order]
+    return t_rows[image_order], np.ascontiguousarray(carried_t[image_order]), reliability_t
+
+
+def _gradient_step(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.ndarray, theta: np.ndarray,
+                   terms: _RowTerms, half_band: float, options: _Options, texture: TextureTerm | None,
+                   level: int, progress: _Progress) -> np.ndarray:
+    """One preconditioned gradient step of a level: gather the samples' pulls, step the control points,
+    move the active rows ``xa`` (in place) by the change; returns the new control points."""
+    progress.n_iter += 1
+    x = xa[lv.sample_pos]
+    phi, ok = _gather_pulls(surface, samples, lv, xa, x, terms, half_band, options, texture, level)
+    new_theta = _lattice_step(lv, terms, theta, options.alpha)
+    _evaluate_compact(lv.weights.base, lv.weights.weights, lv.compact.index, new_theta - theta, xa)
+    if ok.any():
+        progress.rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
+    progress.inlier_fraction = float(ok.mean())
+    progress.moved = float(_largest_move(xa, lv.sample_pos, x))
+    return new_theta
+
+
+def _gather_pulls(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.ndarray, x: np.ndarray,
+                  terms: _RowTerms, half_band: float, options: _Options, texture: TextureTerm | None,
+                  level: int) -> tuple[np.ndarray, np.ndarray]:
+    """Write the data, feature and texture samples' pulls at positions ``xa`` into ``terms``; returns the
+    data samples' ``Phi_D`` (at ``x``, their positions) and where they are in the band."""
+    c = closest_points(surface, x, samples.sample_normals, max_distance=half_band + 2.0,
+                       max_angle_deg=options.max_angle_deg, exact=options.exact)
+    phi = c.signed_distance
+    ok = c.valid & (np.abs(phi) < half_band)
+    _set_pulls(terms.target, terms.omega, lv.sample_pos, ok, phi, c.normals)
+    if len(lv.feature_pos):
+        terms.target[lv.feature_pos] = samples.feature_targets - xa[lv.feature_pos]
+        terms.omega[lv.feature_pos] = options.beta
+    if lv.has_texture:
+        # texture samples: a prefix of the texture vertices, denser on finer levels
+        g, rt, gamma, _ = texture_forces(texture, surface, xa[lv.texture_pos], level, lv.carried,
+                                          min_cos=np.cos(np.deg2rad(options.texture_max_view_deg)),
+                                          reliability=lv.reliability)
+        gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
+        terms.grad[lv.texture_pos] = g
+        terms.rhs[lv.texture_pos] = rt
+        terms.gamma[lv.texture_pos] = gamma
+    return phi, ok
+
+
+def _lattice_step(lv: _Level, terms: _RowTerms, theta: np.ndarray, alpha: float) -> np.ndarray:
+    """The control points after one Jacobi step of the data, feature and membrane terms (and, where texture
+    samples reach a control point, of its 3x3 photometric system)."""
+    acc = np.zeros((13, lv.compact.n))
+    _accumulate_terms(lv.weights.base, lv.weights.weights, lv.compact.index, terms.target, terms.omega,
+                      terms.grad, terms.rhs, terms.gamma, acc)
+    num, den = np.ascontiguousarray(acc[:3].T), acc[3]
+    reg = alpha * max(float(den.max()), 1e-9)
+    rhs = np.empty_like(theta)
+    new_theta = np.empty_like(theta)
+    _membrane_step(theta, num, den, lv.compact.neighbours, reg, rhs, new_theta)
+    if lv.has_texture:
+        _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
+                             theta, new_theta)
+    return new_theta
+
+
+def _end_level(disp: np.ndarray, lv: _Level, xa: np.ndarray, pts: np.ndarray, theta: np.ndarray) -> None:
+    """Add the level's deformation to ``disp``: the active rows' moves, and the level's FFD at the rest."""
+    _set_rows_difference(disp, lv.active, xa, pts)
+    if lv.rest_weights is not None:
+        d_rest = np.zeros((len(lv.rest), 3))
+        _evaluate_compact(lv.rest_weights.base, lv.rest_weights.weights, lv.compact.index, theta, d_rest)
+        _add_rows(disp, lv.rest, d_rest)
 
 
 @numba.njit(cache=True, nogil=True)
