@@ -22,6 +22,7 @@ in a handful of steps instead of hundreds of plain gradient steps.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import scipy.sparse as sp
@@ -115,30 +116,15 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     r = np.asarray(rotation, dtype=np.float64).copy()
     t = np.asarray(translation, dtype=np.float64).copy()
     n_p = model.n_parameters
-    kappa = model.stiffness
-    lower, upper = model.lower, model.upper
     k_sites = site_matrix.shape[0]
     prior = np.ones(k_sites) if site_weights is None else np.asarray(site_weights, dtype=np.float64)
     n_rigid = 6 if rigid else 0
-    if texture is not None:
-        tidx = np.asarray(texture.index)
-        if tidx.shape != (k_sites,) or not np.array_equal(tidx, np.arange(k_sites)):
-            raise ValueError(f"texture: expected the sites 0..{k_sites - 1} as its index, got {tidx.shape} indices")
-        lev = min(int(texture_level), texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
-        t_carried = np.ascontiguousarray(texture.carried[lev], dtype=np.float64)
-        t_min_cos = float(np.cos(np.deg2rad(texture_max_view_deg)))
+    photometric = None if texture is None else _photometric(texture, k_sites, texture_level, texture_max_view_deg)
     converged = False
     rms, inlier_fraction = np.inf, 0.0
     n_iter = 0
     for n_iter in range(1, max_iter + 1):
-        ev = model.evaluate(q)
-        s = np.asarray(site_matrix @ ev.vertices) + site_detail
-        js = np.asarray(site_matrix @ ev.jacobian.reshape(ev.jacobian.shape[0], -1)).reshape(k_sites, 3, n_p)
-        if site_correction:
-            # the fine-level weights (the lips' separation) at the sites, the first K fine vertices
-            sc = model.site_correction(q, k_sites)
-            s[sc.index] += sc.correction
-            js[sc.index] += sc.jacobian
+        s, js = _sites(model, q, site_matrix, site_detail, site_correction)
         x = s @ r.T + t
         xn = None if site_normals is None else site_normals @ r.T
         c = closest_points(surface, x, xn, max_distance=max_distance, exact=exact)
@@ -147,46 +133,21 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
             break
         res = -c.signed_distance
         w = prior * huber_weights(res, huber_mm) * ok
-        n = c.normals
-        # n . (R dp/dq) = (R^T n) . dp/dq: the scan normals rotated into the model frame
-        cols = [np.einsum("ki,kip->kp", n @ r, js)]
-        if rigid:
-            centroid = (w[:, None] * x).sum(0) / w.sum()
-            cols = [np.cross(x - centroid, n), n] + cols
-        a = np.concatenate(cols, axis=1)
+        centroid = (w[:, None] * x).sum(0) / w.sum() if rigid else None
+        a = _jacobian_rows(c.normals, r, js, x, centroid)
         aw = a * w[:, None]
         h = aw.T @ a
-        damping = np.zeros(n_rigid + n_p)
-        damping[n_rigid:] = kappa
-        # Generalized force (sum J^T f) plus the internal elastic force.
+        # Generalized force (sum J^T f); the internal elastic force is added by the Euler step.
         force = aw.T @ res
-        if texture is not None:
+        if photometric is not None:
             if (n_iter - 1) % texture_every == 0:
-                # sample and linearise: the residuals, their rows g_i^T dx_i/d(pose, q) and the normal matrix
-                g_all, minus_r_all, gamma_all, _ = texture_forces(texture, surface, x, lev, t_carried,
-                                                                   min_cos=t_min_cos,
-                                                                   reliability=texture.reliability)
-                t_rows = np.flatnonzero(gamma_all > 0)
-                g_t, x_t, minus_r0 = g_all[t_rows], x[t_rows], minus_r_all[t_rows]
-                cols_t = [np.einsum("ki,kip->kp", g_t @ r, js[t_rows])]
-                if rigid:
-                    cols_t = [np.cross(x_t - centroid, g_t), g_t] + cols_t
-                a_t = np.concatenate(cols_t, axis=1)
-                at_w = a_t * gamma_all[t_rows][:, None]
-                h_t = at_w.T @ a_t
-            if len(t_rows):
-                # the residuals carried by their linearisation to where the sites are now
-                minus_r = minus_r0 - np.einsum("ki,ki->k", g_t, x[t_rows] - x_t)
-                scale = texture.weight * float(w.sum()) / len(t_rows)
-                h = h + scale * h_t
-                force = force + scale * (at_w.T @ minus_r)
-        force[n_rigid:] -= kappa * q
-        m = h + np.diag(damping + levenberg * np.diag(h).mean() * 1e-2 + 1e-9)
-        q_dot = np.linalg.solve(m, force)
-        q_new = np.clip(q + step * q_dot[n_rigid:], lower, upper)
+                linear = _linearise_texture(texture, surface, photometric, x, js, r, centroid)
+            h, force = _add_texture(h, force, linear, x, texture.weight * float(w.sum()))
+        q_dot = _velocity(h, force, q, model.stiffness, n_rigid, levenberg)
+        q_new = np.clip(q + step * q_dot[n_rigid:], model.lower, model.upper)
         # the parameter velocity that the bounds let through: at a bound that pushes on, q (and so the
         # whole iteration) stays where it is, which is converged
-        q_speed = np.abs(q_new - q).max() / step if n_p else 0.0
+        speed = np.abs(q_new - q).max() / step if n_p else 0.0
         q = q_new
         if rigid:
             dr = rotation_from_vector(step * q_dot[:3])
@@ -194,7 +155,6 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
             t = dr @ (t - centroid) + centroid + step * q_dot[3:6]
         rms = float(np.sqrt((w * res ** 2).sum() / max(w.sum(), 1e-12)))
         inlier_fraction = float(ok.sum() / k_sites)
-        speed = q_speed
         if rigid:
             speed = max(speed, np.linalg.norm(q_dot[:3]) * 100.0, np.linalg.norm(q_dot[3:6]))
         if speed < tol:
@@ -203,3 +163,106 @@ def fit_global(model: FaceModel, surface: ScanSurface, parameters: np.ndarray, r
     coarse = model.coarse(q)
     return GlobalResult(parameters=q, rotation=r, translation=t, coarse_vertices=coarse, rms=rms,
                         inlier_fraction=inlier_fraction, n_iter=n_iter, converged=converged)
+
+
+class _Photometric(NamedTuple):
+    """The texture term's fixed part: pyramid level, carried texture (K,) and the view test's cosine."""
+
+    level: int
+    carried: np.ndarray
+    min_cos: float
+
+
+class _TextureLinearisation(NamedTuple):
+    """The texture term linearised at the sites' positions of one Euler step.
+
+    Attributes
+    ----------
+    rows : (T,) int64, the sites with a texture sample
+    gradient : (T, 3) float64, per mm, their tangential texture gradients ``g_i``
+    positions : (T, 3) float64, mm, where they were sampled
+    minus_residual : (T,) float64, minus their brightness-constancy residuals there
+    weighted_rows : (T, 6 + P) or (T, P) float64, their rows ``g_i^T dx_i/d(pose, q)`` times their weights
+    normal_matrix : square float64, ``sum gamma_i a_i a_i^T`` of those rows
+    """
+
+    rows: np.ndarray
+    gradient: np.ndarray
+    positions: np.ndarray
+    minus_residual: np.ndarray
+    weighted_rows: np.ndarray
+    normal_matrix: np.ndarray
+
+
+def _photometric(texture: TextureTerm, k_sites: int, texture_level: int, texture_max_view_deg: float) -> _Photometric:
+    """The texture term on the sites, checked: its index must be the sites 0..K-1."""
+    tidx = np.asarray(texture.index)
+    if tidx.shape != (k_sites,) or not np.array_equal(tidx, np.arange(k_sites)):
+        raise ValueError(f"texture: expected the sites 0..{k_sites - 1} as its index, got {tidx.shape} indices")
+    lev = min(int(texture_level), texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
+    return _Photometric(level=lev, carried=np.ascontiguousarray(texture.carried[lev], dtype=np.float64),
+                        min_cos=float(np.cos(np.deg2rad(texture_max_view_deg))))
+
+
+def _sites(model: FaceModel, q: np.ndarray, site_matrix: sp.csr_matrix, site_detail: np.ndarray,
+           site_correction: bool) -> tuple[np.ndarray, np.ndarray]:
+    """The model points at the sites, (K, 3) mm model frame, and their Jacobians ``ds/dq`` (K, 3, P)."""
+    ev = model.evaluate(q)
+    k_sites = site_matrix.shape[0]
+    s = np.asarray(site_matrix @ ev.vertices) + site_detail
+    js = np.asarray(site_matrix @ ev.jacobian.reshape(ev.jacobian.shape[0], -1)).reshape(k_sites, 3, model.n_parameters)
+    if site_correction:
+        # the fine-level weights (the lips' separation) at the sites, the first K fine vertices
+        sc = model.site_correction(q, k_sites)
+        s[sc.index] += sc.correction
+        js[sc.index] += sc.jacobian
+    return s, js
+
+
+def _jacobian_rows(directions: np.ndarray, r: np.ndarray, js: np.ndarray, x: np.ndarray,
+                   centroid: np.ndarray | None) -> np.ndarray:
+    """Per site, the row ``d_i^T dx_i/d(omega, tau, q)`` of a direction ``d_i`` (K, 3), camera frame: the
+    rotation about ``centroid`` and the translation first, when the pose is fitted (``centroid`` given)."""
+    # d . (R dp/dq) = (R^T d) . dp/dq: the directions rotated into the model frame
+    cols = [np.einsum("ki,kip->kp", directions @ r, js)]
+    if centroid is not None:
+        cols = [np.cross(x - centroid, directions), directions] + cols
+    return np.concatenate(cols, axis=1)
+
+
+def _linearise_texture(texture: TextureTerm, surface: ScanSurface, photometric: _Photometric, x: np.ndarray,
+                       js: np.ndarray, r: np.ndarray, centroid: np.ndarray | None) -> _TextureLinearisation:
+    """Sample the texture term at the sites ``x`` and linearise it: the residuals, their rows
+    ``g_i^T dx_i/d(pose, q)`` and the normal matrix."""
+    g_all, minus_r_all, gamma_all, _ = texture_forces(texture, surface, x, photometric.level, photometric.carried,
+                                                       min_cos=photometric.min_cos, reliability=texture.reliability)
+    t_rows = np.flatnonzero(gamma_all > 0)
+    g_t = g_all[t_rows]
+    a_t = _jacobian_rows(g_t, r, js[t_rows], x[t_rows], centroid)
+    at_w = a_t * gamma_all[t_rows][:, None]
+    return _TextureLinearisation(rows=t_rows, gradient=g_t, positions=x[t_rows], minus_residual=minus_r_all[t_rows],
+                                 weighted_rows=at_w, normal_matrix=at_w.T @ a_t)
+
+
+def _add_texture(h: np.ndarray, force: np.ndarray, linear: _TextureLinearisation, x: np.ndarray,
+                 weight: float) -> tuple[np.ndarray, np.ndarray]:
+    """The normal matrix and generalized force with the texture term added, its residuals carried by their
+    linearisation to where the sites ``x`` are now; the texture samples together weigh ``weight``."""
+    if not len(linear.rows):
+        return h, force
+    minus_r = linear.minus_residual - np.einsum("ki,ki->k", linear.gradient, x[linear.rows] - linear.positions)
+    scale = weight / len(linear.rows)
+    return h + scale * linear.normal_matrix, force + scale * (linear.weighted_rows.T @ minus_r)
+
+
+def _velocity(h: np.ndarray, force: np.ndarray, q: np.ndarray, kappa: np.ndarray, n_rigid: int,
+              levenberg: float) -> np.ndarray:
+    """``q_dot = M^-1 (f_g + F_internal)``: the generalized force ``force`` plus the internal elastic force
+    ``-kappa q``, under the damping matrix ``M`` (the normal matrix ``h`` plus the stiffness and a small
+    Levenberg term)."""
+    force = force.copy()
+    force[n_rigid:] -= kappa * q
+    damping = np.zeros(n_rigid + len(kappa))
+    damping[n_rigid:] = kappa
+    m = h + np.diag(damping + levenberg * np.diag(h).mean() * 1e-2 + 1e-9)
+    return np.linalg.solve(m, force)
