@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -551,6 +552,32 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
         lacks.
     """
     params = tuple(parameters)
+    e, d = _check_model_inputs(template, params, rest, detail, lip_corner_widening)
+    fine = np.asarray(template.subdivision @ e) + d
+    points = {n: fine[i] for n, i in template.landmarks.items()}
+    frame = face_frame(points)
+    coarse = _coarse_weights(template, params, e, points, frame, mask_smoothing)
+    override = []
+    lips = ({"upper_lip", "lower_lip"} <= set(template.region_names)
+            and all(n in points for n in (49, 55, *range(61, 69))))
+    if lip_separation_mm is not None and lips:
+        override = _lip_overrides(template, params, fine, points, frame, coarse.weights, lip_separation_mm,
+                                  lip_corner_widening)
+    for arr in (*coarse[:4], frame):
+        arr.setflags(write=False)
+    e = e.copy()
+    d = d.copy()
+    e.setflags(write=False)
+    d.setflags(write=False)
+    return FaceModel(template=template, rest=e, detail=d, parameters=params, weights=coarse.weights, frame=frame,
+                     _directions=coarse.directions, _pivots=coarse.pivots, _kinds=coarse.kinds,
+                     _active=coarse.active, _fine_override=tuple(override))
+
+
+def _check_model_inputs(template: FaceTemplate, params: tuple[ParameterSpec, ...], rest, detail,
+                        lip_corner_widening) -> tuple[np.ndarray, np.ndarray]:
+    """The rest shape (Nc, 3) and fine detail (Nf, 3) of :func:`build_face_model`, float64, with its other
+    arguments checked."""
     if not (isinstance(lip_corner_widening, (int, float)) and 0.0 <= lip_corner_widening < math.inf):
         raise ValueError(f"lip_corner_widening: expected a finite number >= 0 (mm per mm), "
                          f"got {lip_corner_widening!r}")
@@ -569,86 +596,110 @@ def build_face_model(template: FaceTemplate, parameters=DEFAULT_PARAMETERS, rest
     if missing:
         raise TemplateError(f"template {template.name!r}: the parameters need iBUG landmarks {needed}, "
                             f"missing {missing}")
-    fine = np.asarray(template.subdivision @ e) + d
-    points = {n: fine[i] for n, i in template.landmarks.items()}
-    frame = face_frame(points)
+    return e, d
+
+
+def _falloff_centre(p: ParameterSpec, points: dict[int, np.ndarray], frame: np.ndarray) -> np.ndarray:
+    """(3,) mm, model frame: the mean rest position of the parameter's anchor landmarks plus its offset."""
+    return np.mean([points[n] for n in p.anchor], axis=0) + frame @ np.asarray(p.offset, dtype=np.float64)
+
+
+def _falloff(positions: np.ndarray, centre: np.ndarray, radius: float) -> np.ndarray:
+    """The compact falloff ``(1 - r^2)^3`` of ``r = |x - centre| / radius`` (0 from ``r = 1`` on)."""
+    r = np.linalg.norm(positions - centre, axis=1) / radius
+    return np.where(r < 1.0, (1.0 - np.minimum(r, 1.0) ** 2) ** 3, 0.0)
+
+
+class _CoarseWeights(NamedTuple):
+    """Per parameter, on the coarse nodes: weights (P, Nc), directions (P, Nc, 3) (unit translation
+    direction or rotation axis, or the rest normals), pivots (P, 3) mm, kinds (P,) index into ``_KINDS``, and
+    the nodes it moves (weight over 1e-6)."""
+
+    weights: np.ndarray
+    directions: np.ndarray
+    pivots: np.ndarray
+    kinds: np.ndarray
+    active: tuple
+
+
+def _coarse_weights(template: FaceTemplate, params: tuple[ParameterSpec, ...], e: np.ndarray,
+                    points: dict[int, np.ndarray], frame: np.ndarray, mask_smoothing: int) -> _CoarseWeights:
+    """The parameters' coarse weights (region mask times falloff), directions and pivots on the rest ``e``."""
+    nc, n_p = template.n_coarse, len(params)
     normals = vertex_normals(e, template.coarse_faces)
     smooth = _neighbour_average(template.coarse_faces, nc)
-    region_index = {name: i for i, name in enumerate(template.region_names)}
-    has_regions = len(template.region_names) > 1
-
-    n_p = len(params)
     weights = np.zeros((n_p, nc))
     directions = np.zeros((n_p, nc, 3))
     pivots = np.zeros((n_p, 3))
     kinds = np.zeros(n_p, dtype=np.int64)
     active = []
     for k, p in enumerate(params):
-        centre = np.mean([points[n] for n in p.anchor], axis=0) + frame @ np.asarray(p.offset, dtype=np.float64)
-        r = np.linalg.norm(e - centre, axis=1) / p.radius
-        falloff = np.where(r < 1.0, (1.0 - np.minimum(r, 1.0) ** 2) ** 3, 0.0)
-        if p.regions and has_regions:
-            unknown = [g for g in p.regions if g not in region_index]
-            if unknown:
-                raise TemplateError(f"template {template.name!r}: parameter {p.name!r} acts on regions {unknown} "
-                                    f"that the template lacks (it has {list(template.region_names)})")
-            mask = np.isin(template.region_labels, [region_index[g] for g in p.regions]).astype(np.float64)
-            for _ in range(mask_smoothing):
-                mask = smooth @ mask
-        else:
-            mask = np.ones(nc)
-        weights[k] = mask * falloff
+        centre = _falloff_centre(p, points, frame)
+        weights[k] = _region_mask(template, p, smooth, mask_smoothing) * _falloff(e, centre, p.radius)
         kinds[k] = _KINDS.index(p.kind)
-        if p.kind == "normal":
-            directions[k] = normals
-        else:
-            v = frame @ np.asarray(p.direction, dtype=np.float64)
-            norm = np.linalg.norm(v)
-            if norm == 0:
-                raise ValueError(f"parameters: {p.name!r} needs a non-zero direction")
-            directions[k] = v / norm
+        directions[k] = normals if p.kind == "normal" else _unit_direction(p, frame)
         pivots[k] = centre + frame @ np.asarray(p.pivot, dtype=np.float64)
         active.append(np.flatnonzero(weights[k] > 1e-6))
+    return _CoarseWeights(weights, directions, pivots, kinds, tuple(active))
+
+
+def _region_mask(template: FaceTemplate, p: ParameterSpec, smooth: sp.csr_matrix, mask_smoothing: int) -> np.ndarray:
+    """(Nc,) float64: the parameter's regions, their borders softened by ``mask_smoothing`` neighbour-averaging
+    passes; ones when it names none or the template has no regions."""
+    region_index = {name: i for i, name in enumerate(template.region_names)}
+    if not (p.regions and len(template.region_names) > 1):
+        return np.ones(template.n_coarse)
+    unknown = [g for g in p.regions if g not in region_index]
+    if unknown:
+        raise TemplateError(f"template {template.name!r}: parameter {p.name!r} acts on regions {unknown} "
+                            f"that the template lacks (it has {list(template.region_names)})")
+    mask = np.isin(template.region_labels, [region_index[g] for g in p.regions]).astype(np.float64)
+    for _ in range(mask_smoothing):
+        mask = smooth @ mask
+    return mask
+
+
+def _unit_direction(p: ParameterSpec, frame: np.ndarray) -> np.ndarray:
+    """(3,) the parameter's translation direction or rotation axis, model frame, normalized."""
+    v = frame @ np.asarray(p.direction, dtype=np.float64)
+    norm = np.linalg.norm(v)
+    if norm == 0:
+        raise ValueError(f"parameters: {p.name!r} needs a non-zero direction")
+    return v / norm
+
+
+def _lip_overrides(template: FaceTemplate, params: tuple[ParameterSpec, ...], fine: np.ndarray,
+                   points: dict[int, np.ndarray], frame: np.ndarray, weights: np.ndarray,
+                   lip_separation_mm: float, lip_corner_widening: float) -> list:
+    """The fine-level weights across the mouth line of the parameters that act on one lip only, as
+    ``(k, rows, delta, points)``: parameter ``k``'s weight at the fine vertices ``rows`` differs by
+    ``delta`` from its subdivided coarse weight; ``points`` are those vertices' rest positions."""
+    below, inside = mouth_line_distance(fine, points, frame)
+    # full up to the outer lip corners, where the mouth line ends (the lower lip and the skin below the
+    # corners go with the mandible, the upper lip and the skin above them stay, so the corners themselves
+    # are on the step too); beyond them the step widens (the skin stretches) and fades into the
+    # subdivided weights
+    beyond = np.maximum(-inside, 0.0)
+    half = lip_separation_mm + lip_corner_widening * beyond
+    step = _smoothstep(-half, half, below)
+    blend = (1.0 - _smoothstep(4.0, 10.0, beyond)) * (1.0 - _smoothstep(4.0 + half, 10.0 + half, np.abs(below)))
+    rows = np.flatnonzero(blend > 0)
+    sub = template.subdivision[rows]
     override = []
-    lips = {"upper_lip", "lower_lip"} <= set(region_index) and all(n in points for n in (49, 55, *range(61, 69)))
-    if lip_separation_mm is not None and lips:
-        below, inside = mouth_line_distance(fine, points, frame)
-        # full up to the outer lip corners, where the mouth line ends (the lower lip and the skin below the
-        # corners go with the mandible, the upper lip and the skin above them stay); beyond them the step
-        # widens (the skin stretches) and fades into the subdivided weights. A step that stopped short of
-        # the corners, at the inner-lip line's ends (5-6 mm inside them), left the corners on the smooth
-        # weights: the skin just below them followed a third of the jaw's motion where the lower lip
-        # beside them follows all of it.
-        beyond = np.maximum(-inside, 0.0)
-        half = lip_separation_mm + lip_corner_widening * beyond
-        step = _smoothstep(-half, half, below)
-        blend = (1.0 - _smoothstep(4.0, 10.0, beyond)) * (1.0 - _smoothstep(4.0 + half, 10.0 + half, np.abs(below)))
-        rows = np.flatnonzero(blend > 0)
-        sub = template.subdivision[rows]
-        for k, p in enumerate(params):
-            lower_side = "lower_lip" in p.regions and "upper_lip" not in p.regions
-            upper_side = "upper_lip" in p.regions and "lower_lip" not in p.regions
-            if p.kind == "normal" or not (lower_side or upper_side):
-                continue
-            centre = np.mean([points[n] for n in p.anchor], axis=0) + frame @ np.asarray(p.offset, dtype=np.float64)
-            r = np.linalg.norm(fine[rows] - centre, axis=1) / p.radius
-            falloff = np.where(r < 1.0, (1.0 - np.minimum(r, 1.0) ** 2) ** 3, 0.0)
-            sharp = (step[rows] if lower_side else 1.0 - step[rows]) * falloff
-            subdivided = np.asarray(sub @ weights[k]).ravel()
-            delta = blend[rows] * (sharp - subdivided)
-            keep = np.abs(delta) > 1e-6
-            if keep.any():
-                pts = fine[rows[keep]].copy()
-                dl = delta[keep].copy()
-                for arr in (pts, dl):
-                    arr.setflags(write=False)
-                override.append((k, rows[keep], dl, pts))
-    for arr in (weights, directions, pivots, kinds, frame):
-        arr.setflags(write=False)
-    e = e.copy()
-    d = d.copy()
-    e.setflags(write=False)
-    d.setflags(write=False)
-    return FaceModel(template=template, rest=e, detail=d, parameters=params, weights=weights, frame=frame,
-                     _directions=directions, _pivots=pivots, _kinds=kinds, _active=tuple(active),
-                     _fine_override=tuple(override))
+    for k, p in enumerate(params):
+        lower_side = "lower_lip" in p.regions and "upper_lip" not in p.regions
+        upper_side = "upper_lip" in p.regions and "lower_lip" not in p.regions
+        if p.kind == "normal" or not (lower_side or upper_side):
+            continue
+        falloff = _falloff(fine[rows], _falloff_centre(p, points, frame), p.radius)
+        sharp = (step[rows] if lower_side else 1.0 - step[rows]) * falloff
+        subdivided = np.asarray(sub @ weights[k]).ravel()
+        delta = blend[rows] * (sharp - subdivided)
+        keep = np.abs(delta) > 1e-6
+        if keep.any():
+            pts = fine[rows[keep]].copy()
+            dl = delta[keep].copy()
+            for arr in (pts, dl):
+                arr.setflags(write=False)
+            override.append((k, rows[keep], dl, pts))
+    return override
