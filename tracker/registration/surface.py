@@ -121,6 +121,63 @@ def _count_valid(xyz):
     return n
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _in_box(xyz, r, c, lo, hi):
+    """Is the point of pixel (r, c) inside the box [lo, hi]?"""
+    return (lo[0] <= xyz[r, c, 0] <= hi[0] and lo[1] <= xyz[r, c, 1] <= hi[1]
+            and lo[2] <= xyz[r, c, 2] <= hi[2])
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _near_invalid(xyz, r, c, border_width):
+    """Does the image edge, or an invalid pixel on the rows or columns ``border_width`` apart through
+    (r, c), lie within ``border_width`` pixels of it?"""
+    h, w = xyz.shape[0], xyz.shape[1]
+    if r - border_width < 0 or r + border_width >= h or c - border_width < 0 or c + border_width >= w:
+        return True
+    for rr in range(r - border_width, r + border_width + 1, max(1, border_width)):
+        for cc in range(c - border_width, c + border_width + 1):
+            if not np.isfinite(xyz[rr, cc, 2]):
+                return True
+    for cc in range(c - border_width, c + border_width + 1, max(1, border_width)):
+        for rr in range(r - border_width, r + border_width + 1):
+            if not np.isfinite(xyz[rr, cc, 2]):
+                return True
+    return False
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _central_normal(xyz, r, c, step, normals, lengths, n):
+    """Write the normal of pixel (r, c), the cross product of the central differences ``step`` pixels apart
+    oriented towards the camera, into ``normals[n]`` and the longer difference per pixel into ``lengths[n]``;
+    returns whether the normal is missing (``normals[n]`` is then (0, 0, -1))."""
+    h, w = xyz.shape[0], xyz.shape[1]
+    r0, r1 = max(r - step, 0), min(r + step, h - 1)
+    c0, c1 = max(c - step, 0), min(c + step, w - 1)
+    ux = xyz[r, c1, 0] - xyz[r, c0, 0]
+    uy = xyz[r, c1, 1] - xyz[r, c0, 1]
+    uz = xyz[r, c1, 2] - xyz[r, c0, 2]
+    vx = xyz[r1, c, 0] - xyz[r0, c, 0]
+    vy = xyz[r1, c, 1] - xyz[r0, c, 1]
+    vz = xyz[r1, c, 2] - xyz[r0, c, 2]
+    nx = uy * vz - uz * vy
+    ny = uz * vx - ux * vz
+    nz = ux * vy - uy * vx
+    ln = np.sqrt(nx * nx + ny * ny + nz * nz)
+    lu = np.sqrt(ux * ux + uy * uy + uz * uz) / max(c1 - c0, 1)
+    lv = np.sqrt(vx * vx + vy * vy + vz * vz) / max(r1 - r0, 1)
+    lengths[n] = max(lu, lv)
+    if not np.isfinite(ln) or ln == 0.0:
+        normals[n, 2] = -1.0
+        return True
+    if nx * xyz[r, c, 0] + ny * xyz[r, c, 1] + nz * xyz[r, c, 2] > 0:
+        ln = -ln
+    normals[n, 0] = nx / ln
+    normals[n, 1] = ny / ln
+    normals[n, 2] = nz / ln
+    return False
+
+
 @numba.njit(cache=True, nogil=True)
 def _organized_samples(xyz, stride, step, border_width, lo, hi):
     """Kept pixels of an organized scan with their normals and border flags.
@@ -130,7 +187,7 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
     (oriented towards the camera); it is border when an invalid pixel or the
     image edge lies within ``border_width`` pixels, when a difference is
     missing, or at a depth discontinuity (a difference over 4 times the
-    typical one).
+    typical one, which the caller tests on ``lengths``).
     """
     h, w = xyz.shape[0], xyz.shape[1]
     n_max = ((h + stride - 1) // stride) * ((w + stride - 1) // stride)
@@ -142,50 +199,13 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
     n = 0
     for r in range(0, h, stride):
         for c in range(0, w, stride):
-            if not np.isfinite(xyz[r, c, 2]):
-                continue
-            if not (lo[0] <= xyz[r, c, 0] <= hi[0] and lo[1] <= xyz[r, c, 1] <= hi[1]
-                    and lo[2] <= xyz[r, c, 2] <= hi[2]):
+            if not np.isfinite(xyz[r, c, 2]) or not _in_box(xyz, r, c, lo, hi):
                 continue
             rows[n] = r
             cols[n] = c
-            bad = False
-            if r - border_width < 0 or r + border_width >= h or c - border_width < 0 or c + border_width >= w:
-                bad = True
-            else:
-                for rr in range(r - border_width, r + border_width + 1, max(1, border_width)):
-                    for cc in range(c - border_width, c + border_width + 1):
-                        if not np.isfinite(xyz[rr, cc, 2]):
-                            bad = True
-                for cc in range(c - border_width, c + border_width + 1, max(1, border_width)):
-                    for rr in range(r - border_width, r + border_width + 1):
-                        if not np.isfinite(xyz[rr, cc, 2]):
-                            bad = True
-            r0, r1 = max(r - step, 0), min(r + step, h - 1)
-            c0, c1 = max(c - step, 0), min(c + step, w - 1)
-            ux = xyz[r, c1, 0] - xyz[r, c0, 0]
-            uy = xyz[r, c1, 1] - xyz[r, c0, 1]
-            uz = xyz[r, c1, 2] - xyz[r, c0, 2]
-            vx = xyz[r1, c, 0] - xyz[r0, c, 0]
-            vy = xyz[r1, c, 1] - xyz[r0, c, 1]
-            vz = xyz[r1, c, 2] - xyz[r0, c, 2]
-            nx = uy * vz - uz * vy
-            ny = uz * vx - ux * vz
-            nz = ux * vy - uy * vx
-            ln = np.sqrt(nx * nx + ny * ny + nz * nz)
-            lu = np.sqrt(ux * ux + uy * uy + uz * uz) / max(c1 - c0, 1)
-            lv = np.sqrt(vx * vx + vy * vy + vz * vz) / max(r1 - r0, 1)
-            lengths[n] = max(lu, lv)
-            if not np.isfinite(ln) or ln == 0.0:
-                bad = True
-                normals[n, 2] = -1.0
-            else:
-                if nx * xyz[r, c, 0] + ny * xyz[r, c, 1] + nz * xyz[r, c, 2] > 0:
-                    ln = -ln
-                normals[n, 0] = nx / ln
-                normals[n, 1] = ny / ln
-                normals[n, 2] = nz / ln
-            border[n] = bad
+            bad = _near_invalid(xyz, r, c, border_width)
+            no_normal = _central_normal(xyz, r, c, step, normals, lengths, n)
+            border[n] = bad or no_normal
             n += 1
     return rows[:n], cols[:n], normals[:n], border[:n], lengths[:n]
 
