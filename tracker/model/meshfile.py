@@ -61,6 +61,17 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """
     path = Path(path)
     data = path.read_bytes()
+    fmt, elements, body_start = _ply_header(path, data)
+    if fmt == "ascii":
+        return _read_ascii_body(data[body_start:].split(), elements)
+    return _read_binary_body(data, body_start, elements, "<" if fmt == "binary_little_endian" else ">")
+
+
+def _ply_header(path: Path, data: bytes) -> tuple[str, list[tuple[str, int, list]], int]:
+    """A PLY file's format, its elements as ``(name, count, properties)`` and where its body starts.
+
+    A property is ``("scalar", name, dtype)`` or ``("list", name, count dtype, item dtype)``.
+    """
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise MeshFileError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
@@ -76,43 +87,57 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             fmt = parts[1]
         elif parts[0] == "element":
             elements.append((parts[1], int(parts[2]), []))
+        elif parts[0] == "property" and elements and parts[1] == "list":
+            elements[-1][2].append(("list", parts[4], _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]]))
         elif parts[0] == "property" and elements:
-            if parts[1] == "list":
-                elements[-1][2].append(("list", parts[4], _PLY_TYPES[parts[2]], _PLY_TYPES[parts[3]]))
-            else:
-                elements[-1][2].append(("scalar", parts[2], _PLY_TYPES[parts[1]]))
+            elements[-1][2].append(("scalar", parts[2], _PLY_TYPES[parts[1]]))
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise MeshFileError(f"{path}: unsupported PLY format {fmt!r}")
+    return fmt, elements, body_start
+
+
+def _read_ascii_body(tokens: list[bytes], elements) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and (fan-triangulated) faces of an ascii PLY body split into tokens."""
     vertices = np.zeros((0, 3))
     faces = np.zeros((0, 3), dtype=np.int64)
-    if fmt == "ascii":
-        tokens = data[body_start:].split()
-        pos = 0
-        for name, count, props in elements:
-            if all(p[0] == "scalar" for p in props):
-                n = len(props)
-                arr = np.array(tokens[pos:pos + n * count], dtype=np.float64).reshape(count, n)
-                pos += n * count
-                if name == "vertex":
-                    names = [p[1] for p in props]
-                    vertices = arr[:, [names.index(c) for c in "xyz"]]
-            else:
-                rows = []
-                for _ in range(count):
-                    row = []
-                    for p in props:
-                        if p[0] == "scalar":
-                            pos += 1
-                        else:
-                            k = int(tokens[pos])
-                            row = [int(t) for t in tokens[pos + 1:pos + 1 + k]]
-                            pos += 1 + k
-                    rows.extend(_fan(row))
-                if name == "face":
-                    faces = np.array(rows, dtype=np.int64).reshape(-1, 3)
-        return vertices, faces
-    order = "<" if fmt == "binary_little_endian" else ">"
-    pos = body_start
+    pos = 0
+    for name, count, props in elements:
+        if all(p[0] == "scalar" for p in props):
+            n = len(props)
+            arr = np.array(tokens[pos:pos + n * count], dtype=np.float64).reshape(count, n)
+            pos += n * count
+            if name == "vertex":
+                names = [p[1] for p in props]
+                vertices = arr[:, [names.index(c) for c in "xyz"]]
+            continue
+        rows = []
+        for _ in range(count):
+            row, pos = _ascii_list_row(tokens, pos, props)
+            rows.extend(_fan(row))
+        if name == "face":
+            faces = np.array(rows, dtype=np.int64).reshape(-1, 3)
+    return vertices, faces
+
+
+def _ascii_list_row(tokens: list[bytes], pos: int, props) -> tuple[list[int], int]:
+    """One ascii element with a list property from token ``pos``: the (last) list's items and the next
+    token's position."""
+    row = []
+    for p in props:
+        if p[0] == "scalar":
+            pos += 1
+        else:
+            k = int(tokens[pos])
+            row = [int(t) for t in tokens[pos + 1:pos + 1 + k]]
+            pos += 1 + k
+    return row, pos
+
+
+def _read_binary_body(data: bytes, pos: int, elements, order: str) -> tuple[np.ndarray, np.ndarray]:
+    """The vertices and (fan-triangulated) faces of a binary PLY body starting at byte ``pos``, byte order
+    ``order`` ("<" or ">")."""
+    vertices = np.zeros((0, 3))
+    faces = np.zeros((0, 3), dtype=np.int64)
     for name, count, props in elements:
         if all(p[0] == "scalar" for p in props):
             dt = np.dtype([(p[1], order + p[2]) for p in props])
@@ -120,34 +145,36 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             pos += dt.itemsize * count
             if name == "vertex":
                 vertices = np.stack([arr[c].astype(np.float64) for c in "xyz"], axis=1)
-        else:
-            rows = []
-            # Fast path: one list property of triangles.
-            if len(props) == 1 and props[0][0] == "list":
-                ct, it = np.dtype(order + props[0][2]), np.dtype(order + props[0][3])
-                dt = np.dtype([("n", ct), ("i", it, (3,))])
-                arr = np.frombuffer(data, dtype=dt, count=count, offset=pos)
-                if count == 0 or np.all(arr["n"] == 3):
-                    rows = arr["i"].astype(np.int64)
-                    pos += dt.itemsize * count
-                    if name == "face":
-                        faces = rows.reshape(-1, 3)
-                    continue
-            for _ in range(count):
-                row = []
-                for p in props:
-                    if p[0] == "scalar":
-                        pos += np.dtype(p[2]).itemsize
-                    else:
-                        ct, it = np.dtype(order + p[2]), np.dtype(order + p[3])
-                        k = int(np.frombuffer(data, ct, 1, pos)[0])
-                        pos += ct.itemsize
-                        row = np.frombuffer(data, it, k, pos).astype(int).tolist()
-                        pos += it.itemsize * k
-                rows.extend(_fan(row))
-            if name == "face":
-                faces = np.array(rows, dtype=np.int64).reshape(-1, 3)
+            continue
+        rows, pos = _binary_list_rows(data, pos, count, props, order)
+        if name == "face":
+            faces = np.asarray(rows, dtype=np.int64).reshape(-1, 3)
     return vertices, faces
+
+
+def _binary_list_rows(data: bytes, pos: int, count: int, props, order: str):
+    """``count`` binary elements with a list property from byte ``pos``: the fan triangles of their (last)
+    lists and the next element's position. One list property of triangles is read in one piece."""
+    if len(props) == 1 and props[0][0] == "list":
+        ct, it = np.dtype(order + props[0][2]), np.dtype(order + props[0][3])
+        dt = np.dtype([("n", ct), ("i", it, (3,))])
+        arr = np.frombuffer(data, dtype=dt, count=count, offset=pos)
+        if count == 0 or np.all(arr["n"] == 3):
+            return arr["i"].astype(np.int64), pos + dt.itemsize * count
+    rows = []
+    for _ in range(count):
+        row = []
+        for p in props:
+            if p[0] == "scalar":
+                pos += np.dtype(p[2]).itemsize
+                continue
+            ct, it = np.dtype(order + p[2]), np.dtype(order + p[3])
+            k = int(np.frombuffer(data, ct, 1, pos)[0])
+            pos += ct.itemsize
+            row = np.frombuffer(data, it, k, pos).astype(int).tolist()
+            pos += it.itemsize * k
+        rows.extend(_fan(row))
+    return rows, pos
 
 
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
