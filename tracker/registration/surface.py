@@ -122,19 +122,9 @@ def _count_valid(xyz):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _in_box(xyz, r, c, lo, hi):
-    """Is the point of pixel (r, c) inside the box [lo, hi]?"""
-    return (lo[0] <= xyz[r, c, 0] <= hi[0] and lo[1] <= xyz[r, c, 1] <= hi[1]
-            and lo[2] <= xyz[r, c, 2] <= hi[2])
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
 def _near_invalid(xyz, r, c, border_width):
-    """Does the image edge, or an invalid pixel on the rows or columns ``border_width`` apart through
-    (r, c), lie within ``border_width`` pixels of it?"""
-    h, w = xyz.shape[0], xyz.shape[1]
-    if r - border_width < 0 or r + border_width >= h or c - border_width < 0 or c + border_width >= w:
-        return True
+    """Does an invalid pixel on the rows or columns ``border_width`` apart through (r, c) lie within
+    ``border_width`` pixels of it (which lies at least that far inside the image)?"""
     for rr in range(r - border_width, r + border_width + 1, max(1, border_width)):
         for cc in range(c - border_width, c + border_width + 1):
             if not np.isfinite(xyz[rr, cc, 2]):
@@ -147,10 +137,10 @@ def _near_invalid(xyz, r, c, border_width):
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _central_normal(xyz, r, c, step, normals, lengths, n):
-    """Write the normal of pixel (r, c), the cross product of the central differences ``step`` pixels apart
-    oriented towards the camera, into ``normals[n]`` and the longer difference per pixel into ``lengths[n]``;
-    returns whether the normal is missing (``normals[n]`` is then (0, 0, -1))."""
+def _central_normal(xyz, r, c, step):
+    """The normal of pixel (r, c): the cross product of the central differences ``step`` pixels apart,
+    oriented towards the camera, as (nx, ny, nz, length, missing): ``length`` is the longer difference per
+    pixel, ``missing`` where there is no normal ((0, 0, -1) then)."""
     h, w = xyz.shape[0], xyz.shape[1]
     r0, r1 = max(r - step, 0), min(r + step, h - 1)
     c0, c1 = max(c - step, 0), min(c + step, w - 1)
@@ -166,16 +156,12 @@ def _central_normal(xyz, r, c, step, normals, lengths, n):
     ln = np.sqrt(nx * nx + ny * ny + nz * nz)
     lu = np.sqrt(ux * ux + uy * uy + uz * uz) / max(c1 - c0, 1)
     lv = np.sqrt(vx * vx + vy * vy + vz * vz) / max(r1 - r0, 1)
-    lengths[n] = max(lu, lv)
+    length = max(lu, lv)
     if not np.isfinite(ln) or ln == 0.0:
-        normals[n, 2] = -1.0
-        return True
+        return 0.0, 0.0, -1.0, length, True
     if nx * xyz[r, c, 0] + ny * xyz[r, c, 1] + nz * xyz[r, c, 2] > 0:
         ln = -ln
-    normals[n, 0] = nx / ln
-    normals[n, 1] = ny / ln
-    normals[n, 2] = nz / ln
-    return False
+    return nx / ln, ny / ln, nz / ln, length, False
 
 
 @numba.njit(cache=True, nogil=True)
@@ -199,13 +185,18 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
     n = 0
     for r in range(0, h, stride):
         for c in range(0, w, stride):
-            if not np.isfinite(xyz[r, c, 2]) or not _in_box(xyz, r, c, lo, hi):
+            if not np.isfinite(xyz[r, c, 2]):
+                continue
+            if not (lo[0] <= xyz[r, c, 0] <= hi[0] and lo[1] <= xyz[r, c, 1] <= hi[1]
+                    and lo[2] <= xyz[r, c, 2] <= hi[2]):
                 continue
             rows[n] = r
             cols[n] = c
-            bad = _near_invalid(xyz, r, c, border_width)
-            no_normal = _central_normal(xyz, r, c, step, normals, lengths, n)
-            border[n] = bad or no_normal
+            at_edge = r - border_width < 0 or r + border_width >= h or c - border_width < 0 or c + border_width >= w
+            bad = at_edge or _near_invalid(xyz, r, c, border_width)
+            nx, ny, nz, lengths[n], missing = _central_normal(xyz, r, c, step)
+            normals[n, 0], normals[n, 1], normals[n, 2] = nx, ny, nz
+            border[n] = bad or missing
             n += 1
     return rows[:n], cols[:n], normals[:n], border[:n], lengths[:n]
 
