@@ -47,7 +47,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Annotated
+from typing import Annotated, NamedTuple
 
 import cv2
 import numpy as np
@@ -348,11 +348,119 @@ def _ray_plane_depth(verts_proj, c0, c1, c2, xn, yn):
     return z if z > 0.0 else math.inf
 
 
+class _CameraHits(NamedTuple):
+    """What the camera's z-buffer found per pixel: its ray ``(ray_x, ray_y, 1)`` (H, W), the depth (H, W) mm,
+    the triangle hit (H, W) int32 (-1: none) and the hit's barycentric weights (H, W, 3)."""
+
+    ray_x: np.ndarray
+    ray_y: np.ndarray
+    depth: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+
+
+class _ShadedMesh(NamedTuple):
+    """The mesh as the shader reads it: faces (F, 3), the CSR lists of the triangles round each vertex
+    (``vt_start``, ``vt_tris``, :func:`_vertex_triangles`), vertex normals (V, 3) and albedo (V,), and the
+    vertices in the projector frame (V, 3) mm."""
+
+    faces: np.ndarray
+    vt_start: np.ndarray
+    vt_tris: np.ndarray
+    vertex_normals: np.ndarray
+    albedo: np.ndarray
+    verts_proj: np.ndarray
+
+
+class _ProjectorModel(NamedTuple):
+    """The projector: pose ``X_p = rotation X_c + translation`` (mm), its centre in the camera frame (3,) mm,
+    its camera matrix (3, 3), OpenCV distortion (5,) and image width and height (px)."""
+
+    rotation: np.ndarray
+    translation: np.ndarray
+    center: np.ndarray
+    matrix: np.ndarray
+    distortion: np.ndarray
+    width: float
+    height: float
+
+
+class _ShadowMap(NamedTuple):
+    """The projector's shadow map: the first triangle (Hs, Ws) int32 (-1: none) and its depth (Hs, Ws) mm per
+    texel, texel (0, 0) at normalized (x0, y0), texels (dx, dy) apart."""
+
+    triangle: np.ndarray
+    depth: np.ndarray
+    x0: float
+    y0: float
+    dx: float
+    dy: float
+
+
+class _Shading(NamedTuple):
+    """The shader's outputs, the arrays of :class:`PixelGeometry` of the same names (written where seen)."""
+
+    xyz: np.ndarray
+    normal: np.ndarray
+    uv: np.ndarray
+    in_frame: np.ndarray
+    lit: np.ndarray
+    albedo: np.ndarray
+    irradiance: np.ndarray
+
+
+@njit(cache=True, inline="always")
+def _shares_vertex(c0, c1, c2, a0, a1, a2):
+    """Do triangles (c0, c1, c2) and (a0, a1, a2) share a vertex?"""
+    return (c0 == a0 or c0 == a1 or c0 == a2 or c1 == a0 or c1 == a1 or c1 == a2
+            or c2 == a0 or c2 == a1 or c2 == a2)
+
+
 @njit(cache=True)
-def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vt_start, vt_tris, vertex_normals, albedo_v, verts_proj,
-                    rot, trans, proj_center, kp, dp, proj_w, proj_h,
-                    smap_tri, smap_depth, sx0, sy0, sdx, sdy, near, bias, ref_dist,
-                    xyz, normal, uv, in_frame, lit, albedo, irradiance):
+def _corner_triangles_hit(faces, vt_start, vt_tris, verts_proj, c0, c1, c2, a0, a1, a2, xn, yn, z_max):
+    """Does the projector ray (xn, yn, 1) cross, nearer than ``z_max``, one of the triangles round the corners
+    c0, c1, c2 that shares no vertex with the point's own triangle (a0, a1, a2)?"""
+    for c in (c0, c1, c2):
+        for q in range(vt_start[c], vt_start[c + 1]):
+            o2 = vt_tris[q]
+            d0, d1, d2 = faces[o2, 0], faces[o2, 1], faces[o2, 2]
+            if _shares_vertex(d0, d1, d2, a0, a1, a2):
+                continue
+            if _ray_hits(verts_proj, d0, d1, d2, xn, yn, z_max):
+                return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _surface_normal(vertex_normals, a0, a1, a2, b0, b1, b2, X, Y, Z):
+    """The unit normal at barycentric (b0, b1, b2) of triangle (a0, a1, a2), interpolated from the vertex
+    normals and turned towards the camera (the point is (X, Y, Z), camera frame)."""
+    nx = b0 * vertex_normals[a0, 0] + b1 * vertex_normals[a1, 0] + b2 * vertex_normals[a2, 0]
+    ny = b0 * vertex_normals[a0, 1] + b1 * vertex_normals[a1, 1] + b2 * vertex_normals[a2, 1]
+    nz = b0 * vertex_normals[a0, 2] + b1 * vertex_normals[a1, 2] + b2 * vertex_normals[a2, 2]
+    nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+    if nn > 0.0:
+        nx, ny, nz = nx / nn, ny / nn, nz / nn
+    if nx * X + ny * Y + nz * Z > 0.0:  # turn it towards the camera
+        nx, ny, nz = -nx, -ny, -nz
+    return nx, ny, nz
+
+
+@njit(cache=True)
+def _shade_geometry(hits, mesh, projector, smap, near, bias, ref_dist, out):
+    """Shade every camera pixel whose ray hits the mesh into ``out``: its point, normal and albedo; its
+    projector pixel; whether it is inside the projector's frame, facing it and not in shadow (lit); and its
+    irradiance ``albedo * cos(i) * (d_ref / d)^2``.
+
+    The groups' arrays are taken out once, here, and helpers called per pixel or texel get at most the few
+    arrays they read: numba counts references to the arrays an inlined helper or a tuple field hands over,
+    which inside these loops would cost more than the shading.
+    """
+    ray_x, ray_y, depth, tri, bary = hits
+    faces, vt_start, vt_tris, vertex_normals, albedo_v, verts_proj = mesh
+    rot, trans, proj_center, kp, dp, proj_w, proj_h = projector
+    smap_tri, smap_depth, sx0, sy0, sdx, sdy = smap
+    xyz, normal, uv, in_frame, lit, albedo, irradiance = out
     h, w = ray_x.shape
     fx, skew, cx, fy, cy = kp[0, 0], kp[0, 1], kp[0, 2], kp[1, 1], kp[1, 2]
     k1, k2, p1, p2, k3 = dp[0], dp[1], dp[2], dp[3], dp[4]
@@ -369,14 +477,7 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vt_start, vt_tris, ve
             xyz[i, j, 0], xyz[i, j, 1], xyz[i, j, 2] = X, Y, Z
             a0, a1, a2 = faces[t, 0], faces[t, 1], faces[t, 2]
             b0, b1, b2 = bary[i, j, 0], bary[i, j, 1], bary[i, j, 2]
-            nx = b0 * vertex_normals[a0, 0] + b1 * vertex_normals[a1, 0] + b2 * vertex_normals[a2, 0]
-            ny = b0 * vertex_normals[a0, 1] + b1 * vertex_normals[a1, 1] + b2 * vertex_normals[a2, 1]
-            nz = b0 * vertex_normals[a0, 2] + b1 * vertex_normals[a1, 2] + b2 * vertex_normals[a2, 2]
-            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
-            if nn > 0.0:
-                nx, ny, nz = nx / nn, ny / nn, nz / nn
-            if nx * X + ny * Y + nz * Z > 0.0:  # turn it towards the camera
-                nx, ny, nz = -nx, -ny, -nz
+            nx, ny, nz = _surface_normal(vertex_normals, a0, a1, a2, b0, b1, b2, X, Y, Z)
             normal[i, j, 0], normal[i, j, 1], normal[i, j, 2] = nx, ny, nz
             alb = b0 * albedo_v[a0] + b1 * albedo_v[a1] + b2 * albedo_v[a2]
             albedo[i, j] = alb
@@ -420,11 +521,7 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vt_start, vt_tris, ve
                         covered = False
                         continue
                     c0, c1, c2 = faces[o, 0], faces[o, 1], faces[o, 2]
-                    if (c0 == a0 or c0 == a1 or c0 == a2 or c1 == a0 or c1 == a1 or c1 == a2
-                            or c2 == a0 or c2 == a1 or c2 == a2):
-                        covered = False
-                        continue
-                    if smap_depth[ii, jj] >= pz - bias:
+                    if _shares_vertex(c0, c1, c2, a0, a1, a2) or smap_depth[ii, jj] >= pz - bias:
                         covered = False
                         continue
                     if _ray_hits(verts_proj, c0, c1, c2, xn, yn, pz - bias):
@@ -436,19 +533,9 @@ def _shade_geometry(ray_x, ray_y, depth, tri, bary, faces, vt_start, vt_tris, ve
                     # seen beside it), test the triangles round its corners
                     if _ray_plane_depth(verts_proj, c0, c1, c2, xn, yn) >= pz - occluder_gap:
                         continue
-                    for c in (c0, c1, c2):
-                        for q in range(vt_start[c], vt_start[c + 1]):
-                            o2 = vt_tris[q]
-                            d0, d1, d2 = faces[o2, 0], faces[o2, 1], faces[o2, 2]
-                            if (d0 == a0 or d0 == a1 or d0 == a2 or d1 == a0 or d1 == a1 or d1 == a2
-                                    or d2 == a0 or d2 == a1 or d2 == a2):
-                                continue
-                            if _ray_hits(verts_proj, d0, d1, d2, xn, yn, pz - bias):
-                                shadowed = True
-                                break
-                        if shadowed:
-                            break
-                    if shadowed:
+                    if _corner_triangles_hit(faces, vt_start, vt_tris, verts_proj, c0, c1, c2, a0, a1, a2, xn,
+                                             yn, pz - bias):
+                        shadowed = True
                         break
                 if shadowed:
                     break
@@ -703,11 +790,14 @@ class Renderer:
         pw, ph = cal.projector_size
         x0, y0, sdx, sdy = self._smap
         vt_start, vt_tris = _vertex_triangles(faces, len(verts))
-        _shade_geometry(self._camera_grid.ray_x, self._camera_grid.ray_y, depth, tri, bary, faces, vt_start, vt_tris, vn, mesh.albedo, verts_proj,
-                        rot, trans, np.ascontiguousarray(cal.projector_center), np.ascontiguousarray(cal.projector_matrix),
-                        np.ascontiguousarray(cal.projector_distortion), float(pw), float(ph),
-                        s_tri, s_depth, x0, y0, sdx, sdy, self.near_mm, st.shadow_bias_mm,
-                        st.reference_distance_mm, xyz, normal, uv, in_frame, lit, albedo, irradiance)
+        hits = _CameraHits(self._camera_grid.ray_x, self._camera_grid.ray_y, depth, tri, bary)
+        shaded = _ShadedMesh(faces, vt_start, vt_tris, vn, mesh.albedo, verts_proj)
+        projector = _ProjectorModel(rot, trans, np.ascontiguousarray(cal.projector_center),
+                                    np.ascontiguousarray(cal.projector_matrix),
+                                    np.ascontiguousarray(cal.projector_distortion), float(pw), float(ph))
+        out = _Shading(xyz, normal, uv, in_frame, lit, albedo, irradiance)
+        _shade_geometry(hits, shaded, projector, _ShadowMap(s_tri, s_depth, x0, y0, sdx, sdy), self.near_mm,
+                        st.shadow_bias_mm, st.reference_distance_mm, out)
         seen = tri >= 0
         geometry = PixelGeometry(seen=seen, xyz=xyz, triangle=tri, barycentric=bary, normal=normal,
                                  projector_uv=uv, in_frame=in_frame, lit=lit, albedo=albedo, irradiance=irradiance)
