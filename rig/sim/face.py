@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, fields
+from typing import NamedTuple
 
 import numpy as np
 from scipy.interpolate import PchipInterpolator
@@ -465,17 +466,70 @@ def _eye_fissure(x, y, lay: _Layout):
     return d, s
 
 
+class _LipOutline(NamedTuple):
+    """The vermilion's outline at each point: ``s_m`` = |x| / mouth half-width (clipped to 1.5), the lips'
+    taper ``1 - s_m^2`` (0 beyond the corners), and the upper border ``y_top`` and lower border ``y_bot``
+    (mm) at the point's column."""
+
+    s_m: np.ndarray
+    taper: np.ndarray
+    y_top: np.ndarray
+    y_bot: np.ndarray
+
+
+class _Eyes(NamedTuple):
+    """The eyes at each point: the palpebral fissure's value ``d`` and column ``s`` (:func:`_eye_fissure`),
+    the squared distance ``rr2`` (mm^2) to the nearer pupil's axis, and ``in_orbit``, inside an eye's orbit."""
+
+    d: np.ndarray
+    s: np.ndarray
+    rr2: np.ndarray
+    in_orbit: np.ndarray
+
+
 def _shape(x, y, cos_theta, idt: FaceIdentity, lay: _Layout):
     """Depth z (mm, before shifting the nose tip to the origin), albedo and region masks at (x, y).
 
     ``cos_theta`` is the cosine of the grid angle round the vertical axis: negative
     past the sides of the head, where the surface turns towards the back.
     """
-    front = np.where(cos_theta >= 0, 1.0, -1.0)
     ax = np.abs(x)
-    lip = idt.lip_fullness
+    z, below_jaw = _head_and_neck(x, y, ax, cos_theta, idt, lay)
+    lips = _lip_outline(ax, lay)
+    h = np.zeros_like(x)  # feature height, towards the camera (mm)
+    h += _forehead_relief(x, ax, y, lay)
+    h += _cheek_relief(ax, y, idt, lay)
+    h += _socket_relief(ax, y, lay)
+    h += 5.0 * _bump(x, y, 0.0, lay.y_stomion - 3.0, lay.x_mouth + 14.0, 30.0)  # the muzzle of the jaws
+    h += _mouth_relief(x, ax, y, idt, lay, lips)
+    nose, nostril = _nose_relief(ax, y, lay)
+    h = _smax(h, h + nose, 1.5)
+    h = h * _smoothstep(-0.05, 0.25, cos_theta)  # the features stay on the front of the head
+    z, eyes = _eyes(x, y, ax, z - h, lay)
+    brow = _brow_mask(ax, y, lay)
+    vermilion = (_smoothstep(lips.y_top - 0.8, lips.y_top + 0.4, y)
+                 * (1.0 - _smoothstep(lips.y_bot - 0.4, lips.y_bot + 0.8, y)) * _smoothstep(-1.0, -0.85, -lips.s_m))
+    alb = _skin_albedo(x, ax, y, idt, lay, brow, vermilion, lips, nostril)
+    alb = np.clip(_eye_albedo(alb, eyes), 0.0, 1.0)
+    regions = {
+        "forehead": (1.0 - _smoothstep(lay.y_brow - 12, lay.y_brow - 2, y)) * (1.0 - below_jaw),
+        "brows": np.maximum(brow, _bump(ax, y, lay.x_eye, lay.y_brow, 24.0, 8.0)),
+        "eyes": _bump(ax, y, lay.x_eye, lay.y_eye, 20.0, 11.0),
+        "nose": np.clip(nose / max(lay.z_face, 1.0) * 3.0, 0.0, 1.0),
+        "lips": np.maximum(vermilion, 0.0),
+        "mouth": _bump(x, y, 0.0, lay.y_stomion, lay.x_mouth + 10.0, 18.0),
+        "cheeks": _bump(ax, y, lay.x_cheek, lay.y_eye + 28.0, 30.0, 30.0),
+        "chin": _bump(x, y, 0.0, lay.y_pogonion, 25.0, 16.0),
+        "jaw": _bump(ax, y, lay.x_gonion - 5, lay.y_gonion + 5, 25.0, 30.0) * (1.0 - below_jaw),
+        "neck": below_jaw,
+    }
+    return z, alb, regions
 
-    # --- the face envelope: an ellipse per row, its front at z_front(y) ------------------------
+
+def _head_and_neck(x, y, ax, cos_theta, idt: FaceIdentity, lay: _Layout):
+    """Depth z (mm) of the head's envelope, an ellipse per row with its front at ``z_front(y)``, turning under
+    the jaw line into a cylinder for the neck; and ``below_jaw``, 0 on the face to 1 on the neck."""
+    front = np.where(cos_theta >= 0, 1.0, -1.0)
     zf_knots_y = [lay.y_hair - 30, lay.y_hair, lay.y_glabella, lay.y_nasion, lay.y_subnasale, lay.y_stomion,
                   lay.y_chin, lay.y_chin + 40]
     z0 = lay.z_face
@@ -486,32 +540,32 @@ def _shape(x, y, cos_theta, idt: FaceIdentity, lay: _Layout):
     a_face = _face_half_width(y, idt, lay)
     sx = np.clip(x / a_face, -1.0, 1.0)
     z_head = z_front + half_depth * (1.0 - front * np.sqrt(1.0 - sx * sx))
-
-    # --- neck: a cylinder below the jaw line --------------------------------------------------
+    # neck: a cylinder below the jaw line
     a_neck = 0.5 * idt.jaw_width * 0.98
     z_neck_front = z0 + 50.0
     nx = np.clip(x / a_neck, -1.0, 1.0)
     z_neck = z_neck_front + 48.0 * (1.0 - front * np.sqrt(1.0 - nx * nx))
-
     y_jaw = _jaw_line(ax, lay)
     below_jaw = _smoothstep(-1.0, 5.0, y - y_jaw)
     # chin and jaw have a little thickness: the surface turns under the jaw steeply
     z = z_head + below_jaw * (z_neck - z_head)
-    z = np.where(below_jaw >= 1.0, z_neck, z)
+    return np.where(below_jaw >= 1.0, z_neck, z), below_jaw
 
-    h = np.zeros_like(x)  # feature height, towards the camera (mm)
 
-    # --- forehead and brow ridge ----------------------------------------------------------------
+def _forehead_relief(x, ax, y, lay: _Layout):
+    """Height (mm, towards the camera) of the brow ridge, the glabella and the frontal bossing."""
     brow_ridge = 4.5 * _bump(ax, y, lay.x_eye - 2.0, lay.y_brow + 2.0, 26.0, 10.0)
     glabella = 2.0 * _bump(x, y, 0.0, lay.y_glabella, 16.0, 10.0)
     frontal_bossing = 2.0 * _bump(ax, y, 0.55 * lay.x_eye, lay.y_hair + 0.45 * (lay.y_brow - lay.y_hair), 35.0, 30.0)
-    h += brow_ridge + glabella + frontal_bossing
+    return brow_ridge + glabella + frontal_bossing
 
-    # --- cheeks, nasolabial fold, temples -------------------------------------------------------
+
+def _cheek_relief(ax, y, idt: FaceIdentity, lay: _Layout):
+    """Height (mm) of the cheeks and temples, and the nasolabial fold: a crease from beside the ala to
+    beside the mouth corner, the cheek standing out lateral of it."""
     cheek = 6.0 * _bump(ax, y, lay.x_cheek + 2.0, lay.y_eye + 26.0, 30.0, 26.0)
     cheek_low = 3.0 * _bump(ax, y, lay.x_mouth + 12.0, lay.y_stomion - 4.0, 22.0, 20.0)
     temple = -3.0 * _bump(ax, y, 0.47 * idt.face_width, lay.y_brow + 6, 14.0, 22.0)
-    # nasolabial fold: a crease from beside the ala to beside the mouth corner
     fx0, fy0 = lay.x_alar + 3.0, lay.y_alar + 1.0
     fx1, fy1 = lay.x_mouth + 5.0, lay.y_stomion + 6.0
     ex, ey = fx1 - fx0, fy1 - fy0
@@ -519,43 +573,56 @@ def _shape(x, y, cos_theta, idt: FaceIdentity, lay: _Layout):
     dist = np.hypot(ax - (fx0 + seg * ex), y - (fy0 + seg * ey))
     side = np.sign((ax - fx0) * ey - (y - fy0) * ex)  # > 0 lateral of the fold
     fold = np.exp(-0.5 * (dist / 2.5) ** 2) * np.sin(np.pi * seg) ** 0.5
-    h += cheek + cheek_low + temple - 1.2 * fold + 1.2 * fold * (side > 0) * _smoothstep(0, 4, dist)
+    return cheek + cheek_low + temple - 1.2 * fold + 1.2 * fold * (side > 0) * _smoothstep(0, 4, dist)
 
-    # --- eye sockets ---------------------------------------------------------------------------
+
+def _socket_relief(ax, y, lay: _Layout):
+    """Height (mm, negative) of the eye sockets, deeper beside the nose."""
     socket = -6.5 * _bump(ax, y, lay.x_eye, lay.y_eye + 0.5, 22.0, 16.0)
-    socket += -2.0 * _bump(ax, y, lay.x_eye - 11.0, lay.y_eye, 8.0, 9.0)  # deeper beside the nose
-    h += socket
+    socket += -2.0 * _bump(ax, y, lay.x_eye - 11.0, lay.y_eye, 8.0, 9.0)
+    return socket
 
-    # --- mouth region (the muzzle of the maxilla and mandible), lips, chin -------------------------
-    muzzle = 5.0 * _bump(x, y, 0.0, lay.y_stomion - 3.0, lay.x_mouth + 14.0, 30.0)
-    h += muzzle
+
+def _lip_outline(ax, lay: _Layout) -> _LipOutline:
+    """The vermilion's borders: cupid's bow above the upper lip, the lower lip's curve below."""
     s_m = np.clip(ax / lay.x_mouth, 0.0, 1.5)
     lip_taper = np.clip(1.0 - s_m**2, 0.0, None)
-    # upper vermilion: cupid's bow border above, the mouth line below
     bow = 1.2 * np.exp(-0.5 * ((ax - 5.0) / 3.0) ** 2) - 0.8 * np.exp(-0.5 * (ax / 2.0) ** 2)
     y_top = lay.y_stomion - (lay.y_stomion - lay.y_ls) * lip_taper**0.5 - bow * lip_taper
     y_bot = lay.y_stomion + (lay.y_li - lay.y_stomion) * lip_taper**0.6
+    return _LipOutline(s_m=s_m, taper=lip_taper, y_top=y_top, y_bot=y_bot)
+
+
+def _mouth_relief(x, ax, y, idt: FaceIdentity, lay: _Layout, lips: _LipOutline):
+    """Height (mm) of the lips (blended into the skin at the vermilion borders), the philtrum, the mouth
+    line and its corner dimples, the labiomental sulcus and the chin."""
+    lip = idt.lip_fullness
+    y_top, y_bot, lip_taper = lips.y_top, lips.y_bot, lips.taper
     up_t = np.clip((y - y_top) / np.maximum(lay.y_stomion - y_top, 0.3), 0.0, 1.0)
     lo_t = np.clip((y - lay.y_stomion) / np.maximum(y_bot - lay.y_stomion, 0.3), 0.0, 1.0)
     in_upper = (y >= y_top - 1.0) & (y <= lay.y_stomion)
     in_lower = (y > lay.y_stomion) & (y <= y_bot + 1.0)
     upper_lip = 3.5 * lip * np.sin(np.pi * (0.15 + 0.85 * up_t)) ** 0.6 * lip_taper**0.4
     lower_lip = 4.0 * lip * np.sin(np.pi * (0.1 + 0.9 * lo_t)) ** 0.6 * lip_taper**0.4
-    lips = np.where(in_upper, upper_lip, 0.0) + np.where(in_lower, lower_lip, 0.0)
-    # blend the vermilion borders smoothly into the skin
-    lips *= _smoothstep(y_top - 1.5, y_top + 0.5, y) * (1.0 - _smoothstep(y_bot - 0.5, y_bot + 1.5, y))
+    lips_h = np.where(in_upper, upper_lip, 0.0) + np.where(in_lower, lower_lip, 0.0)
+    lips_h *= _smoothstep(y_top - 1.5, y_top + 0.5, y) * (1.0 - _smoothstep(y_bot - 0.5, y_bot + 1.5, y))
     philtrum = 1.0 * _bump(ax, y, 4.5, 0.5 * (lay.y_subnasale + lay.y_ls), 2.5, 8.0)
     philtrum -= 0.6 * _bump(x, y, 0.0, 0.5 * (lay.y_subnasale + lay.y_ls), 2.5, 7.0)
-    mouth_line = -2.5 * np.exp(-0.5 * ((y - lay.y_stomion) / 0.7) ** 2) * np.clip(1.05 - s_m**4, 0.0, 1.0)
+    mouth_line = -2.5 * np.exp(-0.5 * ((y - lay.y_stomion) / 0.7) ** 2) * np.clip(1.05 - lips.s_m**4, 0.0, 1.0)
     corner_dimple = -1.5 * _bump(ax, y, lay.x_mouth + 1.0, lay.y_stomion, 3.5, 3.5)
     sulcus = -3.0 * _bump(x, y, 0.0, lay.y_sulcus, 20.0, 5.0)
     chin = (6.0 + 0.5 * idt.chin_protrusion) * _bump(x, y, 0.0, lay.y_pogonion, 21.0, 14.0)
-    h += lips + philtrum + mouth_line + corner_dimple + sulcus + chin
+    return lips_h + philtrum + mouth_line + corner_dimple + sulcus + chin
 
-    # --- nose --------------------------------------------------------------------------------------
+
+def _nose_relief(ax, y, lay: _Layout):
+    """Height (mm) of the nose over the face envelope, and the nostrils' depth profile (0..1).
+
+    The body is a ridge from the nasion over the tip to the subnasale with steep sides, its midline height
+    and half-width varying along y (pchip through anatomical knots); the alae (nostril wings) sit low on
+    the sides of the tip, the nostrils are dents in the underside between the columella and the alae.
+    """
     nh = lay.z_face  # height of the tip over the face envelope (the envelope front is at z_face)
-    # nose body: a ridge from the nasion over the tip to the subnasale, with steep sides.
-    # Its midline height and half-width vary along y (pchip through anatomical knots).
     y_n, y_sn = lay.y_nasion, lay.y_subnasale
     k_y = [y_n - 8.0, y_n, y_n + 10.0, 0.35 * y_n, -4.0, 0.0, 3.0, 0.6 * y_sn + 1.0, y_sn, y_sn + 2.5]
     k_h = [0.0, 2.5, 5.0, 0.6 * nh, nh - 1.0, nh, nh - 1.3, 0.55 * nh, 0.18 * nh, 0.0]
@@ -565,74 +632,64 @@ def _shape(x, y, cos_theta, idt: FaceIdentity, lay: _Layout):
     ridge_h = PchipInterpolator(k_y, k_h)(yc) * ((y >= k_y[0]) & (y <= k_y[-1]))
     ridge_w = PchipInterpolator(k_y, k_w)(yc)
     body = ridge_h * np.clip(1.0 - (ax / ridge_w) ** 2, 0.0, None) ** 0.65
-    # alae: the nostril wings low on the sides of the tip, with the alar crease around them
     ala_x = lay.x_alar - 6.0
     alae = 0.36 * nh * _cap(ax, y, ala_x, lay.y_alar + 1.5, 7.0, 5.5, sharp=0.6)
     nose = _smax(body, alae, 5.0)
-    # nostrils: dents in the underside between the columella and the alae
     nostril = _cap(ax, y, 0.42 * lay.x_alar, y_sn - 3.0, 0.2 * lay.x_alar, 3.0, sharp=0.7)
     nostril *= _smoothstep(1.0, 4.0, y)
-    nose = nose - 2.5 * nostril
-    h = _smax(h, h + nose, 1.5)
+    return nose - 2.5 * nostril, nostril
 
-    # --- eyes: eyeballs and lids in the sockets ----------------------------------------------
-    h = h * _smoothstep(-0.05, 0.25, cos_theta)  # the features stay on the front of the head
-    z_skin = z - h
+
+def _eyes(x, y, ax, z_skin, lay: _Layout):
+    """Depth z (mm) with the eyeballs and lids in the sockets of the skin ``z_skin``, and the eyes' layout.
+
+    The eyeball under the lids is a mound (paraboloid, radius of curvature 13 mm) with the cornea bulging
+    1.6 mm more over the iris, about 12 mm behind the nasion; the lids are 2 mm thick except in the open
+    fissure.
+    """
     d, s = _eye_fissure(x, y, lay)
     pupil_x = lay.x_eye
-    z_cornea_apex = lay.z_face + 12.0  # cornea about 12 mm behind the nasion
+    z_cornea_apex = lay.z_face + 12.0
     cx = np.where(x < 0, -pupil_x, pupil_x)
     rr2 = (x - cx) ** 2 + (y - lay.y_eye) ** 2
-    # the eyeball under the lids: a mound (paraboloid, radius of curvature 13 mm), the cornea bulging
-    # 1.6 mm more over the iris; the lids 2 mm thick except in the open fissure
     z_ball = z_cornea_apex + 1.6 + rr2 / (2 * 13.0)
     z_ball -= 1.6 * _cap(x, y, cx, lay.y_eye, 6.5, 6.5, sharp=0.5)
     lid = 2.0 * (1.0 - _smoothstep(-0.8, 0.6, d))
     z_eye = _smin(z_skin, z_ball - lid, 4.0)
     in_orbit = _bump(ax, y, lay.x_eye, lay.y_eye, 24.0, 16.0) > 0
-    z = np.where(in_orbit, z_eye, z_skin)
+    return np.where(in_orbit, z_eye, z_skin), _Eyes(d=d, s=s, rr2=rr2, in_orbit=in_orbit)
 
-    # --- albedo ------------------------------------------------------------------------------
-    alb = idt.skin_albedo * (1.0 + 0.03 * np.sin(0.21 * x + 0.5) * np.cos(0.17 * y) + 0.02 * np.sin(0.5 * y + 0.3 * x))
-    cheek_flush = _bump(ax, y, lay.x_cheek, lay.y_eye + 30.0, 22.0, 18.0)
-    alb *= 1.0 - 0.05 * cheek_flush
-    # brows: an arch over each eye, thicker at the inner end
+
+def _brow_mask(ax, y, lay: _Layout):
+    """The brows (0..1): an arch over each eye, thicker at the inner end."""
     bs = (ax - (lay.x_eye - lay.eye_half_width - 2.0)) / (2 * lay.eye_half_width + 8.0)
     brow_y = lay.y_brow + 3.0 - 6.0 * np.sin(np.pi * np.clip(bs, 0, 1) * 0.9) * 0.6
     brow_thick = 4.5 - 2.5 * np.clip(bs, 0, 1)
     brow = (np.clip(1.0 - np.abs(y - brow_y) / brow_thick, 0.0, 1.0) ** 0.5) * (bs >= 0) * (bs <= 1)
     brow *= _smoothstep(0.0, 0.08, bs) * (1.0 - _smoothstep(0.9, 1.0, bs))
-    alb = alb * (1.0 - 0.62 * brow)
-    # lips
-    vermilion = (_smoothstep(y_top - 0.8, y_top + 0.4, y) * (1.0 - _smoothstep(y_bot - 0.4, y_bot + 0.8, y))
-                 * _smoothstep(-1.0, -0.85, -s_m))
-    alb = alb * (1.0 - 0.3 * vermilion)
-    mouth_dark = np.exp(-0.5 * ((y - lay.y_stomion) / 0.9) ** 2) * np.clip(1.0 - s_m**4, 0.0, 1.0)
-    alb = alb * (1.0 - 0.6 * mouth_dark)
-    # nostrils
-    alb = alb * (1.0 - 0.75 * _smoothstep(0.1, 0.5, nostril) * _smoothstep(0.0, 3.0, y))
-    # eyes: sclera, iris, pupil, lashes on the lid margins
-    inside = _smoothstep(-0.3, 0.3, d)
-    r_iris = np.sqrt(rr2)
-    eye_alb = np.where(r_iris < 5.8, np.where(r_iris < 2.0, 0.04, 0.22), 0.72)
-    alb = np.where(in_orbit, alb * (1.0 - inside) + eye_alb * inside, alb)
-    lashes = np.exp(-0.5 * (d / 0.6) ** 2) * np.clip(1.0 - s * s, 0.0, 1.0) ** 0.3
-    alb = np.where(in_orbit, alb * (1.0 - 0.6 * lashes), alb)
-    alb = np.clip(alb, 0.0, 1.0)
+    return brow
 
-    regions = {
-        "forehead": (1.0 - _smoothstep(lay.y_brow - 12, lay.y_brow - 2, y)) * (1.0 - below_jaw),
-        "brows": np.maximum(brow, _bump(ax, y, lay.x_eye, lay.y_brow, 24.0, 8.0)),
-        "eyes": _bump(ax, y, lay.x_eye, lay.y_eye, 20.0, 11.0),
-        "nose": np.clip(nose / max(nh, 1.0) * 3.0, 0.0, 1.0),
-        "lips": np.maximum(vermilion, 0.0),
-        "mouth": _bump(x, y, 0.0, lay.y_stomion, lay.x_mouth + 10.0, 18.0),
-        "cheeks": _bump(ax, y, lay.x_cheek, lay.y_eye + 28.0, 30.0, 30.0),
-        "chin": _bump(x, y, 0.0, lay.y_pogonion, 25.0, 16.0),
-        "jaw": _bump(ax, y, lay.x_gonion - 5, lay.y_gonion + 5, 25.0, 30.0) * (1.0 - below_jaw),
-        "neck": below_jaw,
-    }
-    return z, alb, regions
+
+def _skin_albedo(x, ax, y, idt: FaceIdentity, lay: _Layout, brow, vermilion, lips: _LipOutline, nostril):
+    """The skin's albedo: a faint mottle, flushed cheeks, darker brows, lips, mouth line and nostrils."""
+    alb = idt.skin_albedo * (1.0 + 0.03 * np.sin(0.21 * x + 0.5) * np.cos(0.17 * y) + 0.02 * np.sin(0.5 * y + 0.3 * x))
+    cheek_flush = _bump(ax, y, lay.x_cheek, lay.y_eye + 30.0, 22.0, 18.0)
+    alb *= 1.0 - 0.05 * cheek_flush
+    alb = alb * (1.0 - 0.62 * brow)
+    alb = alb * (1.0 - 0.3 * vermilion)
+    mouth_dark = np.exp(-0.5 * ((y - lay.y_stomion) / 0.9) ** 2) * np.clip(1.0 - lips.s_m**4, 0.0, 1.0)
+    alb = alb * (1.0 - 0.6 * mouth_dark)
+    return alb * (1.0 - 0.75 * _smoothstep(0.1, 0.5, nostril) * _smoothstep(0.0, 3.0, y))
+
+
+def _eye_albedo(alb, eyes: _Eyes):
+    """``alb`` with the eyes in the orbits: sclera, iris, pupil, and lashes on the lid margins."""
+    inside = _smoothstep(-0.3, 0.3, eyes.d)
+    r_iris = np.sqrt(eyes.rr2)
+    eye_alb = np.where(r_iris < 5.8, np.where(r_iris < 2.0, 0.04, 0.22), 0.72)
+    alb = np.where(eyes.in_orbit, alb * (1.0 - inside) + eye_alb * inside, alb)
+    lashes = np.exp(-0.5 * (eyes.d / 0.6) ** 2) * np.clip(1.0 - eyes.s * eyes.s, 0.0, 1.0) ** 0.3
+    return np.where(eyes.in_orbit, alb * (1.0 - 0.6 * lashes), alb)
 
 
 def _jaw_line(ax, lay: _Layout):
