@@ -25,9 +25,8 @@ Further crosses of the same shape (``marker.extra_centers``; by default three:
 face at the rig's working distance, see :func:`default_extra_centers`) give
 their absolute phase to the surfaces the main one misses: the decoder anchors
 the unwrapped component each one falls on (:mod:`rig.decode.marker`). A
-specification whose marker has no ``extra_centers`` (one written before they
-existed, too) gets that default layout; ``extra_centers: []`` projects the main
-cross alone, as such a rig did.
+specification whose marker leaves ``extra_centers`` out gets that default
+layout; ``extra_centers: []`` projects the main cross alone.
 
 The specification is a JSON or YAML file whose keys are the fields of
 :class:`PatternSpec` (all optional), for example::
@@ -38,6 +37,11 @@ The specification is a JSON or YAML file whose keys are the fields of
                 "extra_centers": [[456, 228], [456, 998], [536, 998]]}}
 
 ``shifts`` are radians. ``marker: null`` projects no marker.
+
+References
+----------
+S. Zhang, P. S. Huang, *High-resolution, real-time 3D shape acquisition*, IEEE
+CVPR Workshops 2004 (three-step phase shifting, the marker).
 """
 
 from __future__ import annotations

@@ -13,7 +13,13 @@ Peers: ``trimesh.registration.nricp_amberg`` and ``nricp_sumner`` on the same
 16K-node fine mesh, the first frame from the same landmarks (the template
 aligned to them by the same similarity, then registered with the landmarks
 as constraints), each later frame initialized from the previous result; they
-run on ``peer_frames`` frames only (~20 s per frame).
+are much slower, so they run on ``peer_frames`` frames only.
+
+References
+----------
+B. Amberg, S. Romdhani, T. Vetter, *Optimal step nonrigid ICP algorithms for
+surface registration*, CVPR 2007 (``nricp_amberg``). R. W. Sumner, J. Popovic,
+*Deformation transfer for triangle meshes*, SIGGRAPH 2004 (``nricp_sumner``).
 """
 
 from __future__ import annotations

@@ -8,6 +8,12 @@ marker position. This is how the paper validates with attached markers
 (its Figures 5-8). The texture check of its Figure 3 carries the first frame's
 texture by the same correspondences to every frame and compares it with the
 texture captured there.
+
+References
+----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004 (Sec. 5).
 """
 
 from __future__ import annotations

@@ -7,6 +7,11 @@
 - :mod:`rig.calibrate.cli`: the ``rig calibrate`` command (:func:`add_parser`)
 
 Simulated captures of the target come from :mod:`rig.sim.target`.
+
+References
+----------
+S. Zhang, P. S. Huang, *Novel method for structured light system calibration*,
+Optical Engineering 45(8), 083601, 2006.
 """
 
 from rig.calibrate.capture import (CalibrationPatterns, CaptureError, PoseCapture, PoseMeasurement, PoseStatus,

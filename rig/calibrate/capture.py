@@ -30,6 +30,11 @@ gives the projector images of the same sequence.
 
 The texture image in which the corners are found is the mean ``A + B`` of all
 the sets (the image under full white, with the noise averaged down).
+
+References
+----------
+S. Zhang, P. S. Huang, *Novel method for structured light system calibration*,
+Optical Engineering 45(8), 083601, 2006.
 """
 
 from __future__ import annotations

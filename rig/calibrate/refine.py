@@ -15,8 +15,11 @@ with ``dx = x - x0``, ``dy = y - y0``: a blurred saddle (``a`` the mean level,
 gradient ``g``. Gauss-Newton fits the 8 parameters of all corners at once over
 a square window that stays inside the white gap between the corner and the
 ArUco markers. The fitted board point is projected back to the camera image.
-On the simulated rig this brings the camera corners from about 0.022 px
-(cornerSubPix in the camera image) to about 0.0055 px RMS per axis.
+
+References
+----------
+A. Datta, J.-S. Kim, T. Kanade, *Accurate camera calibration using iterative
+refinement of control points*, ICCV Workshops 2009.
 """
 
 from __future__ import annotations

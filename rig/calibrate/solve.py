@@ -13,9 +13,7 @@ camera's well-seen board poses steady the projector's narrow view.
 The corners are then refined in a fronto-parallel view of each pose
 (:mod:`rig.calibrate.refine`, Datta, Kim & Kanade 2009), their projector
 pixels read again from the phase at the refined positions, and everything
-calibrated again (``refine_corners`` rounds, 2 by default). On the simulated
-rig this takes the principal points from about 0.3 % to about 0.1 % of the
-truth.
+calibrated again (``refine_corners`` rounds, 2 by default).
 
 Both devices get OpenCV's lens model k1 k2 p1 p2 (k3 fixed at 0 by default: it
 is poorly determined by a dozen poses of a board that doesn't reach the image
@@ -29,6 +27,14 @@ sequence of maps ``name, status, reason, n_features, camera_rms_px,
 projector_rms_px`` (the per-pose table; the errors are those of the stereo
 model, -1 for a pose that wasn't used), so a bad pose can be spotted and left
 out (``exclude``).
+
+References
+----------
+Z. Zhang, *A flexible new technique for camera calibration*, IEEE PAMI 22(11), 2000.
+S. Zhang, P. S. Huang, *Novel method for structured light system calibration*,
+Optical Engineering 45(8), 083601, 2006.
+A. Datta, J.-S. Kim, T. Kanade, *Accurate camera calibration using iterative
+refinement of control points*, ICCV Workshops 2009.
 """
 
 from __future__ import annotations

@@ -125,8 +125,8 @@ def _rigid(points, rot, trans):
 def rigid_points(points: np.ndarray, rotation: np.ndarray, translation) -> np.ndarray:
     """(V, 3) float64: ``points @ rotation.T + translation`` (mm).
 
-    A plain compiled loop rather than a BLAS product: on a busy machine,
-    waking a multithreaded BLAS for a (V, 3) x (3, 3) product costs tens of ms.
+    A plain compiled loop rather than a BLAS product: on a busy machine, waking a multithreaded BLAS
+    for a (V, 3) x (3, 3) product costs far more than the product.
     """
     return _rigid(np.ascontiguousarray(points, dtype=np.float64), np.ascontiguousarray(rotation, dtype=np.float64),
                   np.ascontiguousarray(translation, dtype=np.float64).reshape(3))

@@ -14,9 +14,9 @@ The mesh (:func:`target_mesh`) lies in the board frame (mm, ``z = 0``, ``+z``
 into the board); :func:`target_scene` places it in the camera frame by
 ``board_to_camera`` (4x4), and :func:`simulate_captures` renders the
 calibration sequence of :mod:`rig.calibrate.capture` in several poses
-(:func:`target_poses`). The renderer needed no change: a grid of 0.3 mm cells
-with per-vertex albedo resolves the blurred print (about 0.6 camera pixel per
-cell at 800 mm).
+(:func:`target_poses`). The renderer draws it as any other mesh: a grid of
+0.3 mm cells with per-vertex albedo resolves the blurred print (about 0.6
+camera pixel per cell at 800 mm).
 """
 
 from __future__ import annotations

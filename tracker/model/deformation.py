@@ -29,6 +29,14 @@ separate there, which 4.8 mm coarse weights can't follow); see
 Following Huang et al. 2004 (Sec. 3) and the deformable-model framework of
 Metaxas; the 21 default parameters (:data:`DEFAULT_PARAMETERS`) extend the
 paper's 17 smile parameters with brows, eyelids, the nose and the jaw's forward glide.
+
+References
+----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004.
+D. Metaxas, D. Terzopoulos, *Shape and nonrigid motion estimation through
+physics-based synthesis*, IEEE PAMI 15(6), 1993 (the deformable-model framework).
 """
 
 from __future__ import annotations
@@ -147,8 +155,8 @@ def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
     x, y, z = x / n, y / n, z / n
     c, s = math.cos(angle), math.sin(angle)
     t = 1.0 - c
-    # scalar arithmetic: the global stage builds these ~40 times a frame, where NumPy's overhead on 3x3
-    # arrays cost ~1.5 ms
+    # scalar arithmetic: the global stage builds these dozens of times a frame, and NumPy's per-call
+    # overhead on 3x3 arrays is far more than the arithmetic
     return np.array([[c + t * x * x, t * x * y - s * z, t * x * z + s * y],
                      [t * x * y + s * z, c + t * y * y, t * y * z - s * x],
                      [t * x * z - s * y, t * y * z + s * x, c + t * z * z]])

@@ -28,9 +28,17 @@ left.
 
 References
 ----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004 (Sec. 4, the energy above).
+X. Huang, N. Paragios, D. Metaxas, *Shape registration in implicit spaces using
+information theory and free form deformations*, IEEE PAMI 28(8), 2006 (the
+B-spline FFD on distance functions in a narrow band).
+D. Rueckert et al., *Nonrigid registration using free-form deformations*, IEEE
+TMI 18(8), 1999 (the cubic B-spline FFD).
 S. Lee, G. Wolberg, S. Y. Shin, *Scattered data interpolation with multilevel
-B-splines*, IEEE TVCG 3(3), 1997. D. Rueckert et al., *Nonrigid registration
-using free-form deformations*, IEEE TMI 18(8), 1999.
+B-splines*, IEEE TVCG 3(3), 1997 (the descent direction's normalisation, the
+multilevel lattice).
 """
 
 from __future__ import annotations
@@ -756,7 +764,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     options = _Options(alpha=alpha, beta=beta, max_angle_deg=max_angle_deg, exact=exact,
                        texture_max_view_deg=texture_max_view_deg)
     pts = samples.points
-    cols = np.ascontiguousarray(x0.T)  # (reductions along contiguous rows, not down an (N, 3) array's columns)
+    cols = np.ascontiguousarray(x0.T)  # (reductions along rows, not down an (N, 3) array's columns)
     lo = cols.min(axis=1) - 1.0
     hi = cols.max(axis=1) + 1.0
     disp = np.zeros((len(pts), 3))

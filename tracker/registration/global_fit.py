@@ -17,6 +17,14 @@ runs until ``|q_dot|`` is about zero. ``M`` is the damping (mass) matrix;
 we take the Gauss-Newton matrix ``sum J^T W J + kappa`` (plus a small
 Levenberg term), which makes ``lambda = 1`` stable and the iteration converge
 in a handful of steps instead of hundreds of plain gradient steps.
+
+References
+----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004 (Sec. 3).
+D. Metaxas, D. Terzopoulos, *Shape and nonrigid motion estimation through
+physics-based synthesis*, IEEE PAMI 15(6), 1993 (the deformable-model framework).
 """
 
 from __future__ import annotations

@@ -26,6 +26,12 @@ A frame whose residual is far above its neighbours' (or with too few
 inliers) is re-run from the rigid stage with a wider search from the neutral
 parameters; if that doesn't bring it back it is flagged ``failed``, its
 vertices are NaN, and the next frame starts from the last good one.
+
+References
+----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004.
 """
 
 from __future__ import annotations
@@ -99,8 +105,8 @@ class TrackerConfig(BaseModel):
                                                          "local level, camera pixels")
     texture_shading_px: PositiveFloat = Field(3.0, description="low-pass the texture is divided by (shading: "
                                               "the rig's light is the projector, beside the camera, so the shading "
-                                              "of curved skin changes with the head's pose; 5 px left enough of "
-                                              "it to pull the cheeks and the nose on fringe scans)")
+                                              "of curved skin changes with the head's pose, and what a wider "
+                                              "low-pass leaves of it pulls the cheeks and the nose)")
     texture_max_view_deg: float = Field(60.0, gt=0.0, le=90.0, description="texture samples seen more "
                                         "obliquely than this (degrees between the scan normal and the camera "
                                         "ray) are not used: foreshortened, and lit by the projector at a grazing "
@@ -329,7 +335,7 @@ class Tracker:
 
     def _roi(self, vertices: np.ndarray):
         m = self.config.roi_margin_mm
-        cols = np.ascontiguousarray(vertices.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
+        cols = np.ascontiguousarray(vertices.T)  # (reductions along rows, not down an (N, 3) array's columns)
         return cols.min(axis=1) - m, cols.max(axis=1) + m
 
     def _sites(self, model: FaceModel, q: np.ndarray):

@@ -29,6 +29,11 @@ offset between the pinhole and the true pixel of the nearest kept scan
 point (so lens distortion, which the fit leaves out, drops out locally). A
 vertex whose nearest scan point is far (occluded, off the scan) has no
 texture sample.
+
+References
+----------
+B. D. Lucas, T. Kanade, *An iterative image registration technique with an
+application to stereo vision*, IJCAI 1981.
 """
 
 from __future__ import annotations
@@ -134,8 +139,7 @@ def _stretch_kernel(v, edges, rest_length, degree, out):
 class EdgeStretch:
     """How much a mesh is stretched against its rest shape, per vertex (:meth:`rms_stretch`).
 
-    Build it once with :meth:`from_mesh`; each evaluation is then one pass over the edges (~0.5 ms
-    at 16K vertices).
+    Build it once with :meth:`from_mesh`; each evaluation is then one pass over the edges.
 
     Attributes
     ----------
