@@ -272,14 +272,12 @@ def _cover_support(used, x, y, z):
 def _supports(bases, nx, ny, nz):
     """(X, Y, Z) bool: the control points that the supports of first control indices ``bases`` reach."""
     cell = np.zeros((nx, ny, nz), np.bool_)
-    for i in range(bases.shape[0]):
-        cell[bases[i, 0], bases[i, 1], bases[i, 2]] = True
     used = np.zeros((nx, ny, nz), np.bool_)
-    for x in range(nx):
-        for y in range(ny):
-            for z in range(nz):
-                if cell[x, y, z]:
-                    _cover_support(used, x, y, z)
+    for i in range(bases.shape[0]):
+        x, y, z = bases[i, 0], bases[i, 1], bases[i, 2]
+        if not cell[x, y, z]:  # each support once
+            cell[x, y, z] = True
+            _cover_support(used, x, y, z)
     return used
 
 
