@@ -53,7 +53,8 @@ def _dense_membrane_steps(theta, num, den, reg, n_steps):
 
 
 def test_the_compact_lattice_gives_the_whole_lattice_s_membrane_steps_on_the_supports():
-    from tracker.registration.ffd import _compact_lattice, _membrane_step
+    from tracker.registration._ffd_kernels import _membrane_step
+    from tracker.registration.ffd import _compact_lattice
 
     rng = np.random.default_rng(6)
     # points on a curved sheet (a face-like surface) inside a much larger lattice box

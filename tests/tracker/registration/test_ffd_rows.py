@@ -3,19 +3,8 @@
 import numpy as np
 import pytest
 
-from tracker.registration.ffd import (
-    _add_rows,
-    _cell_key,
-    _image_order,
-    _largest_move,
-    _lattice_order,
-    _lattice_rows,
-    _rows_sum,
-    _set_pulls,
-    _set_rows_difference,
-    control_lattice,
-    lattice_weights,
-)
+from tracker.registration._ffd_kernels import _add_rows, _largest_move, _rows_sum, _set_pulls, _set_rows_difference
+from tracker.registration.ffd import _cell_key, _image_order, _lattice_order, _lattice_rows, control_lattice, lattice_weights
 
 
 @pytest.mark.parametrize("n", [0, 1, 7, 5000])
