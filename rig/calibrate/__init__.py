@@ -7,6 +7,11 @@
 
 The ``rig calibrate`` command is :mod:`rig.cli.calibrate`; simulated captures of the target
 come from :mod:`rig.sim.target`.
+
+References
+----------
+S. Zhang, P. S. Huang, *Novel method for structured light system calibration*,
+Optical Engineering 45(8), 083601, 2006.
 """
 
 from rig.calibrate.capture import (CalibrationPatterns, CaptureError, PoseCapture, PoseMeasurement, PoseStatus,

@@ -28,18 +28,43 @@ left.
 
 References
 ----------
+X. Huang, S. Zhang, Y. Wang, D. Metaxas, D. Samaras, *A hierarchical framework
+for high resolution facial expression tracking*, IEEE CVPR Workshop on
+Articulated and Nonrigid Motion, 2004 (Sec. 4, the energy above).
+X. Huang, N. Paragios, D. Metaxas, *Shape registration in implicit spaces using
+information theory and free form deformations*, IEEE PAMI 28(8), 2006 (the
+B-spline FFD on distance functions in a narrow band).
+D. Rueckert et al., *Nonrigid registration using free-form deformations*, IEEE
+TMI 18(8), 1999 (the cubic B-spline FFD).
 S. Lee, G. Wolberg, S. Y. Shin, *Scattered data interpolation with multilevel
-B-splines*, IEEE TVCG 3(3), 1997. D. Rueckert et al., *Nonrigid registration
-using free-form deformations*, IEEE TMI 18(8), 1999.
+B-splines*, IEEE TVCG 3(3), 1997 (the descent direction's normalisation, the
+multilevel lattice).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
-import numba
 import numpy as np
 
+from tracker.registration._ffd_kernels import (
+    _accumulate_terms,
+    _add_rows,
+    _bspline_rows,
+    _bspline_weights,
+    _compact_kernel,
+    _counting_order,
+    _evaluate,
+    _evaluate_compact,
+    _largest_move,
+    _membrane_step,
+    _rows_sum,
+    _set_pulls,
+    _set_rows_difference,
+    _solve_texture_cells,
+    _sort_segments,
+)
 from tracker.registration.surface import ScanSurface, closest_points
 from tracker.registration.texture import TextureTerm, texture_forces
 
@@ -102,11 +127,6 @@ def control_lattice(lo: np.ndarray, hi: np.ndarray, spacing: float) -> ControlLa
     return ControlLattice(origin=origin, spacing=float(spacing), shape=shape)
 
 
-@numba.njit(cache=True, nogil=True)
-def _bspline_weights(points, origin, spacing, shape, base, w):
-    _bspline_rows(points, np.arange(points.shape[0]), origin, spacing, shape, base, w)
-
-
 def lattice_weights(points: np.ndarray, lattice: ControlLattice) -> LatticeWeights:
     """Cubic B-spline weights of ``points`` (N, 3) on ``lattice`` (points outside are clamped to it)."""
     pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
@@ -115,124 +135,6 @@ def lattice_weights(points: np.ndarray, lattice: ControlLattice) -> LatticeWeigh
     _bspline_weights(pts, np.asarray(lattice.origin, dtype=np.float64), float(lattice.spacing),
                      np.asarray(lattice.shape, dtype=np.int64), base, w)
     return LatticeWeights(base=base, weights=w)
-
-
-@numba.njit(cache=True, nogil=True)
-def _evaluate(base, w, theta, out):
-    n = base.shape[0]
-    sy, sz = theta.shape[1], theta.shape[2]
-    flat = theta.reshape(-1, 3)
-    for i in range(n):
-        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        sx = 0.0
-        syy = 0.0
-        szz = 0.0
-        for a in range(4):
-            wa = w[i, 0, a]
-            for b in range(4):
-                wab = wa * w[i, 1, b]
-                row = ((bx + a) * sy + by + b) * sz + bz
-                for c in range(4):
-                    wabc = wab * w[i, 2, c]
-                    j = row + c
-                    sx += wabc * flat[j, 0]
-                    syy += wabc * flat[j, 1]
-                    szz += wabc * flat[j, 2]
-        out[i, 0] += sx
-        out[i, 1] += syy
-        out[i, 2] += szz
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _evaluate_compact(base, w, cmap, theta, out):
-    """``out[i] += sum_j B_j(x_i) theta_j`` with ``theta`` (K, 3) on the compact lattice ``cmap``."""
-    n = base.shape[0]
-    for i in range(n):
-        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        sx = 0.0
-        syy = 0.0
-        szz = 0.0
-        for a in range(4):
-            wa = w[i, 0, a]
-            for b in range(4):
-                wab = wa * w[i, 1, b]
-                row = cmap[bx + a, by + b, bz]
-                for c in range(4):
-                    wabc = wab * w[i, 2, c]
-                    j = row + c
-                    sx += wabc * theta[j, 0]
-                    syy += wabc * theta[j, 1]
-                    szz += wabc * theta[j, 2]
-        out[i, 0] += sx
-        out[i, 1] += syy
-        out[i, 2] += szz
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _add4(acc, k, row, c0, c1, c2, c3, v):
-    """``acc[k, row:row + 4] += (c0, c1, c2, c3) * v`` (4 consecutive control points along z)."""
-    acc[k, row] += c0 * v
-    acc[k, row + 1] += c1 * v
-    acc[k, row + 2] += c2 * v
-    acc[k, row + 3] += c3 * v
-
-
-@numba.njit(cache=True, nogil=True, fastmath=True)
-def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
-    """Data/feature and photometric samples in one pass (a row may be both) into ``acc`` (13, K) of the
-    compact lattice ``cmap`` (the B-spline approximation of Lee, Wolberg and Shin):
-
-    - ``[:3] += omega w^2 (w / sum w^2) target`` and ``[3] += omega w^2``, the data and feature terms'
-      numerator and denominator;
-    - ``[4:7] += gamma w^2 (w / sum w^2) g rhs`` and ``[7:] += gamma w^2 g g^T`` (upper triangle:
-      xx xy xz yy yz zz), the photometric term's 3x3 systems.
-
-    One row per quantity, so that the 4 control points along z of a support take one vector operation.
-    """
-    n = base.shape[0]
-    for i in range(n):
-        om = omega[i]
-        gm = gamma[i]
-        data = om > 0.0
-        photo = gm > 0.0
-        if not (data or photo):
-            continue
-        bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
-        # sum of the 64 tensor weights' squares: the product of the per-axis sums
-        s2 = 1.0
-        for d in range(3):
-            s2 *= w[i, d, 0] * w[i, d, 0] + w[i, d, 1] * w[i, d, 1] + w[i, d, 2] * w[i, d, 2] + w[i, d, 3] * w[i, d, 3]
-        t0 = target[i, 0] * om / s2
-        t1 = target[i, 1] * om / s2
-        t2 = target[i, 2] * om / s2
-        g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
-        gr = gm * rhs[i] / s2
-        r0, r1, r2 = gr * g0, gr * g1, gr * g2
-        q00, q01, q02 = gm * g0 * g0, gm * g0 * g1, gm * g0 * g2
-        q11, q12, q22 = gm * g1 * g1, gm * g1 * g2, gm * g2 * g2
-        z0, z1, z2, z3 = w[i, 2, 0], w[i, 2, 1], w[i, 2, 2], w[i, 2, 3]
-        for a in range(4):
-            for b in range(4):
-                wab = w[i, 0, a] * w[i, 1, b]
-                row = cmap[bx + a, by + b, bz]
-                e0, e1, e2, e3 = wab * z0, wab * z1, wab * z2, wab * z3  # the tensor weights w
-                p0, p1, p2, p3 = e0 * e0, e1 * e1, e2 * e2, e3 * e3  # w^2
-                c0, c1, c2, c3 = p0 * e0, p1 * e1, p2 * e2, p3 * e3  # w^3
-                if data:
-                    _add4(acc, 0, row, c0, c1, c2, c3, t0)
-                    _add4(acc, 1, row, c0, c1, c2, c3, t1)
-                    _add4(acc, 2, row, c0, c1, c2, c3, t2)
-                    _add4(acc, 3, row, p0, p1, p2, p3, om)
-                if photo:
-                    _add4(acc, 4, row, c0, c1, c2, c3, r0)
-                    _add4(acc, 5, row, c0, c1, c2, c3, r1)
-                    _add4(acc, 6, row, c0, c1, c2, c3, r2)
-                    _add4(acc, 7, row, p0, p1, p2, p3, q00)
-                    _add4(acc, 8, row, p0, p1, p2, p3, q01)
-                    _add4(acc, 9, row, p0, p1, p2, p3, q02)
-                    _add4(acc, 10, row, p0, p1, p2, p3, q11)
-                    _add4(acc, 11, row, p0, p1, p2, p3, q12)
-                    _add4(acc, 12, row, p0, p1, p2, p3, q22)
 
 
 @dataclass(frozen=True, eq=False)
@@ -248,63 +150,6 @@ class _CompactLattice:
     index: np.ndarray
     neighbours: np.ndarray
     n: int
-
-
-@numba.njit(cache=True, nogil=True)
-def _compact_kernel(bases, nx, ny, nz, halo):
-    cell = np.zeros((nx, ny, nz), np.bool_)
-    for i in range(bases.shape[0]):
-        cell[bases[i, 0], bases[i, 1], bases[i, 2]] = True
-    used = np.zeros((nx, ny, nz), np.bool_)
-    for x in range(nx):
-        for y in range(ny):
-            for z in range(nz):
-                if cell[x, y, z]:
-                    for a in range(4):
-                        for b in range(4):
-                            for c in range(4):
-                                used[x + a, y + b, z + c] = True
-    for _ in range(halo):
-        grown = used.copy()
-        for x in range(nx):
-            for y in range(ny):
-                for z in range(nz):
-                    if used[x, y, z]:
-                        if x > 0:
-                            grown[x - 1, y, z] = True
-                        if x < nx - 1:
-                            grown[x + 1, y, z] = True
-                        if y > 0:
-                            grown[x, y - 1, z] = True
-                        if y < ny - 1:
-                            grown[x, y + 1, z] = True
-                        if z > 0:
-                            grown[x, y, z - 1] = True
-                        if z < nz - 1:
-                            grown[x, y, z + 1] = True
-        used = grown
-    index = np.full((nx, ny, nz), -1, np.int64)
-    n = 0
-    for x in range(nx):
-        for y in range(ny):
-            for z in range(nz):
-                if used[x, y, z]:
-                    index[x, y, z] = n
-                    n += 1
-    nb = np.empty((n, 6), np.int64)
-    for x in range(nx):
-        for y in range(ny):
-            for z in range(nz):
-                j = index[x, y, z]
-                if j < 0:
-                    continue
-                nb[j, 0] = index[x + 1, y, z] if x < nx - 1 else j
-                nb[j, 1] = index[x - 1, y, z] if x > 0 else j
-                nb[j, 2] = index[x, y + 1, z] if y < ny - 1 else j
-                nb[j, 3] = index[x, y - 1, z] if y > 0 else j
-                nb[j, 4] = index[x, y, z + 1] if z < nz - 1 else j
-                nb[j, 5] = index[x, y, z - 1] if z > 0 else j
-    return index, nb, n
 
 
 def _compact_lattice(bases: np.ndarray, shape, halo: int) -> _CompactLattice:
@@ -365,39 +210,6 @@ def _cell_key(base: np.ndarray, shape) -> np.ndarray:
     return (base[:, 0] * shape[1] + base[:, 1]) * shape[2] + base[:, 2]
 
 
-@numba.njit(cache=True, nogil=True)
-def _counting_order(key, n_keys):
-    """The stable order of ``key`` (N,) int64 in [0, n_keys) (``np.argsort(key, kind="stable")``), by counting."""
-    start = np.zeros(n_keys + 1, np.int64)
-    for i in range(key.shape[0]):
-        start[key[i] + 1] += 1
-    for k in range(n_keys):
-        start[k + 1] += start[k]
-    order = np.empty(key.shape[0], np.int64)
-    for i in range(key.shape[0]):
-        k = key[i]
-        order[start[k]] = i
-        start[k] += 1
-    return order
-
-
-@numba.njit(cache=True, nogil=True)
-def _sort_segments(order, key, values):
-    """Within each run of equal ``key[order]``, sort ``order`` stably by ``values``."""
-    n = order.shape[0]
-    i = 0
-    while i < n:
-        j = i + 1
-        while j < n and key[order[j]] == key[order[i]]:
-            j += 1
-        if j - i > 1:
-            seg = order[i:j].copy()
-            by = np.argsort(values[seg], kind="mergesort")
-            for m in range(j - i):
-                order[i + m] = seg[by[m]]
-        i = j
-
-
 def _lattice_order(base: np.ndarray, shape) -> np.ndarray:
     """The rows in lattice order of their first control point: ``np.argsort(_cell_key(base, shape),
     kind="stable")``, by a counting sort."""
@@ -429,50 +241,6 @@ def evaluate_ffd(weights: LatticeWeights, theta: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _membrane_step(theta, num, den, neighbours, reg, rhs, new_theta):
-    """The Jacobi step of the data and membrane terms per control point of a compact lattice:
-    ``rhs = den (theta + num / (den + reg)) + reg * mean of the 6 neighbours`` (edge-replicated at the
-    lattice's faces, zero for a left-out one) and ``new_theta = rhs / (den + reg)``."""
-    for j in range(theta.shape[0]):
-        d = den[j]
-        dr = d + reg
-        for c in range(3):
-            acc = 0.0
-            for m in range(6):
-                k = neighbours[j, m]
-                if k >= 0:
-                    acc += theta[k, c]
-            mean = acc / 6.0
-            v = d * (theta[j, c] + num[j, c] / dr) + reg * mean
-            rhs[j, c] = v
-            new_theta[j, c] = v / dr
-
-
-@numba.njit(cache=True, nogil=True)
-def _bspline_rows(points, rows, origin, spacing, shape, base, w):
-    """Cubic B-spline base cell ``base[m]`` (3,) and weights ``w[m]`` (3, 4) of ``points[rows[m]]``
-    on the lattice (no gathered copy); points outside are clamped to its border cells."""
-    for m in range(rows.shape[0]):
-        i = rows[m]
-        for k in range(3):
-            u = (points[i, k] - origin[k]) / spacing
-            cell = np.floor(u)
-            t = u - cell
-            b = int(cell) - 1
-            hi = shape[k] - 4
-            if b < 0 or b > hi:
-                b = min(max(b, 0), hi)
-                t = 0.0 if b == 0 else 1.0
-            t2 = t * t
-            t3 = t2 * t
-            base[m, k] = b
-            w[m, k, 0] = (1 - t) ** 3 / 6.0
-            w[m, k, 1] = (3 * t3 - 6 * t2 + 4) / 6.0
-            w[m, k, 2] = (-3 * t3 + 3 * t2 + 3 * t + 1) / 6.0
-            w[m, k, 3] = t3 / 6.0
-
-
 def _row_weights(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice) -> LatticeWeights:
     """``lattice_weights(points[rows], lattice)``."""
     rows = np.ascontiguousarray(rows, dtype=np.int64)
@@ -490,62 +258,102 @@ def _lattice_rows(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice)
     return rows, _row_weights(points, rows, lattice)
 
 
-@numba.njit(cache=True, nogil=True)
-def _rows_sum(a, b, rows):
-    """``a[rows] + b[rows]`` of two (N, 3) arrays."""
-    out = np.empty((rows.shape[0], 3))
-    for m in range(rows.shape[0]):
-        i = rows[m]
-        for k in range(3):
-            out[m, k] = a[i, k] + b[i, k]
-    return out
+@dataclass(frozen=True, eq=False)
+class _Samples:
+    """The rows that the FFD moves and what they sample, the same on every level.
+
+    Attributes
+    ----------
+    points : (R, 3) float64, mm: the vertices, then a copy of each feature vertex (so that a feature vertex is
+        also a data sample)
+    n_vertices : int, the vertex rows come first
+    sample : (K,) int64, vertex rows of the data samples
+    sample_normals : (K, 3) float or None, their model normals
+    feature_rows : (L,) int64, rows of the features' copies
+    feature_targets : (L, 3) float64, mm, the features' scan positions
+    texture_index : (T,) int64, vertex rows of the texture samples (empty without the photometric term)
+    """
+
+    points: np.ndarray
+    n_vertices: int
+    sample: np.ndarray
+    sample_normals: np.ndarray | None
+    feature_rows: np.ndarray
+    feature_targets: np.ndarray
+    texture_index: np.ndarray
 
 
-@numba.njit(cache=True, nogil=True)
-def _set_rows_difference(out, rows, a, b):
-    """``out[rows] = a - b[rows]``."""
-    for m in range(rows.shape[0]):
-        i = rows[m]
-        for k in range(3):
-            out[i, k] = a[m, k] - b[i, k]
+@dataclass(frozen=True)
+class _Options:
+    """The weights and tests of :func:`local_registration` that every level uses."""
+
+    alpha: float
+    beta: float
+    max_angle_deg: float
+    exact: bool
+    texture_max_view_deg: float
 
 
-@numba.njit(cache=True, nogil=True)
-def _add_rows(out, rows, a):
-    """``out[rows] += a`` (``rows`` without repeats)."""
-    for m in range(rows.shape[0]):
-        i = rows[m]
-        for k in range(3):
-            out[i, k] += a[m, k]
+@dataclass(frozen=True, eq=False)
+class _Level:
+    """The rows of one lattice level.
+
+    Attributes
+    ----------
+    active : (M,) int64, the rows this level samples (data, features, its prefix of texture vertices), in
+        lattice order: they follow the iterations
+    weights : LatticeWeights of ``active``
+    sample_pos, feature_pos : positions in ``active`` of the data samples and the features
+    texture_pos : positions in ``active`` of the texture samples, in image order
+    carried, reliability : the texture samples' carried texture on this level and their reliability (in
+        the order of ``texture_pos``; None without texture samples or reliabilities)
+    rest : vertex rows that take the level's deformation once, at its end
+    rest_weights : LatticeWeights of ``rest``, None when there are none
+    compact : the control points that ``active`` and ``rest`` reach, with the membrane's halo
+    """
+
+    active: np.ndarray
+    weights: LatticeWeights
+    sample_pos: np.ndarray
+    feature_pos: np.ndarray
+    texture_pos: np.ndarray
+    carried: np.ndarray | None
+    reliability: np.ndarray | None
+    rest: np.ndarray
+    rest_weights: LatticeWeights | None
+    compact: _CompactLattice
+
+    @property
+    def has_texture(self) -> bool:
+        return self.carried is not None
 
 
-@numba.njit(cache=True, nogil=True)
-def _set_pulls(target, omega, pos, ok, phi, normals):
-    """``target[pos] = -phi n`` and ``omega[pos] = 1`` where ``ok``, zero elsewhere."""
-    for m in range(pos.shape[0]):
-        j = pos[m]
-        if ok[m]:
-            for k in range(3):
-                target[j, k] = -phi[m] * normals[m, k]
-            omega[j] = 1.0
-        else:
-            for k in range(3):
-                target[j, k] = 0.0
-            omega[j] = 0.0
+class _RowTerms(NamedTuple):
+    """What each active row (lattice order) pulls with, rewritten by every iteration.
+
+    ``target`` (M, 3) mm and ``omega`` (M,): the data or feature pull and its weight; ``grad`` (M, 3) per mm,
+    ``rhs`` (M,) and ``gamma`` (M,): the photometric term's texture gradient, residual and weight.
+    """
+
+    target: np.ndarray
+    omega: np.ndarray
+    grad: np.ndarray
+    rhs: np.ndarray
+    gamma: np.ndarray
+
+    @classmethod
+    def zeros(cls, m: int) -> "_RowTerms":
+        return cls(np.zeros((m, 3)), np.zeros(m), np.zeros((m, 3)), np.zeros(m), np.zeros(m))
 
 
-@numba.njit(cache=True, nogil=True)
-def _largest_move(xa, pos, x):
-    """``max_m |xa[pos[m]] - x[m]|`` (0 for none)."""
-    best = 0.0
-    for m in range(pos.shape[0]):
-        j = pos[m]
-        d = 0.0
-        for k in range(3):
-            e = xa[j, k] - x[m, k]
-            d += e * e
-        best = max(best, d)
-    return np.sqrt(best)
+@dataclass
+class _Progress:
+    """The figures of the last gradient step (all levels): :class:`LocalResult`'s."""
+
+    n_iter: int = 0
+    rms: float = np.inf
+    inlier_fraction: float = 0.0
+    moved: float = np.inf
 
 
 def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index: np.ndarray | None = None,
@@ -595,7 +403,7 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
 
     Notes
     -----
-    Cost: on each level only the vertices that level samples (data,
+    On each level only the vertices that level samples (data,
     features, its prefix of texture vertices) follow the iterations; the
     others get the level's deformation once, at its end (the same result).
     The lattice is held compact: only the control points that some vertex's
@@ -609,20 +417,49 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
     x0 = np.asarray(vertices, dtype=np.float64)
     if x0.ndim != 2 or x0.shape[1] != 3:
         raise ValueError(f"vertices: expected (N, 3), got shape {x0.shape}")
+    levels = _check_levels(spacings, iterations, band)
+    samples = _samples(x0, sample_index, feature_index, feature_targets, vertex_normals, texture)
+    options = _Options(alpha=alpha, beta=beta, max_angle_deg=max_angle_deg, exact=exact,
+                       texture_max_view_deg=texture_max_view_deg)
+    pts = samples.points
+    cols = np.ascontiguousarray(x0.T)  # (reductions along rows, not down an (N, 3) array's columns)
+    lo = cols.min(axis=1) - 1.0
+    hi = cols.max(axis=1) + 1.0
+    disp = np.zeros((len(pts), 3))
+    progress = _Progress()
+    for level, (spacing, n_it, half_band) in enumerate(levels):
+        lv = _level_rows(samples, disp, surface, texture, level, control_lattice(lo, hi, spacing), n_it)
+        xa = _rows_sum(pts, disp, lv.active)  # the active rows' positions, moved in place by each step
+        theta = np.zeros((lv.compact.n, 3))
+        terms = _RowTerms.zeros(len(lv.active))
+        for _ in range(n_it):
+            theta = _gradient_step(surface, samples, lv, xa, theta, terms, half_band, options, texture, level,
+                                   progress)
+        _end_level(disp, lv, xa, pts, theta)
+    out = x0 + disp[:samples.n_vertices]
+    return LocalResult(vertices=out, rms=progress.rms, inlier_fraction=progress.inlier_fraction,
+                       n_iter=progress.n_iter, converged=bool(progress.moved < tol))
+
+
+def _check_levels(spacings, iterations, band) -> tuple[tuple[float, int, float], ...]:
+    """(spacing, iterations, band) per level, the three sequences checked for equal lengths."""
     spacings = tuple(float(s) for s in spacings)
     iterations = tuple(int(k) for k in iterations)
     band = tuple(float(b) for b in band)
     if not (len(spacings) == len(iterations) == len(band)):
         raise ValueError(f"spacings, iterations, band: expected equal lengths, got {len(spacings)}, "
                          f"{len(iterations)}, {len(band)}")
+    return tuple(zip(spacings, iterations, band))
+
+
+def _samples(x0: np.ndarray, sample_index, feature_index, feature_targets, vertex_normals,
+             texture: TextureTerm | None) -> _Samples:
+    """The checked sample, feature and texture rows of :func:`local_registration`'s arguments."""
     n_x = len(x0)
     sample = np.arange(n_x) if sample_index is None else np.asarray(sample_index, dtype=np.int64)
     if sample.ndim != 1 or (len(sample) and (sample.min() < 0 or sample.max() >= n_x)):
         raise ValueError(f"sample_index: expected indices into the {n_x} vertices, got {sample_index!r}")
-    has_features = feature_index is not None and len(feature_index) > 0
-    # rows of ``pts``: the vertices, then the features (their own copies, so that a feature vertex is
-    # also a data sample); the data and texture samples are vertex rows
-    if has_features:
+    if feature_index is not None and len(feature_index) > 0:
         fidx = np.asarray(feature_index, dtype=np.int64)
         ftarget = np.asarray(feature_targets, dtype=np.float64)
         if ftarget.shape != (len(fidx), 3):
@@ -632,148 +469,144 @@ def local_registration(surface: ScanSurface, vertices: np.ndarray, sample_index:
         fidx = np.zeros(0, dtype=np.int64)
         ftarget = np.zeros((0, 3))
         pts = x0
-    n_f = len(fidx)
-    feature_rows = n_x + np.arange(n_f)
-    texture_counts = None
-    tidx = np.zeros(0, dtype=np.int64)
-    if texture is not None:
-        tidx = np.asarray(texture.index, dtype=np.int64)
-        if texture.carried.ndim != 2 or texture.carried.shape[1] != len(tidx):
-            raise ValueError(f"texture: expected carried values of shape (levels, {len(tidx)}), got "
-                             f"{texture.carried.shape}")
-        if len(tidx) and (tidx.min() < 0 or tidx.max() >= n_x):
-            raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
-        if texture.reliability is not None and np.shape(texture.reliability) != (len(tidx),):
-            raise ValueError(f"texture: expected a reliability per vertex, shape ({len(tidx)},), got "
-                             f"{np.shape(texture.reliability)}")
-        texture_counts = texture.counts
-    n_t = len(tidx)
-    cols = np.ascontiguousarray(x0.T)  # (column reductions of an (N, 3) array are ~10x faster this way)
-    lo = cols.min(axis=1) - 1.0
-    hi = cols.max(axis=1) + 1.0
-    disp = np.zeros((len(pts), 3))
-    n_iter = 0
-    rms, inlier_fraction, moved = np.inf, 0.0, np.inf
+    tidx = np.zeros(0, dtype=np.int64) if texture is None else _check_texture(texture, n_x)
     sample_normals = None if vertex_normals is None else np.asarray(vertex_normals)[sample]
-    for level, (spacing, n_it, half_band) in enumerate(zip(spacings, iterations, band)):
-        lattice = control_lattice(lo, hi, spacing)
-        n_use = n_t if texture_counts is None else min(n_t, texture_counts[level])
-        # only the rows this level samples move during its iterations; the others get the level's
-        # deformation once, at its end
-        live_rows = np.zeros(len(pts), dtype=bool)
-        live_rows[sample] = True
-        live_rows[feature_rows] = True
-        live_rows[tidx[:n_use]] = True
-        active = np.flatnonzero(live_rows)
-        # rows in lattice order, so that the kernels walk the control points' memory in order
-        active, wts = _lattice_rows(pts, active, lattice)
-        where = np.full(len(pts), -1, dtype=np.int64)
-        where[active] = np.arange(len(active))
-        s_pos, f_pos = where[sample], where[feature_rows]
-        t_rows = tidx[:n_use]
-        carried_t = reliability_t = None
-        if texture is not None and n_use:
-            lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
-            carried_t = texture.carried[lev_c, :n_use]
-            if texture.reliability is not None:
-                reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
-            if surface.projection is not None:
-                # the texture samples in image order (bands of 8 rows), so that the texture kernel walks the
-                # images and the pixel grid in memory order
-                xt = _rows_sum(pts, disp, t_rows)
-                fx, fy, cx, cy = surface.projection
-                with np.errstate(divide="ignore", invalid="ignore"):
-                    band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
-                    col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
-                image_order = _image_order(band_row, col)
-                t_rows, carried_t = t_rows[image_order], np.ascontiguousarray(carried_t[image_order])
-                if reliability_t is not None:
-                    reliability_t = reliability_t[image_order]
-        t_pos = where[t_rows]
-        rest = np.flatnonzero(~live_rows[:n_x]) if n_it else np.zeros(0, dtype=np.int64)
-        w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
-        # the control points that this level's points reach (the rest included: they take the level's
-        # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
-        compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
-                                   lattice.shape, max(0, n_it - 2))
-        theta = np.zeros((compact.n, 3))
-        # per active row (lattice order): the data/feature pull and weight, the photometric terms
-        target = np.zeros((len(active), 3))
-        omega = np.zeros(len(active))
-        grad = np.zeros((len(active), 3))
-        rhs_t = np.zeros(len(active))
-        gamma_a = np.zeros(len(active))
-        xa = _rows_sum(pts, disp, active)  # the active rows' positions, moved in place by each step
-        for _ in range(n_it):
-            n_iter += 1
-            x = xa[s_pos]
-            c = closest_points(surface, x, sample_normals, max_distance=half_band + 2.0,
-                               max_angle_deg=max_angle_deg, exact=exact)
-            phi = c.signed_distance
-            ok = c.valid & (np.abs(phi) < half_band)
-            _set_pulls(target, omega, s_pos, ok, phi, c.normals)
-            if has_features:
-                target[f_pos] = ftarget - xa[f_pos]
-                omega[f_pos] = beta
-            if texture is not None and n_use:
-                # texture samples: a prefix of the texture vertices, denser on finer levels
-                g, rt, gamma, _ = texture_forces(texture, surface, xa[t_pos], level, carried_t,
-                                                  min_cos=np.cos(np.deg2rad(texture_max_view_deg)),
-                                                  reliability=reliability_t)
-                gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
-                grad[t_pos] = g
-                rhs_t[t_pos] = rt
-                gamma_a[t_pos] = gamma
-            acc = np.zeros((13, compact.n))
-            _accumulate_terms(wts.base, wts.weights, compact.index, target, omega, grad, rhs_t, gamma_a, acc)
-            num, den = np.ascontiguousarray(acc[:3].T), acc[3]
-            reg = alpha * max(float(den.max()), 1e-9)
-            rhs = np.empty_like(theta)
-            new_theta = np.empty_like(theta)
-            _membrane_step(theta, num, den, compact.neighbours, reg, rhs, new_theta)
-            if texture is not None and n_use:
-                _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
-                                     theta, new_theta)
-            delta = new_theta - theta
-            theta = new_theta
-            _evaluate_compact(wts.base, wts.weights, compact.index, delta, xa)
-            if ok.any():
-                rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
-            inlier_fraction = float(ok.mean())
-            moved = float(_largest_move(xa, s_pos, x))
-        _set_rows_difference(disp, active, xa, pts)
-        if w_rest is not None:
-            d_rest = np.zeros((len(rest), 3))
-            _evaluate_compact(w_rest.base, w_rest.weights, compact.index, theta, d_rest)
-            _add_rows(disp, rest, d_rest)
-    out = x0 + disp[:n_x]
-    return LocalResult(vertices=out, rms=rms, inlier_fraction=inlier_fraction, n_iter=n_iter,
-                       converged=bool(moved < tol))
+    return _Samples(points=pts, n_vertices=n_x, sample=sample, sample_normals=sample_normals,
+                    feature_rows=n_x + np.arange(len(fidx)), feature_targets=ftarget, texture_index=tidx)
 
 
-@numba.njit(cache=True, nogil=True)
-def _solve_texture_cells(mat, diag, rhs, num_t, theta, new_theta):
-    """Per control point with texture samples: solve ``(M + diag I) x = rhs + num_t + M theta`` (3x3, M from
-    the upper triangle ``mat``) into ``new_theta``."""
-    for j in range(mat.shape[0]):
-        m00, m01, m02, m11, m12, m22 = mat[j, 0], mat[j, 1], mat[j, 2], mat[j, 3], mat[j, 4], mat[j, 5]
-        if not (m00 + m11 + m22 > 0.0):
-            continue
-        t0, t1, t2 = theta[j, 0], theta[j, 1], theta[j, 2]
-        r0 = rhs[j, 0] + num_t[j, 0] + m00 * t0 + m01 * t1 + m02 * t2
-        r1 = rhs[j, 1] + num_t[j, 1] + m01 * t0 + m11 * t1 + m12 * t2
-        r2 = rhs[j, 2] + num_t[j, 2] + m02 * t0 + m12 * t1 + m22 * t2
-        d = diag[j]
-        a00, a11, a22 = m00 + d, m11 + d, m22 + d
-        c00 = a11 * a22 - m12 * m12
-        c01 = m02 * m12 - m01 * a22
-        c02 = m01 * m12 - m02 * a11
-        c11 = a00 * a22 - m02 * m02
-        c12 = m01 * m02 - a00 * m12
-        c22 = a00 * a11 - m01 * m01
-        det = a00 * c00 + m01 * c01 + m02 * c02
-        if det == 0.0:
-            continue
-        new_theta[j, 0] = (c00 * r0 + c01 * r1 + c02 * r2) / det
-        new_theta[j, 1] = (c01 * r0 + c11 * r1 + c12 * r2) / det
-        new_theta[j, 2] = (c02 * r0 + c12 * r1 + c22 * r2) / det
+def _check_texture(texture: TextureTerm, n_x: int) -> np.ndarray:
+    """The texture term's vertex rows (K,) int64, its carried values and reliabilities checked against them."""
+    tidx = np.asarray(texture.index, dtype=np.int64)
+    if texture.carried.ndim != 2 or texture.carried.shape[1] != len(tidx):
+        raise ValueError(f"texture: expected carried values of shape (levels, {len(tidx)}), got "
+                         f"{texture.carried.shape}")
+    if len(tidx) and (tidx.min() < 0 or tidx.max() >= n_x):
+        raise ValueError(f"texture: expected vertex indices in [0, {n_x}), got [{tidx.min()}, {tidx.max()}]")
+    if texture.reliability is not None and np.shape(texture.reliability) != (len(tidx),):
+        raise ValueError(f"texture: expected a reliability per vertex, shape ({len(tidx)},), got "
+                         f"{np.shape(texture.reliability)}")
+    return tidx
+
+
+def _level_rows(samples: _Samples, disp: np.ndarray, surface: ScanSurface, texture: TextureTerm | None,
+                level: int, lattice: ControlLattice, n_it: int) -> _Level:
+    """The rows of ``level`` on ``lattice``: those that follow its ``n_it`` iterations (in lattice order, so
+    that the kernels walk the control points' memory in order) and the rest."""
+    pts, tidx = samples.points, samples.texture_index
+    n_use = len(tidx)
+    if texture is not None and texture.counts is not None:
+        n_use = min(n_use, texture.counts[level])
+    live_rows = np.zeros(len(pts), dtype=bool)
+    live_rows[samples.sample] = True
+    live_rows[samples.feature_rows] = True
+    live_rows[tidx[:n_use]] = True
+    active, wts = _lattice_rows(pts, np.flatnonzero(live_rows), lattice)
+    where = np.full(len(pts), -1, dtype=np.int64)
+    where[active] = np.arange(len(active))
+    t_rows, carried, reliability = _texture_rows(texture, surface, pts, disp, tidx[:n_use], level)
+    rest = np.flatnonzero(~live_rows[:samples.n_vertices]) if n_it else np.zeros(0, dtype=np.int64)
+    w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
+    # the control points that this level's points reach (the rest included: they take the level's
+    # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
+    compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
+                               lattice.shape, max(0, n_it - 2))
+    return _Level(active=active, weights=wts, sample_pos=where[samples.sample],
+                  feature_pos=where[samples.feature_rows], texture_pos=where[t_rows], carried=carried,
+                  reliability=reliability, rest=rest, rest_weights=w_rest, compact=compact)
+
+
+def _texture_rows(texture: TextureTerm | None, surface: ScanSurface, pts: np.ndarray, disp: np.ndarray,
+                  t_rows: np.ndarray, level: int):
+    """A level's texture samples ``t_rows`` with their carried texture and reliability, in image order (bands
+    of 8 rows, so that the texture kernel walks the images and the pixel grid in memory order) where the
+    surface has a pinhole projection. Without samples: ``t_rows`` and no carried texture (None)."""
+    if texture is None or not len(t_rows):
+        return t_rows, None, None
+    n_use = len(t_rows)
+    lev_c = min(level, texture.pyramid.n_levels - 1, texture.carried.shape[0] - 1)
+    carried_t = texture.carried[lev_c, :n_use]
+    reliability_t = None
+    if texture.reliability is not None:
+        reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
+    if surface.projection is None:
+        return t_rows, carried_t, reliability_t
+    xt = _rows_sum(pts, disp, t_rows)
+    fx, fy, cx, cy = surface.projection
+    with np.errstate(divide="ignore", invalid="ignore"):
+        band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
+        col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
+    image_order = _image_order(band_row, col)
+    if reliability_t is not None:
+        reliability_t = reliability_t[image_order]
+    return t_rows[image_order], np.ascontiguousarray(carried_t[image_order]), reliability_t
+
+
+def _gradient_step(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.ndarray, theta: np.ndarray,
+                   terms: _RowTerms, half_band: float, options: _Options, texture: TextureTerm | None,
+                   level: int, progress: _Progress) -> np.ndarray:
+    """One preconditioned gradient step of a level: gather the samples' pulls, step the control points,
+    move the active rows ``xa`` (in place) by the change; returns the new control points."""
+    progress.n_iter += 1
+    x = xa[lv.sample_pos]
+    phi, ok = _gather_pulls(surface, samples, lv, xa, x, terms, half_band, options, texture, level)
+    new_theta = _lattice_step(lv, terms, theta, options.alpha)
+    _evaluate_compact(lv.weights.base, lv.weights.weights, lv.compact.index, new_theta - theta, xa)
+    if ok.any():
+        progress.rms = float(np.sqrt(np.mean(phi[ok] ** 2)))
+    progress.inlier_fraction = float(ok.mean())
+    progress.moved = float(_largest_move(xa, lv.sample_pos, x))
+    return new_theta
+
+
+def _gather_pulls(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.ndarray, x: np.ndarray,
+                  terms: _RowTerms, half_band: float, options: _Options, texture: TextureTerm | None,
+                  level: int) -> tuple[np.ndarray, np.ndarray]:
+    """Write the data, feature and texture samples' pulls at positions ``xa`` into ``terms``; returns the
+    data samples' ``Phi_D`` (at ``x``, their positions) and where they are in the band."""
+    c = closest_points(surface, x, samples.sample_normals, max_distance=half_band + 2.0,
+                       max_angle_deg=options.max_angle_deg, exact=options.exact)
+    phi = c.signed_distance
+    ok = c.valid & (np.abs(phi) < half_band)
+    _set_pulls(terms.target, terms.omega, lv.sample_pos, ok, phi, c.normals)
+    if len(lv.feature_pos):
+        terms.target[lv.feature_pos] = samples.feature_targets - xa[lv.feature_pos]
+        terms.omega[lv.feature_pos] = options.beta
+    if lv.has_texture:
+        # texture samples: a prefix of the texture vertices, denser on finer levels
+        g, rt, gamma, _ = texture_forces(texture, surface, xa[lv.texture_pos], level, lv.carried,
+                                          min_cos=np.cos(np.deg2rad(options.texture_max_view_deg)),
+                                          reliability=lv.reliability)
+        gamma = gamma * (texture.weight * max(int(ok.sum()), 1) / max(int((gamma > 0).sum()), 1))
+        terms.grad[lv.texture_pos] = g
+        terms.rhs[lv.texture_pos] = rt
+        terms.gamma[lv.texture_pos] = gamma
+    return phi, ok
+
+
+def _lattice_step(lv: _Level, terms: _RowTerms, theta: np.ndarray, alpha: float) -> np.ndarray:
+    """The control points after one Jacobi step of the data, feature and membrane terms (and, where texture
+    samples reach a control point, of its 3x3 photometric system)."""
+    acc = np.zeros((13, lv.compact.n))
+    _accumulate_terms(lv.weights.base, lv.weights.weights, lv.compact.index, terms.target, terms.omega,
+                      terms.grad, terms.rhs, terms.gamma, acc)
+    num, den = np.ascontiguousarray(acc[:3].T), acc[3]
+    reg = alpha * max(float(den.max()), 1e-9)
+    rhs = np.empty_like(theta)
+    new_theta = np.empty_like(theta)
+    _membrane_step(theta, num, den, lv.compact.neighbours, reg, rhs, new_theta)
+    if lv.has_texture:
+        _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
+                             theta, new_theta)
+    return new_theta
+
+
+def _end_level(disp: np.ndarray, lv: _Level, xa: np.ndarray, pts: np.ndarray, theta: np.ndarray) -> None:
+    """Add the level's deformation to ``disp``: the active rows' moves, and the level's FFD at the rest."""
+    _set_rows_difference(disp, lv.active, xa, pts)
+    if lv.rest_weights is not None:
+        d_rest = np.zeros((len(lv.rest), 3))
+        _evaluate_compact(lv.rest_weights.base, lv.rest_weights.weights, lv.compact.index, theta, d_rest)
+        _add_rows(disp, lv.rest, d_rest)
+
+
