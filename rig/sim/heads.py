@@ -45,7 +45,7 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as _Polygon
 
-from rig.sim.face import SurfacePoints
+from rig.sim.surface_points import SurfacePoints
 from rig.sim.scenes import Mesh, MeshScene, head_pose
 
 __all__ = ["REGIONS", "HeadModel", "Head", "HeadPlacement", "load_head_model", "random_placement"]
