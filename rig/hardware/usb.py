@@ -6,8 +6,11 @@ each whether this user may open its device node. :func:`reset_usb_device`
 resets a device's USB port, for the LightCrafter 4500 that stops answering
 HID commands until it is reset. :func:`devices_command` is ``rig devices``.
 
-pyusb needs libusb 1.0 (``apt install libusb-1.0-0``, or
-``pip install libusb-package``); nothing is imported until it is used.
+pyusb, hidapi and ``libusb-package`` (a libusb 1.0 built for pip) are core
+dependencies; a system libusb (``apt install libusb-1.0-0``) is used first
+when there is one. Nothing is imported until it is used, and ``rig devices``
+turns every way USB can't be read (pyusb missing, no libusb, libusb refusing
+to enumerate) into one line that names the fix.
 """
 
 from __future__ import annotations
@@ -166,11 +169,15 @@ def classify(vendor_id: int, product_id: int, interface_classes: set[tuple[int, 
     return "other", ""
 
 
+#: What to do when pyusb or its libusb can't be loaded.
+PYUSB_HINT = "reinstall facetrack (pip install -e .), or pip install pyusb libusb-package"
+
+
 def _libusb_backend():
     try:
-        import usb.backend.libusb1  # noqa: PLC0415 (optional dependency)
+        import usb.backend.libusb1  # noqa: PLC0415 (imported when used)
     except ImportError as exc:
-        raise MissingBackend("USB discovery needs pyusb: pip install 'facetrack[usb]' (or pip install pyusb)") from exc
+        raise MissingBackend(f"USB discovery needs pyusb, which isn't installed ({exc}): {PYUSB_HINT}") from exc
     backend = usb.backend.libusb1.get_backend()
     if backend is None:
         try:
@@ -186,11 +193,30 @@ def _libusb_backend():
 
 
 def _find_all(find: Callable | None):
+    """Every device on the buses: ``find()``, or pyusb's ``usb.core.find`` on libusb.
+
+    Raises :class:`MissingBackend` (pyusb or libusb missing),
+    :class:`DevicePermissionError` (libusb may not enumerate) or
+    :class:`DeviceError` (libusb can't read the buses, such as a container without
+    ``/dev/bus/usb``) with what to do, never pyusb's own errors.
+    """
     if find is not None:
         return list(find())
+    backend = _libusb_backend()  # first: it turns a missing pyusb into MissingBackend
     import usb.core  # noqa: PLC0415
 
-    return list(usb.core.find(find_all=True, backend=_libusb_backend()))
+    try:
+        return list(usb.core.find(find_all=True, backend=backend))
+    except usb.core.NoBackendError as exc:
+        raise MissingBackend(f"pyusb found no usable libusb 1.0 ({exc}): apt install libusb-1.0-0 "
+                             "(or pip install libusb-package)") from exc
+    except usb.core.USBError as exc:
+        code = getattr(exc, "backend_error_code", None)
+        if code == -3 or getattr(exc, "errno", None) in (errno.EACCES, errno.EPERM):  # LIBUSB_ERROR_ACCESS
+            raise DevicePermissionError(f"libusb: permission denied listing the USB buses ({exc}): {UDEV_HINT}") \
+                from exc
+        raise DeviceError(f"libusb can't read the USB buses ({exc}): is /dev/bus/usb there? (in a container, "
+                          "pass it through: docker run --device /dev/bus/usb)") from exc
 
 
 def _serial(dev) -> str | None:
@@ -201,6 +227,8 @@ def _serial(dev) -> str | None:
         import usb.util  # noqa: PLC0415
 
         return usb.util.get_string(dev, index)
+    except ImportError:  # no pyusb: a serial isn't worth a traceback
+        return None
     except (OSError, ValueError, NotImplementedError):  # reading a string needs the device open: no access, busy
         return None
 
@@ -312,12 +340,30 @@ def _row(d: UsbDeviceInfo) -> list[str]:
             ", ".join(n.describe() for n in nodes)]
 
 
+def _bus_lines(devices: list[UsbDeviceInfo], dev_root: Path) -> list[str]:
+    """One line per USB bus: how many devices it has, how many of them the rig's."""
+    if not devices:
+        usbfs = dev_root / "bus" / "usb"
+        why = "" if usbfs.is_dir() else f": {usbfs} is missing (in a container, pass it through: --device {usbfs})"
+        return [f"no USB bus visible{why}"]
+    lines = []
+    for bus in sorted({d.bus for d in devices}):
+        on_bus = [d for d in devices if d.bus == bus]
+        rig = sum(d.is_rig_device for d in on_bus)
+        lines.append(f"bus {bus:03d}: {len(on_bus)} USB device{'s' if len(on_bus) != 1 else ''}, "
+                     f"{rig or 'none'} of the rig's")
+    return lines
+
+
 def devices_command(args, *, out=None, err=None, find: Callable | None = None, **listing) -> int:
     """``rig devices``: list the rig's USB devices and their permissions; optionally reset the projector.
 
-    Returns 0 when every rig device listed is accessible (and a requested
-    reset succeeded), 1 when one isn't (or the reset failed), 2 when USB
-    can't be read at all (pyusb or libusb missing).
+    The table of rig devices is followed by one line per USB bus (how many
+    devices, how many of them the rig's). Returns 0 when every rig device
+    listed is accessible (and a requested reset succeeded), 1 when one isn't
+    (or the reset failed), 2 when USB can't be read at all (pyusb or libusb
+    missing, libusb refusing to enumerate), each problem one line on ``err``
+    that names the fix.
     """
     out = out or sys.stdout
     err = err or sys.stderr
@@ -328,12 +374,14 @@ def devices_command(args, *, out=None, err=None, find: Callable | None = None, *
                 reset_usb_device(*DLPC350_ID, serial=getattr(args, "serial", None), find=find,
                                  read_serial=listing.get("read_serial"),
                                  dev_root=listing.get("dev_root", "/dev"), sleep=listing.get("sleep", time.sleep))
+            except MissingBackend:
+                raise
             except (DeviceNotFound, DevicePermissionError, DeviceError) as exc:
                 print(f"rig devices: {exc}", file=err)
                 return 1
             print("the projector is back on the bus", file=out)
         devices = list_usb_devices(find=find, **{k: v for k, v in listing.items() if k != "sleep"})
-    except MissingBackend as exc:
+    except (MissingBackend, DevicePermissionError, DeviceError) as exc:
         print(f"rig devices: {exc}", file=err)
         return 2
     shown = devices if getattr(args, "all", False) else [d for d in devices if d.is_rig_device]
@@ -346,6 +394,9 @@ def devices_command(args, *, out=None, err=None, find: Callable | None = None, *
             print("  ".join(c.ljust(w) for c, w in zip(r, widths)) + "  " + r[-1], file=out)
     else:
         print("no rig device found (DLPC350 projector 0451:6401, USB3 Vision or UVC camera)", file=out)
+    if not getattr(args, "json", False):
+        for line in _bus_lines(devices, Path(listing.get("dev_root", "/dev"))):
+            print(line, file=out)
     if not any(d.kind == "projector" for d in devices):
         print("no DLPC350 projector on USB: is the LightCrafter 4500 powered and plugged in?", file=err)
     denied = [d for d in devices if d.is_rig_device and not d.accessible]

@@ -77,10 +77,10 @@ class HidapiTransport:
     def _hid(self):
         if self._module is None:
             try:
-                import hid  # noqa: PLC0415 (optional dependency)
+                import hid  # noqa: PLC0415 (imported when used)
             except ImportError as exc:
-                raise MissingBackend("DLPC350: the hidapi package is missing: pip install 'facetrack[dlpc350]' "
-                                     "(or pip install hidapi)") from exc
+                raise MissingBackend(f"DLPC350: the hidapi package (a core dependency) can't be imported ({exc}): "
+                                     "reinstall facetrack (pip install -e .), or pip install hidapi") from exc
             self._module = hid
         return self._module
 

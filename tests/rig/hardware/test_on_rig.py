@@ -20,7 +20,7 @@ pytestmark = pytest.mark.hardware
 
 @pytest.fixture
 def projector():
-    hid = pytest.importorskip("hid", reason="hidapi is not installed (pip install 'facetrack[dlpc350]')")
+    hid = pytest.importorskip("hid", reason="hidapi is not installed (a core dependency: pip install -e .)")
     if not hid.enumerate(0x0451, 0x6401):
         pytest.skip("no DLPC350 (USB 0451:6401) found through hidapi")
     from rig.hardware.dlpc350 import DLPC350Projector

@@ -115,7 +115,7 @@ def test_rig_devices_prints_the_table_and_the_fix(tmp_path):
     out, err = io.StringIO(), io.StringIO()
     rc = devices_command(args, out=out, err=err, find=lambda: [HUB, BASLER, PROJECTOR], **system)
     assert rc == 1
-    lines = out.getvalue().splitlines()
+    lines = [ln for ln in out.getvalue().splitlines() if not ln.startswith("bus ")]
     assert lines[0].split()[:3] == ["BUS:ADDR", "ID", "KIND"] and len(lines) == 3  # the hub isn't a rig device
     assert "001:005" in lines[1] and "DENIED" in lines[1] and "LCR-1" in lines[1]
     assert "002:003" in lines[2] and " ok " in lines[2]
@@ -195,3 +195,103 @@ def test_rig_devices_reset_projector(tmp_path):
     args = add_devices_arguments(argparse.ArgumentParser()).parse_args(["--reset-projector", "--serial", "other"])
     assert devices_command(args, out=out, err=err, find=lambda: [dev], sleep=lambda s: None, **system) == 1
     assert "serial other: not found" in err.getvalue()
+
+
+# ------------------------------------------------- rig devices without a working USB stack: a line, never a traceback
+
+
+def _without_pyusb(monkeypatch):
+    """Make ``import usb...`` fail as it does where pyusb isn't installed."""
+    import builtins
+    import sys
+
+    for name in [m for m in sys.modules if m == "usb" or m.startswith("usb.")]:
+        monkeypatch.delitem(sys.modules, name)
+    real_import = builtins.__import__
+
+    def fake_import(name, *args, **kwargs):
+        if name == "usb" or name.startswith("usb."):
+            raise ModuleNotFoundError(f"No module named {name.split('.')[0]!r}", name=name)
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake_import)
+
+
+def _run_devices(argv=()):
+    args = add_devices_arguments(argparse.ArgumentParser()).parse_args(list(argv))
+    out, err = io.StringIO(), io.StringIO()
+    rc = devices_command(args, out=out, err=err)
+    return rc, out.getvalue(), err.getvalue()
+
+
+@pytest.mark.parametrize("argv", [[], ["--all"], ["--json"], ["--reset-projector"]])
+def test_rig_devices_without_pyusb_is_one_line_that_names_the_fix(monkeypatch, argv):
+    _without_pyusb(monkeypatch)
+    rc, out, err = _run_devices(argv)
+    assert rc == 2 and "Traceback" not in out + err
+    lines = [ln for ln in err.splitlines() if ln.startswith("rig devices:")]
+    assert len(lines) == 1 and "pyusb" in lines[0] and "pip install" in lines[0]
+
+
+def test_rig_devices_without_a_libusb_library_names_the_fix(monkeypatch):
+    pytest.importorskip("usb.backend.libusb1", reason="pyusb is not installed")
+    import usb.backend.libusb1
+
+    monkeypatch.setattr(usb.backend.libusb1, "get_backend", lambda *a, **k: None)
+    rc, out, err = _run_devices()
+    assert rc == 2 and "Traceback" not in err
+    assert "libusb" in err and "apt install libusb-1.0-0" in err and len(err.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("code, expected", [(-3, "permission denied"), (-99, "can't read the USB buses")])
+def test_rig_devices_when_libusb_fails_is_one_line(monkeypatch, code, expected):
+    """libusb refusing the enumeration (no access to /dev/bus/usb, a container) is a line, not a USBError."""
+    usb_core = pytest.importorskip("usb.core", reason="pyusb is not installed")
+    import rig.hardware.usb as rig_usb
+
+    def refuse(*args, **kwargs):
+        raise usb_core.USBError("libusb said no", error_code=code)
+
+    monkeypatch.setattr(rig_usb, "_libusb_backend", lambda: object())
+    monkeypatch.setattr(usb_core, "find", refuse)
+    rc, out, err = _run_devices()
+    assert rc == 2 and "Traceback" not in err
+    (line,) = err.strip().splitlines()
+    assert expected in line and ("deploy/udev" in line if code == -3 else "/dev/bus/usb" in line)
+
+
+def test_the_default_serial_reader_without_pyusb_is_none(monkeypatch):
+    from rig.hardware.usb import _serial
+
+    _without_pyusb(monkeypatch)
+    dev = Dev(0x0451, 0x6401, 1, 5)
+    dev.iSerialNumber = 3
+    assert _serial(dev) is None
+
+
+def test_rig_devices_prints_one_line_per_bus(tmp_path):
+    system = fake_system(tmp_path, {(1, 5): 0o666, (2, 3): 0o660, (1, 1): 0o664, (1, 7): 0o664})
+    os.chmod(tmp_path / "dev" / "hidraw2", 0o666)
+    out, err = io.StringIO(), io.StringIO()
+    args = add_devices_arguments(argparse.ArgumentParser()).parse_args([])
+    assert devices_command(args, out=out, err=err, find=lambda: [HUB, WEBCAM, BASLER, PROJECTOR], **system) == 0
+    buses = [ln for ln in out.getvalue().splitlines() if ln.startswith("bus ")]
+    assert buses == ["bus 001: 3 USB devices, 2 of the rig's", "bus 002: 1 USB device, 1 of the rig's"]
+
+
+def test_rig_devices_with_no_bus_visible_says_so_and_exits_0(tmp_path):
+    out, err = io.StringIO(), io.StringIO()
+    args = add_devices_arguments(argparse.ArgumentParser()).parse_args([])
+    assert devices_command(args, out=out, err=err, find=lambda: [], dev_root=tmp_path / "dev") == 0
+    assert "no USB bus visible" in out.getvalue() and "/dev/bus/usb" in out.getvalue()
+
+
+def test_the_usb_stack_is_in_the_core_dependencies():
+    """A plain `pip install -e .` brings pyusb, a libusb for it from the package index, and hidapi."""
+    import re
+    import tomllib
+    from pathlib import Path
+
+    project = tomllib.loads((Path(__file__).parents[3] / "pyproject.toml").read_text())["project"]
+    core = {re.split(r"[<>=\[ ;]", d, maxsplit=1)[0].lower() for d in project["dependencies"]}
+    assert {"pyusb", "libusb-package", "hidapi"} <= core
