@@ -163,6 +163,12 @@ class Pipeline:
             replay_path = Path(source)
             if not replay_path.is_file():
                 raise PipelineError(f"source: expected 'simulated' or a recording file, {replay_path} does not exist")
+            from rig.record.recording import RecordingError, check_not_truncated
+
+            try:
+                check_not_truncated(replay_path)  # its missing frames would be lost without a word
+            except RecordingError as exc:
+                raise PipelineError(f"source: {exc}") from exc
             self.source_mode = "replay"
         for name, p in (("recording_path", recording_path), ("results_path", results_path)):
             if p is not None and not Path(p).parent.is_dir():

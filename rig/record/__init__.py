@@ -10,6 +10,7 @@ from rig.record.recording import (
     calibration_from_text,
     calibration_text,
     clear_write_flag,
+    repair_recording,
 )
 from rig.record.importers import import_bsc_hand, import_image_folder
 from rig.record.replay import replay_frames
@@ -24,6 +25,7 @@ __all__ = [
     "calibration_text",
     "calibration_from_text",
     "clear_write_flag",
+    "repair_recording",
     "replay_frames",
     "import_image_folder",
     "import_bsc_hand",

@@ -4,8 +4,9 @@
     record the raw fringe stream of the simulated rig (default) or the configured rig
 ``rig import FOLDER --out FILE (--calibration CAL [--spec SPEC] | --bsc-hand)``
     a folder of camera images as a recording
-``rig recording info FILE`` / ``rig recording repair FILE`` / ``rig recording bench``
-    what a recording holds; make a killed recorder's file open in any HDF5 tool; how fast the recorder writes
+``rig recording info FILE`` / ``rig recording repair FILE [--out OUT]`` / ``rig recording bench``
+    what a recording holds (exit 1: truncated); rewrite a truncated file with its whole frames, or make a
+    killed recorder's file open in any HDF5 tool; how fast the recorder writes
 
 Each ``add_*_parser(subparsers)`` adds one command; :func:`add_parser` adds all three.
 The handlers print user errors as one line on stderr and return 2.
@@ -130,14 +131,14 @@ def _recording(args) -> int:
 
             raise RecordingError(f"{args.action}: expected the recording FILE")
         if args.action == "repair":
-            from rig.record.recording import clear_write_flag
+            from rig.record.recording import repair_recording
 
-            cleared = clear_write_flag(args.file)
-            print(f"{args.file}: " + ("cleared the open-for-writing flag a killed recorder left" if cleared
-                                      else "nothing to repair"))
+            repaired = repair_recording(args.file, args.out)
+            print(repaired.describe())
+            args.file = repaired.path
         with Recording.open(args.file) as rec:
             print(rec.summary())
-        return 0
+            return 1 if rec.truncated else 0
     from rig.record.bench import format_record_benchmark, record_benchmark
 
     print(format_record_benchmark(record_benchmark(args.dir, n_frames=args.frames, fsync=not args.no_fsync)))
@@ -196,9 +197,11 @@ def add_import_parser(subparsers) -> argparse.ArgumentParser:
 def add_recording_parser(subparsers) -> argparse.ArgumentParser:
     """``rig recording info|repair FILE`` and ``rig recording bench``."""
     p = subparsers.add_parser("recording", help="inspect or repair a recording; benchmark the recorder")
-    p.add_argument("action", choices=["info", "repair", "bench"], help="info: what it holds; repair: clear the "
-                   "open-for-writing flag of a killed recorder's file so any HDF5 tool opens it; bench: recorder speed")
-    p.add_argument("file", nargs="?", help="info, repair: the recording")
+    p.add_argument("action", choices=["info", "repair", "bench"], help="info: what it holds; repair: rewrite a "
+                   "truncated file with its whole frames, or clear the open-for-writing flag of a killed recorder's "
+                   "file, so any HDF5 tool opens it; bench: recorder speed")
+    p.add_argument("file", nargs="?", help="info, repair: the recording (info exits 1 when it is truncated)")
+    p.add_argument("--out", help="repair: write the repaired recording here instead of replacing FILE")
     p.add_argument("--dir", help="bench: folder to write in (default the temporary folder)")
     p.add_argument("--frames", type=int, default=600, help="bench: frames to write (default 600)")
     p.add_argument("--no-fsync", action="store_true", help="bench: leave fsync out of the timing")

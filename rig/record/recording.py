@@ -39,6 +39,16 @@ still carries HDF5's "open for writing" flag: :meth:`Recording.open` reads it
 clears the flag for other tools. The file only appears under its name once
 its header is written; before that it lives as ``.NAME.PID.partial``.
 
+A file cut short (a copy that ran out of space, an interrupted transfer) is
+told from a complete one by its size: HDF5's superblock records where the
+file ends, and :meth:`Recording.open` compares the two before HDF5 reads
+anything else (HDF5's own check is skipped in SWMR mode, where missing
+frames read as zeros and missing metadata makes a read wait for ever). A
+truncated recording opens with ``truncated`` True and only its whole frames
+(those whose image and per-frame values lie inside the file);
+:func:`replay_frames` refuses it, and :func:`repair_recording`
+(``rig recording repair FILE``) rewrites it as a good file of those frames.
+
 A full disk never reaches HDF5 in the middle of a write: space for each block
 is reserved (``posix_fallocate``) before it is written, and when it can't be,
 the recorder closes the file with what was flushed (``complete`` False) and
@@ -57,7 +67,7 @@ import struct
 import tempfile
 import time
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, NamedTuple
 
 import h5py
 import numpy as np
@@ -76,6 +86,11 @@ __all__ = [
     "calibration_text",
     "calibration_from_text",
     "clear_write_flag",
+    "check_not_truncated",
+    "Superblock",
+    "read_superblock",
+    "RepairResult",
+    "repair_recording",
 ]
 
 FORMAT = "facetrack-recording"
@@ -117,13 +132,83 @@ def calibration_from_text(text: str) -> Calibration:
         return load_calibration(path)
 
 
-def _superblock_eoa(fd: int) -> int | None:
-    """End-of-allocation address of an HDF5 file (superblock version 2 or 3), from its last flush."""
-    head = os.pread(fd, 36, 0)
-    if len(head) < 36 or head[:8] != b"\x89HDF\r\n\x1a\n" or head[8] not in (2, 3) or head[9] != 8:
+_HDF5_SIGNATURE = b"\x89HDF\r\n\x1a\n"
+
+
+class Superblock(NamedTuple):
+    """What :func:`read_superblock` reads of an HDF5 file's superblock.
+
+    Attributes
+    ----------
+    offset : int, bytes, where the superblock is (0, or 512, 1024, ... after a user block)
+    version : int, 0 to 3
+    size_of_offsets : int, bytes per file address (2, 4 or 8)
+    base_address : int, bytes, absolute address that the file's addresses count from
+    end_of_file : int, bytes: the size the file has. Unlike the other addresses it is stored absolute
+        (HDF5 writes the relative end plus the base address, and compares it with the file's size on open)
+    flags : int, the file consistency flags (bit 0: open for writing; versions 2/3 only, else 0)
+    """
+
+    offset: int
+    version: int
+    size_of_offsets: int
+    base_address: int
+    end_of_file: int
+    flags: int
+
+
+def read_superblock(fd: int) -> Superblock | None:
+    """The superblock of the HDF5 file open as descriptor ``fd``; None if it isn't an HDF5 file.
+
+    Follows the HDF5 file format specification, section II.A: the signature at 0, 512, 1024, 2048, ...;
+    in versions 0 and 1 the end-of-file address is the third address after 24 (version 0) or 28
+    (version 1) bytes, in versions 2 and 3 the third after 12 bytes. Reads the bytes with ``os.pread``:
+    nothing of HDF5 runs, so it works on a file HDF5 would refuse or wait on.
+    """
+    size = os.fstat(fd).st_size
+    offset = 0
+    while offset + 48 <= size:
+        head = os.pread(fd, 48 + 4 * 8, offset)
+        if head[:8] == _HDF5_SIGNATURE:
+            break
+        offset = 512 if offset == 0 else 2 * offset
+    else:
         return None
-    base, _, eoa = struct.unpack_from("<3Q", head, 12)
-    return base + eoa
+    version = head[8]
+    if version in (0, 1):
+        o, start, flags = head[13], (24 if version == 0 else 28), 0
+    elif version in (2, 3):
+        o, start, flags = head[9], 12, head[11]
+    else:
+        return None
+    if o not in (2, 4, 8) or len(head) < start + 3 * o:
+        return None
+
+    def address(k: int) -> int:
+        return int.from_bytes(head[start + k * o:start + (k + 1) * o], "little")
+
+    base, eof = address(0), address(2)
+    if eof == (1 << (8 * o)) - 1:  # the undefined address
+        return None
+    return Superblock(offset, version, o, base, eof, flags)
+
+
+def _superblock_damage(fd: int, sb: Superblock | None) -> str:
+    """What is wrong with the superblock of a file that starts like HDF5 ("" if nothing, or not HDF5)."""
+    if sb is None:
+        return "its HDF5 superblock is cut short or damaged" if os.pread(fd, 8, 0) == _HDF5_SIGNATURE else ""
+    if sb.version in (2, 3):
+        n = 12 + 4 * sb.size_of_offsets
+        head = os.pread(fd, n + 4, sb.offset)
+        if len(head) < n + 4 or struct.unpack_from("<I", head, n)[0] != _lookup3(head[:n]):
+            return "its HDF5 superblock's checksum is wrong: the file is damaged"
+    return ""
+
+
+def _superblock_eoa(fd: int) -> int | None:
+    """End-of-allocation address of an HDF5 file, from its last flush (None: not an HDF5 file)."""
+    sb = read_superblock(fd)
+    return None if sb is None else sb.end_of_file
 
 
 class Recorder:
@@ -225,11 +310,7 @@ class Recorder:
 
     def _create(self, settings_json: str) -> None:
         f = self._file
-        h, w = self.image_shape
-        self._frames_ds = f.create_dataset("frames", shape=(0, h, w), maxshape=(None, h, w), dtype=self.dtype,
-                                           chunks=(1, h, w))
-        self._meta_ds = {name: f.create_dataset(name, shape=(0,), maxshape=(None,), dtype=dt, chunks=(4096,))
-                         for name, dt in _PER_FRAME}
+        self._frames_ds, self._meta_ds = _create_datasets(f, self.image_shape, self.dtype)
         a = f.attrs
         a["format"] = FORMAT
         a["format_version"] = FORMAT_VERSION
@@ -429,6 +510,18 @@ class Recorder:
         self._trim()
 
 
+_META_CHUNK = 4096  # rows per chunk of the per-frame datasets
+
+
+def _create_datasets(f: h5py.File, image_shape: tuple[int, int], dtype, n: int = 0):
+    """The documented datasets, ``n`` rows long: (frames, {name: per-frame dataset})."""
+    h, w = image_shape
+    frames = f.create_dataset("frames", shape=(n, h, w), maxshape=(None, h, w), dtype=dtype, chunks=(1, h, w))
+    meta = {name: f.create_dataset(name, shape=(n,), maxshape=(None,), dtype=dt, chunks=(_META_CHUNK,))
+            for name, dt in _PER_FRAME}
+    return frames, meta
+
+
 _MIX = ((0, 2, 1, 4), (1, 0, 2, 6), (2, 1, 0, 8), (0, 2, 1, 16), (1, 0, 2, 19), (2, 1, 0, 4))
 _FINAL = ((2, 1, 14), (0, 2, 11), (1, 0, 25), (2, 1, 16), (0, 2, 4), (1, 0, 14), (2, 1, 24))
 
@@ -488,6 +581,10 @@ def clear_write_flag(path: str | os.PathLike) -> bool:
             raise RecordingFormatError(f"recording {path}: not an HDF5 file with a version 2/3 superblock")
         if struct.unpack_from("<I", head, 44)[0] != _lookup3(head[:44]):
             raise RecordingFormatError(f"recording {path}: its superblock checksum is wrong; not repairing it")
+        truncation = _truncation(fd)
+        if truncation is not None:
+            raise RecordingError(f"recording {path}: {_truncated_text(*truncation)}; clearing its write flag would "
+                                 "not make it whole: use repair_recording (rig recording repair)")
         if head[11] == 0:
             return False
         fixed = head[:11] + b"\x00" + head[12:44]
@@ -501,25 +598,149 @@ def clear_write_flag(path: str | os.PathLike) -> bool:
         os.close(fd)
 
 
+def _truncation(fd: int) -> tuple[int, int] | None:
+    """(size, end_of_file) of an HDF5 file shorter than its superblock says, else None."""
+    sb = read_superblock(fd)
+    size = os.fstat(fd).st_size
+    if sb is None or size >= sb.end_of_file:
+        return None
+    return size, sb.end_of_file
+
+
+def _truncated_text(size: int, end_of_file: int) -> str:
+    return (f"truncated: the file has {size} of the {end_of_file} bytes its HDF5 superblock says it has "
+            f"({end_of_file - size} missing)")
+
+
+def check_not_truncated(path: str | os.PathLike) -> None:
+    """Raise :class:`RecordingError` if the HDF5 file ``path`` is shorter than its superblock says.
+
+    Reads only the superblock (no HDF5): cheap enough for a request handler. A file that isn't HDF5,
+    or can't be read, passes; :meth:`Recording.open` tells what is wrong with it.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        truncation = _truncation(fd)
+    finally:
+        os.close(fd)
+    if truncation is not None:
+        raise RecordingError(f"recording {path}: {_truncated_text(*truncation)}; `rig recording repair {path}` "
+                             "rewrites it with its whole frames")
+
+
+class _PaddedFile:
+    """A truncated HDF5 file as h5py's ``fileobj`` driver reads it: as long as its superblock says, zeros
+    past the cut, and the open-for-writing flag cleared (in memory only) so that HDF5 opens it read-only.
+
+    HDF5 then finds the metadata past the cut wrong at once (a checksum error) instead of retrying it as
+    SWMR reading does; :class:`Recording` never reads raw data past the cut.
+    """
+
+    def __init__(self, path: Path, sb: Superblock):
+        self._f = open(path, "rb")  # noqa: SIM115 (closed by close(), after h5py's file)
+        self._size = os.fstat(self._f.fileno()).st_size
+        self._length = sb.end_of_file
+        self._patch = b""
+        if sb.version in (2, 3) and sb.flags and sb.size_of_offsets == 8:
+            head = os.pread(self._f.fileno(), 44, sb.offset)
+            fixed = head[:11] + b"\x00" + head[12:44]
+            self._patch_at = sb.offset
+            self._patch = fixed + struct.pack("<I", _lookup3(fixed))
+        self._pos = 0
+
+    def seek(self, pos: int, whence: int = 0) -> int:
+        self._pos = pos if whence == 0 else (self._pos + pos if whence == 1 else self._length + pos)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def readinto(self, buffer) -> int:
+        view = memoryview(buffer).cast("B")
+        n = max(0, min(len(view), self._length - self._pos))
+        have = max(0, min(n, self._size - self._pos))
+        got = os.preadv(self._f.fileno(), [view[:have]], self._pos) if have else 0
+        view[got:n] = bytes(n - got)
+        if self._patch and self._pos < self._patch_at + len(self._patch) and self._pos + n > self._patch_at:
+            a, b = max(self._pos, self._patch_at), min(self._pos + n, self._patch_at + len(self._patch))
+            view[a - self._pos:b - self._pos] = self._patch[a - self._patch_at:b - self._patch_at]
+        self._pos += n
+        return n
+
+    def read(self, n: int = -1) -> bytes:
+        n = self._length - self._pos if n is None or n < 0 else n
+        buffer = bytearray(max(0, n))
+        return bytes(buffer[:self.readinto(buffer)])
+
+    def write(self, data) -> int:
+        raise OSError(errno.EROFS, "a truncated recording is read-only")
+
+    def truncate(self, size: int | None = None) -> int:
+        raise OSError(errno.EROFS, "a truncated recording is read-only")
+
+    def flush(self) -> None:
+        pass
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def _whole_rows(frames: h5py.Dataset, datasets: dict, n: int, size: int, base: int) -> int:
+    """How many leading rows (< ``n``) of a truncated file have their image and every per-frame value
+    inside its first ``size`` bytes (chunk addresses from HDF5's chunk index)."""
+
+    def inside(ds: h5py.Dataset, coord: tuple[int, ...]) -> bool:
+        try:
+            info = ds.id.get_chunk_info_by_coord(coord)
+        except (OSError, RuntimeError, ValueError, KeyError):  # the chunk index itself is past the cut
+            return False
+        return info.byte_offset is not None and base + info.byte_offset + info.size <= size
+
+    h, w = frames.shape[1:]
+    checked: dict[tuple[str, int], bool] = {}
+    for i in range(n):
+        for name, ds in datasets.items():
+            chunk = i // _META_CHUNK * _META_CHUNK
+            if (name, chunk) not in checked:
+                checked[name, chunk] = inside(ds, (chunk,))
+            if not checked[name, chunk]:
+                return i
+        if not inside(frames, (i, 0, 0)):
+            return i
+    return n
+
+
 class Recording:
     """A recording opened for reading (:meth:`open`); also a context manager.
 
     Attributes
     ----------
     path : Path
-    n_frames : int, frames readable (all datasets agree up to it)
+    n_frames : int, frames readable (all datasets agree up to it; of a truncated file, its whole frames)
+    n_frames_written : int, rows the datasets hold (more than ``n_frames`` when ``truncated``)
+    truncated : bool, the file is shorter than its HDF5 superblock says (cut short by a copy or transfer)
+    file_size, expected_size : int, bytes: the file's size, and the size its superblock gives
     frames : h5py.Dataset (T, H, W), lazy; rows ``>= n_frames`` are not valid
     trigger_indices, timestamps, host_times, pattern_indices, exposure_us : (n_frames,) arrays
     spec : PatternSpec
     calibration : Calibration
     settings : dict, the rig's settings
-    complete : bool, False when the writer was killed or failed before close()
+    complete : bool, False when the writer was killed or failed before close(), or the file was repaired
+    repaired : str, what :func:`repair_recording` did to a truncated file ("" if nothing)
     created, closed : str, ISO 8601 UTC ("" closed when it never was)
     """
 
-    def __init__(self, path: Path, file: h5py.File):
+    def __init__(self, path: Path, file: h5py.File, truncation: tuple[int, int] | None = None, base: int = 0):
         self.path = path
         self._file = file
+        self.truncated = truncation is not None
+        self.file_size, self.expected_size = truncation if truncation else (path.stat().st_size,) * 2
+        self._base = base
+        self._whole: int | None = None
         try:
             a = file.attrs
             fmt = _attr_str(a.get("format"))
@@ -539,18 +760,29 @@ class Recording:
             self.settings = json.loads(_attr_str(a.get("rig_settings", "{}")))
             self.complete = bool(a.get("complete", False))
             self.created = _attr_str(a.get("created", ""))
+            self.repaired = _attr_str(a.get("repaired", ""))
             self.closed = _attr_str(a.get("closed", "")).strip()
-        except (KeyError, ValueError, CalibrationError) as exc:
+            self.frames = file["frames"]
+            self._datasets = {name: file[name] for name, _ in _PER_FRAME}
+            self._load_index()
+        except (KeyError, ValueError, CalibrationError, OSError, RuntimeError) as exc:
             if isinstance(exc, RecordingFormatError):
                 raise
+            if self.truncated:
+                raise RecordingFormatError(f"recording {path}: {_truncated_text(*truncation)}, and its header is "
+                                           f"in the missing part: no frame can be read ({_reason(exc)})") from exc
+            if isinstance(exc, (OSError, RuntimeError)):
+                raise
             raise RecordingFormatError(f"recording {path}: unreadable header ({exc})") from exc
-        self.frames = file["frames"]
-        self._datasets = {name: file[name] for name, _ in _PER_FRAME}
-        self._load_index()
 
     def _load_index(self) -> None:
         ds = self._datasets
         n = min([self.frames.shape[0]] + [d.shape[0] for d in ds.values()])
+        self.n_frames_written = int(n)
+        if self.truncated:
+            if self._whole is None:
+                self._whole = _whole_rows(self.frames, ds, int(n), self.file_size, self._base)
+            n = self._whole
         self.n_frames = int(n)
         self.trigger_indices = ds["trigger_index"][:n]
         self.timestamps = ds["timestamp"][:n]
@@ -571,6 +803,19 @@ class Recording:
         if not path.is_file():
             raise RecordingError(f"recording {path}: no such file")
         try:
+            fd = os.open(path, os.O_RDONLY)
+        except OSError as exc:
+            raise RecordingError(f"recording {path}: can't be read ({exc.strerror})") from exc
+        try:
+            sb, truncation = read_superblock(fd), _truncation(fd)
+            damage = _superblock_damage(fd, sb)
+        finally:
+            os.close(fd)
+        if damage:  # HDF5 reading it in SWMR mode would retry for ever
+            raise RecordingFormatError(f"recording {path}: not a readable HDF5 file ({damage})")
+        if truncation is not None:
+            return cls._open_truncated(path, sb, truncation)
+        try:
             file = h5py.File(path, "r", swmr=True)
         except (OSError, RuntimeError, ValueError):
             try:  # a file written without SWMR (HDF5 before 1.10 format)
@@ -582,6 +827,36 @@ class Recording:
         except BaseException:
             file.close()
             raise
+
+    @classmethod
+    def _open_truncated(cls, path: Path, sb: Superblock, truncation: tuple[int, int]) -> "Recording":
+        padded = _PaddedFile(path, sb)
+        try:
+            file = h5py.File(padded, "r")
+        except (OSError, RuntimeError, ValueError) as exc:
+            padded.close()
+            raise RecordingFormatError(f"recording {path}: {_truncated_text(*truncation)}, and HDF5 can't read "
+                                       f"what is left ({_reason(exc)})") from exc
+        try:
+            rec = cls(path, file, truncation, sb.base_address)
+        except BaseException as exc:
+            file.close()
+            padded.close()
+            if isinstance(exc, RecordingFormatError) and "truncated" not in str(exc):
+                reason = str(exc).removeprefix(f"recording {path}: ")
+                raise RecordingFormatError(f"recording {path}: {_truncated_text(*truncation)}, and its header is in "
+                                           f"the missing part: no frame can be read ({reason})") from exc
+            raise
+        rec._padded = padded
+        return rec
+
+    def require_whole(self) -> None:
+        """Raise :class:`RecordingError` if the file is truncated (what to replay, decode or batch first)."""
+        if self.truncated:
+            raise RecordingError(
+                f"recording {self.path}: {_truncated_text(self.file_size, self.expected_size)}; "
+                f"{self.n_frames} of its {self.n_frames_written} frames are whole. Not replaying it: "
+                f"`rig recording repair {self.path}` rewrites it with the {self.n_frames} whole frames")
 
     def refresh(self) -> int:
         """Re-read the frame count of a recording still being written; returns ``n_frames``."""
@@ -628,8 +903,18 @@ class Recording:
 
     def summary(self) -> str:
         """A few lines for people: size, rate, drops, spec, completeness."""
-        lines = [f"recording {self.path}: {self.n_frames} frames of {self.image_shape[1]}x{self.image_shape[0]}"
-                 f" {self.frames.dtype}, {'complete' if self.complete else 'INCOMPLETE (writer killed or failed)'}"]
+        size = f"{self.image_shape[1]}x{self.image_shape[0]} {self.frames.dtype}"
+        if self.truncated:
+            lines = [f"recording {self.path}: TRUNCATED, {self.n_frames} whole frames of {size} "
+                     f"({self.n_frames_written - self.n_frames} of the {self.n_frames_written} written are cut off)",
+                     f"  {_truncated_text(self.file_size, self.expected_size)}; "
+                     f"`rig recording repair {self.path}` rewrites it with the {self.n_frames} whole frames"]
+        else:
+            state = ("complete" if self.complete else "INCOMPLETE (repaired)" if self.repaired
+                     else "INCOMPLETE (writer killed or failed)")
+            lines = [f"recording {self.path}: {self.n_frames} frames of {size}, {state}"]
+            if self.repaired:
+                lines.append(f"  repaired {self.repaired}")
         if self.n_frames > 1:
             d = self.duration_s
             span = int(self.trigger_indices.max() - self.trigger_indices.min()) + 1
@@ -645,12 +930,114 @@ class Recording:
 
     def close(self) -> None:
         self._file.close()
+        padded = getattr(self, "_padded", None)
+        if padded is not None:
+            padded.close()
 
     def __enter__(self) -> "Recording":
         return self
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close()
+
+
+class RepairResult(NamedTuple):
+    """What :func:`repair_recording` did.
+
+    Attributes
+    ----------
+    path : Path, the good recording
+    action : str, "rewritten" (a truncated file, rewritten with its whole frames), "flag_cleared" (a killed
+        recorder's open-for-writing flag cleared) or "nothing" (it was good)
+    n_frames : int, frames the good recording holds
+    n_lost : int, frames that were cut off (0 unless rewritten)
+    """
+
+    path: Path
+    action: str
+    n_frames: int
+    n_lost: int
+
+    def describe(self) -> str:
+        if self.action == "rewritten":
+            return (f"{self.path}: rewritten with its {self.n_frames} whole frames ({self.n_lost} were cut off "
+                    "with the missing part of the file)")
+        if self.action == "flag_cleared":
+            return f"{self.path}: cleared the open-for-writing flag a killed recorder left"
+        return f"{self.path}: nothing to repair"
+
+
+def repair_recording(path: str | os.PathLike, out: str | os.PathLike | None = None) -> RepairResult:
+    """Make a recording that any HDF5 tool opens, keeping every frame that can be read.
+
+    A truncated file (shorter than its superblock says) is rewritten with its whole frames, its header
+    (pattern specification, calibration, settings, times) and ``complete`` False, plus an attribute
+    ``repaired`` saying what was cut; a killed recorder's file gets its write flag cleared
+    (:func:`clear_write_flag`). Only for a file no process is writing.
+
+    Parameters
+    ----------
+    path : the recording.
+    out : where to write the repaired recording; default ``path`` itself (a truncated file is rewritten
+        next to it and then replaces it, so a failure leaves it as it was).
+
+    Raises
+    ------
+    RecordingError
+        The file can't be read or the repaired one written (disk full: nothing is left behind).
+    """
+    path = Path(path)
+    target = path if out is None else Path(out)
+    with Recording.open(path) as rec:
+        if not rec.truncated:
+            if target != path:
+                if target.exists():
+                    raise RecordingError(f"recording {target}: already exists, not overwriting it")
+                import shutil  # noqa: PLC0415
+
+                shutil.copyfile(path, target)
+            cleared = clear_write_flag(target)
+            return RepairResult(target, "flag_cleared" if cleared else "nothing", rec.n_frames, 0)
+        if target != path and target.exists():
+            raise RecordingError(f"recording {target}: already exists, not overwriting it")
+        tmp = target.parent / f".{target.name}.{os.getpid()}.repair.partial"
+        try:
+            _rewrite(rec, tmp)
+            os.replace(tmp, target)
+        except (OSError, RuntimeError) as exc:
+            _remove(tmp)
+            raise RecordingError(f"recording {path}: can't write the repaired recording {target} "
+                                 f"({_reason(exc)}); {path} is unchanged") from exc
+        except BaseException:
+            _remove(tmp)
+            raise
+        return RepairResult(target, "rewritten", rec.n_frames, rec.n_frames_written - rec.n_frames)
+
+
+def _rewrite(rec: Recording, dest: Path, block: int = 32) -> None:
+    """Write ``rec``'s readable frames and header to a new recording file ``dest``."""
+    n = rec.n_frames
+    with h5py.File(dest, "w", libver="latest") as f:
+        frames, meta = _create_datasets(f, rec.image_shape, rec.frames.dtype, n)
+        for a in range(0, n, block):
+            z = min(a + block, n)
+            frames[a:z] = rec.frames[a:z]
+        for name, ds in rec._datasets.items():
+            meta[name][:] = ds[:n]
+        src = rec._file.attrs
+        for key in ("format", "format_version", "pattern_spec", "calibration", "rig_settings", "created", "closed"):
+            if key in src:
+                f.attrs[key] = src[key]
+        f.attrs["complete"] = False
+        f.attrs["n_frames"] = np.int64(n)
+        f.attrs["repaired"] = (f"{_utc_now()}: the file was truncated ({rec.file_size} of {rec.expected_size} "
+                               f"bytes); kept its {n} whole frames of {rec.n_frames_written}")
+        f.flush()
+    fd = os.open(dest, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def _attr_str(value) -> str:

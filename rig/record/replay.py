@@ -24,6 +24,9 @@ def replay_frames(recording: Recording | str | os.PathLike, realtime: bool = Fal
                   start: int = 0, stop: int | None = None, speed: float = 1.0) -> Iterator[Frame]:
     """The frames of a recording, in file order.
 
+    A truncated recording is refused here, at the call, not at the first frame: its missing frames
+    would otherwise be lost without a word (``rig recording repair`` rewrites it with its whole frames).
+
     Parameters
     ----------
     recording : an open Recording, or the path of one (opened and closed here).
@@ -36,15 +39,35 @@ def replay_frames(recording: Recording | str | os.PathLike, realtime: bool = Fal
     Yields
     ------
     Frame, with the recorded image (read-only), trigger index, timestamp, exposure and pattern index.
+
+    Raises
+    ------
+    RecordingError
+        The recording can't be opened, or is truncated (:meth:`Recording.require_whole`).
     """
     if not (speed > 0 and math.isfinite(speed)):
         raise ValueError(f"speed: expected a positive finite factor, got {speed}")
     if clock is not None and not isinstance(clock, Clock):
         raise TypeError(f"clock: expected a Clock (now(), sleep()), got {type(clock).__name__}")
     if not isinstance(recording, Recording):
-        with Recording.open(recording) as opened:
-            yield from replay_frames(opened, realtime, clock, start=start, stop=stop, speed=speed)
-        return
+        opened = Recording.open(recording)
+        try:
+            opened.require_whole()
+        except BaseException:
+            opened.close()
+            raise
+        return _closing(opened, _frames(opened, realtime, clock, start, stop, speed))
+    recording.require_whole()
+    return _frames(recording, realtime, clock, start, stop, speed)
+
+
+def _closing(recording: Recording, frames: Iterator[Frame]) -> Iterator[Frame]:
+    with recording:
+        yield from frames
+
+
+def _frames(recording: Recording, realtime: bool, clock: Clock | None, start: int, stop: int | None,
+            speed: float) -> Iterator[Frame]:
     if not realtime:
         yield from recording.iter_frames(start, stop)
         return
