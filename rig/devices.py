@@ -40,8 +40,10 @@ __all__ = [
     "Frame",
     "DeviceError",
     "DeviceTimeout",
+    "ProjectorLost",
     "Device",
     "Projector",
+    "RecoverableProjector",
     "Camera",
     "ContextDevice",
     "CameraBase",
@@ -54,6 +56,10 @@ class DeviceError(RuntimeError):
 
 class DeviceTimeout(DeviceError, TimeoutError):
     """Nothing arrived within the timeout."""
+
+
+class ProjectorLost(DeviceError):
+    """A projector that stopped answering and did not come back (the message says what to do)."""
 
 
 class TriggerMode(str, enum.Enum):
@@ -221,6 +227,26 @@ class Projector(Device, Protocol):
 
     def trigger(self) -> None:
         """Show the next pattern now (software trigger mode)."""
+        ...
+
+
+@runtime_checkable
+class RecoverableProjector(Projector, Protocol):
+    """A projector that can tell that it stopped answering, and be brought back (the DLPC350).
+
+    :class:`rig.capture.CaptureLoop` asks :meth:`responding` when a trigger is missed, and then
+    :meth:`recover`; a projector without these methods ends the capture at the first missed trigger.
+    """
+
+    def responding(self) -> bool:
+        """Whether it still answers its control link and runs its sequence when started (one status query)."""
+        ...
+
+    def recover(self, resume: bool = True) -> None:
+        """Reset and reconnect it, load its sequence again; start it again when it ran and ``resume``.
+
+        Raises :class:`ProjectorLost` when it doesn't come back.
+        """
         ...
 
 

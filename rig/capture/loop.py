@@ -19,6 +19,21 @@ Synchronization, from the sequence's and the camera's trigger modes:
   pattern, then triggers the camera (a projector driven as a display and a
   camera without trigger input).
 
+A projector that stops answering (the LightCrafter 4500's known fault on long
+sessions) is brought back when it can be (a
+:class:`rig.devices.RecoverableProjector`): a read that misses its trigger
+asks the projector whether it still answers (with a software-triggered camera,
+which can't miss a trigger, the projector is also asked every
+``projector_check_s``). If not, the loop stops the camera, has the projector
+reset, reconnected and reloaded, arms the camera again and restarts the
+sequence, and goes on reading. The trigger indices it hands out then go on
+from the next phase-shift set after the outage, past the triggers missed
+(with the projector on its own timer, every pattern period the outage
+lasted): the frames lost are gaps in the indices, counted by the assembler as
+dropped and listed in :attr:`CaptureLoop.outages`, never silently missing. A
+projector that does not come back ends the capture with
+:class:`rig.devices.ProjectorLost`, which says what to do.
+
 Examples
 --------
 >>> from rig.sim.devices import SimulatedRig
@@ -32,6 +47,8 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import threading
 import time
 from dataclasses import dataclass
@@ -40,10 +57,40 @@ from typing import Callable, Iterator
 import numpy as np
 
 from rig.capture.assembler import AssemblerMode, CaptureStats, PhaseSet, SetAssembler
-from rig.devices import Camera, CameraSettings, DeviceError, Frame, PatternSequence, Projector, TriggerMode
+from rig.devices import (
+    Camera,
+    CameraSettings,
+    DeviceError,
+    DeviceTimeout,
+    Frame,
+    PatternSequence,
+    Projector,
+    ProjectorLost,
+    RecoverableProjector,
+    TriggerMode,
+)
 from rig.patterns import PatternSpec, fringe_patterns
 
-__all__ = ["CaptureLoop", "CaptureStep"]
+__all__ = ["CaptureLoop", "CaptureStep", "Outage"]
+
+
+@dataclass(frozen=True)
+class Outage:
+    """One time the projector stopped answering during a capture and was brought back.
+
+    Attributes
+    ----------
+    after_index : int, the last trigger index received before it (-1: none yet).
+    lost_frames : int, trigger indices skipped: the triggers missed and the rest of their
+        phase-shift set (the restarted sequence begins a new set at ``after_index + lost_frames + 1``).
+    seconds : float, s, host time from noticing it to resuming.
+    cause : str, how it was noticed (a missed trigger, a status query unanswered).
+    """
+
+    after_index: int
+    lost_frames: int
+    seconds: float
+    cause: str
 
 
 @dataclass(frozen=True)
@@ -79,6 +126,15 @@ class CaptureLoop:
     window : frames per set in "sliding" mode (default N).
     max_pending : reordering tolerance of the assembler, frames.
     read_timeout_s : default timeout of each camera read, s (device clock).
+    recover_projector : bring back a projector that stopped answering (see the module docstring);
+        False: a missed trigger ends the capture.
+    projector_check_s : host seconds between status queries of the projector while capturing; None
+        (default): every 1 s with a software-triggered camera (it can't miss the projector's trigger),
+        otherwise only when a trigger is missed; 0: never.
+
+    Attributes
+    ----------
+    outages : list of :class:`Outage`, of the current (or last) run.
 
     Raises
     ------
@@ -90,7 +146,8 @@ class CaptureLoop:
     def __init__(self, projector: Projector, camera: Camera, patterns: np.ndarray | None = None,
                  sequence: PatternSequence | None = None, camera_settings: CameraSettings | None = None,
                  spec: PatternSpec | None = None, mode: AssemblerMode | str = AssemblerMode.set, *,
-                 window: int | None = None, max_pending: int = 4, read_timeout_s: float = 1.0):
+                 window: int | None = None, max_pending: int = 4, read_timeout_s: float = 1.0,
+                 recover_projector: bool = True, projector_check_s: float | None = None):
         for name, dev, proto in (("projector", projector, Projector), ("camera", camera, Camera)):
             if not isinstance(dev, proto):
                 raise TypeError(f"{name}: expected a rig.devices.{proto.__name__}, got {type(dev).__name__}")
@@ -118,6 +175,10 @@ class CaptureLoop:
             raise ValueError("sequence.repeat: a capture loop runs the sequence in a loop, expected True, got False")
         if not (read_timeout_s > 0):
             raise ValueError(f"read_timeout_s: expected a positive timeout, got {read_timeout_s}")
+        if projector_check_s is None:
+            projector_check_s = 1.0 if cm is TriggerMode.software else 0.0
+        if not (projector_check_s >= 0 and math.isfinite(projector_check_s)):
+            raise ValueError(f"projector_check_s: expected a time >= 0 (s) or None, got {projector_check_s}")
         self.projector = projector
         self.camera = camera
         self.patterns = patterns.copy()
@@ -130,9 +191,20 @@ class CaptureLoop:
                                     max_pending=max_pending, first_index=0)
         self.assembler = SetAssembler(**self._assembler_args)  # validates mode and window now
         self.mode = self.assembler.mode
+        self.recover_projector = bool(recover_projector)
+        self.projector_check_s = float(projector_check_s)
+        self.outages: list[Outage] = []
         self._opened: list = []
         self._running = False
         self._stop_requested = threading.Event()
+        self._reset_counting()
+
+    def _reset_counting(self) -> None:
+        self._offset = 0  # trigger index of the camera's frame 0 since its last start
+        self._last_index = -1
+        self._last_arrival = time.monotonic()
+        self._next_check = time.monotonic() + self.projector_check_s
+        self._projector_lost = False
 
     # -- life cycle
 
@@ -167,8 +239,15 @@ class CaptureLoop:
             self._close_opened()
             raise
         self.assembler = SetAssembler(**self._assembler_args)
+        self.outages = []
+        self._reset_counting()
         self._stop_requested.clear()
         self._running = True
+
+    @property
+    def outage_frames(self) -> int:
+        """Frames lost to projector outages in the current (or last) run (gaps in the trigger indices)."""
+        return sum(o.lost_frames for o in self.outages)
 
     def stop(self) -> None:
         """Stop the projector, then the camera; close the devices :meth:`start` connected."""
@@ -176,7 +255,8 @@ class CaptureLoop:
             return
         self._running = False
         try:
-            self.projector.stop()
+            if not self._projector_lost:  # a projector that didn't come back is closed already
+                self.projector.stop()
         finally:
             try:
                 self.camera.stop()
@@ -204,21 +284,68 @@ class CaptureLoop:
     def read(self, timeout_s: float | None = None) -> CaptureStep:
         """Read the next camera frame and feed it to the assembler.
 
+        A missed trigger of a projector that stopped answering is recovered from here (see the
+        module docstring); the frame returned is then the first one after the outage.
+
         Raises
         ------
         DeviceError
-            The loop isn't started; DeviceTimeout when no frame came within the timeout.
+            The loop isn't started; DeviceTimeout when no frame came within the timeout (and the
+            projector answers: the camera's problem); ProjectorLost when the projector stopped
+            answering and did not come back.
         """
         if not self._running:
             raise DeviceError("capture loop: read() needs a started loop, call start() first")
         timeout_s = self.read_timeout_s if timeout_s is None else float(timeout_s)
+        if self.projector_check_s > 0 and time.monotonic() >= self._next_check:
+            self._next_check = time.monotonic() + self.projector_check_s
+            if self._projector_stalled():
+                self._recover("the projector did not answer a status query", missed=0)
+        try:
+            frame = self._next_frame(timeout_s)
+        except DeviceTimeout as exc:
+            if not self._projector_stalled():
+                raise
+            self._recover(f"a missed trigger ({exc})", missed=1)
+            frame = self._next_frame(timeout_s)
+        host_time = time.time()
+        return CaptureStep(frame=frame, host_time=host_time, sets=tuple(self.assembler.push(frame)))
+
+    def _next_frame(self, timeout_s: float) -> Frame:
         if self.sequence.trigger_mode is TriggerMode.software:
             self.projector.trigger()
         if self.camera_settings.trigger_mode is TriggerMode.software:
             self.camera.trigger()
         frame = self.camera.read(timeout_s)
-        host_time = time.time()
-        return CaptureStep(frame=frame, host_time=host_time, sets=tuple(self.assembler.push(frame)))
+        if self._offset:
+            frame = dataclasses.replace(frame, trigger_index=frame.trigger_index + self._offset)
+        self._last_index = max(self._last_index, frame.trigger_index)
+        self._last_arrival = time.monotonic()
+        return frame
+
+    def _projector_stalled(self) -> bool:
+        """Whether the projector stopped answering (False for one that can't tell, or with recovery off)."""
+        return (self.recover_projector and isinstance(self.projector, RecoverableProjector)
+                and not self.projector.responding())
+
+    def _recover(self, cause: str, missed: int) -> None:
+        """Bring the projector back and go on from the next set after the triggers missed."""
+        t0 = time.monotonic()
+        self.camera.stop()
+        try:
+            self.projector.recover(resume=False)
+        except ProjectorLost as exc:
+            self._projector_lost = True
+            raise ProjectorLost(f"capture loop: {cause} after trigger index {self._last_index}: {exc}") from exc
+        if self.sequence.trigger_mode is TriggerMode.internal:  # its timer would have gone on all along
+            missed = max(missed, round((time.monotonic() - self._last_arrival) / (self.sequence.period_us * 1e-6)))
+        self.camera.start()  # armed before the projector starts: its frame 0 is the first pattern again
+        self.projector.start()
+        n = self.spec.n_patterns
+        first = self._last_index + 1 + missed
+        self._offset = -(-first // n) * n
+        self.outages.append(Outage(after_index=self._last_index, lost_frames=self._offset - self._last_index - 1,
+                                   seconds=time.monotonic() - t0, cause=cause))
 
     def read_frame(self, timeout_s: float | None = None) -> Frame:
         """:meth:`read`'s frame (its sets are counted in :attr:`stats`; use :meth:`read` to get them)."""

@@ -3,7 +3,8 @@
 :class:`FakeHidTransport` is the DLPC350's in-process transport
 (:class:`~rig.hardware.dlpc350.emulator.EmulatedHidTransport`) with the faults
 a test injects: a projector that isn't plugged in or may not be opened, a
-cable pulled and plugged back, replies queued by hand, and a record of every
+cable pulled and plugged back, a controller that stops answering until one or
+more USB resets (or for good), replies queued by hand, and a record of every
 report written. Runtime code (the factory's dry runs) uses the emulated
 transport itself.
 """
@@ -24,7 +25,7 @@ class FakeHidTransport(EmulatedHidTransport):
     ``reset()``, such as :class:`rig.hardware.dlpc350.EmulatedDLPC350`) or,
     without one, from :meth:`queue_reply`. Faults: ``present=False`` (not
     plugged in), ``permitted=False`` (no access), :meth:`unplug`,
-    :meth:`replug`, and a device that stops answering.
+    :meth:`replug`, and :meth:`stop_answering` (the LightCrafter hang).
 
     Attributes
     ----------
@@ -40,6 +41,7 @@ class FakeHidTransport(EmulatedHidTransport):
         self.written: list[bytes] = []
         self.resets = 0
         self.opens = 0
+        self._hung_for: int | None = 0  # resets still needed to clear a hang (None: it never clears)
 
     def open(self) -> None:
         if not self.present:
@@ -69,8 +71,28 @@ class FakeHidTransport(EmulatedHidTransport):
         super().write(report)
         self.written.append(bytes(report))
 
+    def stop_answering(self, resets_needed: int | None = 1) -> None:
+        """The LightCrafter 4500 hang, now: the controller answers nothing and shows no pattern.
+
+        ``resets_needed`` USB port resets clear it (the controller then reboots, as after
+        power-up); None: no reset does (it needs a power cycle).
+        """
+        if self.device is None or not hasattr(self.device, "stop_answering"):
+            raise ValueError("device: stop_answering() needs an emulated controller behind the transport")
+        if resets_needed is not None and resets_needed < 1:
+            raise ValueError(f"resets_needed: expected an integer >= 1 or None, got {resets_needed!r}")
+        self._hung_for = resets_needed
+        self.device.stop_answering()
+
     def reset(self) -> None:
         if not self.present:
             raise DeviceNotFound(f"{self.description}: not found, nothing to reset")
         self.resets += 1
+        hung = self.device is not None and getattr(self.device, "answering", True) is False
+        if hung and self._hung_for is not None:
+            self._hung_for = max(0, self._hung_for - 1)
+        if hung and (self._hung_for is None or self._hung_for > 0):
+            self._open = False  # the port was reset; the controller stays hung
+            self._queued.clear()
+            return
         super().reset()

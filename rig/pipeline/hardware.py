@@ -23,7 +23,10 @@ The backends are the configuration's:
   configuration's calibration.
 
 The patterns the emulated controller showed (its LUT indices, in order) are
-reported in the decoder's final statistics (``projector_shown``).
+reported in the decoder's final statistics (``projector_shown``), and so are
+the projector's outages: a projector that stopped answering and was brought
+back by the capture loop (``projector_outages``, ``projector_outage_frames``:
+the frames lost, gaps in the trigger indices of the recording).
 """
 
 from __future__ import annotations
@@ -60,6 +63,7 @@ class HardwareRig:
     devices: object
     scene: object
     settings: dict
+    loop: object = None  #: the rig.capture.CaptureLoop of the last rig_frames, for report()
 
     @property
     def simulated(self) -> bool:
@@ -76,6 +80,10 @@ class HardwareRig:
         lost = getattr(self.devices.camera, "lost_frames", None)
         if lost is not None:
             out["camera_lost_frames"] = int(lost)
+        if self.loop is not None:
+            out["projector_outages"] = [{"after_index": o.after_index, "lost_frames": o.lost_frames,
+                                         "seconds": round(o.seconds, 3), "cause": o.cause} for o in self.loop.outages]
+            out["projector_outage_frames"] = int(self.loop.outage_frames)
         return out
 
 
@@ -126,16 +134,21 @@ def open_rig(path: str | Path, *, subject: dict | None = None, clock: str = "sim
                        scene=scene, settings=settings)
 
 
-def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) -> Iterator:
+def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop, *,
+               projector_check_s: float | None = None) -> Iterator:
     """Camera frames (:class:`rig.devices.Frame`) of ``n_sets`` 3D frames (None: until ``stop`` is set).
 
     The capture loop connects the devices, configures the projector's sequence and the camera's trigger
     from the configuration, arms the camera, starts the projector; it stops and closes them at the end.
+    A projector that stops answering is brought back and the capture goes on (``rig.report()`` lists
+    the outages); ``projector_check_s`` is the capture loop's (:class:`rig.capture.CaptureLoop`).
 
     Raises
     ------
     ValueError
         The camera's images are not the size the calibration is for (``camera.size``).
+    rig.devices.ProjectorLost
+        The projector stopped answering and did not come back (the message says what to do).
     """
     from rig.capture import CaptureLoop, frames_for_sets
     from rig.patterns import fringe_patterns
@@ -144,7 +157,8 @@ def rig_frames(rig: HardwareRig, n_sets: int | None, assembler_mode: str, stop) 
     total = frames_for_sets(n_sets, spec.n_patterns, assembler_mode)
     loop = CaptureLoop(rig.devices.projector, rig.devices.camera, fringe_patterns(spec), config.pattern_sequence(),
                        config.camera_settings(), spec, mode=assembler_mode,
-                       read_timeout_s=config.camera.frame_timeout_s)
+                       read_timeout_s=config.camera.frame_timeout_s, projector_check_s=projector_check_s)
+    rig.loop = loop
     loop.start()
     try:
         size = tuple(int(v) for v in rig.devices.camera.size)

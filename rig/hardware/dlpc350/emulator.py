@@ -19,7 +19,8 @@ Programmer's Guide (DLPU010) describes:
   :meth:`advance` (internal and VSYNC modes) it shows the LUT's patterns in
   order and calls the ``on_trigger_out`` callbacks, one per pattern;
 - faults: :meth:`stop_answering` (the known LightCrafter hang, cleared by a
-  USB reset, :meth:`reset`).
+  USB reset, :meth:`reset`): no replies, and the sequencer stands still (no
+  patterns, no trigger-out pulses, TRIG_IN_1 ignored).
 
 The validation checks are this model's reading of the guide's bits, not the
 firmware's code: bit 0 exposure shorter than the bit depth's minimum or
@@ -134,7 +135,7 @@ class EmulatedDLPC350:
         self.power_on()
 
     def stop_answering(self) -> None:
-        """Model the LightCrafter 4500 hang: no replies (and no effect) until :meth:`reset`."""
+        """Model the LightCrafter 4500 hang: no replies, no effect, no patterns until :meth:`reset`."""
         self.answering = False
 
     @property
@@ -361,8 +362,10 @@ class EmulatedDLPC350:
             callback(shown)
         return shown
 
-    def trigger_in(self) -> ShownPattern:
-        """A rising edge on TRIG_IN_1: the next pattern (software-triggered sequence)."""
+    def trigger_in(self) -> ShownPattern | None:
+        """A rising edge on TRIG_IN_1: the next pattern (software-triggered sequence); None when hung."""
+        if not self.answering:
+            return None  # the hung controller shows nothing and pulses no trigger out
         if self.sequence_state != 2 or self.display_mode != 1:
             raise RuntimeError("TRIG_IN_1 pulse while the sequence isn't running")
         if self.trigger_mode != 1 or self.entries[self._position % len(self.entries)].trigger not in (
@@ -371,7 +374,9 @@ class EmulatedDLPC350:
         return self._show_next()
 
     def advance(self, n: int = 1) -> list[ShownPattern]:
-        """The internal timer (or VSYNC) moves on by ``n`` patterns."""
+        """The internal timer (or VSYNC) moves on by ``n`` patterns (none while hung)."""
+        if not self.answering:
+            return []
         if self.sequence_state != 2 or self.display_mode != 1:
             raise RuntimeError("the sequence isn't running")
         return [self._show_next() for _ in range(n)]

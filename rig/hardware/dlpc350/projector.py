@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from rig.devices import ContextDevice, DeviceError, DeviceTimeout, PatternSequence, TriggerMode
+from rig.devices import ContextDevice, DeviceError, DeviceTimeout, PatternSequence, ProjectorLost, TriggerMode
 from rig.hardware.dlpc350.client import DLPC350
 from rig.hardware.dlpc350.registers import (
     BLACK_FILL_US,
@@ -34,7 +34,8 @@ from rig.hardware.dlpc350.registers import (
 )
 from rig.hardware.dlpc350.status import Status, ValidationResult
 from rig.hardware.dlpc350.transport import HidapiTransport, HidTransport
-from rig.hardware.errors import DeviceNotFound
+from rig.hardware.dlpc350.framing import DLPC350ProtocolError
+from rig.hardware.errors import DeviceDisconnected, DeviceNotFound, DevicePermissionError, MissingBackend
 from rig.patterns import pack_dlpc350
 
 __all__ = ["DLPC350Projector", "pattern_lut"]
@@ -98,9 +99,15 @@ class DLPC350Projector(ContextDevice):
     video_output : VideoOutput for the video source.
     trigger_in : callable pulsing TRIG_IN_1, for software trigger mode (flash source).
     timeout_s : reply timeout of each USB command.
-    auto_recover : when the controller stops answering, reset its USB port,
+    auto_recover : when the controller stops answering a command, reset its USB port,
         reconnect, reload the configuration and retry, once.
+    max_resets : USB port resets :meth:`recover` tries before it gives up (:class:`ProjectorLost`).
     sleep : callable(seconds), for polling.
+
+    It is a :class:`rig.devices.RecoverableProjector`: :meth:`responding` asks
+    the controller whether it still answers and runs its sequence, and
+    :meth:`recover` brings it back (the capture loop does both when a trigger
+    is missed).
     """
 
     def __init__(self, transport: HidTransport | None = None, *, source: PatternSource = PatternSource.flash,
@@ -108,7 +115,7 @@ class DLPC350Projector(ContextDevice):
                  trigger_out1: TriggerOutput | None = None, trigger_out2: TriggerOutput | None = None,
                  video_output=None, trigger_in: Callable[[], None] | None = None, serial: str | None = None,
                  timeout_s: float = 2.0, validation_timeout_s: float = 5.0, auto_recover: bool = True,
-                 sleep: Callable[[float], None] = time.sleep):
+                 max_resets: int = 2, sleep: Callable[[float], None] = time.sleep):
         if transport is None:
             transport = HidapiTransport(serial=serial)
         self.source = PatternSource(source)
@@ -129,6 +136,9 @@ class DLPC350Projector(ContextDevice):
         self.trigger_in = trigger_in
         self.validation_timeout_s = float(validation_timeout_s)
         self.auto_recover = bool(auto_recover)
+        if isinstance(max_resets, bool) or not isinstance(max_resets, int) or max_resets < 1:
+            raise ValueError(f"max_resets: expected an integer >= 1, got {max_resets!r}")
+        self.max_resets = max_resets
         self._sleep = sleep
         self.controller = DLPC350(transport, timeout_s=timeout_s, sleep=sleep)
         self._loaded: _Loaded | None = None
@@ -342,16 +352,64 @@ class DLPC350Projector(ContextDevice):
 
     # -- recovery
 
-    def recover(self) -> None:
+    def responding(self) -> bool:
+        """Whether the controller answers a status query and, when started, runs its sequence.
+
+        One USB round trip (at most ``timeout_s``); False for a projector that is not connected.
+        """
+        if not self.is_connected:
+            return False
+        try:
+            running = self.controller.main_status().sequencer_running
+        except (DeviceTimeout, DeviceDisconnected, DLPC350ProtocolError):
+            return False
+        return running or not self._running
+
+    def recover(self, resume: bool = True) -> None:
         """Reset the projector's USB port, reconnect and reload the configuration.
 
         For the known LightCrafter 4500 fault where the controller stops
-        answering USB commands until its port is reset.
+        answering USB commands (and showing patterns) until its port is reset.
+        Tries up to ``max_resets`` resets; a sequence that was running is
+        started again when ``resume`` (the capture loop passes False: it arms
+        the camera first).
+
+        Raises
+        ------
+        ProjectorLost
+            It did not come back: not on the bus after the reset, or still not answering.
         """
         was_running = self._running
         self._running = False
-        self.controller.transport.reset()
         self.recoveries += 1
+        last: DeviceError | None = None
+        resets = 0
+        while resets < self.max_resets:
+            resets += 1
+            try:
+                self._reset_and_reload()
+            except (DevicePermissionError, MissingBackend) as exc:  # no use trying again
+                last = exc
+                break
+            except DeviceError as exc:  # not back on the bus, still silent, a failed reset
+                last = exc
+                continue
+            last = None
+            break
+        if last is not None:
+            self._connected = False
+            self.controller.close()
+            raise ProjectorLost(f"{self.description}: stopped answering and did not come back after {resets} USB "
+                                f"port reset{'s' if resets > 1 else ''} ({last}). Power-cycle the projector (its "
+                                "power supply, not only the USB cable), check that `rig devices` lists it, then "
+                                "start again") from last
+        if was_running and resume:
+            self._start()
+            self._running = True
+
+    def _reset_and_reload(self) -> None:
+        self._connected = False
+        self.controller.transport.reset()
         attempts = 100
         for attempt in range(attempts):
             try:
@@ -365,9 +423,6 @@ class DLPC350Projector(ContextDevice):
         self._wake()
         if self._loaded is not None:
             self._program(self._loaded)
-            if was_running:
-                self._start()
-                self._running = True
 
     def _with_recovery(self, action: Callable[[], None]) -> None:
         try:
@@ -375,5 +430,5 @@ class DLPC350Projector(ContextDevice):
         except DeviceTimeout:
             if not self.auto_recover:
                 raise
-            self.recover()
+            self.recover(resume=False)  # the action itself starts, stops or reloads what it needs
             action()

@@ -232,3 +232,29 @@ def test_a_rig_configuration_of_the_simulated_backends_records_what_the_simulate
         np.testing.assert_array_equal(np.array(rec.frames[:]), sessions["rendered"])
         assert rec.trigger_indices[:].tolist() == sessions["sim_triggers"].tolist()
         assert rec.settings["source"] == "simulated" and rec.settings["subject"]["kind"] == "smile"
+
+
+def test_the_hardware_source_resumes_when_the_projector_stops_answering(emulator_present, tmp_path):
+    """The emulated LightCrafter hangs mid-session: the source resets, reloads and resumes it, and reports the
+    frames lost (a gap in the trigger indices) instead of ending the session."""
+    import threading
+
+    from rig.pipeline.hardware import open_rig, rig_frames
+
+    config = write_rig_config(tmp_path)
+    for k in range(6):
+        assert cv2.imwrite(str(tmp_path / "img" / f"{k:04d}.png"), np.full((480, 640), 30 * k, np.uint8))
+    rig = open_rig(config)
+    frames = rig_frames(rig, 8, "set", threading.Event(), projector_check_s=1e-9)  # a status query every frame
+    got = [next(frames) for _ in range(4)]
+    rig.devices.emulated_projector.stop_answering()
+    got += list(frames)
+    assert [f.trigger_index for f in got] == [0, 1, 2, 3] + list(range(6, 6 + 20))  # 4 and 5: the outage's
+    report = rig.report()
+    (outage,) = report["projector_outages"]
+    assert outage["after_index"] == 3 and outage["lost_frames"] == 2 and "status query" in outage["cause"]
+    assert report["projector_outage_frames"] == 2
+    assert rig.devices.projector.recoveries == 1
+    # reloaded and restarted: the controller showed its patterns from the first again, one per frame
+    assert report["projector_shown"] == [0, 1, 2] * 6 + [0, 1]
+    assert rig.loop.stats.dropped == 2 and rig.loop.stats.incomplete_sets == 1
