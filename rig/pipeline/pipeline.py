@@ -223,6 +223,12 @@ class Pipeline:
         replay_path = Path(source)
         if not replay_path.is_file():
             raise PipelineError(f"source: expected 'simulated' or a recording file, {replay_path} does not exist")
+        from rig.record.recording import RecordingError, check_not_truncated
+
+        try:
+            check_not_truncated(replay_path)  # its missing frames would be lost without a word
+        except RecordingError as exc:
+            raise PipelineError(f"source: {exc}") from exc
         return SourceMode.replay, replay_path, None
 
     @staticmethod
