@@ -17,7 +17,7 @@ import pytest
 from rig.devices import Frame
 from rig.patterns import PatternSpec
 from rig.record import Recorder, Recording, RecordingError, RecordingFormatError, replay_frames
-from rig.record.cli import add_parser
+from rig.cli.record import add_parser
 from rig.record.recording import check_not_truncated, clear_write_flag, read_superblock, repair_recording
 from rig.sim.calibration import simulated_calibration
 
