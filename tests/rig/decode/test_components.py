@@ -6,7 +6,8 @@ import pytest
 
 from rig.decode import FACE_UNWRAP, Decoder, UnwrapSettings, unwrap_phase
 from rig.decode._workspace import Workspace
-from rig.decode.components import AnchorSettings, _evidence, anchor_components, fill_holes
+from rig.decode.components import AnchorSettings, anchor_components, fill_holes
+from rig.decode.components._sweep import _evidence
 from rig.decode.errors import DecodeError
 from rig.decode.unwrap import _unwrap_regions
 from rig.patterns import MarkerSpec, PatternSpec, fringe_patterns

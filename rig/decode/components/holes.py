@@ -1,0 +1,127 @@
+"""The fringe orders of the usable pixels that the unwrapping left out inside an anchored component."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from rig.decode.components._holes import _fill_holes, _kinds
+from rig.decode.errors import DecodeError
+
+__all__ = ["fill_holes"]
+
+
+def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, valid_pad: np.ndarray,
+               kr_pad: np.ndarray, kd_pad: np.ndarray, near_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray,
+               anchored: np.ndarray, ordering: int, max_jump: float = 2.0, max_hole: int = 16000, max_open: int = 2000,
+               min_links: int = 2, min_dn: float = 3.0, component_sizes: np.ndarray | None = None, scratch=None,
+               row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None,
+               offsets: np.ndarray | None = None, edge_links: int = 4, dark_links: int = 16,
+               between_links: int = 32, strong_links: int = 16) -> int:
+    """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component.
+
+    A *hole* is a 4-connected set of reliable pixels (``qbin_pad`` != 255, the unwrapping's
+    reliability buckets: usable and with a small phase curvature), away from the phase cuts
+    (``near_pad`` != 0: they may see two surfaces), outside every component or in an *open* one: a
+    component without fringe order (``anchored[c]`` False) of at most ``max_open`` pixels (the core
+    regions that the shading edges of the lips leave). Only a hole that touches exactly one other
+    component, an anchored one (or, with ``offsets``, only anchored ones), and has at most ``max_hole``
+    pixels is filled: a hole that also touches a large component without order (the neck, where one
+    side's order would be carried onto the other surface) is left alone.
+
+    The hole is filled piece by piece, so that one doubtful edge no longer costs all of it. Its
+    *pieces* are its pixels joined by the unwrapping's reliable edges (``kr_pad`` / ``kd_pad`` != 100:
+    no jump, ordering or shading step), each ordered in its own frame. A *link* is an edge from a
+    piece to the component or to another piece whose wrapped step is at most ``max_jump`` (along rows
+    not against the ``ordering``); it gives the piece's order offset.
+
+    * Refused outright: a piece with a residue, or with a small-step edge inside it that disagrees
+      with its orders; a piece beside a *way out* that its reliable links don't outweigh. A way out
+      is an edge to a pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: a silhouette) or to
+      a usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep or broken phase):
+      there the piece may reach another surface (the neck behind the jaw line, one fringe off and
+      invisible in the phase), and its links may agree on the wrong order. A *reliable link* is one
+      to the anchored component(s) across an edge the unwrapping trusts (``kr_pad`` / ``kd_pad`` !=
+      100: no shading step either, which is what separates the neck from the jaw). Such a piece is
+      refused unless it has at least as many reliable links as edges to ways out, and at least
+      ``dark_links`` (beside darkness) or ``edge_links`` (beside unreliable pixels); in a hole that
+      touches anchored components of two surfaces (with ``offsets``: the face and a neck behind the
+      chin's shadow), where a piece may span both through the dim crease under the jaw, at least
+      ``between_links``. A mixed pixel or a thin strip along the silhouette has few reliable links, a
+      piece of the surface is joined to the component along more of its border than it meets the way
+      out. Unreliable pixels of an *island* are no way out: a 4-connected blob of at most 400 usable,
+      unreliable pixels outside every component whose every neighbour is a pixel of the hole or of
+      the anchored component (a crease, the line of the lips: no way to another surface through it).
+    * Kept: a piece whose links to the component and to kept pieces, at least ``min_links`` of them,
+      all give one offset; refused when they give two.
+    * Checked: every link between kept pieces and the component must agree; the kept pieces around
+      a refused piece without residue must imply one offset for it; a kept piece linked to a refused
+      one (a doubtful place) must have had its offset from two sources (the component, kept pieces),
+      or from at least ``strong_links`` links to the component, not from one neighbour alone. Where
+      not, the kept pieces involved are refused and the rest is decided again.
+
+    So the filled pixels agree with every small-step edge among them and to the component. Measured
+    on the simulated faces (43 poses and frames of the tracker's subject, 30 under a projector gamma,
+    78 more random poses): no wrong fringe order that the unwrapping did not already have, 1-5 % more
+    of the lit pixels than the all-or-nothing filling; the islands of unreliable pixels another
+    0-2.7 % (the lips at 950 mm, the far eye at a yaw); weighing the reliable links of the pieces
+    beside ways out instead of refusing them all another 0.1-4 % (the cheek between the nose's shadow
+    and the silhouette at a yaw of -30 deg: 93.9 -> 97.8 %, the jaw line, the far silhouette). What
+    failed: counting every link (not only reliable ones) and no edges to ways out, with 2 links beside
+    unreliable pixels (single mixed pixels at the jaw line one fringe off) or 8 beside darkness (a strip
+    along the top of the head); ``between_links`` 8 or 12 (a 64-pixel piece with 12 reliable links,
+    across the crease under the jaw). ``edge_links`` 2, ``dark_links`` 8 and ``between_links`` 16 still
+    gave none. What this cannot see: a piece on another surface whose every link to the component and
+    to its kept neighbours crosses a jump of a whole fringe (its links then agree on the wrong order),
+    across edges that the unwrapping trusts, more of them than it has edges to ways out.
+
+    Works in place on the decoder's padded scratch arrays: kept pixels get the component's label in
+    ``comp_pad`` and their order in its frame in ``ord_pad``; nothing else changes. Returns the
+    pixels filled. ``scratch``: None, or
+    (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work arrays with N = the
+    padded pixel count (the decoder passes its own). ``row_lo`` / ``row_hi``: first and last usable
+    column of each padded row (default: all). ``component_sizes``: (n_components + 1,) pixels per
+    component (default: counted in ``comp_pad``; the decoder passes the unwrapping's). ``offsets``:
+    None, or (n_components + 1,) int fringe-order offsets of the anchored components (absolute order =
+    order + offsets[c]): then a hole may touch several anchored components, its links to each count
+    in one frame, and it is filled in the frame of the first it meets (the decoder passes the link
+    anchoring's, so that a hole between the face and a cheek anchored behind the nose's shadow is
+    filled; the pieces linked to both sides must agree with both).
+    """
+    if max_hole < 1 or max_open < 0 or min_links < 1:
+        raise DecodeError(f"max_hole, max_open, min_links: expected >= 1, >= 0, >= 1, got {max_hole}, {max_open}, "
+                          f"{min_links}")
+    if min(edge_links, dark_links, between_links, strong_links) < 1:
+        raise DecodeError(f"edge_links, dark_links, between_links, strong_links: expected >= 1 each, got {edge_links}, "
+                          f"{dark_links}, {between_links}, {strong_links}")
+    shape = np.shape(phi_pad)
+    for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
+                      ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
+        if np.shape(arr) != shape or len(shape) != 2:
+            raise DecodeError(f"{name}: expected a 2-D array of the shape of phi_pad {shape}, got {np.shape(arr)}")
+    anchored = np.asarray(anchored, bool)
+    if component_sizes is None:
+        component_sizes = np.bincount(np.asarray(comp_pad).ravel().clip(0), minlength=anchored.size)
+    sizes = np.asarray(component_sizes)
+    if anchored.ndim != 1 or anchored.size == 0 or sizes.shape != anchored.shape:
+        raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
+                          f"{anchored.shape} and {sizes.shape}")
+    kind = _kinds(anchored, sizes, int(max_open))
+    if offsets is None:
+        frame = np.zeros(anchored.size, np.int64)
+    else:
+        frame = np.asarray(offsets, np.int64)
+        if frame.shape != anchored.shape:
+            raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
+                              f"{frame.shape}")
+    n = phi_pad.size
+    if scratch is None:
+        scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32))
+    hole, stack, members = scratch
+    hp, wp = phi_pad.shape
+    if row_lo is None or row_hi is None:
+        row_lo = np.zeros(hp, np.int64)
+        row_hi = np.full(hp, wp - 1, np.int64)
+    return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad,
+                           ord_pad, kind, float(max_jump), int(ordering), int(max_hole), int(min_links), hole, stack,
+                           members, row_lo, row_hi, 400, frame, offsets is not None, int(edge_links),
+                           int(dark_links), int(between_links), int(strong_links)))
