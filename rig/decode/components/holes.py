@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from rig.decode.components._holes import _fill_holes, _kinds
+from rig.decode.components._holes import _Components, _fill_holes, _kinds, _Pixels, _Rules
 from rig.decode.errors import DecodeError
 
 __all__ = ["fill_holes"]
@@ -59,40 +59,38 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
       or from at least ``strong_links`` links to the component, not from one neighbour alone. Where
       not, the kept pieces involved are refused and the rest is decided again.
 
-    So the filled pixels agree with every small-step edge among them and to the component. Measured
-    on the simulated faces (43 poses and frames of the tracker's subject, 30 under a projector gamma,
-    78 more random poses): no wrong fringe order that the unwrapping did not already have, 1-5 % more
-    of the lit pixels than the all-or-nothing filling; the islands of unreliable pixels another
-    0-2.7 % (the lips at 950 mm, the far eye at a yaw); weighing the reliable links of the pieces
-    beside ways out instead of refusing them all another 0.1-4 % (the cheek between the nose's shadow
-    and the silhouette at a yaw of -30 deg: 93.9 -> 97.8 %, the jaw line, the far silhouette). What
-    failed: counting every link (not only reliable ones) and no edges to ways out, with 2 links beside
-    unreliable pixels (single mixed pixels at the jaw line one fringe off) or 8 beside darkness (a strip
-    along the top of the head); ``between_links`` 8 or 12 (a 64-pixel piece with 12 reliable links,
-    across the crease under the jaw). ``edge_links`` 2, ``dark_links`` 8 and ``between_links`` 16 still
-    gave none. What this cannot see: a piece on another surface whose every link to the component and
-    to its kept neighbours crosses a jump of a whole fringe (its links then agree on the wrong order),
-    across edges that the unwrapping trusts, more of them than it has edges to ways out.
+    So the filled pixels agree with every small-step edge among them and to the component. What this
+    cannot see: a piece on another surface whose every link to the component and to its kept
+    neighbours crosses a jump of a whole fringe (its links then agree on the wrong order), across
+    edges that the unwrapping trusts, more of them than it has edges to ways out.
 
-    Works in place on the decoder's padded scratch arrays: kept pixels get the component's label in
-    ``comp_pad`` and their order in its frame in ``ord_pad``; nothing else changes. Returns the
-    pixels filled. ``scratch``: None, or
-    (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work arrays with N = the
-    padded pixel count (the decoder passes its own). ``row_lo`` / ``row_hi``: first and last usable
-    column of each padded row (default: all). ``component_sizes``: (n_components + 1,) pixels per
-    component (default: counted in ``comp_pad``; the decoder passes the unwrapping's). ``offsets``:
-    None, or (n_components + 1,) int fringe-order offsets of the anchored components (absolute order =
-    order + offsets[c]): then a hole may touch several anchored components, its links to each count
-    in one frame, and it is filled in the frame of the first it meets (the decoder passes the link
-    anchoring's, so that a hole between the face and a cheek anchored behind the nose's shadow is
-    filled; the pieces linked to both sides must agree with both).
+    Parameters
+    ----------
+    phi_pad, avg_pad : (H+2, W+2) float32, wrapped phase (rad) and ``A`` (DN), padded
+    qbin_pad, valid_pad, kr_pad, kd_pad, near_pad : (H+2, W+2), the unwrapping's reliability buckets,
+        usable pixels, order steps to the right and down (int8, 100: unreliable) and cut neighbourhood
+    comp_pad, ord_pad : (H+2, W+2) int32, the decoder's scratch component and order arrays, written in
+        place: kept pixels get the component's label and their order in its frame; nothing else changes
+    anchored : (n_components + 1,) bool, components with a fringe order
+    ordering : +1, -1 or 0, the rig's ordering sign along rows
+    max_jump, max_hole, max_open, min_links, min_dn, edge_links, dark_links, between_links, strong_links
+        the thresholds above
+    component_sizes : (n_components + 1,) pixels per component (default: counted in ``comp_pad``; the
+        decoder passes the unwrapping's)
+    scratch : None, or (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work
+        arrays with N the padded pixel count (the decoder passes its own)
+    row_lo, row_hi : (H+2,) int64 or None, first and last usable column of each padded row (default: all)
+    offsets : None, or (n_components + 1,) int fringe-order offsets of the anchored components
+        (absolute order = order + offsets[c]): then a hole may touch several anchored components, its
+        links to each count in one frame, and it is filled in the frame of the first it meets (the
+        decoder passes the link anchoring's, so that a hole between the face and a cheek anchored
+        behind the nose's shadow is filled; the pieces linked to both sides must agree with both)
+
+    Returns
+    -------
+    int, the pixels filled
     """
-    if max_hole < 1 or max_open < 0 or min_links < 1:
-        raise DecodeError(f"max_hole, max_open, min_links: expected >= 1, >= 0, >= 1, got {max_hole}, {max_open}, "
-                          f"{min_links}")
-    if min(edge_links, dark_links, between_links, strong_links) < 1:
-        raise DecodeError(f"edge_links, dark_links, between_links, strong_links: expected >= 1 each, got {edge_links}, "
-                          f"{dark_links}, {between_links}, {strong_links}")
+    _check_thresholds(max_hole, max_open, min_links, edge_links, dark_links, between_links, strong_links)
     shape = np.shape(phi_pad)
     for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
                       ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
@@ -105,7 +103,6 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     if anchored.ndim != 1 or anchored.size == 0 or sizes.shape != anchored.shape:
         raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
                           f"{anchored.shape} and {sizes.shape}")
-    kind = _kinds(anchored, sizes, int(max_open))
     if offsets is None:
         frame = np.zeros(anchored.size, np.int64)
     else:
@@ -113,15 +110,24 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
         if frame.shape != anchored.shape:
             raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
                               f"{frame.shape}")
-    n = phi_pad.size
+    hp, wp = shape
     if scratch is None:
-        scratch = (np.empty(n, np.int32), np.empty(n, np.int32), np.empty(max_hole + 1, np.int32))
-    hole, stack, members = scratch
-    hp, wp = phi_pad.shape
+        scratch = (np.empty(hp * wp, np.int32), np.empty(hp * wp, np.int32), np.empty(max_hole + 1, np.int32))
     if row_lo is None or row_hi is None:
         row_lo = np.zeros(hp, np.int64)
         row_hi = np.full(hp, wp - 1, np.int64)
-    return int(_fill_holes(phi_pad, avg_pad, float(min_dn), qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad,
-                           ord_pad, kind, float(max_jump), int(ordering), int(max_hole), int(min_links), hole, stack,
-                           members, row_lo, row_hi, 400, frame, offsets is not None, int(edge_links),
-                           int(dark_links), int(between_links), int(strong_links)))
+    pixels = _Pixels(phi_pad.ravel(), avg_pad.ravel(), qbin_pad.ravel(), valid_pad.ravel(), kr_pad.ravel(),
+                     kd_pad.ravel(), near_pad.ravel(), hp, wp)
+    components = _Components(comp_pad.ravel(), ord_pad.ravel(), _kinds(anchored, sizes, int(max_open)), frame)
+    rules = _Rules(float(min_dn), float(max_jump), int(ordering), int(max_hole), int(min_links), 400,
+                   offsets is not None, int(edge_links), int(dark_links), int(between_links), int(strong_links))
+    return int(_fill_holes(pixels, components, row_lo, row_hi, tuple(scratch), rules))
+
+
+def _check_thresholds(max_hole, max_open, min_links, edge_links, dark_links, between_links, strong_links):
+    if max_hole < 1 or max_open < 0 or min_links < 1:
+        raise DecodeError(f"max_hole, max_open, min_links: expected >= 1, >= 0, >= 1, got {max_hole}, {max_open}, "
+                          f"{min_links}")
+    if min(edge_links, dark_links, between_links, strong_links) < 1:
+        raise DecodeError(f"edge_links, dark_links, between_links, strong_links: expected >= 1 each, got {edge_links}, "
+                          f"{dark_links}, {between_links}, {strong_links}")
