@@ -86,94 +86,94 @@ def _transition(phi, mod, avg, valid, lab, ordr, axis, line, last, t, c, max_gap
     (component ``c``) across a gap of at most ``max_gap`` pixels; axis 0: along row ``line``, 1: along
     column ``line``. Returns the updated count m. The evidence loop calls it only for a step between
     two components across a gap (a few hundred on a face); the other steps (thousands) only record
-    their exits (:func:`_exits`): at each of them the set-up of this inlined body with its twenty array
-    arguments cost more than the step itself (0.45 of the sweep's 0.8 ms on a 640x480 face)."""
+    their exits (:func:`_exits`): at each of them the set-up of this inlined body with its ten arrays
+    would cost more than the step itself."""
     cap = out_a.size
     di = 0 if axis == 0 else 1
     dj = 1 if axis == 0 else 0
     i = line if axis == 0 else t
     j = t if axis == 0 else line
-    if last >= 0 and t - last > 1 and t - last - 1 <= max_gap:
-        ia = line if axis == 0 else last
-        ja = last if axis == 0 else line
-        ca = lab[ia, ja]
-        if ca != c and m < cap:
-            gap = t - last - 1
-            # the unusable run inside the gap
-            n_bad = 0
-            r0 = -1
-            r1 = -1
-            shadow_like = True
-            for s in range(1, gap + 1):
+    ia = line if axis == 0 else last
+    ja = last if axis == 0 else line
+    across = last >= 0 and t - last > 1 and t - last - 1 <= max_gap
+    ca = lab[ia, ja] if across else c  # (c: no step to estimate)
+    if ca != c and m < cap:
+        gap = t - last - 1
+        # the unusable run inside the gap
+        n_bad = 0
+        r0 = -1
+        r1 = -1
+        shadow_like = True
+        for s in range(1, gap + 1):
+            ii = ia + s * di
+            jj = ja + s * dj
+            if valid[ii, jj] == 0:
+                n_bad += 1
+                if r0 < 0:
+                    r0 = s
+                elif s != r1 + 1:
+                    shadow_like = False  # two runs
+                r1 = s
+                a_px = avg[ii, jj]
+                if a_px < shadow_min:
+                    shadow_like = False
+        e = np.nan
+        kind = _SURFACE
+        if n_bad == 0:
+            chain = _chain(phi, valid, lab, ia, ja, di, dj, gap + 1, max_jump, ordering)
+            sa = _slope(phi, ordr, lab, ia, ja, di, dj, ca)
+            sb = _slope(phi, ordr, lab, i, j, -di, -dj, c)
+            if not math.isnan(chain) and not math.isnan(sa) and not math.isnan(sb):
+                sb = -sb
+                pred = 0.5 * (sa + sb) * (gap + 1)
+                if abs(chain - pred) <= lin_tol:
+                    e = (_r(phi, ordr, ia, ja) + chain - _r(phi, ordr, i, j)) / _TWO_PI
+        elif axis == 0 and shadow_like:
+            # ends: the last usable pixels beside the run
+            li, lj = ia + (r0 - 1) * di, ja + (r0 - 1) * dj
+            ri, rj = ia + (r1 + 1) * di, ja + (r1 + 1) * dj
+            ra_l = mod[li, lj] / max(avg[li, lj], 1e-3)
+            ra_r = mod[ri, rj] / max(avg[ri, rj], 1e-3)
+            lim = shadow_ratio * min(ra_l, ra_r)
+            n_dark = 0
+            for s in range(r0, r1 + 1):
                 ii = ia + s * di
                 jj = ja + s * dj
-                if valid[ii, jj] == 0:
-                    n_bad += 1
-                    if r0 < 0:
-                        r0 = s
-                    elif s != r1 + 1:
-                        shadow_like = False  # two runs
-                    r1 = s
-                    a_px = avg[ii, jj]
-                    if a_px < shadow_min:
-                        shadow_like = False
-            e = np.nan
-            kind = _SURFACE
-            if n_bad == 0:
-                chain = _chain(phi, valid, lab, ia, ja, di, dj, gap + 1, max_jump, ordering)
-                sa = _slope(phi, ordr, lab, ia, ja, di, dj, ca)
-                sb = _slope(phi, ordr, lab, i, j, -di, -dj, c)
-                if not math.isnan(chain) and not math.isnan(sa) and not math.isnan(sb):
-                    sb = -sb
-                    pred = 0.5 * (sa + sb) * (gap + 1)
-                    if abs(chain - pred) <= lin_tol:
-                        e = (_r(phi, ordr, ia, ja) + chain - _r(phi, ordr, i, j)) / _TWO_PI
-            elif axis == 0 and shadow_like:
-                # ends: the last usable pixels beside the run
-                li, lj = ia + (r0 - 1) * di, ja + (r0 - 1) * dj
-                ri, rj = ia + (r1 + 1) * di, ja + (r1 + 1) * dj
-                ra_l = mod[li, lj] / max(avg[li, lj], 1e-3)
-                ra_r = mod[ri, rj] / max(avg[ri, rj], 1e-3)
-                lim = shadow_ratio * min(ra_l, ra_r)
-                n_dark = 0
-                for s in range(r0, r1 + 1):
-                    ii = ia + s * di
-                    jj = ja + s * dj
-                    if mod[ii, jj] > 2.0 * lim * avg[ii, jj]:
-                        shadow_like = False
-                    if mod[ii, jj] <= lim * avg[ii, jj]:
-                        n_dark += 1
-                if 2 * n_dark < r1 - r0 + 1 or r1 - r0 + 1 < min_run:
+                if mod[ii, jj] > 2.0 * lim * avg[ii, jj]:
                     shadow_like = False
-                # the shadowed surface's end (away from the projector) is a sharp edge of the
-                # light; the occluder's end may fade out (grazing light)
-                if shadow_side > 0:
-                    ui, uj, ra_s = li - 2 * di, lj - 2 * dj, ra_l
-                else:
-                    ui, uj, ra_s = ri + 2 * di, rj + 2 * dj, ra_r
-                if shadow_side == 0 or valid[ui, uj] == 0 or lab[ui, uj] <= 0:
-                    shadow_like = False
-                elif ra_s < sharp_ratio * mod[ui, uj] / max(avg[ui, uj], 1e-3):
-                    shadow_like = False
-                if shadow_like:
-                    cl = _chain(phi, valid, lab, ia, ja, di, dj, r0 - 1, max_jump, ordering)
-                    cr = _chain(phi, valid, lab, i, j, -di, -dj, gap - r1, max_jump, ordering)
-                    if not math.isnan(cl) and not math.isnan(cr):
-                        pl = _r(phi, ordr, ia, ja) + cl
-                        pr = _r(phi, ordr, i, j) + cr
-                        # half a pixel on to the run's edges, with the local slopes
-                        if valid[li - di, lj - dj] != 0:
-                            pl += 0.5 * _wrap(phi[li, lj] - phi[li - di, lj - dj])
-                        if valid[ri + di, rj + dj] != 0:
-                            pr -= 0.5 * _wrap(phi[ri + di, rj + dj] - phi[ri, rj])
-                        e = (pl - pr) / _TWO_PI
-                        kind = _SHADOW
-            if not math.isnan(e):
-                out_a[m] = ca
-                out_b[m] = c
-                out_e[m] = e
-                out_kind[m] = kind
-                m += 1
+                if mod[ii, jj] <= lim * avg[ii, jj]:
+                    n_dark += 1
+            if 2 * n_dark < r1 - r0 + 1 or r1 - r0 + 1 < min_run:
+                shadow_like = False
+            # the shadowed surface's end (away from the projector) is a sharp edge of the
+            # light; the occluder's end may fade out (grazing light)
+            if shadow_side > 0:
+                ui, uj, ra_s = li - 2 * di, lj - 2 * dj, ra_l
+            else:
+                ui, uj, ra_s = ri + 2 * di, rj + 2 * dj, ra_r
+            if shadow_side == 0 or valid[ui, uj] == 0 or lab[ui, uj] <= 0:
+                shadow_like = False
+            elif ra_s < sharp_ratio * mod[ui, uj] / max(avg[ui, uj], 1e-3):
+                shadow_like = False
+            if shadow_like:
+                cl = _chain(phi, valid, lab, ia, ja, di, dj, r0 - 1, max_jump, ordering)
+                cr = _chain(phi, valid, lab, i, j, -di, -dj, gap - r1, max_jump, ordering)
+                if not math.isnan(cl) and not math.isnan(cr):
+                    pl = _r(phi, ordr, ia, ja) + cl
+                    pr = _r(phi, ordr, i, j) + cr
+                    # half a pixel on to the run's edges, with the local slopes
+                    if valid[li - di, lj - dj] != 0:
+                        pl += 0.5 * _wrap(phi[li, lj] - phi[li - di, lj - dj])
+                    if valid[ri + di, rj + dj] != 0:
+                        pr -= 0.5 * _wrap(phi[ri + di, rj + dj] - phi[ri, rj])
+                    e = (pl - pr) / _TWO_PI
+                    kind = _SHADOW
+        if not math.isnan(e):
+            out_a[m] = ca
+            out_b[m] = c
+            out_e[m] = e
+            out_kind[m] = kind
+            m += 1
     return m
 
 
