@@ -45,7 +45,7 @@ def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndar
                       comp_pad: np.ndarray, ord_pad: np.ndarray, n_components: int, anchor: int, anchor_offset: int,
                       ordering: int, shadow_side: int, settings: AnchorSettings = AnchorSettings(), *,
                       row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None) -> ComponentAnchors:
-    """Fringe-order offsets of the components reachable from the anchored one (see the module docstring).
+    """Fringe-order offsets of the components reachable from the anchored one (see :mod:`rig.decode.components`).
 
     Parameters
     ----------
@@ -89,70 +89,88 @@ def anchor_components(phi_pad: np.ndarray, mod_pad: np.ndarray, avg_pad: np.ndar
         if row_lo is None or row_hi is None:
             row_lo = np.zeros(hp, np.int64)
             row_hi = np.full(hp, wp - 1, np.int64)
-        cap = 32768
-        ea = np.empty(cap, np.int32)
-        eb = np.empty(cap, np.int32)
-        ee = np.empty(cap, np.float64)
-        ek = np.empty(cap, np.int8)
-        xf = np.empty(2 * cap, np.int32)
-        xt = np.empty(2 * cap, np.int32)
-        m, mx = _evidence(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, int(settings.max_gap),
-                          float(settings.max_jump), float(settings.linear_tolerance), float(settings.shadow_min_dn),
-                          float(settings.shadow_ratio), int(ordering), int(shadow_side), float(settings.sharp_ratio),
-                          int(settings.min_shadow_px), bool(settings.use_columns), row_lo, row_hi, ea, eb, ee, ek,
-                          xf, xt)
-        enclosure = _enclosure(xf[:mx], xt[:mx], n)
-        # per unordered pair and kind of evidence, as pair_links gives them (one kernel call for both)
-        counts, ints, meds = _tally_kinds(ea[:m], eb[:m], ee[:m], ek[:m], float(settings.tolerance))
-        by_shadow, by_surface = (_links_of(ints[want, :, :counts[want]], meds[want, :counts[want]])
-                                 for want in (_SHADOW, _SURFACE))
-
-        def clear(link, min_votes):
-            k, nv, runner, med, _ = link
-            return nv >= min_votes and runner <= settings.max_dissent * nv and med <= settings.tolerance / 2
-
-        accepted = {}
-        for pair in set(by_shadow) | set(by_surface):
-            lo, hi = pair
-            sh = by_shadow.get(pair)
-            su = by_surface.get(pair)
-            enclosed = max(enclosure[lo, hi], enclosure[hi, lo]) >= settings.min_enclosure
-            sh_ok = sh is not None and clear(sh, settings.min_shadow_votes)
-            su_ok = su is not None and enclosed and clear(su, settings.min_votes)
-            if su_ok and sh is not None and sh[1] and sh[0] != su[0]:
-                continue  # the two kinds of evidence disagree
-            if su_ok:
-                accepted[pair] = (su[0], su[1], su[2] / su[1], su[3], _SURFACE)
-            elif sh_ok:
-                accepted[pair] = (sh[0], sh[1], sh[2] / sh[1], sh[3], _SHADOW)
-        # propagate from the anchor (breadth first); conflicts leave the component out
-        neighbours: dict[int, list[tuple[int, int, tuple]]] = {}
-        for (lo, hi), link in accepted.items():
-            neighbours.setdefault(lo, []).append((hi, link[0], link))
-            neighbours.setdefault(hi, []).append((lo, -link[0], link))
-        proposed: dict[int, set[int]] = {anchor: {int(anchor_offset)}}
-        frontier = [anchor]
-        while frontier:
-            nxt = []
-            for c in frontier:
-                for d, dk, link in neighbours.get(c, []):
-                    proposed.setdefault(d, set()).add(int(offsets[c]) + dk)
-                    if not anchored[d]:
-                        offsets[d] = offsets[c] + dk
-                        votes[d], dissent[d], residual[d], via[d] = link[1], link[2], link[3], link[4]
-                        anchored[d] = True
-                        nxt.append(d)
-            frontier = nxt
-        if any(len(ks) > 1 for ks in proposed.values()):
-            # two accepted links disagree somewhere: none of them is trusted
-            anchored[:] = False
-            anchored[anchor] = True
-        votes[~anchored] = 0
-        offsets[~anchored] = 0
-        offsets[anchor] = anchor_offset
+        accepted = _accepted_links(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, n, ordering, shadow_side,
+                                   settings, row_lo, row_hi)
+        _propagate(accepted, anchor, anchor_offset, offsets, anchored, votes, dissent, residual, via)
     via[~anchored] = -1
     return ComponentAnchors(offsets=offsets, anchored=anchored, n_anchored=int(anchored.sum()), votes=votes,
                             dissent=dissent, residual=residual, via=via)
+
+
+def _accepted_links(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, n, ordering, shadow_side, settings,
+                    row_lo, row_hi) -> dict[tuple[int, int], tuple[int, int, float, float, int]]:
+    """The links between components that :func:`anchor_components` accepts: per unordered pair (low,
+    high), (offset k_high - k_low, votes, runner-up votes over votes, median residual, kind of
+    evidence), from the evidence sweep's estimates and the components' exits."""
+    cap = 32768
+    ea = np.empty(cap, np.int32)
+    eb = np.empty(cap, np.int32)
+    ee = np.empty(cap, np.float64)
+    ek = np.empty(cap, np.int8)
+    xf = np.empty(2 * cap, np.int32)
+    xt = np.empty(2 * cap, np.int32)
+    m, mx = _evidence(phi_pad, mod_pad, avg_pad, valid_pad, comp_pad, ord_pad, int(settings.max_gap),
+                      float(settings.max_jump), float(settings.linear_tolerance), float(settings.shadow_min_dn),
+                      float(settings.shadow_ratio), int(ordering), int(shadow_side), float(settings.sharp_ratio),
+                      int(settings.min_shadow_px), bool(settings.use_columns), row_lo, row_hi, ea, eb, ee, ek, xf, xt)
+    enclosure = _enclosure(xf[:mx], xt[:mx], n)
+    # per unordered pair and kind of evidence, as pair_links gives them (one kernel call for both)
+    counts, ints, meds = _tally_kinds(ea[:m], eb[:m], ee[:m], ek[:m], float(settings.tolerance))
+    by_shadow, by_surface = (_links_of(ints[want, :, :counts[want]], meds[want, :counts[want]])
+                             for want in (_SHADOW, _SURFACE))
+    accepted = {}
+    for pair in set(by_shadow) | set(by_surface):
+        lo, hi = pair
+        sh = by_shadow.get(pair)
+        su = by_surface.get(pair)
+        enclosed = max(enclosure[lo, hi], enclosure[hi, lo]) >= settings.min_enclosure
+        sh_ok = sh is not None and _clear(sh, settings.min_shadow_votes, settings)
+        su_ok = su is not None and enclosed and _clear(su, settings.min_votes, settings)
+        if su_ok and sh is not None and sh[1] and sh[0] != su[0]:
+            continue  # the two kinds of evidence disagree
+        if su_ok:
+            accepted[pair] = (su[0], su[1], su[2] / su[1], su[3], _SURFACE)
+        elif sh_ok:
+            accepted[pair] = (sh[0], sh[1], sh[2] / sh[1], sh[3], _SHADOW)
+    return accepted
+
+
+def _clear(link: tuple[int, int, int, float, int], min_votes: int, settings: AnchorSettings) -> bool:
+    """Whether a pair's votes (:func:`pair_links`' tuple) are clear: at least ``min_votes``, little dissent,
+    estimates close to the winner."""
+    k, nv, runner, med, _ = link
+    return nv >= min_votes and runner <= settings.max_dissent * nv and med <= settings.tolerance / 2
+
+
+def _propagate(accepted, anchor, anchor_offset, offsets, anchored, votes, dissent, residual, via) -> None:
+    """Propagate the offsets from the ``anchor`` component through the ``accepted`` links (breadth
+    first), into ``offsets``, ``anchored`` and each component's ``votes``, ``dissent``, ``residual`` and
+    ``via`` of the link that anchored it; if two accepted links disagree anywhere (a loop whose offsets
+    don't add up), none is trusted and only the anchor stays anchored."""
+    neighbours: dict[int, list[tuple[int, int, tuple]]] = {}
+    for (lo, hi), link in accepted.items():
+        neighbours.setdefault(lo, []).append((hi, link[0], link))
+        neighbours.setdefault(hi, []).append((lo, -link[0], link))
+    proposed: dict[int, set[int]] = {anchor: {int(anchor_offset)}}
+    frontier = [anchor]
+    while frontier:
+        nxt = []
+        for c in frontier:
+            for d, dk, link in neighbours.get(c, []):
+                proposed.setdefault(d, set()).add(int(offsets[c]) + dk)
+                if not anchored[d]:
+                    offsets[d] = offsets[c] + dk
+                    votes[d], dissent[d], residual[d], via[d] = link[1], link[2], link[3], link[4]
+                    anchored[d] = True
+                    nxt.append(d)
+        frontier = nxt
+    if any(len(ks) > 1 for ks in proposed.values()):
+        # two accepted links disagree somewhere: none of them is trusted
+        anchored[:] = False
+        anchored[anchor] = True
+    votes[~anchored] = 0
+    offsets[~anchored] = 0
+    offsets[anchor] = anchor_offset
 
 
 @numba.njit(cache=True, nogil=True)
