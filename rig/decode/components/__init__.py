@@ -11,6 +11,12 @@ unanimous; :func:`fill_holes` then unwraps, piece by piece, the pixels left out
 inside one anchored component (the rings the texture cuts leave around the eyes,
 the slivers they cut the lips into).
 
+One step per module: ``_sweep`` (the evidence sweep along rows and columns),
+``links`` (the votes per pair of components, and which encloses which),
+``anchoring`` (the offsets, their propagation from the anchored component, the
+folding of anchored components into one), ``holes`` (the hole filling, over
+its kernels in ``_holes``) and ``settings`` (the thresholds of the anchoring).
+
 Evidence, per step from a labelled pixel ``a`` of component ``C_a`` to the
 next labelled pixel ``b`` of another component ``C_b`` on the same row (or
 column), at most ``max_gap`` pixels apart:
@@ -31,13 +37,12 @@ column), at most ``max_gap`` pixels apart:
   most ``max_jump``, along rows not against the rig's ordering) and must agree,
   to ``linear_tolerance``, with a straight continuation of the slopes on both
   sides. A depth step of a whole fringe passes this test just as an albedo edge
-  does (the jaw line over the neck of the simulated face does, with dozens of
-  unanimous wrong votes), so surface gaps count only between a component and
-  one that encloses it: at least ``min_enclosure`` of its *exits* (the ends of
-  its runs along rows and columns, and what lies within ``max_gap`` beyond)
-  meet the other component. Islands inside the face (lips, nostrils) are
-  enclosed; the neck, which reaches the image border, is not (0.36-0.41 on the
-  simulated poses).
+  does (the jaw line over the neck does, with many unanimous wrong votes), so
+  surface gaps count only between a component and one that encloses it: at
+  least ``min_enclosure`` of its *exits* (the ends of its runs along rows and
+  columns, and what lies within ``max_gap`` beyond) meet the other component.
+  Islands inside the face (lips, nostrils) are enclosed; the neck, which
+  reaches the image border, is not.
 
 Each step gives an estimate ``e = k_b - k_a`` (a real number); per pair of
 components and kind of evidence, the estimates within ``tolerance`` of an

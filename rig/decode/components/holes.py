@@ -1,4 +1,49 @@
-"""The fringe orders of the usable pixels that the unwrapping left out inside an anchored component."""
+"""The fringe orders of the usable pixels that the unwrapping left out inside an anchored component.
+
+A *hole* is a 4-connected set of reliable pixels (usable and with a small phase curvature: the
+unwrapping's reliability buckets), away from the phase cuts (near them a pixel may see two surfaces),
+outside every component or in an *open* one: a component without fringe order of at most
+``max_open`` pixels (the core regions that the shading edges of the lips leave). Only a hole that
+touches exactly one other component, an anchored one (or, given the anchored components' offsets,
+only anchored ones), and has at most ``max_hole`` pixels is filled: a hole that also touches a large
+component without order (the neck, where one side's order would be carried onto the other surface)
+is left alone.
+
+The hole is filled piece by piece, so that one doubtful edge does not cost all of it. Its *pieces*
+are its pixels joined by the unwrapping's reliable edges (no jump, ordering or shading step), each
+ordered in its own frame. A *link* is an edge from a piece to the component or to another piece whose
+wrapped step is at most ``max_jump`` (along rows not against the rig's ordering); it gives the
+piece's order offset.
+
+* Refused outright: a piece with a residue, or with a small-step edge inside it that disagrees with
+  its orders; a piece beside a *way out* that its reliable links don't outweigh. A way out is an edge
+  to a pixel darker than ``min_dn`` (nothing there: a silhouette) or to a usable but unreliable pixel
+  (a steep or broken phase): there the piece may reach another surface (the neck behind the jaw line,
+  one fringe off and invisible in the phase), and its links may agree on the wrong order. A *reliable
+  link* is one to the anchored component(s) across an edge the unwrapping trusts (no shading step
+  either, which is what separates the neck from the jaw). Such a piece is refused unless it has at
+  least as many reliable links as edges to ways out, and at least ``dark_links`` (beside darkness) or
+  ``edge_links`` (beside unreliable pixels); in a hole that touches anchored components of two
+  surfaces (the face and a neck behind the chin's shadow), where a piece may span both through the dim
+  crease under the jaw, at least ``between_links``. A mixed pixel or a thin strip along the silhouette
+  has few reliable links, a piece of the surface is joined to the component along more of its border
+  than it meets the way out. Unreliable pixels of an *island* are no way out: a 4-connected blob of at
+  most 400 usable, unreliable pixels outside every component whose every neighbour is a pixel of the
+  hole or of the anchored component (a crease, the line of the lips: no way to another surface through
+  it).
+* Kept: a piece whose links to the component and to kept pieces, at least ``min_links`` of them, all
+  give one offset; refused when they give two.
+* Checked: every link between kept pieces and the component must agree; the kept pieces around a
+  refused piece without residue must imply one offset for it; a kept piece linked to a refused one (a
+  doubtful place) must have had its offset from two sources (the component, kept pieces), or from at
+  least ``strong_links`` links to the component, not from one neighbour alone. Where not, the kept
+  pieces involved are refused and the rest is decided again.
+
+So the filled pixels agree with every small-step edge among them and to the component. What this
+cannot see: a piece on another surface whose every link to the component and to its kept neighbours
+crosses a jump of a whole fringe (its links then agree on the wrong order), across edges that the
+unwrapping trusts, more of them than it has edges to ways out.
+"""
 
 from __future__ import annotations
 
@@ -17,64 +62,28 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
                row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None,
                offsets: np.ndarray | None = None, edge_links: int = 4, dark_links: int = 16,
                between_links: int = 32, strong_links: int = 16) -> int:
-    """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component.
+    """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component,
+    hole by hole and piece by piece (see :mod:`rig.decode.components.holes`).
 
-    A *hole* is a 4-connected set of reliable pixels (``qbin_pad`` != 255, the unwrapping's
-    reliability buckets: usable and with a small phase curvature), away from the phase cuts
-    (``near_pad`` != 0: they may see two surfaces), outside every component or in an *open* one: a
-    component without fringe order (``anchored[c]`` False) of at most ``max_open`` pixels (the core
-    regions that the shading edges of the lips leave). Only a hole that touches exactly one other
-    component, an anchored one (or, with ``offsets``, only anchored ones), and has at most ``max_hole``
-    pixels is filled: a hole that also touches a large component without order (the neck, where one
-    side's order would be carried onto the other surface) is left alone.
-
-    The hole is filled piece by piece, so that one doubtful edge no longer costs all of it. Its
-    *pieces* are its pixels joined by the unwrapping's reliable edges (``kr_pad`` / ``kd_pad`` != 100:
-    no jump, ordering or shading step), each ordered in its own frame. A *link* is an edge from a
-    piece to the component or to another piece whose wrapped step is at most ``max_jump`` (along rows
-    not against the ``ordering``); it gives the piece's order offset.
-
-    * Refused outright: a piece with a residue, or with a small-step edge inside it that disagrees
-      with its orders; a piece beside a *way out* that its reliable links don't outweigh. A way out
-      is an edge to a pixel darker than ``min_dn`` in ``avg_pad`` (nothing there: a silhouette) or to
-      a usable but unreliable pixel (``valid_pad`` set, ``qbin_pad`` 255: a steep or broken phase):
-      there the piece may reach another surface (the neck behind the jaw line, one fringe off and
-      invisible in the phase), and its links may agree on the wrong order. A *reliable link* is one
-      to the anchored component(s) across an edge the unwrapping trusts (``kr_pad`` / ``kd_pad`` !=
-      100: no shading step either, which is what separates the neck from the jaw). Such a piece is
-      refused unless it has at least as many reliable links as edges to ways out, and at least
-      ``dark_links`` (beside darkness) or ``edge_links`` (beside unreliable pixels); in a hole that
-      touches anchored components of two surfaces (with ``offsets``: the face and a neck behind the
-      chin's shadow), where a piece may span both through the dim crease under the jaw, at least
-      ``between_links``. A mixed pixel or a thin strip along the silhouette has few reliable links, a
-      piece of the surface is joined to the component along more of its border than it meets the way
-      out. Unreliable pixels of an *island* are no way out: a 4-connected blob of at most 400 usable,
-      unreliable pixels outside every component whose every neighbour is a pixel of the hole or of
-      the anchored component (a crease, the line of the lips: no way to another surface through it).
-    * Kept: a piece whose links to the component and to kept pieces, at least ``min_links`` of them,
-      all give one offset; refused when they give two.
-    * Checked: every link between kept pieces and the component must agree; the kept pieces around
-      a refused piece without residue must imply one offset for it; a kept piece linked to a refused
-      one (a doubtful place) must have had its offset from two sources (the component, kept pieces),
-      or from at least ``strong_links`` links to the component, not from one neighbour alone. Where
-      not, the kept pieces involved are refused and the rest is decided again.
-
-    So the filled pixels agree with every small-step edge among them and to the component. What this
-    cannot see: a piece on another surface whose every link to the component and to its kept
-    neighbours crosses a jump of a whole fringe (its links then agree on the wrong order), across
-    edges that the unwrapping trusts, more of them than it has edges to ways out.
+    Works in place on the decoder's padded scratch arrays: kept pixels get the component's label in
+    ``comp_pad`` and their order in its frame in ``ord_pad``; nothing else changes.
 
     Parameters
     ----------
     phi_pad, avg_pad : (H+2, W+2) float32, wrapped phase (rad) and ``A`` (DN), padded
-    qbin_pad, valid_pad, kr_pad, kd_pad, near_pad : (H+2, W+2), the unwrapping's reliability buckets,
-        usable pixels, order steps to the right and down (int8, 100: unreliable) and cut neighbourhood
-    comp_pad, ord_pad : (H+2, W+2) int32, the decoder's scratch component and order arrays, written in
-        place: kept pixels get the component's label and their order in its frame; nothing else changes
+    qbin_pad : (H+2, W+2) uint8, the unwrapping's reliability buckets (255: not reliable)
+    valid_pad : (H+2, W+2) uint8, usable pixels
+    kr_pad, kd_pad : (H+2, W+2) int8, the unwrapping's order steps to the right and down (100: an edge
+        it does not trust: a jump, ordering or shading step)
+    near_pad : (H+2, W+2) uint8, pixels near a phase cut
+    comp_pad, ord_pad : (H+2, W+2) int32, component (0: none) and fringe order of each pixel; written
     anchored : (n_components + 1,) bool, components with a fringe order
     ordering : +1, -1 or 0, the rig's ordering sign along rows
-    max_jump, max_hole, max_open, min_links, min_dn, edge_links, dark_links, between_links, strong_links
-        the thresholds above
+    max_jump : float, rad; the largest wrapped step of a link
+    max_hole, max_open : int, pixels; the largest hole, and the largest open component
+    min_dn : float, DN; darker pixels see nothing
+    min_links, edge_links, dark_links, between_links, strong_links : int, links; see
+        :mod:`rig.decode.components.holes`
     component_sizes : (n_components + 1,) pixels per component (default: counted in ``comp_pad``; the
         decoder passes the unwrapping's)
     scratch : None, or (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work
@@ -91,26 +100,9 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     int, the pixels filled
     """
     _check_thresholds(max_hole, max_open, min_links, edge_links, dark_links, between_links, strong_links)
-    shape = np.shape(phi_pad)
-    for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
-                      ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
-        if np.shape(arr) != shape or len(shape) != 2:
-            raise DecodeError(f"{name}: expected a 2-D array of the shape of phi_pad {shape}, got {np.shape(arr)}")
-    anchored = np.asarray(anchored, bool)
-    if component_sizes is None:
-        component_sizes = np.bincount(np.asarray(comp_pad).ravel().clip(0), minlength=anchored.size)
-    sizes = np.asarray(component_sizes)
-    if anchored.ndim != 1 or anchored.size == 0 or sizes.shape != anchored.shape:
-        raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
-                          f"{anchored.shape} and {sizes.shape}")
-    if offsets is None:
-        frame = np.zeros(anchored.size, np.int64)
-    else:
-        frame = np.asarray(offsets, np.int64)
-        if frame.shape != anchored.shape:
-            raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
-                              f"{frame.shape}")
-    hp, wp = shape
+    anchored, sizes, frame = _checked_arrays(phi_pad, avg_pad, qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad,
+                                             ord_pad, anchored, component_sizes, offsets)
+    hp, wp = np.shape(phi_pad)
     if scratch is None:
         scratch = (np.empty(hp * wp, np.int32), np.empty(hp * wp, np.int32), np.empty(max_hole + 1, np.int32))
     if row_lo is None or row_hi is None:
@@ -131,3 +123,28 @@ def _check_thresholds(max_hole, max_open, min_links, edge_links, dark_links, bet
     if min(edge_links, dark_links, between_links, strong_links) < 1:
         raise DecodeError(f"edge_links, dark_links, between_links, strong_links: expected >= 1 each, got {edge_links}, "
                           f"{dark_links}, {between_links}, {strong_links}")
+
+
+def _checked_arrays(phi_pad, avg_pad, qbin_pad, valid_pad, kr_pad, kd_pad, near_pad, comp_pad, ord_pad, anchored,
+                    component_sizes, offsets):
+    """:func:`fill_holes`' arrays checked: (anchored (n_components + 1,) bool, component sizes, frame
+    (n_components + 1,) int64 offsets, 0 without ``offsets``)."""
+    shape = np.shape(phi_pad)
+    for name, arr in (("avg_pad", avg_pad), ("qbin_pad", qbin_pad), ("valid_pad", valid_pad), ("kr_pad", kr_pad),
+                      ("kd_pad", kd_pad), ("near_pad", near_pad), ("comp_pad", comp_pad), ("ord_pad", ord_pad)):
+        if np.shape(arr) != shape or len(shape) != 2:
+            raise DecodeError(f"{name}: expected a 2-D array of the shape of phi_pad {shape}, got {np.shape(arr)}")
+    anchored = np.asarray(anchored, bool)
+    if component_sizes is None:
+        component_sizes = np.bincount(np.asarray(comp_pad).ravel().clip(0), minlength=anchored.size)
+    sizes = np.asarray(component_sizes)
+    if anchored.ndim != 1 or anchored.size == 0 or sizes.shape != anchored.shape:
+        raise DecodeError(f"anchored, component_sizes: expected two (n_components + 1,) arrays, got shapes "
+                          f"{anchored.shape} and {sizes.shape}")
+    if offsets is None:
+        return anchored, sizes, np.zeros(anchored.size, np.int64)
+    frame = np.asarray(offsets, np.int64)
+    if frame.shape != anchored.shape:
+        raise DecodeError(f"offsets: expected an (n_components + 1,) = {anchored.shape} array, got shape "
+                          f"{frame.shape}")
+    return anchored, sizes, frame

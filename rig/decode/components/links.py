@@ -115,7 +115,8 @@ def _enclosure(exit_from, exit_to, n):
 
 
 def pair_links(estimates_a: np.ndarray, estimates_b: np.ndarray, estimates: np.ndarray, settings: AnchorSettings,
-               kinds: np.ndarray | None = None, kind: int = 0) -> dict[tuple[int, int], tuple[int, int, int, float, int]]:
+               kinds: np.ndarray | None = None,
+               kind: int = 0) -> dict[tuple[int, int], tuple[int, int, int, float, int]]:
     """Per unordered component pair (low, high): (offset k_high - k_low, votes, runner-up votes,
     median residual in fringes, estimates outside the tolerance), for the pairs with any estimate
     (of the given ``kind`` when ``kinds`` is given)."""
