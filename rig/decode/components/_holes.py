@@ -206,15 +206,10 @@ def _search_hole(p0, g, px, cm, work, multi):
     they fit: a larger hole is only marked). Returns (the last number given, base, size, the component
     it meets first (0: none), whether it meets that one alone, or with ``multi`` only anchored ones
     (ok), whether it meets two anchored ones)."""
-    hole = work.hole
-    stack = work.stack
-    members = work.members.pixel
-    nbr = work.members.nbr
-    cf = cm.comp
-    kind = cm.kind
-    qf = px.qbin
-    nf = px.near
-    wp = px.width
+    hole, stack = work.hole, work.stack
+    members, nbr = work.members.pixel, work.members.nbr
+    cf, kind = cm.comp, cm.kind
+    qf, nf, wp = px.qbin, px.near, px.width
     cap = members.size
     g += 1
     base = g
@@ -267,28 +262,13 @@ def _find_pieces(base, size, target, n_blobs, px, cm, work, rules):
     links: the anchored pixels (``work.members.around``), and per piece its edges to ways out (darkness;
     unreliable pixels that are no island). A piece with a residue, or whose orders disagree with an edge
     inside it, is refused. Returns (the number of pieces, n_blobs)."""
-    hole = work.hole
-    stack = work.stack
-    enclosed = work.enclosed
-    members = work.members.pixel
-    nbr = work.members.nbr
-    piece = work.members.piece
-    rel = work.members.rel
+    hole, stack, enclosed = work.hole, work.stack, work.enclosed
+    members, nbr, piece, rel = work.members.pixel, work.members.nbr, work.members.piece, work.members.rel
     around = work.members.around
-    state = work.pieces.state
-    witness = work.pieces.witness
-    n_dark = work.pieces.n_dark
-    n_open = work.pieces.n_open
-    n_target = work.pieces.n_target
-    n_reliable = work.pieces.n_reliable
-    cf = cm.comp
-    kind = cm.kind
-    af = px.avg
-    qf = px.qbin
-    uf = px.usable
-    krf = px.kr
-    kdf = px.kd
-    wp = px.width
+    state, witness, n_dark, n_open = work.pieces.state, work.pieces.witness, work.pieces.n_dark, work.pieces.n_open
+    n_target, n_reliable = work.pieces.n_target, work.pieces.n_reliable
+    cf, kind = cm.comp, cm.kind
+    af, qf, uf, krf, kdf, wp = px.avg, px.qbin, px.usable, px.kr, px.kd, px.width
     min_dn = rules.min_dn
     cap = members.size
     # is any member darker than min_dn (then the edges between members count as edges to darkness)?
@@ -378,27 +358,14 @@ def _link_pieces(size, target, px, cm, work, rules):
     (and along rows not against the ordering), with each piece's links to the target counted (and those
     across an edge the unwrapping trusts); inside a piece such an edge must agree with its orders (else
     the piece is refused). Returns the number of links."""
-    members = work.members.pixel
-    nbr = work.members.nbr
-    piece = work.members.piece
-    rel = work.members.rel
+    members, nbr, piece, rel = work.members.pixel, work.members.nbr, work.members.piece, work.members.rel
     around = work.members.around
-    link_a = work.links.a
-    link_b = work.links.b
-    link_d = work.links.d
-    state = work.pieces.state
-    witness = work.pieces.witness
-    n_target = work.pieces.n_target
+    link_a, link_b, link_d = work.links.a, work.links.b, work.links.d
+    state, witness, n_target = work.pieces.state, work.pieces.witness, work.pieces.n_target
     n_reliable = work.pieces.n_reliable
-    cf = cm.comp
-    of = cm.order
-    frame = cm.frame
-    pf = px.phi
-    krf = px.kr
-    kdf = px.kd
-    wp = px.width
-    max_jump = rules.max_jump
-    ordering = rules.ordering
+    cf, of, frame = cm.comp, cm.order, cm.frame
+    pf, krf, kdf, wp = px.phi, px.kr, px.kd, px.width
+    max_jump, ordering = rules.max_jump, rules.ordering
     n_links = 0
     frame_t = frame[target]
     for k in range(size):
@@ -458,10 +425,7 @@ def _refuse_ways_out(n_pieces, between, pieces, rules):
     """Refuse each piece beside a way out without enough reliable links (a doubtful place: the pieces
     beside it then need two sources). Between two surfaces (``between``) a piece beside a way out may
     span both (a reliable-looking path through the dim crease under the jaw): it needs more links."""
-    state = pieces.state
-    n_reliable = pieces.n_reliable
-    n_open = pieces.n_open
-    n_dark = pieces.n_dark
+    state, n_reliable, n_open, n_dark = pieces.state, pieces.n_reliable, pieces.n_open, pieces.n_dark
     open_links = max(rules.edge_links, rules.between_links) if between else rules.edge_links
     out_links = max(rules.dark_links, rules.between_links) if between else rules.dark_links
     for pc in range(n_pieces):
@@ -527,13 +491,8 @@ def _implied(pc, start, csr_other, csr_d, state, offset):
 @numba.njit(forceinline=True, cache=True, nogil=True)
 def _csr_of_links(n_pieces, n_links, links, csr):
     """The links of each piece, both ends, as CSR in ``csr`` (``start``, ``other``, ``d``)."""
-    link_a = links.a
-    link_b = links.b
-    link_d = links.d
-    start = csr.start
-    fill = csr.fill
-    csr_other = csr.other
-    csr_d = csr.d
+    link_a, link_b, link_d = links.a, links.b, links.d
+    start, fill, csr_other, csr_d = csr.start, csr.fill, csr.other, csr.d
     for pc in range(n_pieces + 1):
         start[pc] = 0
     for e in range(n_links):
@@ -560,14 +519,8 @@ def _keep_breadth_first(n_pieces, n_touching, touching, pieces, csr, min_links):
     """Decide the open pieces breadth first from the ``n_touching`` pieces that touch the target
     (``touching``): a piece is kept when at least ``min_links`` links to the target and to kept pieces
     give one offset; one that gets two is refused."""
-    state = pieces.state
-    offset = pieces.offset
-    sources = pieces.sources
-    start = csr.start
-    csr_other = csr.other
-    csr_d = csr.d
-    queue = csr.queue
-    queued = csr.queued
+    state, offset, sources = pieces.state, pieces.offset, pieces.sources
+    start, csr_other, csr_d, queue, queued = csr.start, csr.other, csr.d, csr.queue, csr.queued
     head = 0
     n_queued = 0
     for pc in range(n_pieces):
@@ -607,14 +560,9 @@ def _keep_breadth_first(n_pieces, n_touching, touching, pieces, csr, min_links):
 def _refuse_conflicts(n_pieces, n_links, links, pieces, csr, strong_links):
     """The checks of the kept pieces, each of which refuses at least one kept piece when it fails.
     Returns whether any failed."""
-    link_a = links.a
-    link_b = links.b
-    link_d = links.d
-    state = pieces.state
-    offset = pieces.offset
-    start = csr.start
-    csr_other = csr.other
-    csr_d = csr.d
+    link_a, link_b, link_d = links.a, links.b, links.d
+    state, offset = pieces.state, pieces.offset
+    start, csr_other, csr_d = csr.start, csr.other, csr.d
     conflict = False
     # every link between kept pieces and the target must agree
     for e in range(n_links):
@@ -656,8 +604,7 @@ def _decide_pieces(n_pieces, n_links, links, pieces, csr, min_links, strong_link
     and ``pieces.offset``, from their links (``links``; ``csr``: work arrays). The pieces are kept
     breadth first from those that touch the target, then checked; after a failed check (which refuses
     at least one kept piece, so this ends) they are decided again."""
-    link_a = links.a
-    link_b = links.b
+    link_a, link_b = links.a, links.b
     queued = csr.queued
     _csr_of_links(n_pieces, n_links, links, csr)
     # the pieces that touch the target, in the order of their first links to it
@@ -681,13 +628,9 @@ def _decide_pieces(n_pieces, n_links, links, pieces, csr, min_links, strong_link
 def _commit(size, target, cm, members, pieces):
     """Give the members of the kept pieces the target's label and their order in its frame. Returns how
     many."""
-    cf = cm.comp
-    of = cm.order
-    member_pixel = members.pixel
-    piece = members.piece
-    rel = members.rel
-    state = pieces.state
-    offset = pieces.offset
+    cf, of = cm.comp, cm.order
+    member_pixel, piece, rel = members.pixel, members.piece, members.rel
+    state, offset = pieces.state, pieces.offset
     n = 0
     for k in range(size):
         if state[piece[k]] == _KEPT:
@@ -735,14 +678,9 @@ def _fill_holes(px, cm, lo, hi, scratch, rules):
     hole, stack, members = scratch
     _clear_marks(hole, lo, hi, hp, wp)
     work = _work(hole, stack, members)
-    mem = work.members
-    pieces = work.pieces
-    links = work.links
-    csr = work.csr
-    cf = cm.comp
-    kind = cm.kind
-    qf = px.qbin
-    nf = px.near
+    mem, pieces, links, csr = work.members, work.pieces, work.links, work.csr
+    cf, kind = cm.comp, cm.kind
+    qf, nf = px.qbin, px.near
     cap = members.size
     n_blobs = 0
     n_filled = 0
