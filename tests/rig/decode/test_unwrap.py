@@ -193,7 +193,7 @@ def test_the_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_radius
     (nothing dilates in from outside the image)."""
     from scipy import ndimage
 
-    from rig.decode.unwrap import _manhattan_dilate
+    from rig.decode.unwrap._dilate import _manhattan_dilate
 
     rng = np.random.default_rng(radius)
     cut = (rng.random((60, 80)) < 0.01).astype(np.uint8)
@@ -214,7 +214,7 @@ def test_the_phase_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_
     the box, 0 (``whole``) or left as it was."""
     from scipy import ndimage
 
-    from rig.decode.unwrap import _dilate_cuts
+    from rig.decode.unwrap._dilate import _dilate_cuts
 
     rng = np.random.default_rng(radius)
     cut = np.where(rng.random((60, 80)) < 0.02, rng.integers(1, 4, (60, 80)), 0).astype(np.uint8)
@@ -242,7 +242,7 @@ def test_the_phase_cut_dilation_reaches_exactly_the_pixels_within_the_manhattan_
 def test_components_are_numbered_by_decreasing_size_and_small_roots_dropped():
     """Known answer: roots of >= min_component pixels become 1, 2, ... by size, ties in root order;
     every provisional label follows its root; the dropped roots' pixels are counted."""
-    from rig.decode.unwrap import _rank_components
+    from rig.decode.unwrap._core import _rank_components
 
     root_size = np.array([0, 5, 300, 250, 300, 0, 0], np.int64)  # labels 5, 6 point at roots 2 and 1
     root_of = np.array([0, 1, 2, 3, 4, 2, 1], np.int32)
