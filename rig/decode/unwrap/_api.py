@@ -14,7 +14,7 @@ from rig.decode.errors import DecodeError
 from rig.decode.unwrap._codes import _PHASE_CUT, N_BINS
 from rig.decode.unwrap._core import _core_regions, _flatten, _rank_components
 from rig.decode.unwrap._dilate import _dilate_cuts, _manhattan_dilate
-from rig.decode.unwrap._edges import _edges_kernel, _row_spans
+from rig.decode.unwrap._edges import EdgeInputs, EdgeMaps, EdgeTests, _edges_kernel, _row_spans
 from rig.decode.unwrap._finish import _erode_open_borders, _finalize, _resolve
 from rig.decode.unwrap._grow import _drop_at_contacts, _grow
 
@@ -142,11 +142,12 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     if not spans_ready:
         _row_spans(valid_pad, lo, hi)
     texture_code = 0 if avg_pad is None else (1 if settings.texture_vertical_only else 2)
-    i0, i1, j0, j1 = _edges_kernel(
-        phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad, texture_code, settings.texture_valleys,
-        phi_pad if mod_pad is None else mod_pad, mod_pad is not None, int(ordering), oc, settings.ordering_min_step,
-        scale, settings.max_jump, settings.texture_step, settings.texture_min_dn, qbin_pad, kr_pad, kd_pad, cut_pad,
-        lo, hi, ws.row_cut)
+    inputs = EdgeInputs(phi_pad, valid_pad, phi_pad if avg_pad is None else avg_pad,
+                        phi_pad if mod_pad is None else mod_pad)
+    tests = EdgeTests(texture_code, settings.texture_valleys, mod_pad is not None, int(ordering), oc,
+                      settings.ordering_min_step, scale, settings.max_jump, settings.texture_step,
+                      settings.texture_min_dn)
+    i0, i1, j0, j1 = _edges_kernel(inputs, tests, EdgeMaps(qbin_pad, kr_pad, kd_pad, cut_pad, ws.row_cut), lo, hi)
     r = settings.cut_margin
     near_pad = cut_pad
     if r > 0:
