@@ -86,33 +86,32 @@ def _core_regions(qbin_pad, near_pad, kr_pad, kd_pad, lab_pad, ord_pad, parent, 
             ku = kd[p - uwp]
             has_l = ll > 0 and kl != _UNREL
             has_u = lu > 0 and ku != _UNREL
-            if has_l:
+            if has_l and has_u:  # the orders from the left and from above must agree
                 op = order[p - one] + kl
-                if has_u:
-                    ou = order[p - uwp] + ku
-                    if lu == ll:
-                        if ou != op:
-                            n_rej += 1
-                            rest[n_rest] = p
-                            n_rest += 1
-                            continue
-                    else:
-                        if lu != pair_u or ll != pair_l:
-                            ru, du = _find(parent, offs, lu)
-                            rl, dl = _find(parent, offs, ll)
-                            pair_u, pair_l = lu, ll
-                        if ru == rl:
-                            if ou + du != op + dl:
-                                n_rej += 1
-                                rest[n_rest] = p
-                                n_rest += 1
-                                continue
-                        else:
-                            parent[ru] = rl
-                            offs[ru] = op + dl - ou - du
-                            pair_u = -1  # the forest changed
+                ou = order[p - uwp] + ku
+                if lu == ll:
+                    agrees = ou == op
+                else:
+                    if lu != pair_u or ll != pair_l:
+                        ru, du = _find(parent, offs, lu)
+                        rl, dl = _find(parent, offs, ll)
+                        pair_u, pair_l = lu, ll
+                    agrees = ru != rl or ou + du == op + dl
+                    if ru != rl:  # two trees: joined, with the offset between their frames
+                        parent[ru] = rl
+                        offs[ru] = op + dl - ou - du
+                        pair_u = -1  # the forest changed
+                if not agrees:
+                    n_rej += 1
+                    rest[n_rest] = p
+                    n_rest += 1
+                    continue
                 lab[p] = ll
                 order[p] = op
+                label_size[ll] += 1
+            elif has_l:
+                lab[p] = ll
+                order[p] = order[p - one] + kl
                 label_size[ll] += 1
             elif has_u:
                 lab[p] = lu
