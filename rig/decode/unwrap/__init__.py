@@ -5,7 +5,7 @@ fringe order ``n`` per pixel, in three stages of one or two passes each:
 
 1. **Reliability and edges.** Each usable pixel gets a reliability measure
    from the wrapped second differences along the row, the column and both
-   diagonals (Herraez et al., Applied Optics 41, 2002),
+   diagonals (Herráez et al. 2002, see References),
    ``D = sqrt(H^2 + V^2 + D1^2 + D2^2)`` with
    ``H = wrap(phi[i, j+1] - phi[i, j]) - wrap(phi[i, j] - phi[i, j-1])``: it
    grows with noise (low modulation) and with phase curvature (discontinuities,
@@ -56,8 +56,23 @@ fringe orders of a component are relative to an arbitrary start: each
 component is anchored separately (by the marker). What this cannot see: a
 discontinuity whose jump is a whole number of fringes, with the same shading
 on both sides, along a line without any other cut (the unwrapping then joins
-the two surfaces with a wrong relative order); the tests show where the
-safeguards above close that gap on the simulated face and on real data.
+the two surfaces with a wrong relative order): the texture cuts, the
+valleys and the cut margin are there to close that gap at silhouettes.
+
+The modules hold one step each: :mod:`~rig.decode.unwrap._edges` (stage 1),
+:mod:`~rig.decode.unwrap._core` (stage 2), :mod:`~rig.decode.unwrap._grow`
+(stage 3), :mod:`~rig.decode.unwrap._dilate` and
+:mod:`~rig.decode.unwrap._finish` (the cut dilations and the final
+components), and :mod:`~rig.decode.unwrap._api` the settings, the result and
+:func:`unwrap_phase` over them.
+
+References
+----------
+M. A. Herráez, D. R. Burton, M. J. Lalor and M. A. Gdeisat, "Fast
+two-dimensional phase-unwrapping algorithm based on sorting by reliability
+following a noncontinuous path", Applied Optics 41(35), 7437-7444 (2002): the
+reliability measure of stage 1 (the unwrapping order here is a region growth,
+not the paper's sorted edges).
 """
 
 from rig.decode.unwrap._api import (UnwrapResult, UnwrapSettings, _check_settings, _unwrap_regions, infer_ordering,

@@ -12,7 +12,7 @@ import numpy as np
 def _manhattan_dilate(src: np.ndarray, r: int, dst: np.ndarray) -> np.ndarray:
     """``dst`` = ``src`` (uint8) dilated by the diamond of the pixels within Manhattan distance ``r``
     (> 0), nothing from outside the image: ``r`` passes of the 3x3 cross (the diamond is their
-    Minkowski sum; OpenCV's cross passes take about 0.7x the time of one pass of the diamond)."""
+    Minkowski sum, and OpenCV makes the small passes faster than one pass of the diamond)."""
     return cv2.dilate(src, _cross(), dst=dst, iterations=r, borderType=cv2.BORDER_CONSTANT, borderValue=0)
 
 

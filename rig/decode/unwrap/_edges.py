@@ -414,7 +414,7 @@ def _edges_kernel(inputs, tests, maps, lo, hi):
     The row helpers take arrays, not the tuples, and use each on every path (the noise-adaptive
     test is a helper of its own, called on its branch): an array that an inlined helper takes
     from a tuple, or uses on one branch only, keeps reference counts that numba can't prune, paid
-    row after row (they made this kernel a third slower)."""
+    row after row."""
     phi_pad, valid_pad, avg_pad, mod_pad = inputs
     qbin_pad, kr_pad, kd_pad, cut_pad, row_cut = maps
     hp, wp = phi_pad.shape
