@@ -11,7 +11,7 @@ import numpy as np
 
 from rig.decode.errors import DecodeError
 from rig.decode.marker._candidates import _centre_ratios, _curve_candidates, _on_further_curves
-from rig.decode.marker._footprint import _footprint_ratio
+from rig.decode.marker._footprint import Projection, Unwrapped, _footprint_ratios
 from rig.decode.marker._response import GAMMA_RANGE, expected_marker_ratios
 from rig.decode.marker._search import _N_PHASE_BINS, CrossCurve, MarkerSearch
 from rig.decode.triangulate import PhaseToDepth
@@ -104,19 +104,24 @@ def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseTo
     pre = _centre_ratios(pos, half, comps, n, mod_pad, avg_pad, lab_pad, comp_of, valid_pad)
     tested = np.argsort(np.where(np.isfinite(pre), pre, np.inf))[:_N_TESTED]
     nb = _N_PHASE_BINS
-    hist_in = np.zeros((2, nb))
-    hist_out = np.zeros(nb)
-    arm_sum = np.zeros(2)
+    n_tested = tested.size
+    hist_in = np.zeros((n_tested, 2, nb))
+    hist_out = np.zeros((n_tested, nb))
+    arm_sum = np.zeros((n_tested, 2))
+    means = np.empty((n_tested, 2))
+    counts = np.empty((n_tested, 2), np.int64)
+    unwrapped = Unwrapped(phi_pad, mod_pad, avg_pad, valid_pad, lab_pad, ord_pad, comp_of, total_off)
+    projection = Projection(phase_to_depth.table, search.pitch, vertical, search.projector_matrix,
+                            search.projector_distortion, search.R, search.T)
+    shape = (float(cross.center[0]), float(cross.center[1]), search.arm_length / 2, search.arm_width / 2)
+    _footprint_ratios(unwrapped, projection, shape, pos, half, comps, ks, tested, only > 0, hist_in, hist_out, arm_sum,
+                      means, counts)
     measured = []  # (candidate, hist_in, hist_out, mean_out, arm_sum, n_in)
-    for c in tested:
-        mean_in, mean_out, n_in, n_out = _footprint_ratio(
-            pos[c, 0], pos[c, 1], half[c, 0], half[c, 1], comps[c], ks[c], phi_pad, lab_pad, ord_pad, comp_of,
-            total_off, mod_pad, avg_pad, valid_pad, phase_to_depth.table, vertical, search.pitch,
-            search.projector_matrix, search.projector_distortion, search.R, search.T, cross.center[0],
-            cross.center[1], search.arm_length / 2, search.arm_width / 2, hist_in, hist_out, arm_sum, only > 0)
+    for t, c in enumerate(tested):
+        (mean_in, mean_out), (n_in, n_out) = means[t], counts[t]
         if n_in >= 8 and n_out >= 20 and mean_out > 0:
             ratios[c] = mean_in / mean_out
-            measured.append((int(c), hist_in.copy(), hist_out.copy(), float(mean_out), arm_sum.copy(), int(n_in)))
+            measured.append((int(c), hist_in[t], hist_out[t], float(mean_out), arm_sum[t], int(n_in)))
     # a hypothesis whose footprint holds a small fraction of the inside pixels the others see is
     # weak evidence (a wrong one at the edge of the true cross can dip on a few of its pixels)
     if measured:
