@@ -69,10 +69,10 @@ def wrap_angle(d):
 
 # Non-temporal ("streaming") stores for the decoder's output arrays. A fresh output array is not in
 # the cache: ordinary stores first read every line they write from memory (read for ownership),
-# non-temporal stores write whole cache lines without reading them. Filling the 7.6 MB of a
-# 640x480 scan's outputs (NaN / 0 backgrounds) this way takes about 0.35 ms instead of 0.85 ms.
-# They pay only in long runs into one array: switching between arrays every few kB (row by row
-# into five outputs) was as slow as ordinary stores, so the callers fill each array in one pass.
+# non-temporal stores write whole cache lines without reading them, at more than twice the speed
+# for the outputs' NaN / 0 backgrounds. They pay only in long runs into one array: switching
+# between arrays every few kB (row by row into five outputs) is as slow as ordinary stores, so
+# the callers fill each array in one pass.
 # The ``nontemporal`` hint is x86's MOVNT; other targets may store normally (same result).
 _LINE = 64  # bytes, the cache line
 

@@ -10,9 +10,9 @@ then runs, on one core:
    (:mod:`rig.decode.fringe`);
 2. the unwrapping into components (:mod:`rig.decode.unwrap`);
 3. the marker search, which anchors one component
-   (:mod:`rig.decode.marker`; when the main cross is not seen whole, e.g. on a
-   silhouette beyond 950 mm, the largest component on which a further cross is
-   seen whole, :func:`~rig.decode.marker.find_further_marker`); the fringe
+   (:mod:`rig.decode.marker`; when the main cross is not seen whole, on a
+   silhouette at some distances, the largest component on which a further cross
+   is seen whole, :func:`~rig.decode.marker.find_further_marker`); the fringe
    orders of the others from the projector shadows and albedo edges between
    them and an anchored one, and the pixels left out inside the anchored surface
    (:mod:`rig.decode.components`); components that can't be anchored are
@@ -63,11 +63,10 @@ class CalibrationMismatchError(DecodeError, CalibrationError):
 
 #: Unwrapping settings of the decoder for faces: shading steps above 20 % (and 8 DN) cut, which
 #: separates the neck behind the jaw line (a discontinuity whose phase jump is often close to a
-#: whole fringe, invisible in the phase) while keeping most of the eyes, lips and nostrils.
-#: Checked on ten simulated head poses and 20 frames of a moving synthetic subject: no fringe-order
-#: error (at 25 % or 30 % the neck was joined to the face with a wrong order in some frames). The
-#: stricter defaults of UnwrapSettings() (12 %, 4 DN, 2 px dropped around phase cuts) were needed on
-#: real data with mixed pixels at silhouettes (shared/data/cpsd/bust) and cost more of the face.
+#: whole fringe, invisible in the phase) while keeping most of the eyes, lips and nostrils; a larger
+#: step lets the neck join the face with a wrong order. The stricter defaults of UnwrapSettings()
+#: (12 %, 4 DN, 2 px dropped around phase cuts) suit real data with mixed pixels at silhouettes, at
+#: the cost of more of the face.
 FACE_UNWRAP = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, cut_drop_radius=1)
 
 

@@ -21,6 +21,15 @@ The noise of the phase for three equal steps is ``sqrt(2/3) sigma / B``
 (``sigma`` the camera noise in DN). Pixels where any image reaches the
 saturation level, or where ``B`` is below a minimum, are flagged: a clipped
 sinusoid gives a biased phase, and a pixel without fringes has none.
+
+References
+----------
+J. E. Greivenkamp, "Generalized data reduction for heterodyne interferometry",
+Optical Engineering 23(4), 350-352 (1984): the least-squares phase for any
+known shifts. S. Zhang and P. S. Huang, "High-resolution, real-time
+three-dimensional shape measurement", Optical Engineering 45(12), 123601
+(2006): three-step phase shifting at 2 pi / 3 steps, the texture and the data
+modulation ``B / A``.
 """
 
 from __future__ import annotations

@@ -1,8 +1,6 @@
 """Absolute phase without a marker: the geometric constraint (An, Hyun & Zhang 2016).
 
-An, Hyun & Zhang, "Pixel-wise absolute phase unwrapping using geometric
-constraints of structured light system", Optics Express 24(16), 2016. When
-the working volume is known to lie between two depths, each camera pixel's
+When the working volume is known to lie between two depths, each camera pixel's
 ray crosses it along a short segment, and the projector coordinate along that
 segment (hence the absolute phase) runs over a known interval
 ``[Phi_min, Phi_max]``. The paper's minimum phase map ``Phi_min`` is the
@@ -29,6 +27,13 @@ the camera frame, or in an imported world frame (``calibration.world_to_camera``
 as given by a data set's authors (bsc-hand: ``z`` in [-110, 20] mm of its world
 frame). Either way the phases are those of the exact camera and projector
 models, lens distortion included.
+
+References
+----------
+Y. An, J.-S. Hyun and S. Zhang, "Pixel-wise absolute phase unwrapping using
+geometric constraints of structured light system", Optics Express 24(16),
+18445-18459 (2016): the minimum phase map and the fringe order from it (the
+window centred on the volume and the slab in a world frame are additions).
 """
 
 from __future__ import annotations

@@ -7,9 +7,7 @@ error, for three equal steps mostly ``sin 3 Phi`` and ``sin 6 Phi`` of a
 tenth of a radian or more. The error depends on the measured phase alone
 (the harmonics scale with the fringe, whatever the albedo and the room
 light), so a table of it, built once from captures of a flat board, corrects
-every later capture (Zhang & Yau, "Generic nonsinusoidal phase error
-correction for three-dimensional shape measurement using a digital video
-projector", Appl. Opt. 46, 2007):
+every later capture (Zhang & Yau 2007, see References):
 
 1. capture the board; its wrapped phase ``phi`` and a reference ``Phi``:
    a smooth fit of the board's own unwrapped phase (:func:`plane_reference_phase`,
@@ -25,9 +23,9 @@ The table holds for the shifts it was built with (stored beside it). It is
 stored with the calibration (``phase_lut``, ``phase_lut_shifts``,
 ``projector_gamma``: :meth:`PhaseErrorCalibration.apply_to`, then
 ``save_calibration``), and :class:`rig.decode.Decoder` applies it to every set
-(``phase_correction="table"``, the default when the calibration has one, at no
-measurable cost; ``"fitted"`` adds the amplitude fit below, about 60 ms a set
-at 640x480).
+(``phase_correction="table"``, the default when the calibration has one, one
+pass in the fringe stage; ``"fitted"`` adds the amplitude fit below, a least
+squares problem per set, many times slower).
 
 **Amplitude.** The harmonics the camera sees are weakened by the projector's
 defocus, so a board at another depth than the scene has the same error
@@ -47,6 +45,13 @@ pattern level, fraction of full scale), each pixel sees
 per-pixel linear fit of ``c0, c1`` for each trial ``gamma``), and
 :func:`texture_gain_table` gives ``T(phi)`` with ``texture = A + B T(phi)``
 (1 for ``gamma = 1`` and the default levels).
+
+References
+----------
+S. Zhang and S.-T. Yau, "Generic nonsinusoidal phase error correction for
+three-dimensional shape measurement using a digital video projector", Applied
+Optics 46(1), 36-43 (2007): the table of the phase error against the measured
+phase (the amplitude fit and the texture gain are additions).
 """
 
 from __future__ import annotations
@@ -121,9 +126,8 @@ def _correct_kernel(phi_pad, avg_pad, mod_pad, row_lo, row_hi, error, scale, gai
 
     Speed: the tables are read from float32 copies with their first entry repeated at the end (the
     bin after the last is the first), bin indices wrap without an integer division and the floors
-    are float ``np.floor`` (``math.floor``'s int and two 64-bit divisions a look-up made this
-    kernel three to four times slower: 2.1 ms a 640x480 face set, 4.5 ms with the texture gain);
-    the arithmetic is the same, bit for bit."""
+    are float ``np.floor`` (``math.floor``'s int and two 64-bit divisions a look-up make the kernel
+    several times slower); the arithmetic is the same, bit for bit."""
     hp, wp = phi_pad.shape
     n = error.size
     ng = gain.size

@@ -53,13 +53,27 @@ of the marker (a curve: the camera lens distorts it). The search:
    there gives the component its own fringe order, and the components linked to
    it theirs (:func:`anchor_with_crosses`). Two crosses, or a cross and the
    links, that give one component different orders leave it out. When the main
-   cross itself is not seen whole (beyond about 950 mm it lands on the face's left
-   silhouette, where its vertical arm has no usable fringes), every component on a
-   further cross's curve is searched the same way, with the gamma unknown as for the
-   main cross, and the largest one a cross anchors takes the main cross's place
-   (:func:`find_further_marker`). On 34
-   simulated head poses the right hypotheses on the neck scored 0.96-1.10, the
-   wrong ones -0.10-0.32.
+   cross itself is not seen whole (the projector's axis sweeps across the face
+   with depth, and at some distances the cross lands on a silhouette, where one
+   of its arms has no usable fringes), every component on a further cross's
+   curve is searched the same way, with the gamma unknown as for the main cross,
+   and the largest one a cross anchors takes the main cross's place
+   (:func:`find_further_marker`).
+
+The modules hold one step each: :mod:`~rig.decode.marker._search` (the set-up
+and the crosses' curves), :mod:`~rig.decode.marker._candidates` (step 1),
+:mod:`~rig.decode.marker._footprint` (the footprint test of step 2),
+:mod:`~rig.decode.marker._response` (the ratios expected under a gamma),
+:mod:`~rig.decode.marker._find` (steps 2 and 3 for one cross, and the further
+crosses' searches) and :mod:`~rig.decode.marker._anchor` (step 4's anchoring).
+
+References
+----------
+S. Zhang and P. S. Huang, "High-resolution, real-time three-dimensional shape
+measurement", Optical Engineering 45(12), 123601 (2006): a small cross
+projected with the fringes, found in the data-modulation image, gives the
+absolute phase (here the cross lowers the modulation; the search along the
+epipolar curves and the footprint test are additions).
 """
 
 from rig.decode.marker._anchor import VIA_CROSS, CrossAnchoring, anchor_with_crosses

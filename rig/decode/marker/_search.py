@@ -58,8 +58,9 @@ class MarkerSearch:
         crosses the camera image, searched by :func:`find_component_markers`
     min_component : int, pixels; the smallest unwrapped component searched for a further cross
     check_anchored : bool, :func:`anchor_with_crosses` also searches the components the links between
-        components anchored, and leaves out those where a cross and the links disagree (about 0.8 ms
-        a set when the neck is in view and linked by its shadow); False: only the unanchored ones
+        components anchored, and leaves out those where a cross and the links disagree (a further
+        search a set when the neck is in view and linked by its shadow); False: only the unanchored
+        ones
     """
 
     curve: np.ndarray
@@ -113,11 +114,10 @@ def marker_search(calibration: Calibration, spec: PatternSpec, depth_range: tupl
 
     ``projector_gamma`` (default: the calibration's ``projector_gamma``; ``"search"`` when it has
     none) is the projector's response ``p ** gamma``, from which the marker's expected drop of
-    ``B/A`` is derived (a gamma above 1 darkens the cross's average too, so its ratio is above
-    ``contrast``: about 0.63 at 1.8, 0.68 at 2.2 on a frontal board). ``"search"`` tries every gamma
-    of :data:`GAMMA_RANGE` and keeps the one that explains the darkest footprint best (on the
-    simulated rig, as reliable as the known gamma; a measured gamma, ``rig calibrate-phase``, is
-    still the safer ground).
+    ``B/A`` is derived (a gamma above 1 darkens the cross's average too, so its ratio lies above
+    ``contrast``, and more so the larger the gamma). ``"search"`` tries every gamma of
+    :data:`GAMMA_RANGE` and keeps the one that explains the darkest footprint best (a measured
+    gamma, ``rig calibrate-phase``, is the safer ground).
     ``phase_corrected``: the decoder corrects the phase with the calibration's table before the
     search (the model's phase bins follow).
     ``min_component``: the smallest unwrapped component (pixels) searched for a further cross;
