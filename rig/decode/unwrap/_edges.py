@@ -15,6 +15,15 @@ import numpy as np
 from rig.decode._kernels import PI, TWO_PI
 from rig.decode.unwrap._codes import _INVALID, _PHASE_CUT, _TEXTURE_CUT, _UNREL, N_BINS
 
+# constants of the row loops (numba freezes them; the unsigned ones keep column indices unsigned)
+_ONE = np.float32(1.0)
+_ZERO = np.float32(0.0)
+_HALF = np.float32(0.5)
+_U1 = np.uint64(1)
+_U2 = np.uint64(2)
+_U3 = np.uint64(3)
+_U8 = np.uint64(8)
+
 
 @numba.njit(inline="always", fastmath=True, cache=True)
 def _wr(d):
@@ -97,6 +106,31 @@ class EdgeMaps(NamedTuple):
     row_cut: np.ndarray  # (H+2,) uint8, the cut flags of each row or-ed together
 
 
+class _Limits(NamedTuple):
+    """The :class:`EdgeTests` as the row loops use them: thresholds in float32, flags combined."""
+
+    use_texture: int
+    use_valleys: bool  # valleys, with the texture test
+    mod_ordering: bool  # the noise-adaptive ordering test (ordering and use_mod)
+    ordering: int
+    sign: np.float32  # float32(ordering)
+    jump: np.float32
+    texture_step: np.float32
+    texture_min: np.float32
+    ordering_c: np.float32
+    ordering_min: np.float32
+    bucket_scale2: np.float32  # (2 scale)^2: the squared reliability measure to squared buckets
+
+
+@numba.njit(inline="always", cache=True)
+def _limits(tests):
+    """:class:`_Limits` of :class:`EdgeTests` ``tests``."""
+    return _Limits(tests.use_texture, tests.valleys and tests.use_texture >= 1, tests.ordering != 0 and tests.use_mod,
+                   tests.ordering, np.float32(tests.ordering), np.float32(tests.max_jump),
+                   np.float32(tests.texture_step), np.float32(tests.texture_min), np.float32(tests.ordering_c),
+                   np.float32(tests.ordering_min), np.float32(tests.scale * tests.scale * 4.0))
+
+
 @numba.njit(inline="always", cache=True)
 def _copy_validity(vd, below, start, stop):
     """Row i + 1's validity ``vd`` into ``below`` (the ring slot that held row i - 2) over the
@@ -121,37 +155,30 @@ def _clear_columns(usable, cut_h, cut_v, i, start, stop):
 def _wrapped_steps(phi_pad, i, ja, jb, step_h, step_v, step_d1, step_d2):
     """Row i's wrapped phase steps to the right and down the column and both diagonals, over
     the columns ja - 1 .. jb + 1 that the second differences of [ja, jb] read."""
-    u1 = np.uint64(1)
-    u2 = np.uint64(2)
     phr = phi_pad[i]
     phd = phi_pad[i + 1]
     wh = step_h
     wv = step_v[i & 1]
     w1 = step_d1[i & 1]
     w2 = step_d2[i & 1]
-    for j in range(ja - u1, jb + u1):
+    for j in range(ja - _U1, jb + _U1):
         p0 = phr[j]
-        wh[j] = _wr(phr[j + u1] - p0)
-        w1[j] = _wr(phd[j + u1] - p0)
-    wv[ja - u1] = _wr(phd[ja - u1] - phr[ja - u1])
-    for j in range(ja, jb + u2):
+        wh[j] = _wr(phr[j + _U1] - p0)
+        w1[j] = _wr(phd[j + _U1] - p0)
+    wv[ja - _U1] = _wr(phd[ja - _U1] - phr[ja - _U1])
+    for j in range(ja, jb + _U2):
         p0 = phr[j]
         wv[j] = _wr(phd[j] - p0)
-        w2[j] = _wr(phd[j - u1] - p0)
+        w2[j] = _wr(phd[j - _U1] - p0)
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _reliability(qr, i, ja, jb, scale, step_h, step_v, step_d1, step_d2, valid, usable, tips):
+def _reliability(qr, i, ja, jb, lim, step_h, step_v, step_d1, step_d2, valid, usable, tips):
     """Row i's reliability buckets ``qr`` (outside [ja, jb]: _INVALID) from the second differences
     along the row, the column and both diagonals (those with both neighbours usable), and its
     usable flags; pixels with no such pair are spur tips (``tips``). Returns their number
     (float32)."""
-    nb = N_BINS
-    sc2 = np.float32(scale * scale * 4.0)
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    half = np.float32(0.5)
-    u1 = np.uint64(1)
+    sc2 = lim.bucket_scale2
     wh = step_h
     wv_cur = step_v[i & 1]
     wv_prev = step_v[(i + 1) & 1]
@@ -163,27 +190,27 @@ def _reliability(qr, i, ja, jb, scale, step_h, step_v, step_d1, step_d2, valid, 
     fr = valid[i % 3]
     fd = valid[(i + 1) % 3]
     us_cur = usable[i & 1]
-    _fill_outside(qr, ja, jb + u1, np.uint8(_INVALID))  # outside [ja, jb]: nothing usable
-    n_tips = zero
-    for j in range(ja, jb + u1):
-        hh = wh[j] - wh[j - u1]
+    _fill_outside(qr, ja, jb + _U1, np.uint8(_INVALID))  # outside [ja, jb]: nothing usable
+    n_tips = _ZERO
+    for j in range(ja, jb + _U1):
+        hh = wh[j] - wh[j - _U1]
         vv = wv_cur[j] - wv_prev[j]
-        d1 = w1_cur[j] - w1_prev[j - u1]
-        d2 = w2_cur[j] - w2_prev[j + u1]
-        oh = fr[j - u1] * fr[j + u1]
+        d1 = w1_cur[j] - w1_prev[j - _U1]
+        d2 = w2_cur[j] - w2_prev[j + _U1]
+        oh = fr[j - _U1] * fr[j + _U1]
         ov = fu[j] * fd[j]
-        o1 = fu[j - u1] * fd[j + u1]
-        o2 = fu[j + u1] * fd[j - u1]
+        o1 = fu[j - _U1] * fd[j + _U1]
+        o2 = fu[j + _U1] * fd[j - _U1]
         n_ok = oh + ov + o1 + o2
         s = hh * hh * oh + vv * vv * ov + d1 * d1 * o1 + d2 * d2 * o2
-        b = np.sqrt(s * sc2 / max(n_ok, one))
-        b = max(b, np.float32(nb // 2)) if n_ok < np.float32(3.5) else b  # borders come last
-        b = np.float32(nb - 1) if n_ok < half else b
-        usable = (b < np.float32(nb)) and fr[j] != zero
-        us = one if usable else zero
+        b = np.sqrt(s * sc2 / max(n_ok, _ONE))
+        b = max(b, np.float32(N_BINS // 2)) if n_ok < np.float32(3.5) else b  # borders come last
+        b = np.float32(N_BINS - 1) if n_ok < _HALF else b
+        usable = (b < np.float32(N_BINS)) and fr[j] != _ZERO
+        us = _ONE if usable else _ZERO
         us_cur[j] = us
         qr[j] = np.uint8(b if usable else np.float32(_INVALID))
-        tip = us if n_ok < half else zero
+        tip = us if n_ok < _HALF else _ZERO
         tips[j] = np.uint8(tip)
         n_tips += tip
     return n_tips
@@ -210,92 +237,70 @@ def _one_sided_curvature(phi_pad, valid_pad, i, j):
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _check_tips(phi_pad, valid_pad, qr, i, ja, jb, n_tips, scale, usable, tips, tips64):
+def _check_tips(phi_pad, valid_pad, qr, i, ja, jb, n_tips, lim, usable, tips, tips64):
     """A spur tip (a pixel without a usable neighbour on both sides in any direction, at a
     silhouette) has no centred second difference: the one-sided ones decide, where it has two usable
     pixels in a line (a mixed pixel of two surfaces there breaks the straight continuation). The
     tips are few: found eight flags at a time."""
-    nb = N_BINS
-    sc2 = np.float32(scale * scale * 4.0)
-    zero = np.float32(0.0)
-    u1 = np.uint64(1)
-    u3 = np.uint64(3)
-    u8 = np.uint64(8)
+    sc2 = lim.bucket_scale2
     us_cur = usable[i & 1]
-    for w in range(ja >> u3, ((jb >> u3) + u1) if n_tips > zero else ja >> u3):
+    for w in range(ja >> _U3, ((jb >> _U3) + _U1) if n_tips > _ZERO else ja >> _U3):
         if tips64[w] == 0:
             continue
-        for j in range(max(w << u3, ja), min((w << u3) + u8, jb + u1)):
+        for j in range(max(w << _U3, ja), min((w << _U3) + _U8, jb + _U1)):
             if tips[j] == 0:
                 continue
             worst = _one_sided_curvature(phi_pad, valid_pad, i, j)
-            if worst >= zero and worst * worst * sc2 >= np.float32(nb * nb):
-                us_cur[j] = zero
+            if worst >= _ZERO and worst * worst * sc2 >= np.float32(N_BINS * N_BINS):
+                us_cur[j] = _ZERO
                 qr[j] = np.uint8(_INVALID)
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _ordering_tolerance(mod_row, ja, jb2, tests, step_h, ok_h):
+def _ordering_tolerance(mod_row, ja, jb2, lim, step_h, ok_h):
     """The jump and noise-adaptive ordering tests of row i's edges to the right (columns ja..jb2)
     into ``ok_h``, from the modulation ``B`` of both pixels (``mod_row``, DN)."""
-    jump = np.float32(tests.max_jump)
-    oc = np.float32(tests.ordering_c)
-    omin = np.float32(tests.ordering_min)
-    sgn = np.float32(tests.ordering)
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    u1 = np.uint64(1)
+    jump, oc, omin, sgn = lim.jump, lim.ordering_c, lim.ordering_min, lim.sign
     wh = step_h
-    for j in range(ja, jb2 + u1):
-        ok_h[j] = one if abs(wh[j]) <= jump else zero
+    for j in range(ja, jb2 + _U1):
+        ok_h[j] = _ONE if abs(wh[j]) <= jump else _ZERO
         b1 = max(mod_row[j], np.float32(1e-3))
-        b2 = max(mod_row[j + u1], np.float32(1e-3))
-        tol = max(omin, oc * np.sqrt(one / (b1 * b1) + one / (b2 * b2)))
-        ok_h[j] = ok_h[j] if wh[j] * sgn >= -tol else zero
+        b2 = max(mod_row[j + _U1], np.float32(1e-3))
+        tol = max(omin, oc * np.sqrt(_ONE / (b1 * b1) + _ONE / (b2 * b2)))
+        ok_h[j] = ok_h[j] if wh[j] * sgn >= -tol else _ZERO
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _horizontal_edges(phi_pad, avg_pad, kr, i, ja, jb, tests, step_h, usable, cut_h, ok_h):
+def _horizontal_edges(phi_pad, avg_pad, kr, i, ja, jb, lim, step_h, usable, cut_h, ok_h):
     """Row i's edges to the right: order steps ``kr`` (_UNREL where unreliable or outside the
     columns) and the cut flags, from the jump, ordering and (``use_texture`` 2) texture tests;
     with the modulation, ``ok_h`` holds the noise-adaptive ordering test (:func:`_ordering_tolerance`)."""
     phr = phi_pad[i]
     ar = avg_pad[i]
     wp = phr.size
-    ordering = tests.ordering
-    use_texture = tests.use_texture
-    jump = np.float32(tests.max_jump)
-    tex = np.float32(tests.texture_step)
-    tmin = np.float32(tests.texture_min)
-    omin = np.float32(tests.ordering_min)
-    sgn = np.float32(ordering)
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    half = np.float32(0.5)
-    u1 = np.uint64(1)
-    mod_ordering = ordering != 0 and tests.use_mod
+    jump, tex, tmin, omin, sgn = lim.jump, lim.texture_step, lim.texture_min, lim.ordering_min, lim.sign
     wh = step_h
     us_cur = usable[i & 1]
     bh_cur = cut_h[i & 1]
     jb2 = min(jb, np.uint64(wp - 3))
-    _fill_outside(kr, ja, jb2 + u1, np.int8(_UNREL))
-    for j in range(ja, jb2 + u1):
-        ok = one if abs(wh[j]) <= jump else zero
-        ok = ok if (ordering == 0) | (wh[j] * sgn >= -omin) else zero
-        ok = ok_h[j] if mod_ordering else ok
-        tx = one if abs(ar[j + u1] - ar[j]) <= max(tex * max(ar[j], ar[j + u1]), tmin) else zero
-        tx = tx if use_texture >= 2 else one
-        both = us_cur[j] * us_cur[j + u1]
-        d = phr[j + u1] - phr[j]
+    _fill_outside(kr, ja, jb2 + _U1, np.int8(_UNREL))
+    for j in range(ja, jb2 + _U1):
+        ok = _ONE if abs(wh[j]) <= jump else _ZERO
+        ok = ok if (lim.ordering == 0) | (wh[j] * sgn >= -omin) else _ZERO
+        ok = ok_h[j] if lim.mod_ordering else ok
+        tx = _ONE if abs(ar[j + _U1] - ar[j]) <= max(tex * max(ar[j], ar[j + _U1]), tmin) else _ZERO
+        tx = tx if lim.use_texture >= 2 else _ONE
+        both = us_cur[j] * us_cur[j + _U1]
+        d = phr[j + _U1] - phr[j]
         st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
-        good = both * ok * tx > half
+        good = both * ok * tx > _HALF
         kr[j] = st if good else np.int8(_UNREL)
-        code = _PHASE_CUT if ok < half else _TEXTURE_CUT
-        bh_cur[j] = code if (both > half and not good) else np.uint8(0)
+        code = _PHASE_CUT if ok < _HALF else _TEXTURE_CUT
+        bh_cur[j] = code if (both > _HALF and not good) else np.uint8(0)
 
 
 @numba.njit(inline="always", fastmath=True, cache=True)
-def _vertical_edges(phi_pad, avg_pad, kd, i, ja, jb, tests, step_v, usable, valley, cut_v):
+def _vertical_edges(phi_pad, avg_pad, kd, i, ja, jb, lim, step_v, usable, valley, cut_v):
     """The edges between rows i - 1 and i: order steps ``kd`` (row i - 1's, _UNREL where
     unreliable or outside the columns) and the cut flags, from the jump and texture tests; a
     pixel of a one-pixel dark line along the rows (a valley) cuts both its vertical edges."""
@@ -304,54 +309,45 @@ def _vertical_edges(phi_pad, avg_pad, kd, i, ja, jb, tests, step_v, usable, vall
     ar = avg_pad[i]
     au = avg_pad[i - 1]
     ad = avg_pad[i + 1]
-    use_texture = tests.use_texture
-    jump = np.float32(tests.max_jump)
-    tex = np.float32(tests.texture_step)
-    tmin = np.float32(tests.texture_min)
-    one = np.float32(1.0)
-    zero = np.float32(0.0)
-    half = np.float32(0.5)
-    u1 = np.uint64(1)
-    use_valleys = tests.valleys and use_texture >= 1
+    jump, tex, tmin = lim.jump, lim.texture_step, lim.texture_min
     wv_prev = step_v[(i + 1) & 1]
     vv_cur = valley[i & 1]
     vv_prev = valley[(i + 1) & 1]
     us_cur = usable[i & 1]
     us_prev = usable[(i + 1) & 1]
     bv_cur = cut_v[i & 1]
-    _fill_outside(kd, ja, jb + u1, np.int8(_UNREL))
-    for j in range(ja, jb + u1):
-        ok = one if abs(wv_prev[j]) <= jump else zero
+    _fill_outside(kd, ja, jb + _U1, np.int8(_UNREL))
+    for j in range(ja, jb + _U1):
+        ok = _ONE if abs(wv_prev[j]) <= jump else _ZERO
         a = ar[j]
         a_u = au[j]
         a_d = ad[j]
-        step = one if abs(a - a_u) <= max(tex * max(a, a_u), tmin) else zero
+        step = _ONE if abs(a - a_u) <= max(tex * max(a, a_u), tmin) else _ZERO
         v = _valley(a_u, a, a_d, tex, tmin)
-        v = v if use_valleys else zero
+        v = v if lim.use_valleys else _ZERO
         vv_cur[j] = v
-        tx = step * (one - max(vv_prev[j], v))  # (vv_prev is zero without valleys)
-        tx = tx if use_texture >= 1 else one
+        tx = step * (_ONE - max(vv_prev[j], v))  # (vv_prev is zero without valleys)
+        tx = tx if lim.use_texture >= 1 else _ONE
         both = us_prev[j] * us_cur[j]
         d = phr[j] - phu[j]
         st = np.int8(-1) if d > PI else (np.int8(1) if d < -PI else np.int8(0))
-        good = both * ok * tx > half
+        good = both * ok * tx > _HALF
         kd[j] = st if good else np.int8(_UNREL)
-        code = _PHASE_CUT if ok < half else _TEXTURE_CUT
-        bv_cur[j] = code if (both > half and not good) else np.uint8(0)
+        code = _PHASE_CUT if ok < _HALF else _TEXTURE_CUT
+        bv_cur[j] = code if (both > _HALF and not good) else np.uint8(0)
 
 
 @numba.njit(inline="always", cache=True)
 def _cut_flags(cu, i, start, stop, cut_h, cut_v):
     """Row i - 1's cut flags ``cu`` (complete once row i's vertical edges are known): a pixel of
     a cut edge is cut. Zero outside columns [start, stop]; returns the flags or-ed together."""
-    u1 = np.uint64(1)
     bh_prev = cut_h[(i + 1) & 1]
     bv_prev = cut_v[(i + 1) & 1]
     bv_cur = cut_v[i & 1]
     any_cut = np.uint8(0)
-    _fill_outside(cu, start, stop + u1, np.uint8(0))
-    for j in range(start, stop + u1):
-        c = bh_prev[j] | bh_prev[j - u1] | bv_prev[j] | bv_cur[j]
+    _fill_outside(cu, start, stop + _U1, np.uint8(0))
+    for j in range(start, stop + _U1):
+        c = bh_prev[j] | bh_prev[j - _U1] | bv_prev[j] | bv_cur[j]
         cu[j] = c
         any_cut |= c
     return any_cut
@@ -435,10 +431,9 @@ def _edges_kernel(inputs, tests, maps, lo, hi):
     tips = np.zeros((wp + 7) // 8 * 8, np.uint8)  # spur tips of row i (see _check_tips)
     tips64 = tips.view(np.uint64)  # (read eight at a time)
     ok_h = np.zeros(wp, np.float32)  # the noise-adaptive ordering test of row i's edges to the right
-    u1 = np.uint64(1)
-    mod_ordering = tests.ordering != 0 and tests.use_mod
+    lim = _limits(tests)
     # the columns [ja, jb] (below) of the last two rows: the usable and cut flags are zero outside them
-    pa = ua = u1
+    pa = ua = _U1
     pb = ub = np.uint64(0)
     for i in range(1, hp - 1):
         # row i + 1's validity where row i + 1 or row i - 2 (the slot's last row) has usable pixels
@@ -460,14 +455,14 @@ def _edges_kernel(inputs, tests, maps, lo, hi):
         _clear_columns(usable, cut_h, cut_v, i, ua, ub)
         _wrapped_steps(phi_pad, i, ja, jb, step_h, step_v, step_d1, step_d2)
         qr = qbin_pad[i]
-        n_tips = _reliability(qr, i, ja, jb, tests.scale, step_h, step_v, step_d1, step_d2, valid, usable, tips)
-        _check_tips(phi_pad, valid_pad, qr, i, ja, jb, n_tips, tests.scale, usable, tips, tips64)
-        if mod_ordering:
-            _ordering_tolerance(mod_pad[i], ja, min(jb, np.uint64(wp - 3)), tests, step_h, ok_h)
-        _horizontal_edges(phi_pad, avg_pad, kr_pad[i], i, ja, jb, tests, step_h, usable, cut_h, ok_h)
-        _vertical_edges(phi_pad, avg_pad, kd_pad[i - 1], i, ja, jb, tests, step_v, usable, valley, cut_v)
+        n_tips = _reliability(qr, i, ja, jb, lim, step_h, step_v, step_d1, step_d2, valid, usable, tips)
+        _check_tips(phi_pad, valid_pad, qr, i, ja, jb, n_tips, lim, usable, tips, tips64)
+        if lim.mod_ordering:
+            _ordering_tolerance(mod_pad[i], ja, min(jb, np.uint64(wp - 3)), lim, step_h, ok_h)
+        _horizontal_edges(phi_pad, avg_pad, kr_pad[i], i, ja, jb, lim, step_h, usable, cut_h, ok_h)
+        _vertical_edges(phi_pad, avg_pad, kd_pad[i - 1], i, ja, jb, lim, step_v, usable, valley, cut_v)
         # (the cut flags are zero outside the columns of rows i - 1 and i)
-        row_cut[i - 1] = _cut_flags(cut_pad[i - 1], i, max(min(pa, ja), u1), min(max(pb, jb) + u1, np.uint64(wp - 2)),
+        row_cut[i - 1] = _cut_flags(cut_pad[i - 1], i, max(min(pa, ja), _U1), min(max(pb, jb) + _U1, np.uint64(wp - 2)),
                                     cut_h, cut_v)
         ua = pa
         ub = pb
