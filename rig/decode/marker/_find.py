@@ -114,8 +114,8 @@ def _find_cross(search: MarkerSearch, cross: CrossCurve, phase_to_depth: PhaseTo
     projection = Projection(phase_to_depth.table, search.pitch, vertical, search.projector_matrix,
                             search.projector_distortion, search.R, search.T)
     shape = (float(cross.center[0]), float(cross.center[1]), search.arm_length / 2, search.arm_width / 2)
-    _footprint_ratios(unwrapped, projection, shape, pos, half, comps, ks, tested, only > 0, hist_in, hist_out, arm_sum,
-                      means, counts)
+    _footprint_ratios(tuple(unwrapped), tuple(projection), shape, pos, half, comps, ks, tested, only > 0, hist_in,
+                      hist_out, arm_sum, means, counts)  # (plain tuples: see Unwrapped)
     measured = []  # (candidate, hist_in, hist_out, mean_out, arm_sum, n_in)
     for t, c in enumerate(tested):
         (mean_in, mean_out), (n_in, n_out) = means[t], counts[t]

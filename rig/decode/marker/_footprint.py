@@ -13,7 +13,11 @@ from rig.decode.marker._candidates import _carried_phase
 
 
 class Unwrapped(NamedTuple):
-    """The decoder's padded (H+2, W+2) arrays after the unwrapping, as the footprint test reads them."""
+    """The decoder's padded (H+2, W+2) arrays after the unwrapping, as the footprint test reads them.
+
+    The kernels take this and :class:`Projection` as plain tuples (``tuple(Unwrapped(...))``,
+    unpacked in field order): numba types a plain tuple in C, a named one in Python, which costs
+    microseconds a call."""
 
     phi_pad: np.ndarray  # float32, wrapped phase, rad
     mod_pad: np.ndarray  # float32, modulation B, DN
@@ -35,45 +39,6 @@ class Projection(NamedTuple):
     distortion: np.ndarray  # (5,) float64, projector lens distortion (OpenCV's k1 k2 p1 p2 k3)
     rotation: np.ndarray  # (3, 3) float64, R: X_projector = R X_camera + T
     translation: np.ndarray  # (3,) float64, T, mm
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _projector_pixel(row, c, vertical, rot, trans, kp, dist):
-    """The projector pixel (u, v) a camera pixel sees, from its depth curve ``row`` (its
-    PhaseToDepth.table entry) at projector coordinate ``c`` (the column for vertical fringes,
-    exact: the projection gives the other one). Returns (ok, u, v); ok False when ``c`` is off the
-    curve's depth range or the pixel has no parallax."""
-    cs = row[6]
-    if cs == 0:
-        return False, 0.0, 0.0
-    t = (c - row[5]) * cs
-    if abs(t) > 1.0:
-        return False, 0.0, 0.0
-    z = (1 + row[4] * t) / (row[0] + t * (row[1] + t * (row[2] + t * row[3])))
-    if not (z > 0):
-        return False, 0.0, 0.0
-    u, v, _ = project_distorted(z * row[7], z * row[8], z, rot, trans, kp, dist)
-    if vertical:
-        u = c
-    else:
-        v = c
-    return True, u, v
-
-
-@numba.njit(cache=True, nogil=True, inline="always")
-def _zone(du, dv, half_len, half_wid):
-    """1 inside the cross's footprint (away from its edges), -1 around it (beyond its outer
-    margins), 0 in between, for a projector pixel (du, dv) from the cross's centre. The margins:
-    a camera pixel spans about one projector column and two rows (the DLPC350's diamond rows)."""
-    m_u_in, m_v_in = 1.0, 1.5
-    m_u_out, m_v_out = 2.5, 3.5
-    if ((du <= half_wid - m_u_in and dv <= half_len - m_v_in)
-            or (dv <= half_wid - m_v_in and du <= half_len - m_u_in)):
-        return 1
-    if not ((du <= half_wid + m_u_out and dv <= half_len + m_v_out)
-            or (dv <= half_wid + m_v_out and du <= half_len + m_u_out)):
-        return -1
-    return 0
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -122,6 +87,8 @@ def _footprint_ratio(unwrapped, projection, cross, window, comp, k, own, hist_in
     sum_out = 0.0
     n_in = 0
     n_out = 0
+    m_u_in, m_v_in = 1.0, 1.5  # a camera pixel spans ~1 projector column, ~2 rows (DLPC350 diamond rows)
+    m_u_out, m_v_out = 2.5, 3.5
     box = half_len + 8.0
     i0 = max(1, int(y0 - hy) + 1)
     i1 = min(hp - 2, int(y0 + hy) + 1)
@@ -154,21 +121,39 @@ def _footprint_ratio(unwrapped, projection, cross, window, comp, k, own, hist_in
             # the phase gives the projector column (row) exactly: outside the box, no need to triangulate
             if abs(c - (center_u if vertical else center_v)) > box:
                 continue
-            ok, u, v = _projector_pixel(table[i - 1, j - 1], c, vertical, rot, trans, kp, dist)
+            row = table[i - 1, j - 1]
+            cs = row[6]
+            if cs == 0:
+                continue
+            t = (c - row[5]) * cs
+            if abs(t) > 1.0:
+                continue
+            z = (1 + row[4] * t) / (row[0] + t * (row[1] + t * (row[2] + t * row[3])))
+            if not (z > 0):
+                continue
+            u, v, _ = project_distorted(z * row[7], z * row[8], z, rot, trans, kp, dist)
+            if vertical:
+                u = c  # the phase gives the column exactly; the projection gives the row
+            else:
+                v = c
             du = abs(u - center_u)
             dv = abs(v - center_v)
-            if not ok or du > box or dv > box:
+            if du > box or dv > box:
                 continue
             ratio = mod_pad[i, j] / a
-            zone = _zone(du, dv, half_len, half_wid)
+            inside = ((du <= half_wid - m_u_in and dv <= half_len - m_v_in)
+                      or (dv <= half_wid - m_v_in and du <= half_len - m_u_in))
             b = _phase_bin(phase, nb)
-            if zone > 0:
+            if inside:
                 sum_in += ratio
                 n_in += 1
                 arm = 1 if dv > half_wid else 0
                 hist_in[arm, b] += 1.0
                 arm_sum[arm] += ratio
-            elif zone < 0:
+                continue
+            outside = not ((du <= half_wid + m_u_out and dv <= half_len + m_v_out)
+                           or (dv <= half_wid + m_v_out and du <= half_len + m_u_out))
+            if outside:
                 sum_out += ratio
                 n_out += 1
                 hist_out[b] += 1.0

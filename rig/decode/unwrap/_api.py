@@ -147,7 +147,8 @@ def _unwrap_regions(ws: Workspace, avg_pad: np.ndarray | None, mod_pad: np.ndarr
     tests = EdgeTests(texture_code, settings.texture_valleys, mod_pad is not None, int(ordering), oc,
                       settings.ordering_min_step, scale, settings.max_jump, settings.texture_step,
                       settings.texture_min_dn)
-    i0, i1, j0, j1 = _edges_kernel(inputs, tests, EdgeMaps(qbin_pad, kr_pad, kd_pad, cut_pad, ws.row_cut), lo, hi)
+    maps = EdgeMaps(qbin_pad, kr_pad, kd_pad, cut_pad, ws.row_cut)
+    i0, i1, j0, j1 = _edges_kernel(tuple(inputs), tuple(tests), tuple(maps), lo, hi)  # (plain tuples: see EdgeInputs)
     r = settings.cut_margin
     near_pad = cut_pad
     if r > 0:

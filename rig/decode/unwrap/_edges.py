@@ -73,7 +73,11 @@ def _row_spans(valid_pad, lo, hi):
 
 
 class EdgeInputs(NamedTuple):
-    """The padded (H+2, W+2) inputs of :func:`_edges_kernel` (1-pixel border of unusable pixels)."""
+    """The padded (H+2, W+2) inputs of :func:`_edges_kernel` (1-pixel border of unusable pixels).
+
+    The kernel takes this, :class:`EdgeTests` and :class:`EdgeMaps` as plain tuples
+    (``tuple(EdgeInputs(...))``, unpacked in field order): numba types a plain tuple in C, a named
+    one in Python, which costs microseconds a call."""
 
     phi_pad: np.ndarray  # float32, wrapped phase, rad
     valid_pad: np.ndarray  # uint8, non-zero where the fringes are usable
@@ -124,11 +128,12 @@ class _Limits(NamedTuple):
 
 @numba.njit(inline="always", cache=True)
 def _limits(tests):
-    """:class:`_Limits` of :class:`EdgeTests` ``tests``."""
-    return _Limits(tests.use_texture, tests.valleys and tests.use_texture >= 1, tests.ordering != 0 and tests.use_mod,
-                   tests.ordering, np.float32(tests.ordering), np.float32(tests.max_jump),
-                   np.float32(tests.texture_step), np.float32(tests.texture_min), np.float32(tests.ordering_c),
-                   np.float32(tests.ordering_min), np.float32(tests.scale * tests.scale * 4.0))
+    """:class:`_Limits` of the :class:`EdgeTests` fields ``tests``."""
+    use_texture, valleys, use_mod, ordering, ordering_c, ordering_min, scale, max_jump, texture_step, texture_min = \
+        tests
+    return _Limits(use_texture, valleys and use_texture >= 1, ordering != 0 and use_mod, ordering,
+                   np.float32(ordering), np.float32(max_jump), np.float32(texture_step), np.float32(texture_min),
+                   np.float32(ordering_c), np.float32(ordering_min), np.float32(scale * scale * 4.0))
 
 
 @numba.njit(inline="always", cache=True)
@@ -403,7 +408,8 @@ def _spans_box(lo, hi, wp):
 def _edges_kernel(inputs, tests, maps, lo, hi):
     """Stage 1 in one pass of branch-free row loops over the span of usable pixels of each row
     (``lo``, ``hi`` from :func:`_row_spans`): the :class:`EdgeMaps` ``maps`` from the
-    :class:`EdgeInputs` ``inputs`` and the :class:`EdgeTests` ``tests``. qbin / kr / kd are written
+    :class:`EdgeInputs` ``inputs`` and the :class:`EdgeTests` ``tests`` (the three as plain tuples,
+    see :class:`EdgeInputs`). qbin / kr / kd are written
     whole (_INVALID / _UNREL outside the spans), and so is cut_pad (0 outside the usable pixels).
     Returns the box of the spans, rows i0..i1 and columns j0..j1 (i1 < i0: none).
 
