@@ -47,7 +47,8 @@ class Workspace:
         self.parent = np.empty(cap, np.int32)
         self.offs = np.empty(cap, np.int32)
         self.label_size = np.empty(cap, np.int64)
-        # per provisional label (unwrap._flatten, _rank_components: 2 cap for the grown pixels' labels)
+        # per provisional label (rig.decode.unwrap._core's _flatten and _rank_components; 2 cap for the
+        # grown pixels' labels)
         self.root_of = np.empty(2 * cap, np.int32)
         self.off_of = np.empty(2 * cap, np.int32)
         self.comp_of = np.empty(2 * cap, np.int32)
