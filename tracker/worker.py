@@ -34,7 +34,7 @@ import zlib
 
 import numpy as np
 
-__all__ = ["run_worker", "tracking_texture", "add_parser", "main"]
+__all__ = ["run_worker", "ScanTracker", "tracking_texture", "add_parser", "main"]
 
 
 def tracking_texture(xyz: np.ndarray, texture: np.ndarray) -> np.ndarray:
@@ -105,8 +105,20 @@ def _track(tracker, landmarks, xyz, texture, resume_state):
     return tracker, frame, message
 
 
-class _Worker:
-    """The worker's tracking state: one scan message in, one result (meta, arrays) out."""
+class ScanTracker:
+    """The worker's tracking state: one scan message in, one result (meta, arrays) out.
+
+    The tracking worker process runs one over the scans it receives; ``rig batch``
+    (:mod:`rig.batch.task`) runs one in a Dask task over a recording's scans, so both
+    track a scan with the same calls and give the same result.
+
+    Parameters
+    ----------
+    generation : int, copied into each result's meta (the worker's restart count)
+    delay_s : float, s, extra time per scan (a slower tracker, for tests)
+    resume_state : dict or None, a previous worker's last good frame (see ``--resume``)
+    stats : dict with int counters ``received``, ``tracked``, ``failed`` (updated here)
+    """
 
     def __init__(self, generation: int, delay_s: float, resume_state: dict | None, stats: dict):
         self.generation, self.delay_s, self.resume_state, self.stats = int(generation), delay_s, resume_state, stats
@@ -177,7 +189,7 @@ def run_worker(scans: str, results: str, window: int = 2, heartbeat_s: float = 0
     context = zmq.Context()
     stats = {"received": 0, "tracked": 0, "failed": 0, "malformed": 0, "generation": int(generation)}
     beat = HeartbeatThread(context, results, "worker", heartbeat_s, stats=lambda: stats).start()
-    worker = _Worker(generation, delay_s, resume_state, stats)
+    worker = ScanTracker(generation, delay_s, resume_state, stats)
     try:
         with ScanClient(context, scans, window) as client, EventSender(context, results, timeout_s=60.0) as events:
             while True:

@@ -10,13 +10,15 @@
 ``rig import``    turn a folder of camera images (or ../shared/data/bsc-hand) into a recording
 ``rig recording`` info, repair and write benchmark of recordings
 ``rig replay``    play a recording through decoding and tracking (the live path)
+``rig batch``     re-track many recordings on Dask, one task per recording
 ``rig serve``     the REST service and the web dashboard
 ``rig bench decode``  decoder speed and accuracy, side by side with OpenCV's PSP
 ``rig bench pipeline``  live pipeline: 3D frame rate, latency, drops, stream and recording rates
+``rig bench batch``  batch re-tracking: frames/s on 1 and 2 workers, scheduler overhead, decode vs tracking time
 
 The arguments and the handler of each larger subcommand live beside this module:
 :mod:`rig.cli.calibrate`, :mod:`rig.cli.calibrate_phase`, :mod:`rig.cli.record` (record, import,
-recording), :mod:`rig.cli.replay` and :mod:`rig.cli.serve`. A user error is a
+recording), :mod:`rig.cli.replay`, :mod:`rig.cli.batch` and :mod:`rig.cli.serve`. A user error is a
 :class:`rig.cli.errors.CommandError`: one line on stderr, exit status 2.
 """
 
@@ -26,6 +28,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from rig.batch.bench import add_parser as add_batch_bench_parser
+from rig.cli.batch import add_parser as add_batch_parser
 from rig.cli.calibrate import add_parser as add_calibrate_parser
 from rig.cli.calibrate_phase import add_parser as add_calibrate_phase_parser
 from rig.cli.errors import CommandError
@@ -125,6 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_calibrate_phase_parser(sub)
     add_recording_parsers(sub)
     add_replay_parser(sub)
+    add_batch_parser(sub)
     add_serve_parser(sub)
 
     p = sub.add_parser("bench", help="benchmarks that print figures beside a peer's")
@@ -133,6 +138,7 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--repeats", type=int, default=200, help="sets decoded per measurement")
     b.set_defaults(func=cmd_bench)
     add_pipeline_bench_parser(benches)
+    add_batch_bench_parser(benches)
     return parser
 
 

@@ -1,0 +1,241 @@
+"""``rig bench batch``: batch re-tracking throughput on 1 and on 2 workers, the scheduler's cost, where time goes.
+
+What it does, in one run:
+
+1. **Recordings.** The simulated rig renders ``--recordings x --sets`` phase-shift
+   sets of a synthetic smile into one recording (simulated clock), which is cut
+   into ``--recordings`` recordings of ``--sets`` sets each
+   (:func:`make_recordings`): different frames, the same rig.
+2. **1 worker, then 2 workers.** A LocalCluster of one worker process (one
+   thread) re-tracks all of them, then one of two workers does the same again
+   (fresh results folders). Both clusters are warmed first (each worker imports
+   the decoder and the tracker), so the figures are of the work, not of Python's
+   imports. ``frames_per_second_*`` is every recording's 3D frames over the wall
+   time from submitting the first task to the last result; ``scaling`` their ratio.
+3. **The scheduler's overhead per task**: 200 empty tasks through the 2-worker
+   cluster (``scheduler_overhead_ms_per_task``, their wall time over their
+   number), and, for the real tasks on one worker, the wall time the tasks
+   themselves did not account for, per task (``dispatch_overhead_ms_per_task``).
+4. **Where a worker's time goes**, over the tasks of both runs: decoding the sets
+   (``decode_fraction``), tracking the scans (``track_fraction``) and the rest
+   (``other_fraction``: reading the recording, building the decoder (about 1.5 s),
+   writing the results); and from the results files, the tracker's first frame
+   (its initialization) and the later frames (``track_ms_per_frame``).
+5. **The peer**: ``rig replay`` (the pipeline: decoder process, ZeroMQ, tracking
+   worker process) of the first recording, its 3D frames per second
+   (``replay_frames_per_second``; ``--no-replay`` leaves it out).
+
+Both cores are shared with whatever else the machine runs; ``load_average`` gives
+the 1-minute load at the start and the end (on a 2-core machine a load above 2
+means the workers waited for a CPU, and ``scaling`` says more about the machine
+than about the batch). The last line printed is the JSON object of the figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["make_recordings", "split_recording", "batch_benchmark", "add_parser", "bench_command"]
+
+BENCH_SUBJECT = {"kind": "smile", "n_frames": 60, "seed": 5, "period_frames": 40}
+
+
+def split_recording(source: str | os.PathLike, folder: str | os.PathLike, n_parts: int, prefix: str = "rec"
+                    ) -> list[Path]:
+    """Cut a recording into ``n_parts`` recordings of whole phase-shift sets (the last ones get the rest).
+
+    Each part keeps the frames' trigger indices, timestamps and pattern indices, and the source's
+    calibration, pattern specification and rig settings (a simulated subject too), so each part replays
+    as that stretch of the original did.
+
+    Returns
+    -------
+    the parts' paths, ``FOLDER/PREFIX_00.h5``, ...
+    """
+    from rig.record import Recorder, Recording
+
+    folder = Path(folder)
+    paths = []
+    with Recording.open(source) as rec:
+        per_set = rec.spec.n_patterns
+        n_sets = rec.n_frames // per_set
+        if not 1 <= n_parts <= n_sets:
+            raise ValueError(f"n_parts: expected 1..{n_sets} (the recording's sets), got {n_parts}")
+        bounds = np.linspace(0, n_sets, n_parts + 1).astype(int) * per_set
+        for k in range(n_parts):
+            path = folder / f"{prefix}_{k:02d}.h5"
+            with Recorder(path, rec.calibration, rec.spec, rec.settings, flush_every=per_set) as out:
+                for frame in rec.iter_frames(int(bounds[k]), int(bounds[k + 1])):
+                    out.write(frame)
+            paths.append(path)
+    return paths
+
+
+def make_recordings(folder: str | os.PathLike, n_recordings: int, n_sets: int, subject: dict | None = None,
+                    seed: int = 0) -> list[Path]:
+    """``n_recordings`` recordings of ``n_sets`` sets each of the simulated rig (one rendering, cut)."""
+    from rig.pipeline.bench import render_recording
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    whole = folder / ".whole.h5"
+    description = dict(BENCH_SUBJECT if subject is None else subject)
+    description["n_frames"] = max(int(description.get("n_frames", 60)), n_recordings * n_sets + 2)
+    render_recording(whole, n_recordings * n_sets, description, seed, log=lambda m: None)
+    try:
+        return split_recording(whole, folder, n_recordings)
+    finally:
+        whole.unlink(missing_ok=True)
+
+
+def _noop(x):
+    return x
+
+
+def _warm_up() -> int:
+    """Import what a task uses (a worker's first task would pay for it otherwise)."""
+    import rig.capture  # noqa: F401
+    import rig.decode  # noqa: F401
+    import rig.pipeline.results  # noqa: F401
+    import tracker.registration.hierarchy  # noqa: F401
+    import tracker.worker  # noqa: F401
+
+    return os.getpid()
+
+
+def _run_on(n_workers: int, recordings, out: Path) -> dict:
+    """One batch of ``recordings`` on a fresh LocalCluster of ``n_workers``; its figures and summaries."""
+    import distributed
+
+    from rig.batch.plan import plan_batch
+    from rig.batch.run import local_cluster, run_batch
+
+    plan = plan_batch(recordings, out)
+    with local_cluster(n_workers, dashboard_address=None) as cluster, distributed.Client(cluster) as client:
+        client.wait_for_workers(n_workers)
+        client.run(_warm_up)
+        report = run_batch(plan, client=client, poll_s=0.05)
+        overhead = None
+        if n_workers == 2:
+            n = 200
+            t0 = time.perf_counter()
+            client.gather([client.submit(_noop, k, pure=False) for k in range(n)])
+            overhead = 1e3 * (time.perf_counter() - t0) / n
+    failed = [s for s in report.summaries if s.status != "tracked"]
+    if failed:
+        raise RuntimeError(f"the benchmark's batch failed on {failed[0].recording}: {failed[0].error}")
+    return {"report": report, "noop_ms": overhead}
+
+
+def _replay_peer(recording: Path, out: Path) -> float:
+    """3D frames per second of ``rig replay`` (the pipeline) of one recording."""
+    from rig.pipeline import Pipeline
+
+    p = Pipeline(str(recording), results_path=out)
+    t0 = time.perf_counter()
+    p.start()
+    p.wait()
+    dt = time.perf_counter() - t0
+    s = p.status()
+    if s.state != "finished":
+        raise RuntimeError(f"rig replay of {recording} failed: {s.error}")
+    return s.results / dt
+
+
+def _track_times(reports) -> tuple[float, float]:
+    """Median s of the tracker's first frame (initialization) and median ms of its later frames."""
+    from rig.pipeline.results import load_results
+
+    first, later = [], []
+    for report in reports:
+        for s in report.summaries:
+            r = load_results(s.results)
+            if len(r.track_ms):
+                first.append(r.track_ms[0] / 1e3)
+                later.extend(r.track_ms[1:].tolist())
+    return (float(np.median(first)) if first else float("nan"),
+            float(np.median(later)) if later else float("nan"))
+
+
+def batch_benchmark(n_recordings: int = 4, n_sets: int = 6, seed: int = 0, replay: bool = True, directory=None,
+                    log=print) -> dict:
+    """Run the benchmark (see the module docstring); returns the figures."""
+    from rig.batch.run import THREAD_ENV
+
+    os.environ.update(THREAD_ENV)  # the peer's processes and the workers: one thread each
+    load_start = os.getloadavg()[0]
+    out = {"recordings": n_recordings, "sets_per_recording": n_sets, "cpus": os.cpu_count(),
+           "load_average_start": round(load_start, 2)}
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        tmp = Path(tmp)
+        log(f"rendering {n_recordings} recordings of {n_sets} sets of the simulated rig...")
+        t0 = time.perf_counter()
+        recordings = make_recordings(tmp / "recordings", n_recordings, n_sets, seed=seed)
+        log(f"  {time.perf_counter() - t0:.0f} s")
+        frames = n_recordings * n_sets
+        runs = {}
+        for n in (1, 2):
+            log(f"batch on {n} worker{'s' if n > 1 else ''}...")
+            runs[n] = _run_on(n, [str(p) for p in recordings], tmp / f"out_{n}")
+            r = runs[n]["report"]
+            log(f"  {r.seconds:.1f} s, {frames / r.seconds:.2f} frames/s")
+        one, two = runs[1]["report"], runs[2]["report"]
+        fps1, fps2 = frames / one.seconds, frames / two.seconds
+        tasks = [s for r in (one, two) for s in r.summaries]
+        busy = sum(s.seconds for s in tasks)
+        decode, track = sum(s.decode_seconds for s in tasks), sum(s.track_seconds for s in tasks)
+        init_s, track_ms = _track_times((one, two))
+        out.update(
+            frames_per_second_1_worker=fps1, frames_per_second_2_workers=fps2, scaling=fps2 / fps1,
+            scheduler_overhead_ms_per_task=runs[2]["noop_ms"],
+            dispatch_overhead_ms_per_task=1e3 * max(0.0, one.seconds - sum(s.seconds for s in one.summaries))
+            / n_recordings,
+            decode_fraction=decode / busy, track_fraction=track / busy, other_fraction=1 - (decode + track) / busy,
+            decode_ms_per_frame=1e3 * decode / (2 * frames), track_init_s=init_s, track_ms_per_frame=track_ms,
+            other_s_per_recording=(busy - decode - track) / len(tasks),
+            task_seconds_median=float(np.median([s.seconds for s in tasks])),
+            recording_mb=float(np.mean([p.stat().st_size for p in recordings])) / 1e6)
+        log(f"  scaling {out['scaling']:.2f}x; empty task {out['scheduler_overhead_ms_per_task']:.1f} ms; worker "
+            f"time: decode {100 * out['decode_fraction']:.0f} %, tracking {100 * out['track_fraction']:.0f} %, "
+            f"other {100 * out['other_fraction']:.0f} % (tracker start {init_s:.1f} s, then {track_ms:.0f} ms/frame)")
+        if replay:
+            log("peer: rig replay (the pipeline) of the first recording...")
+            out["replay_frames_per_second"] = _replay_peer(recordings[0], tmp / "replay.h5")
+            log(f"  {out['replay_frames_per_second']:.2f} frames/s")
+    out["load_average_end"] = round(os.getloadavg()[0], 2)
+    return out
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add ``batch`` to the ``rig bench`` subparsers."""
+    p = subparsers.add_parser("batch", help="batch re-tracking on Dask: frames/s on 1 and 2 workers, scheduler "
+                              "overhead, decode vs tracking time; last line JSON")
+    p.add_argument("--recordings", type=int, default=4, help="recordings (default 4)")
+    p.add_argument("--sets", type=int, default=6, help="phase-shift sets per recording (default 6)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-replay", action="store_true", help="leave out the rig replay peer")
+    p.set_defaults(func=bench_command)
+    return p
+
+
+def bench_command(args) -> int:
+    """The handler of ``rig bench batch``."""
+    from rig.batch.run import require_distributed
+    from rig.cli.errors import CommandError
+
+    try:
+        require_distributed()
+    except ValueError as exc:
+        raise CommandError(str(exc)) from exc
+    if args.recordings < 2 or args.sets < 2:
+        raise CommandError(f"--recordings, --sets: expected at least 2 each, got {args.recordings}, {args.sets}")
+    figures = batch_benchmark(args.recordings, args.sets, seed=args.seed, replay=not args.no_replay)
+    print(json.dumps(figures))
+    return 0
