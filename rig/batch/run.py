@@ -181,7 +181,7 @@ def _outcome(item: BatchItem, future) -> RecordingSummary:
     if status == "finished":
         return future.result()
     if status == "cancelled":
-        return _failed(item, "cancelled: the batch was stopped before this recording was done")
+        return _failed(item, "cancelled: the scheduler dropped the task (restarted, or cancelled by another client)")
     exc = future.exception()
     return _failed(item, f"{type(exc).__name__}: {exc}")
 
@@ -225,8 +225,9 @@ def run_batch(plan: BatchPlan, *, client=None, scheduler: str | None = None, wor
     scheduler : address of a running scheduler (``tcp://host:8786``), when no client is given
     workers : without client and scheduler, the LocalCluster's worker processes (default: one per core)
     progress : called every ``poll_s`` and at each recording's end with a :class:`BatchProgress`
-    stop : set it to stop the batch: the tasks not started are cancelled (failed "cancelled"), the running
-        ones end on their own
+    stop : set it to stop the batch: every recording not done is cancelled (failed "cancelled"; a local
+        cluster of this call is closed, its running tasks with it, and their partial files stay until the
+        next batch of those recordings)
     on_start : called once connected with the dashboard's address (or None) and the number of workers
     dashboard_address : the LocalCluster's dashboard (None: none)
 
@@ -248,15 +249,18 @@ def run_batch(plan: BatchPlan, *, client=None, scheduler: str | None = None, wor
         stopped = False
         pending = dict(enumerate(futures))
         while pending:
-            if stop is not None and stop.is_set() and not stopped:
+            if stop is not None and stop.is_set():
                 stopped = True
-                client.cancel([f for f in pending.values() if f.status == "pending"])
+                client.cancel(list(pending.values()))
+                for k in pending:
+                    done[k] = _failed(plan.to_run[k], "cancelled: the batch was stopped before this recording "
+                                      "was done")
+                break
             for k, f in list(pending.items()):
                 if f.done():
                     done[k] = _outcome(plan.to_run[k], f)
                     pending.pop(k)
-                    if f.status != "cancelled":
-                        remove_partials(plan.to_run[k].results)
+                    remove_partials(plan.to_run[k].results)
             if progress is not None:
                 progress(_progress(plan, done, t0))
             if pending:

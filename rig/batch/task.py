@@ -144,6 +144,32 @@ def _decoder_for(recording, calibration):
     return _decoder(calibration_text(cal), recording.spec.model_dump_json())
 
 
+def _check_whole(recording) -> None:
+    """Raise RecordingError when frames of the recording lie beyond the end of its file (a truncated copy).
+
+    HDF5 reads the missing bytes of a truncated file as zeros, without an error: the frames would decode
+    to nothing and the recording would pass for one that tracked badly.
+    """
+    from rig.record import RecordingError
+
+    frames = recording.frames
+    size = os.path.getsize(recording.path)
+    if frames.chunks is None:
+        offset = frames.id.get_offset()
+        end = None if offset is None else offset + frames.id.get_storage_size()
+        first_missing = 0 if end is not None and end > size else None
+    else:
+        first_missing = None
+        for k in range(frames.id.get_num_chunks()):
+            info = frames.id.get_chunk_info(k)
+            if info.byte_offset + info.size > size:
+                first_missing = info.chunk_offset[0]
+                break
+    if first_missing is not None and first_missing < recording.n_frames:
+        raise RecordingError(f"recording {recording.path}: truncated: frame {first_missing} and later lie beyond "
+                             f"the end of the file ({size} bytes); copy it again from the original")
+
+
 def _landmarks_source(landmarks, settings: dict):
     """The first frame's landmarks: a mapping given, or the recording's simulated subject (its ``landmarks_on_scan``)."""
     if landmarks is not None:
@@ -290,6 +316,7 @@ def _run(recording: Path, results: Path, partial: Path, calibration, landmarks, 
     if not results.parent.is_dir():
         raise FileNotFoundError(f"results {results}: the folder {results.parent} does not exist")
     with Recording.open(recording) as rec:
+        _check_whole(rec)
         given, subject = _landmarks_source(landmarks, rec.settings)
         # what the results were made with: a later batch re-tracks them when asked for another calibration
         # or other landmarks (rig.batch.plan.up_to_date)

@@ -16,6 +16,7 @@ POST     /api/sessions/{name}/recording/stop         stop recording
 POST     /api/sessions/{name}/tracking/start         live capture, decode, track (and record)
 POST     /api/sessions/{name}/tracking/stop          stop tracking
 POST     /api/sessions/{name}/replay                 replay a recording into this session
+POST     /api/sessions/{name}/batch                  re-track sessions' recordings as one batch (Dask)
 POST     /api/sessions/{name}/stop                   stop whatever the session runs
 GET      /api/sessions/{name}/status                 fps, drops, latency, residuals
 GET      /api/sessions/{name}/recording.h5           the raw recording
@@ -131,7 +132,7 @@ def create_app(data_dir: str | Path, token: str | None = None, controller: Contr
         return Health(ok=True, version=VERSION, controller=getattr(controller, "description", type(controller).__name__),
                       token_required=settings.token is not None)
 
-    for router in (routers.sessions, routers.control, routers.files, routers.events):
+    for router in (routers.sessions, routers.control, routers.batch, routers.files, routers.events):
         app.include_router(router)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

@@ -61,6 +61,7 @@ class JobKind(str, enum.Enum):
     record = "record"  #: live capture, raw frames to ``recording_path``, no tracking
     track = "track"  #: live capture, decode, track into ``results_path`` (and record when ``recording_path``)
     replay = "replay"  #: ``source_recording`` through decode -> stream -> track into ``results_path``
+    batch = "batch"  #: each (recording, results) pair of ``batch`` re-tracked on Dask (:mod:`rig.batch`)
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,10 @@ class Job:
     mode : str, "set" (one 3D frame per phase-shift set) or "sliding" (one per camera frame)
     landmarks : mapping or None, iBUG number -> [x, y, z] mm of the first frame (None: the
         controller finds them; the simulated rig knows its subject's)
+    batch : tuple of (recording, results) paths, a ``batch`` job's recordings and where each one's
+        results go (written under a temporary name, renamed when complete)
+    workers : int or None, a ``batch`` job's worker processes (None: one per core)
+    overwrite : bool, a ``batch`` job re-tracks also the recordings whose results are up to date
     """
 
     session: str
@@ -92,6 +97,9 @@ class Job:
     realtime: bool = False
     mode: str = "set"
     landmarks: Mapping[int, list[float]] | None = None
+    batch: tuple[tuple[Path, Path], ...] = ()
+    workers: int | None = None
+    overwrite: bool = False
 
 
 @dataclass(frozen=True)
@@ -115,6 +123,8 @@ class RunStatus:
     residual_rms_mm : float or None, the last tracked frame's residual, mm RMS
     inlier_fraction : float or None
     worker_restarts : int
+    batch_recordings, batch_done, batch_skipped, batch_failed : int, a batch's recordings: all, finished,
+        skipped as up to date, failed
     error : str or None, why the run failed (None while it runs or when it ended well)
     """
 
@@ -134,6 +144,10 @@ class RunStatus:
     residual_rms_mm: float | None = None
     inlier_fraction: float | None = None
     worker_restarts: int = 0
+    batch_recordings: int = 0
+    batch_done: int = 0
+    batch_skipped: int = 0
+    batch_failed: int = 0
     error: str | None = None
 
     def as_dict(self) -> dict:

@@ -23,6 +23,7 @@ __all__ = [
     "RecordRequest",
     "TrackRequest",
     "ReplayRequest",
+    "BatchRequest",
     "RunRecord",
     "FileInfo",
     "Session",
@@ -53,12 +54,14 @@ class SessionState(str, enum.Enum):
     recording = "recording"  #: recording raw fringe frames (without tracking)
     tracking = "tracking"  #: live capture, tracked (and recorded, when asked)
     replaying = "replaying"  #: a recording played back through decode -> stream -> track
+    batch = "batch"  #: re-tracking a set of sessions' recordings as one batch (rig.batch, on Dask)
     completed = "completed"  #: the last run ended normally
     failed = "failed"  #: the last run stopped on an error (see ``error``)
     interrupted = "interrupted"  #: the service stopped (crash, kill) while a run was going on
 
 
-ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying})
+ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying,
+                           SessionState.batch})
 
 
 class RunKind(str, enum.Enum):
@@ -67,6 +70,7 @@ class RunKind(str, enum.Enum):
     record = "record"
     track = "track"
     replay = "replay"
+    batch = "batch"
 
 
 class ErrorBody(BaseModel):
@@ -129,6 +133,31 @@ class ReplayRequest(BaseModel):
         return None if value is None else check_session_name(value)
 
 
+class BatchRequest(BaseModel):
+    """Re-track the recordings of a set of sessions as one batch (one Dask task per recording), each into its
+    session's results; the batch's progress is the status of the session that runs it."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    sessions: list[str] | None = Field(None, min_length=1, max_length=1000,
+                                       description="the sessions whose recordings to re-track; null: this "
+                                       "session's own")
+    workers: int | None = Field(None, ge=1, le=256, description="worker processes of the local Dask cluster; "
+                                "null: one per core")
+    overwrite: bool = Field(False, description="re-track every recording; false: a session whose results are "
+                            "complete and newer than its recording is skipped")
+
+    @field_validator("sessions")
+    @classmethod
+    def _sessions(cls, value: list[str] | None) -> list[str] | None:
+        if value is None:
+            return None
+        names = [check_session_name(v) for v in value]
+        if len(set(names)) != len(names):
+            raise ValueError("sessions: expected each session once")
+        return names
+
+
 class RunRecord(BaseModel):
     """One run of a session (recording, live tracking or replay)."""
 
@@ -138,6 +167,7 @@ class RunRecord(BaseModel):
     outcome: str | None = Field(None, description="'completed', 'stopped', 'failed' or 'interrupted'; null while running")
     error: str | None = Field(None, description="what went wrong, when the run failed")
     source: str | None = Field(None, description="replay: the session whose recording was played")
+    sessions: list[str] | None = Field(None, description="batch: the sessions whose recordings were re-tracked")
     final_status: dict[str, float | int | str | bool | None] = Field(
         default_factory=dict, description="the run's last status figures (see Status)")
 
@@ -192,6 +222,10 @@ class Status(BaseModel):
     residual_rms_mm: float | None = Field(None, description="tracker residual of the last tracked frame, mm RMS")
     inlier_fraction: float | None = Field(None, description="share of the mesh samples with a correspondence")
     worker_restarts: int = Field(0, ge=0, description="times the tracking worker died and was restarted")
+    batch_recordings: int = Field(0, ge=0, description="batch: recordings in the batch")
+    batch_done: int = Field(0, ge=0, description="batch: recordings finished (tracked, skipped or failed)")
+    batch_skipped: int = Field(0, ge=0, description="batch: recordings whose results were up to date")
+    batch_failed: int = Field(0, ge=0, description="batch: recordings that could not be tracked")
     error: str | None = None
 
 

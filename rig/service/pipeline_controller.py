@@ -333,6 +333,13 @@ class PipelineController:
         self._lock = threading.Lock()
 
     def start(self, job: Job, sink: LiveSink) -> PipelineRun:
+        if job.kind is JobKind.batch:  # the sessions' recordings on Dask, not the pipeline (rig.batch)
+            from rig.service.batch_run import BatchRun
+
+            run = BatchRun(job, sink)
+            with self._lock:
+                self._runs = [r for r in self._runs if not r.done()] + [run]
+            return run
         run = PipelineRun(job, sink, clock=self.clock, subject=self.subject, seed=self.seed, n_sets=self.n_sets,
                           options=self.options, rig_config=self.rig_config, simulated_rig=self.simulated_rig,
                           landmarks=self.landmarks)

@@ -22,7 +22,8 @@ __all__ = ["ActiveRun", "ServiceState", "monitor"]
 
 @dataclass
 class ActiveRun:
-    """The run a session has going: what kind, its handle and live sink, when it started."""
+    """The run a session has going: what kind, its handle and live sink, when it started, and the sessions whose
+    files it writes besides its own (a batch's: their results)."""
 
     session: str
     kind: RunKind
@@ -30,6 +31,7 @@ class ActiveRun:
     sink: SessionSink
     started: float
     stop_requested: bool = False
+    writes: tuple[str, ...] = ()
 
 
 class ServiceState:
@@ -78,6 +80,9 @@ class ServiceState:
                                     end_run={"ended": time.time(), "outcome": outcome, "error": st.error,
                                              "final_status": final})
         session = self.store.refresh_files(active.session)
+        for other in active.writes:  # a batch replaced their results: their files' sizes and counts again
+            if other != active.session:
+                self.hub.publish(other, "session", self.store.refresh_files(other).model_dump(mode="json"))
         self.active.pop(active.session, None)
         self.hub.publish(active.session, "session", session.model_dump(mode="json"))
         self.hub.publish(active.session, "status", self.status_of(active.session).model_dump(mode="json"))

@@ -39,7 +39,7 @@ def recording(session: SessionDep, state: StateDep):
     name = session.name
     if session.recording is None:
         raise HTTPException(404, f"session {name!r}: has no recording")
-    if name in state.active and state.active[name].kind is not RunKind.replay:
+    if name in state.active and state.active[name].kind not in (RunKind.replay, RunKind.batch):
         raise HTTPException(409, f"session {name!r}: is still recording; download it when the run ended")
     return FileResponse(state.store.file_path(name, RECORDING_NAME), media_type="application/x-hdf5",
                         filename=f"{name}_recording.h5")

@@ -79,7 +79,7 @@ async function refreshSessions() {
   if (cur) showSession(cur);
 }
 
-const RUNNING = new Set(["recording", "tracking", "replaying"]);
+const RUNNING = new Set(["recording", "tracking", "replaying", "batch"]);
 const DOWNLOADS = ["meshes.h5", "meshes_obj.zip", "meshes_ply.zip", "parameters.json", "parameters.csv",
   "markers.json", "markers.csv"];
 

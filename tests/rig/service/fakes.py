@@ -78,6 +78,8 @@ class FakeRun:
         if job.kind is JobKind.replay:
             with h5py.File(job.source_recording, "r", locking=False) as f:
                 self._n_replay = int(f["frames"].shape[0])
+        elif job.kind is JobKind.batch:  # one tick per recording of the batch
+            self._n_replay = len(job.batch)
         self._thread = threading.Thread(target=self._loop, name=f"fake-run-{job.session}", daemon=True)
         self._thread.start()
 
@@ -169,7 +171,8 @@ class FakeRun:
                         scans=k, tracked=tracked, fps=tracked / max(elapsed, 1e-3), capture_fps=k / max(elapsed, 1e-3),
                         latency_p50_ms=12.0 if tracked else None, latency_p99_ms=20.0 if tracked else None,
                         residual_rms_mm=residual(k - 1) if tracked else None,
-                        inlier_fraction=0.95 if tracked else None)
+                        inlier_fraction=0.95 if tracked else None,
+                        batch_recordings=len(self.job.batch), batch_done=k if self.job.batch else 0)
                 time.sleep(1.0 / self.rate_hz)
         except Exception as exc:  # the run's error is its status, as the real pipeline reports it
             error = f"{type(exc).__name__}: {exc}"
