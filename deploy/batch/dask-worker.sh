@@ -12,4 +12,4 @@ scheduler=${1:?usage: dask-worker.sh tcp://SCHEDULER:8786 [N_PROCESSES]}
 n=${2:-$(nproc)}
 export OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 MKL_NUM_THREADS=1 NUMEXPR_NUM_THREADS=1 \
        VECLIB_MAXIMUM_THREADS=1 NUMBA_NUM_THREADS=1
-exec dask worker "$scheduler" --nworkers "$n" --nthreads 1 --memory-limit 3GB --name "$(hostname -s)"
+exec dask worker "$scheduler" --nworkers "$n" --nthreads 1 --memory-limit 2GB --name "$(hostname -s)"

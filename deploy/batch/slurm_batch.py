@@ -25,8 +25,8 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="folder for the results and the summary")
     parser.add_argument("--jobs", type=int, default=4, help="SLURM jobs (default 4)")
     parser.add_argument("--cores", type=int, default=16, help="cores, hence worker processes, per job (default 16)")
-    parser.add_argument("--memory-per-core-gb", type=float, default=3.0, help="memory per worker, GB (default 3: "
-                        "a decoder and a tracker hold about 1 GB)")
+    parser.add_argument("--memory-per-core-gb", type=float, default=2.0, help="memory per worker, GB (default 2: "
+                        "a worker peaks at about 0.5 GB with its decoder and tracker)")
     parser.add_argument("--queue", default=None, help="partition (#SBATCH -p)")
     parser.add_argument("--account", default=None, help="account (#SBATCH -A)")
     parser.add_argument("--walltime", default="08:00:00", help="per job (default 8 h)")
@@ -46,7 +46,8 @@ def main(argv=None) -> int:
         return 0
     cluster = SLURMCluster(
         cores=args.cores, processes=args.cores,  # one thread per worker process
-        memory=f"{args.memory_per_core_gb * args.cores:g}GB", queue=args.queue, account=args.account, walltime=args.walltime,
+        memory=f"{args.memory_per_core_gb * args.cores:g}GB", queue=args.queue, account=args.account,
+        walltime=args.walltime,
         job_script_prologue=[f"source {args.venv}/bin/activate",
                              *(f"export {k}={v}" for k, v in THREAD_ENV.items())],
         local_directory="$TMPDIR", log_directory="dask-logs")  # a job ending at its walltime mid-task: retried

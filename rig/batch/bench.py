@@ -18,9 +18,12 @@ What it does, in one run:
    themselves did not account for, per task (``dispatch_overhead_ms_per_task``).
 4. **Where a worker's time goes**, over the tasks of both runs: decoding the sets
    (``decode_fraction``), tracking the scans (``track_fraction``) and the rest
-   (``other_fraction``: reading the recording, building the decoder (about 1.5 s),
-   writing the results); and from the results files, the tracker's first frame
-   (its initialization) and the later frames (``track_ms_per_frame``).
+   (``other_fraction``: reading the recording, building the decoder (seconds, once
+   per worker and calibration), the subject, writing the results); from the results
+   files, the tracker's first frame (its initialization, ``track_init_s``) and the
+   later frames (``track_ms_per_frame``); and the CPU time of the tasks
+   (``frames_per_cpu_second``, and ``cpu_fraction_of_task_time``: below 1 when the
+   workers waited for a CPU the machine gave to something else).
 5. **The peer**: ``rig replay`` (the pipeline: decoder process, ZeroMQ, tracking
    worker process) of the first recording, its 3D frames per second
    (``replay_frames_per_second``; ``--no-replay`` leaves it out).
@@ -99,6 +102,17 @@ def _noop(x):
     return x
 
 
+def _max_rss_mb() -> float | None:
+    """The peak resident memory of this (worker) process, MB (Linux's VmHWM; ``ru_maxrss`` would carry the
+    parent's peak across the spawn)."""
+    try:
+        with open("/proc/self/status") as fh:
+            line = next(x for x in fh if x.startswith("VmHWM:"))
+    except (OSError, StopIteration):
+        return None
+    return int(line.split()[1]) / 1e3
+
+
 def _warm_up() -> int:
     """Import what a task uses (a worker's first task would pay for it otherwise)."""
     import rig.capture  # noqa: F401
@@ -122,6 +136,7 @@ def _run_on(n_workers: int, recordings, out: Path) -> dict:
         client.wait_for_workers(n_workers)
         client.run(_warm_up)
         report = run_batch(plan, client=client, poll_s=0.05)
+        rss = max((v for v in client.run(_max_rss_mb).values() if v is not None), default=None)
         overhead = None
         if n_workers == 2:
             n = 200
@@ -131,7 +146,7 @@ def _run_on(n_workers: int, recordings, out: Path) -> dict:
     failed = [s for s in report.summaries if s.status != "tracked"]
     if failed:
         raise RuntimeError(f"the benchmark's batch failed on {failed[0].recording}: {failed[0].error}")
-    return {"report": report, "noop_ms": overhead}
+    return {"report": report, "noop_ms": overhead, "rss_mb": rss}
 
 
 def _replay_peer(recording: Path, out: Path) -> float:
@@ -149,19 +164,47 @@ def _replay_peer(recording: Path, out: Path) -> float:
     return s.results / dt
 
 
-def _track_times(reports) -> tuple[float, float]:
-    """Median s of the tracker's first frame (initialization) and median ms of its later frames."""
+def _results_figures(reports) -> dict:
+    """From the results files: the tracker's first frame (its initialization) against its later frames
+    (wall ms, and the share of a recording's tracking time the first frame takes), and the kB written per
+    tracked frame (the triangles, written once, left out)."""
     from rig.pipeline.results import load_results
 
-    first, later = [], []
+    first, later, init_share, kb = [], [], [], []
     for report in reports:
         for s in report.summaries:
             r = load_results(s.results)
-            if len(r.track_ms):
+            if len(r.track_ms) > 1:
                 first.append(r.track_ms[0] / 1e3)
                 later.extend(r.track_ms[1:].tolist())
-    return (float(np.median(first)) if first else float("nan"),
-            float(np.median(later)) if later else float("nan"))
+                init_share.append(r.track_ms[0] / r.track_ms.sum())
+                kb.append((os.path.getsize(s.results) - r.faces.nbytes) / len(r.track_ms) / 1e3)
+    med = lambda v: float(np.median(v)) if v else float("nan")  # noqa: E731
+    return {"track_init_s": med(first), "track_ms_per_frame": med(later), "init_share": med(init_share),
+            "results_kb_per_frame": med(kb)}
+
+
+def _cost_figures(tasks, results: dict) -> dict:
+    """Where the workers' time went (wall and CPU), and the CPU cost of a recording's parts.
+
+    The CPU split of tracking into the first frame and the later ones takes the share the first frame
+    had of the tracking's wall time (both suffered the same load)."""
+    frames = sum(s.frames for s in tasks)
+    busy, cpu = sum(s.seconds for s in tasks), sum(s.cpu_seconds for s in tasks)
+    decode, track = sum(s.decode_seconds for s in tasks), sum(s.track_seconds for s in tasks)
+    decode_cpu, track_cpu = sum(s.decode_cpu_seconds for s in tasks), sum(s.track_cpu_seconds for s in tasks)
+    share = results["init_share"]
+    return {
+        "decode_fraction": decode / busy, "track_fraction": track / busy, "other_fraction": 1 - (decode + track) / busy,
+        "decode_cpu_fraction": decode_cpu / cpu, "track_cpu_fraction": track_cpu / cpu,
+        "cpu_fraction_of_task_time": cpu / busy, "frames_per_cpu_second": frames / cpu,
+        "decode_ms_per_frame": 1e3 * decode / frames, "decode_cpu_ms_per_frame": 1e3 * decode_cpu / frames,
+        "track_init_cpu_s": track_cpu * share / len(tasks),
+        "track_cpu_ms_per_frame": 1e3 * track_cpu * (1 - share) / (frames - len(tasks)),
+        "other_cpu_s_per_recording": (cpu - decode_cpu - track_cpu) / len(tasks),
+        "other_s_per_recording": (busy - decode - track) / len(tasks),
+        "task_seconds_median": float(np.median([s.seconds for s in tasks])),
+    }
 
 
 def batch_benchmark(n_recordings: int = 4, n_sets: int = 6, seed: int = 0, replay: bool = True, directory=None,
@@ -170,9 +213,8 @@ def batch_benchmark(n_recordings: int = 4, n_sets: int = 6, seed: int = 0, repla
     from rig.batch.run import THREAD_ENV
 
     os.environ.update(THREAD_ENV)  # the peer's processes and the workers: one thread each
-    load_start = os.getloadavg()[0]
     out = {"recordings": n_recordings, "sets_per_recording": n_sets, "cpus": os.cpu_count(),
-           "load_average_start": round(load_start, 2)}
+           "load_average_start": round(os.getloadavg()[0], 2)}
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         tmp = Path(tmp)
         log(f"rendering {n_recordings} recordings of {n_sets} sets of the simulated rig...")
@@ -188,23 +230,23 @@ def batch_benchmark(n_recordings: int = 4, n_sets: int = 6, seed: int = 0, repla
             log(f"  {r.seconds:.1f} s, {frames / r.seconds:.2f} frames/s")
         one, two = runs[1]["report"], runs[2]["report"]
         fps1, fps2 = frames / one.seconds, frames / two.seconds
-        tasks = [s for r in (one, two) for s in r.summaries]
-        busy = sum(s.seconds for s in tasks)
-        decode, track = sum(s.decode_seconds for s in tasks), sum(s.track_seconds for s in tasks)
-        init_s, track_ms = _track_times((one, two))
+        results = _results_figures((one, two))
+        rss = [runs[n]["rss_mb"] for n in (1, 2) if runs[n]["rss_mb"] is not None]
         out.update(
             frames_per_second_1_worker=fps1, frames_per_second_2_workers=fps2, scaling=fps2 / fps1,
             scheduler_overhead_ms_per_task=runs[2]["noop_ms"],
             dispatch_overhead_ms_per_task=1e3 * max(0.0, one.seconds - sum(s.seconds for s in one.summaries))
             / n_recordings,
-            decode_fraction=decode / busy, track_fraction=track / busy, other_fraction=1 - (decode + track) / busy,
-            decode_ms_per_frame=1e3 * decode / (2 * frames), track_init_s=init_s, track_ms_per_frame=track_ms,
-            other_s_per_recording=(busy - decode - track) / len(tasks),
-            task_seconds_median=float(np.median([s.seconds for s in tasks])),
-            recording_mb=float(np.mean([p.stat().st_size for p in recordings])) / 1e6)
+            **_cost_figures([s for r in (one, two) for s in r.summaries], results),
+            track_init_s=results["track_init_s"], track_ms_per_frame=results["track_ms_per_frame"],
+            recording_mb_per_frame=float(np.mean([p.stat().st_size for p in recordings])) / 1e6 / n_sets,
+            results_kb_per_frame=results["results_kb_per_frame"], worker_rss_mb_max=max(rss) if rss else None)
         log(f"  scaling {out['scaling']:.2f}x; empty task {out['scheduler_overhead_ms_per_task']:.1f} ms; worker "
             f"time: decode {100 * out['decode_fraction']:.0f} %, tracking {100 * out['track_fraction']:.0f} %, "
-            f"other {100 * out['other_fraction']:.0f} % (tracker start {init_s:.1f} s, then {track_ms:.0f} ms/frame)")
+            f"other {100 * out['other_fraction']:.0f} %; CPU per recording: {out['other_cpu_s_per_recording']:.1f} s "
+            f"+ tracker start {out['track_init_cpu_s']:.1f} s + per frame {out['decode_cpu_ms_per_frame']:.0f} ms "
+            f"decode, {out['track_cpu_ms_per_frame']:.0f} ms tracking (the tasks had "
+            f"{100 * out['cpu_fraction_of_task_time']:.0f} % of a CPU)")
         if replay:
             log("peer: rig replay (the pipeline) of the first recording...")
             out["replay_frames_per_second"] = _replay_peer(recordings[0], tmp / "replay.h5")

@@ -254,8 +254,9 @@ def up_to_date(item: BatchItem, calibration: Path | None = None, landmarks: Mapp
         return None
     stored = attrs["summary"]
     base = dict(stored) if stored else attrs["figures"]
-    base.update(recording=str(recording), results=str(results), status="skipped", seconds=0.0, decode_seconds=0.0,
-                track_seconds=0.0, worker="", error=None)
+    base.update(recording=str(recording), results=str(results), status="skipped", seconds=0.0, cpu_seconds=0.0,
+                decode_seconds=0.0, track_seconds=0.0, decode_cpu_seconds=0.0, track_cpu_seconds=0.0, worker="",
+                error=None)
     return RecordingSummary.from_dict(base)
 
 

@@ -65,8 +65,11 @@ class RecordingSummary:
     residual_rms_mm_median : float or None, mm, median over the tracked frames of the fine mesh's RMS
         distance to the scan
     seconds : float, s, wall time of the task (0 for a recording skipped)
+    cpu_seconds : float, s, CPU time of the worker process during the task (what the task costs in core time,
+        whatever else the machine ran meanwhile)
     decode_seconds, track_seconds : float, s, of ``seconds``: decoding the sets, tracking the scans (the
         rest is reading the recording, building the decoder and writing the results)
+    decode_cpu_seconds, track_cpu_seconds : float, s, of ``cpu_seconds``: the same, in CPU time
     worker : str, the Dask worker that ran it (its address), or ``local:PID`` outside Dask
     error : str or None, why it failed
     """
@@ -79,8 +82,11 @@ class RecordingSummary:
     frames_failed: int = 0
     residual_rms_mm_median: float | None = None
     seconds: float = 0.0
+    cpu_seconds: float = 0.0
     decode_seconds: float = 0.0
     track_seconds: float = 0.0
+    decode_cpu_seconds: float = 0.0
+    track_cpu_seconds: float = 0.0
     worker: str = ""
     error: str | None = None
 
@@ -171,7 +177,7 @@ def _check_whole(recording) -> None:
 
 
 def _landmarks_source(landmarks, settings: dict):
-    """The first frame's landmarks: a mapping given, or the recording's simulated subject (its ``landmarks_on_scan``)."""
+    """The first frame's landmarks given (a mapping), or the recording's simulated subject (whose truth gives them)."""
     if landmarks is not None:
         if not isinstance(landmarks, Mapping):
             raise TypeError(f"landmarks: expected a mapping iBUG number -> [x, y, z] mm or None, got "
@@ -195,8 +201,8 @@ class _Tally:
         self.no_cloud = 0
         self.tracked = 0
         self.residuals: list[float] = []
-        self.decode_s = 0.0
-        self.track_s = 0.0
+        self.decode_s = self.decode_cpu = 0.0
+        self.track_s = self.track_cpu = 0.0
         self.first_warning = ""
 
 
@@ -215,10 +221,11 @@ def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: 
     def handle(ps, host_time: float) -> None:
         nonlocal initialized
         tally.frames += 1
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         scan = decoder.decode(ps.images)
         t1 = time.perf_counter()
         tally.decode_s += t1 - t0
+        tally.decode_cpu += time.process_time() - c0
         if not scan.status.ok:
             tally.no_cloud += 1
             tally.first_warning = tally.first_warning or "; ".join(scan.status.warnings)
@@ -238,9 +245,10 @@ def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: 
             initialized = True
         message = Message(kind="scan", seq=tally.frames - 1, time=time.time(), meta=meta,
                           arrays={"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality})
-        t2 = time.perf_counter()
+        t2, c2 = time.perf_counter(), time.process_time()
         result_meta, arrays = tracker.result(message)
         tally.track_s += time.perf_counter() - t2
+        tally.track_cpu += time.process_time() - c2
         writer.write(result_meta, arrays, 1e3 * (time.time() - host_time))
         rms = result_meta.get("residual_rms_mm")
         if not result_meta.get("failed"):
@@ -289,25 +297,26 @@ def track_recording(recording: str | os.PathLike, results: str | os.PathLike, *,
     -------
     RecordingSummary, ``status`` "tracked" or "failed" (with ``error``)
     """
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), time.process_time()
     recording, results = Path(recording), Path(results)
     worker = worker_name()
     tally = _Tally()
     partial = partial_path(results)
     try:
-        summary = _run(recording, results, partial, calibration, landmarks, tally, worker, t_start)
+        summary = _run(recording, results, partial, calibration, landmarks, tally, worker, (t_start, cpu_start))
     except Exception as exc:  # the recording's failure, whatever it is, is its summary's; the batch goes on
         partial.unlink(missing_ok=True)
         summary = RecordingSummary(
             recording=str(recording), results=str(results), status="failed", frames=tally.frames,
             frames_tracked=0, frames_failed=tally.frames, seconds=time.perf_counter() - t_start,
-            decode_seconds=tally.decode_s, track_seconds=tally.track_s, worker=worker,
+            cpu_seconds=time.process_time() - cpu_start, decode_seconds=tally.decode_s, track_seconds=tally.track_s,
+            decode_cpu_seconds=tally.decode_cpu, track_cpu_seconds=tally.track_cpu, worker=worker,
             error=f"{type(exc).__name__}: {exc}")
     return summary
 
 
 def _run(recording: Path, results: Path, partial: Path, calibration, landmarks, tally: _Tally, worker: str,
-         t_start: float) -> RecordingSummary:
+         started: tuple[float, float]) -> RecordingSummary:
     from rig.pipeline.results import ResultsWriter
     from rig.record import Recording
     from tracker.worker import ScanTracker
@@ -332,12 +341,13 @@ def _run(recording: Path, results: Path, partial: Path, calibration, landmarks, 
             writer.close()
     if tally.frames == tally.skipped_before_init:
         raise RuntimeError(_no_start_error(tally, given is not None))
-    seconds = time.perf_counter() - t_start
     summary = RecordingSummary(
         recording=str(recording), results=str(results), status="tracked", frames=tally.frames,
         frames_tracked=tally.tracked, frames_failed=tally.frames - tally.tracked,
         residual_rms_mm_median=float(np.median(tally.residuals)) if tally.residuals else None,
-        seconds=seconds, decode_seconds=tally.decode_s, track_seconds=tally.track_s, worker=worker)
+        seconds=time.perf_counter() - started[0], cpu_seconds=time.process_time() - started[1],
+        decode_seconds=tally.decode_s, track_seconds=tally.track_s, decode_cpu_seconds=tally.decode_cpu,
+        track_cpu_seconds=tally.track_cpu, worker=worker)
     _stamp(partial, summary)
     os.replace(partial, results)
     return summary

@@ -132,7 +132,8 @@ def create_app(data_dir: str | Path, token: str | None = None, controller: Contr
         return Health(ok=True, version=VERSION, controller=getattr(controller, "description", type(controller).__name__),
                       token_required=settings.token is not None)
 
-    for router in (routers.sessions, routers.control, routers.batch, routers.files, routers.events):
+    for router in (routers.sessions, routers.control, routers.batch, routers.files,
+                   routers.events):
         app.include_router(router)
 
     @app.get("/", response_class=HTMLResponse, include_in_schema=False)

@@ -62,8 +62,8 @@ class BatchRun:
                                on_start=self._on_start, dashboard_address=self.dashboard_address)
             failed = [s for s in report.summaries if s.status == "failed"]
             if failed:
-                error = (f"{len(failed)} of {len(report.summaries)} recordings failed (see {BATCH_FOLDER}/summary.json);"
-                         f" {failed[0].recording}: {failed[0].error}")
+                error = (f"{len(failed)} of {len(report.summaries)} recordings failed (see "
+                         f"{BATCH_FOLDER}/summary.json); {failed[0].recording}: {failed[0].error}")
         except Exception as exc:  # the batch's failure is the run's error (the session's), not the thread's end
             error = f"{type(exc).__name__}: {exc}"
         with self._lock:

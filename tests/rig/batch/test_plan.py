@@ -243,7 +243,8 @@ def test_a_recording_that_decodes_to_nothing_is_a_failed_decode(noise_recording,
     s = track_recording(noise_recording, tmp_path / "out.h5")
     assert s.status == "failed" and s.frames == 4 and s.frames_tracked == 0
     assert s.error.startswith("RuntimeError: decoding failed: none of its 4 sets decoded to a point cloud"), s.error
-    assert s.decode_seconds > 0 and not (tmp_path / "out.h5").exists() and not partial_path(tmp_path / "out.h5").exists()
+    assert s.decode_seconds > 0 and s.decode_cpu_seconds > 0
+    assert not (tmp_path / "out.h5").exists() and not partial_path(tmp_path / "out.h5").exists()
 
 
 def test_a_truncated_recording_is_reported_as_truncated(noise_recording, tmp_path):
