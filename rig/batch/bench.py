@@ -6,11 +6,13 @@ What it does, in one run:
    sets of a synthetic smile into one recording (simulated clock), which is cut
    into ``--recordings`` recordings of ``--sets`` sets each
    (:func:`make_recordings`): different frames, the same rig.
-2. **1 worker, then 2 workers.** A LocalCluster of one worker process (one
-   thread) re-tracks all of them, then one of two workers does the same again
-   (fresh results folders). Both clusters are warmed first (each worker imports
-   the decoder and the tracker), so the figures are of the work, not of Python's
-   imports. ``frames_per_second_*`` is every recording's 3D frames over the wall
+2. **1 worker, then 2 workers.** The first recording is tracked once in this
+   process (the numba kernels compiled into their cache, in a fresh install). A
+   LocalCluster of one worker process (one thread) then re-tracks all of them,
+   and one of two workers does the same again (fresh results folders). Each
+   worker first tracks the first recording once (its imports, the kernels loaded
+   from numba's cache, its decoder built), so the figures are those of a worker
+   past its first task, as in a long batch. ``frames_per_second_*`` is every recording's 3D frames over the wall
    time from submitting the first task to the last result; ``scaling`` their ratio.
 3. **The scheduler's overhead per task**: 200 empty tasks through the 2-worker
    cluster (``scheduler_overhead_ms_per_task``, their wall time over their
@@ -98,6 +100,13 @@ def make_recordings(folder: str | os.PathLike, n_recordings: int, n_sets: int, s
         whole.unlink(missing_ok=True)
 
 
+def track_recording(recording, results):
+    """:func:`rig.batch.task.track_recording` (imported when the benchmark runs)."""
+    from rig.batch.task import track_recording as track
+
+    return track(recording, results)
+
+
 def _noop(x):
     return x
 
@@ -113,17 +122,6 @@ def _max_rss_mb() -> float | None:
     return int(line.split()[1]) / 1e3
 
 
-def _warm_up() -> int:
-    """Import what a task uses (a worker's first task would pay for it otherwise)."""
-    import rig.capture  # noqa: F401
-    import rig.decode  # noqa: F401
-    import rig.pipeline.results  # noqa: F401
-    import tracker.registration.hierarchy  # noqa: F401
-    import tracker.worker  # noqa: F401
-
-    return os.getpid()
-
-
 def _run_on(n_workers: int, recordings, out: Path) -> dict:
     """One batch of ``recordings`` on a fresh LocalCluster of ``n_workers``; its figures and summaries."""
     import distributed
@@ -134,7 +132,13 @@ def _run_on(n_workers: int, recordings, out: Path) -> dict:
     plan = plan_batch(recordings, out)
     with local_cluster(n_workers, dashboard_address=None) as cluster, distributed.Client(cluster) as client:
         client.wait_for_workers(n_workers)
-        client.run(_warm_up)
+        # each worker tracks the first recording once (imports, numba's cache, its decoder): the batch measured
+        # after it is what a long batch is on a worker, past its first task
+        warm = out / "warm-up"
+        warm.mkdir(parents=True, exist_ok=True)
+        client.gather([client.submit(track_recording, recordings[0], str(warm / f"{k}.h5"), workers=[address],
+                                     allow_other_workers=False, pure=False)
+                       for k, address in enumerate(client.scheduler_info()["workers"])])
         report = run_batch(plan, client=client, poll_s=0.05)
         rss = max((v for v in client.run(_max_rss_mb).values() if v is not None), default=None)
         overhead = None
@@ -222,6 +226,10 @@ def batch_benchmark(n_recordings: int = 4, n_sets: int = 6, seed: int = 0, repla
         recordings = make_recordings(tmp / "recordings", n_recordings, n_sets, seed=seed)
         log(f"  {time.perf_counter() - t0:.0f} s")
         frames = n_recordings * n_sets
+        log("warming the numba cache (the first recording tracked in this process)...")
+        warm = track_recording(recordings[0], tmp / "warm.h5")
+        if warm.status != "tracked":
+            raise RuntimeError(f"the benchmark's recording failed: {warm.error}")
         runs = {}
         for n in (1, 2):
             log(f"batch on {n} worker{'s' if n > 1 else ''}...")
