@@ -64,6 +64,7 @@ class BatchProgress:
     done : int, recordings finished (tracked, skipped or failed)
     skipped, failed : int
     frames : int, 3D frames of the recordings tracked so far in this run
+    frames_tracked : int, of ``frames``, those with a tracked mesh
     elapsed_s : float, s since the tasks were submitted
     frames_per_second : float, ``frames / elapsed_s``
     eta_s : float or None, s, time left at the rate so far (None before the first recording is done)
@@ -74,6 +75,7 @@ class BatchProgress:
     skipped: int
     failed: int
     frames: int
+    frames_tracked: int
     elapsed_s: float
     frames_per_second: float
     eta_s: float | None
@@ -194,7 +196,9 @@ def _progress(plan: BatchPlan, done: dict, t0: float) -> BatchProgress:
     left = plan.n_recordings - n_done
     eta = None if not summaries else elapsed / len(summaries) * left
     return BatchProgress(total=plan.n_recordings, done=n_done, skipped=len(plan.up_to_date),
-                         failed=sum(s.status == "failed" for s in summaries), frames=frames, elapsed_s=elapsed,
+                         failed=sum(s.status == "failed" for s in summaries), frames=frames,
+                         frames_tracked=sum(s.frames_tracked for s in summaries if s.status == "tracked"),
+                         elapsed_s=elapsed,
                          frames_per_second=frames / elapsed if elapsed > 0 else 0.0, eta_s=eta)
 
 

@@ -123,6 +123,10 @@ def cmd_batch(args) -> int:
                            on_start=_on_start if plan.to_run else None, stop=threading.Event())
     except BatchError as exc:
         raise CommandError(str(exc)) from exc
+    except KeyboardInterrupt:
+        print(f"\nrig batch: interrupted; the recordings finished are in {args.out}, run the same command again "
+              "to track the rest", file=sys.stderr)
+        return 130
     finally:
         bar.close()
         if client is not None:

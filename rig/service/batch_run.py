@@ -4,8 +4,10 @@
 it plans the job's (recording, results) pairs (:func:`rig.batch.plan_items`: up-to-date results are
 skipped unless ``job.overwrite``), runs them on a LocalCluster of ``job.workers`` processes
 (:func:`rig.batch.run_batch`), and reports the progress as its status (``batch_*``, ``tracked``, ``fps``).
-The summary files go to ``<session>/batch/``. A batch in which any recording failed ends with an error
-that names how many and the first reason (the session is then ``failed``, as ``rig batch`` exits 1).
+The summary files go to ``<session>/batch/``. As after a replay, the results of a recording of the
+simulated subject get its skin markers (:func:`rig.service.pipeline_controller.add_subject_markers`), so
+the sessions' marker downloads work. A batch in which any recording failed ends with an error that names
+how many and the first reason (the session is then ``failed``, as ``rig batch`` exits 1).
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ class BatchRun:
         try:
             report = run_batch(self.plan, workers=self.job.workers, progress=self._on_progress, stop=self._stop,
                                on_start=self._on_start, dashboard_address=self.dashboard_address)
+            self._add_markers(report)
             failed = [s for s in report.summaries if s.status == "failed"]
             if failed:
                 error = (f"{len(failed)} of {len(report.summaries)} recordings failed (see "
@@ -69,6 +72,20 @@ class BatchRun:
         with self._lock:
             self._final = self._status(running=False, report=report, error=error)
         self._finished.set()
+
+    def _add_markers(self, report) -> None:
+        """The simulated subject's skin markers into the results of the recordings tracked now."""
+        from pathlib import Path
+
+        from rig.service.pipeline_controller import _subject_of_recording, add_subject_markers
+
+        for s in report.summaries:
+            subject = _subject_of_recording(Path(s.recording)) if s.status == "tracked" else None
+            if subject is not None:
+                try:
+                    add_subject_markers(s.results, subject)
+                except (OSError, ValueError, KeyError) as exc:
+                    self.sink.message(f"could not add the subject's markers to {s.results}: {exc}")
 
     def _status(self, running: bool, report=None, error: str | None = None) -> RunStatus:
         p = self._progress
@@ -82,7 +99,7 @@ class BatchRun:
         else:
             done = p.done if p else len(self.plan.up_to_date)
             skipped, failed = len(self.plan.up_to_date), (p.failed if p else 0)
-            scans = tracked = p.frames if p else 0
+            scans, tracked = (p.frames, p.frames_tracked) if p else (0, 0)
             fps = p.frames_per_second if p else 0.0
         return RunStatus(running=running, elapsed_s=time.monotonic() - self._t0, scans=scans, tracked=tracked,
                          fps=fps, batch_recordings=total, batch_done=done, batch_skipped=skipped,

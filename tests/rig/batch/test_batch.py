@@ -14,6 +14,8 @@ import json
 import os
 import shutil
 import signal
+import subprocess
+import sys
 import threading
 import time
 
@@ -65,14 +67,16 @@ def test_every_recording_is_tracked_on_the_workers(first_batch, client):
     assert json.loads((out / "summary.json").read_text()) == [s.to_dict() for s in report.summaries]
 
 
-def test_the_meshes_are_those_of_rig_replay(first_batch, recordings, tmp_path, monkeypatch):
+def test_the_meshes_are_those_of_rig_replay(first_batch, recordings, tmp_path):
     out, _ = first_batch
-    for name, value in THREAD_ENV.items():  # the replay's processes: one thread, as the batch's workers
-        monkeypatch.setenv(name, value)
+    env = {**os.environ, **THREAD_ENV}  # the replay's processes: one thread, as the batch's workers
+    replays = {rec: subprocess.Popen([sys.executable, "-m", "rig.cli", "replay", str(rec), "--results",
+                                      str(tmp_path / f"replay_{rec.name}")], env=env, stdout=subprocess.DEVNULL)
+               for rec in recordings}  # the four at once: their start-up overlaps
+    for rec, proc in replays.items():
+        assert proc.wait(timeout=600) == 0, f"rig replay {rec} failed"
     for rec in recordings:
-        replayed = tmp_path / f"replay_{rec.name}"
-        assert main(["replay", str(rec), "--results", str(replayed)]) == 0
-        a, b = load_results(out / rec.name), load_results(replayed)
+        a, b = load_results(out / rec.name), load_results(tmp_path / f"replay_{rec.name}")
         assert a.complete and b.complete
         assert a.frame_index.tolist() == b.frame_index.tolist() == list(range(a.frame_index[0], a.frame_index[0]
                                                                                 + N_SETS))
@@ -109,6 +113,15 @@ def test_a_second_run_skips_them_all(first_batch, recordings, client, capsys):
     rows = json.loads((out / "summary.json").read_text())
     assert [r["status"] for r in rows] == ["skipped"] * N_RECORDINGS
     assert all(r["frames_tracked"] == N_SETS and r["residual_rms_mm_median"] > 0 for r in rows)
+
+
+def test_a_notebook_submits_to_its_own_client(recordings, client, tmp_path):
+    from rig.batch import RecordingSummary, submit
+
+    plan = plan_batch([recordings[3]], tmp_path / "nb")
+    (summary,) = client.gather(submit(client, plan))
+    assert isinstance(summary, RecordingSummary) and summary.status == "tracked" and summary.frames == N_SETS
+    assert summary.worker in client.scheduler_info()["workers"] and load_results(summary.results).complete
 
 
 def test_a_corrupt_recording_is_reported_while_the_others_complete(recordings, client, tmp_path, capsys):
@@ -199,6 +212,8 @@ def test_the_service_re_tracks_sessions_as_one_batch(first_batch, recordings, tm
             assert info["n_frames"] == N_SETS and info["complete"] is True
             np.testing.assert_array_equal(load_results(data / "sessions" / name / "results.h5").vertices,
                                           load_results(first_batch[0] / rec.name).vertices)
+            markers = c.get(f"/api/sessions/{name}/results/markers.json")  # as after a replay: the skin markers
+            assert markers.status_code == 200, markers.text
         rows = json.loads((data / "sessions" / "take-1" / "batch" / "summary.json").read_text())
         assert [r["status"] for r in rows] == ["tracked", "tracked"]
         assert c.post("/api/sessions/take-1/batch", json={"sessions": ["take-1", "take-2"]}).status_code == 200

@@ -203,8 +203,8 @@ def test_summary_files_hold_the_same_rows(tmp_path):
 
 def test_the_progress_line_says_recordings_done_rate_and_time_left():
     bar = ProgressBar(stream=io.StringIO(), width=10)
-    line = bar.line(BatchProgress(total=8, done=3, skipped=1, failed=1, frames=120, elapsed_s=65.0,
-                                  frames_per_second=1.846, eta_s=125.0))
+    line = bar.line(BatchProgress(total=8, done=3, skipped=1, failed=1, frames=120, frames_tracked=118,
+                                  elapsed_s=65.0, frames_per_second=1.846, eta_s=125.0))
     assert line == "[###.......] 3/8 recordings (1 skipped, 1 failed)  1.8 frames/s  1:05 elapsed, 2:05 left"
 
 
