@@ -32,7 +32,7 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 
 from rig.batch.plan import BatchError, BatchItem, BatchPlan
-from rig.batch.task import RecordingSummary, track_recording
+from rig.batch.task import PROGRESS_TOPIC, RecordingSummary, track_recording
 
 __all__ = ["BatchProgress", "BatchReport", "THREAD_ENV", "local_cluster", "submit", "run_batch", "write_summary",
            "remove_partials", "require_distributed", "INSTALL_HINT"]
@@ -63,8 +63,8 @@ class BatchProgress:
     total : int, recordings of the batch (up-to-date ones included)
     done : int, recordings finished (tracked, skipped or failed)
     skipped, failed : int
-    frames : int, 3D frames of the recordings tracked so far in this run
-    frames_tracked : int, of ``frames``, those with a tracked mesh
+    frames : int, 3D frames done in this run: the recordings tracked, and those of the running tasks
+    frames_tracked : int, 3D frames with a tracked mesh, of the recordings tracked
     elapsed_s : float, s since the tasks were submitted
     frames_per_second : float, ``frames / elapsed_s``
     eta_s : float or None, s, time left at the rate so far (None before the first recording is done)
@@ -188,9 +188,21 @@ def _outcome(item: BatchItem, future) -> RecordingSummary:
     return _failed(item, f"{type(exc).__name__}: {exc}")
 
 
-def _progress(plan: BatchPlan, done: dict, t0: float) -> BatchProgress:
+def _running_frames(client, pending: dict) -> int:
+    """3D frames the running tasks have done, from their latest reports (:data:`rig.batch.task.PROGRESS_TOPIC`)."""
+    try:
+        events = client.get_events(PROGRESS_TOPIC)
+    except (OSError, TimeoutError):  # the scheduler is slow to answer: progress is not worth waiting for
+        return 0
+    latest: dict[str, int] = {}
+    for _, msg in events:
+        latest[str(msg.get("key"))] = int(msg.get("frames", 0))
+    return sum(latest.get(str(f.key), 0) for f in pending.values())
+
+
+def _progress(plan: BatchPlan, done: dict, t0: float, running_frames: int = 0) -> BatchProgress:
     summaries = list(done.values())
-    frames = sum(s.frames for s in summaries if s.status == "tracked")
+    frames = sum(s.frames for s in summaries if s.status == "tracked") + running_frames
     elapsed = time.perf_counter() - t0
     n_done = len(summaries) + len(plan.up_to_date)
     left = plan.n_recordings - n_done
@@ -266,7 +278,7 @@ def run_batch(plan: BatchPlan, *, client=None, scheduler: str | None = None, wor
                     pending.pop(k)
                     remove_partials(plan.to_run[k].results)
             if progress is not None:
-                progress(_progress(plan, done, t0))
+                progress(_progress(plan, done, t0, _running_frames(client, pending) if pending else 0))
             if pending:
                 time.sleep(poll_s)
         seconds = time.perf_counter() - t0

@@ -40,12 +40,14 @@ from pathlib import Path
 import numpy as np
 
 __all__ = ["RecordingSummary", "track_recording", "partial_path", "SUMMARY_ATTR", "worker_name",
-           "MIN_LANDMARKS"]
+           "MIN_LANDMARKS", "PROGRESS_TOPIC"]
 
 #: the results file's attribute holding the batch's summary of it (JSON of :class:`RecordingSummary`)
 SUMMARY_ATTR = "batch_summary"
 #: landmarks the first scan must have a point at for the tracker's first fit (as the decoder process asks)
 MIN_LANDMARKS = 6
+#: the Dask event topic a task reports its frames done on (``{"key": task key, "frames": n}``), about once a second
+PROGRESS_TOPIC = "facetrack-batch-progress"
 _DEFAULT_EXPOSURE_US = 8000.0  # the decoder process's default (rig.pipeline.source.SourceConfig.exposure_us)
 
 
@@ -109,6 +111,27 @@ def worker_name() -> str:
         return str(get_worker().address)
     except (ImportError, ValueError):  # not installed, or not inside a worker (ValueError: "No worker found")
         return f"local:{os.getpid()}"
+
+
+class _Progress:
+    """Reports a task's frames done to the scheduler's event log (inside a Dask worker), at most once a second."""
+
+    def __init__(self, period_s: float = 1.0):
+        try:
+            from distributed import get_worker
+
+            self._worker = get_worker()
+            self._key = str(self._worker.get_current_task())
+        except (ImportError, ValueError, KeyError):  # outside a worker (or its task): nobody to tell
+            self._worker = None
+        self.period_s = period_s
+        self._last = time.monotonic()
+
+    def __call__(self, frames: int) -> None:
+        now = time.monotonic()
+        if self._worker is not None and now - self._last >= self.period_s:
+            self._last = now
+            self._worker.log_event(PROGRESS_TOPIC, {"key": self._key, "frames": int(frames)})
 
 
 def partial_path(results: str | os.PathLike, host: str | None = None, pid: int | None = None) -> Path:
@@ -206,7 +229,7 @@ class _Tally:
         self.first_warning = ""
 
 
-def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: _Tally) -> None:
+def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: _Tally, progress) -> None:
     """Every set of the recording: decode, (first) landmarks, track, write (the decoder process's ``handle``
     and the worker's ``result``, without the stream between them)."""
     from rig.capture import SetAssembler
@@ -261,6 +284,7 @@ def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: 
         host_time = time.time()
         for ps in assembler.push(frame):
             handle(ps, host_time)
+            progress(tally.frames)
     for ps in assembler.finish():
         handle(ps, host_time)
 
@@ -336,7 +360,7 @@ def _run(recording: Path, results: Path, partial: Path, calibration, landmarks, 
         tracker = ScanTracker(0, 0.0, None, {"received": 0, "tracked": 0, "failed": 0})
         writer = ResultsWriter(partial, session=session)
         try:
-            _track_sets(rec, decoder, tracker, writer, given, subject, tally)
+            _track_sets(rec, decoder, tracker, writer, given, subject, tally, _Progress())
         finally:
             writer.close()
     if tally.frames == tally.skipped_before_init:

@@ -15,8 +15,10 @@ exit status is 1 when any failed. Without ``--scheduler`` a local cluster runs o
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import threading
+import time
 
 from rig.cli.errors import CommandError
 
@@ -51,13 +53,16 @@ def _clock(seconds: float | None) -> str:
 
 
 class ProgressBar:
-    """The batch's progress on a terminal: one line redrawn (or, to a file, one line per recording done)."""
+    """The batch's progress on a terminal: one line redrawn (or, to a file or a log, a line each time a
+    recording is done and at least every ``every_s``)."""
 
-    def __init__(self, stream=None, width: int = 24):
+    def __init__(self, stream=None, width: int = 24, every_s: float = 30.0):
         self.stream = sys.stderr if stream is None else stream
         self.width = width
+        self.every_s = every_s
         self.tty = bool(getattr(self.stream, "isatty", lambda: False)())
         self._last_done = -1
+        self._last_line = -math.inf
 
     def line(self, p) -> str:
         """The progress line of a :class:`rig.batch.BatchProgress`."""
@@ -71,9 +76,10 @@ class ProgressBar:
         if self.tty:
             self.stream.write("\r" + self.line(p) + "\x1b[K")
             self.stream.flush()
-        elif p.done != self._last_done:
+        elif p.done != self._last_done or time.monotonic() - self._last_line >= self.every_s:
             self.stream.write(self.line(p) + "\n")
             self.stream.flush()
+            self._last_line = time.monotonic()
         self._last_done = p.done
 
     def close(self) -> None:

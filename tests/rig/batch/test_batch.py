@@ -50,8 +50,9 @@ def client():
 @pytest.fixture(scope="module")
 def first_batch(recordings, client, tmp_path_factory):
     out = tmp_path_factory.mktemp("out")
-    report = run_batch(plan_batch([recordings[0].parent], out), client=client)
-    return out, report
+    seen = []
+    report = run_batch(plan_batch([recordings[0].parent], out), client=client, progress=seen.append, poll_s=0.1)
+    return out, report, seen
 
 
 def _partials(folder):
@@ -59,7 +60,7 @@ def _partials(folder):
 
 
 def test_every_recording_is_tracked_on_the_workers(first_batch, client):
-    out, report = first_batch
+    out, report, _ = first_batch
     assert report.ok and report.count("tracked") == N_RECORDINGS and report.n_workers == 2
     workers = {s.worker for s in report.summaries}
     assert workers <= set(client.scheduler_info()["workers"]) and len(workers) == 2  # both took part
@@ -67,8 +68,17 @@ def test_every_recording_is_tracked_on_the_workers(first_batch, client):
     assert json.loads((out / "summary.json").read_text()) == [s.to_dict() for s in report.summaries]
 
 
+def test_the_progress_counts_recordings_and_frames_as_they_go(first_batch):
+    _, report, seen = first_batch
+    assert seen[-1].done == seen[-1].total == N_RECORDINGS and seen[-1].frames == N_RECORDINGS * N_SETS
+    assert [p.done for p in seen] == sorted(p.done for p in seen)
+    assert [p.frames for p in seen] == sorted(p.frames for p in seen)  # the running tasks' frames count too
+    assert seen[-1].frames_tracked == sum(s.frames_tracked for s in report.summaries)
+    assert all(p.eta_s is None for p in seen if p.done == 0) and seen[-1].eta_s == 0
+
+
 def test_the_meshes_are_those_of_rig_replay(first_batch, recordings, tmp_path):
-    out, _ = first_batch
+    out, _, _ = first_batch
     env = {**os.environ, **THREAD_ENV}  # the replay's processes: one thread, as the batch's workers
     replays = {rec: subprocess.Popen([sys.executable, "-m", "rig.cli", "replay", str(rec), "--results",
                                       str(tmp_path / f"replay_{rec.name}")], env=env, stdout=subprocess.DEVNULL)
@@ -88,7 +98,7 @@ def test_the_meshes_are_those_of_rig_replay(first_batch, recordings, tmp_path):
 
 
 def test_the_summary_figures_are_those_of_the_results_files(first_batch):
-    out, report = first_batch
+    out, report, _ = first_batch
     for s in report.summaries:
         r = load_results(s.results)
         with Recording.open(s.recording) as rec:
@@ -104,7 +114,7 @@ def test_the_summary_figures_are_those_of_the_results_files(first_batch):
 
 
 def test_a_second_run_skips_them_all(first_batch, recordings, client, capsys):
-    out, _ = first_batch
+    out, _, _ = first_batch
     before = {p.name: p.stat().st_mtime_ns for p in out.glob("*.h5")}
     code = main(["batch", str(recordings[0].parent), "--out", str(out), "--scheduler", client.scheduler.address])
     assert code == 0
@@ -170,7 +180,7 @@ def test_a_worker_killed_in_a_task_gets_the_task_retried_and_the_batch_completes
     retried = next(s for s in report.summaries if os.path.basename(s.results) == killed[0])
     assert retried.worker != killed[1]  # ran again on another worker (or the nanny's new process)
     assert _partials(out) == []
-    first_out, _ = first_batch
+    first_out, _, _ = first_batch
     for s in report.summaries:  # the same meshes as the batch that was never disturbed
         np.testing.assert_array_equal(load_results(s.results).vertices,
                                       load_results(first_out / os.path.basename(s.results)).vertices)
