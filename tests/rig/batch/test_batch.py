@@ -134,6 +134,26 @@ def test_a_notebook_submits_to_its_own_client(recordings, client, tmp_path):
     assert summary.worker in client.scheduler_info()["workers"] and load_results(summary.results).complete
 
 
+def test_a_calibration_given_is_used_and_its_change_makes_the_results_stale(first_batch, recordings, client,
+                                                                            tmp_path):
+    from rig.calibration import save_calibration
+
+    with Recording.open(recordings[0]) as rec:
+        cal = tmp_path / "corrected.yaml"
+        save_calibration(rec.calibration, cal)  # the same numbers: the same meshes
+    out = tmp_path / "out"
+    (s,) = run_batch(plan_batch([recordings[0]], out, calibration=cal), client=client).summaries
+    assert s.status == "tracked"
+    r = load_results(s.results)
+    assert r.session["calibration"] == str(cal.resolve())
+    np.testing.assert_array_equal(r.vertices, load_results(first_batch[0] / recordings[0].name).vertices)
+    assert plan_batch([recordings[0]], out, calibration=cal).to_run == ()  # up to date with that calibration
+    assert len(plan_batch([recordings[0]], out).to_run) == 1  # not with the recording's own
+    later = os.stat(s.results).st_mtime_ns + 10**9
+    os.utime(cal, ns=(later, later))  # the calibration corrected since
+    assert len(plan_batch([recordings[0]], out, calibration=cal).to_run) == 1
+
+
 def test_a_corrupt_recording_is_reported_while_the_others_complete(recordings, client, tmp_path, capsys):
     folder = tmp_path / "archive"
     folder.mkdir()
