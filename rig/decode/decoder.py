@@ -22,6 +22,11 @@ then runs, on one core:
 5. the texture on the marker's crosses, made what it would have been without
    them, from each point's projector pixel (:mod:`rig.decode.texture`).
 
+A rig whose projector sits above or below the camera (horizontal fringes) has its
+epipolar lines along the image columns; the decoder then works on the images turned
+by a quarter turn, with the calibration turned alike (:mod:`rig.decode.frame`), so
+that the steps above look along the epipolar lines, and turns the scan back.
+
 Content problems (all-dark or saturated images, no marker) give a Scan whose
 status says so (``status.ok`` False, no points) unless ``strict=True``, where
 they raise :class:`~rig.decode.errors.DecodeError`. Malformed input (wrong
@@ -31,6 +36,7 @@ always raises.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 import time
@@ -44,6 +50,7 @@ from rig.decode._kernels import store_fence, stream_copy, stream_fill
 from rig.decode._workspace import Workspace
 from rig.decode.components import AnchorSettings, ComponentAnchors, anchor_components, fill_holes, merge_anchored
 from rig.decode.errors import DecodeError, MarkerNotFoundError
+from rig.decode.frame import epipolar_turns, turn, turn_back, turn_back_points, turned_calibration
 from rig.decode.fringe import _padded_fringes, as_image_stack, default_saturation_level, shift_pseudo_inverse
 from rig.decode.geometric import geometric_constraint
 from rig.decode.lut import _correct_kernel, fit_table_scale, phase_error_table_of, texture_gain_table
@@ -296,6 +303,9 @@ class Decoder:
             raise DecodeError(f"saturation_level: expected a positive value (DN) or None, got {saturation_level}")
         _check_settings(unwrap)
         self.calibration = calibration
+        # the working frame: epipolar lines along the rows (a projector above the camera: a quarter turn)
+        self._turns = epipolar_turns(calibration)
+        self.working_calibration = calibration = turned_calibration(calibration, self._turns)
         self.spec = spec
         self.min_modulation = float(min_modulation)
         self.saturation_level = saturation_level
@@ -328,6 +338,7 @@ class Decoder:
         self._table = np.ascontiguousarray(self.phase_to_depth.table)
         self._cross_texture = cross_texture_model(calibration, spec, self.depth_range, calibration.projector_gamma)
         w, h = calibration.camera_size
+        self._shape = (h, w)  # of the working frame
         self._workspace = Workspace(h, w)
         self._lock = threading.Lock()
 
@@ -379,7 +390,7 @@ class Decoder:
         if shift is None:
             shift = np.full(1, _NO_SHIFT, np.int32)
         if out is None:
-            h, w = self.image_shape
+            h, w = self._shape
             arrays = (np.empty((h, w, 3), np.float32), np.empty((h, w), np.float32), np.empty((h, w), np.float32),
                       np.empty((h, w), np.float32), np.empty((h, w), np.bool_))
         else:
@@ -405,7 +416,7 @@ class Decoder:
               message: str) -> Scan:
         if self.strict:
             raise error(message)
-        h, w = self.image_shape
+        h, w = self._shape
         return Scan(xyz=np.full((h, w, 3), np.nan, np.float32), texture=texture,
                     quality=np.zeros((h, w), np.float32), mask=np.zeros((h, w), bool), wrapped_phase=wrapped,
                     absolute_phase=np.full((h, w), np.nan, np.float32), status=status)
@@ -437,7 +448,7 @@ class Decoder:
                 f"images: the calibration is for a {w}x{h} camera, got images of {stack.shape[2]}x{stack.shape[1]}")
         sat = default_saturation_level(stack.dtype) if self.saturation_level is None else float(self.saturation_level)
         with self._lock:
-            return self._decode(stack, sat)
+            return self._to_camera(self._decode(turn(stack, self._turns), sat))
 
     def decode_timed(self, images) -> tuple[Scan, dict[str, float]]:
         """:meth:`decode`, and the seconds spent in each stage (for benchmarks)."""
@@ -451,10 +462,24 @@ class Decoder:
         sat = default_saturation_level(stack.dtype) if self.saturation_level is None else float(self.saturation_level)
         timings["validate"] = time.perf_counter() - t0
         with self._lock:
-            return self._decode(stack, sat, timings), timings
+            return self._to_camera(self._decode(turn(stack, self._turns), sat, timings)), timings
+
+    def _to_camera(self, scan: Scan) -> Scan:
+        """A scan of the working frame in the camera's own (the identity for a projector beside it)."""
+        if self._turns == 0:
+            return scan
+        status = scan.status
+        if status.marker_pixel is not None and np.all(np.isfinite(status.marker_pixel)):
+            x, y = status.marker_pixel  # (x', y') = (y, W - 1 - x)
+            status = dataclasses.replace(status, marker_pixel=(self.image_shape[1] - 1 - y, x))
+        t = self._turns
+        return Scan(xyz=turn_back_points(scan.xyz, t), texture=turn_back(scan.texture, t),
+                    quality=turn_back(scan.quality, t), mask=turn_back(scan.mask, t),
+                    wrapped_phase=turn_back(scan.wrapped_phase, t), absolute_phase=turn_back(scan.absolute_phase, t),
+                    status=status)
 
     def _decode(self, stack: np.ndarray, sat: float, timings: dict[str, float] | None = None) -> Scan:
-        h, w = self.image_shape
+        h, w = self._shape
         clock = time.perf_counter
         t0 = clock()
         f = self._correct(_padded_fringes(stack, self.pseudo_inverse, self.min_modulation, sat, self._workspace))
@@ -564,7 +589,7 @@ class Decoder:
     def _decode_geometric(self, f, warnings: list[str], timings, t0: float, t1: float, reg=None) -> Scan:
         """Fringe orders from the depth range's minimum phase map: pixel by pixel (``reg`` None, no
         unwrapping), or one per unwrapped component of ``reg``, by the vote of its pixels."""
-        h, w = self.image_shape
+        h, w = self._shape
         clock = time.perf_counter
         g = self.geometric
         ws = self._workspace

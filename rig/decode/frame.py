@@ -13,7 +13,8 @@ A quarter turn counter-clockwise (``np.rot90``) takes the pixel ``(x, y)`` of a
 ``W x H`` image to ``(x', y') = (y, W - 1 - x)``, and the camera frame by
 ``X' = Q X`` with ``Q = [[0, 1, 0], [-1, 0, 0], [0, 0, 1]]``: ``fx' = fy``,
 ``cx' = cy``, ``fy' = fx``, ``cy' = W - 1 - cx``, the distortion
-``(k1, k2, p1, p2, k3) -> (k1, k2, -p2, p1, k3)`` and the pose ``R' = R Q^T``.
+``(k1, k2, p1, p2, k3) -> (k1, k2, -p2, p1, k3)``, the pose ``R' = R Q^T`` and an
+imported world frame ``world_to_camera' = Q world_to_camera``.
 """
 
 from __future__ import annotations
@@ -58,8 +59,13 @@ def turned_calibration(calibration: Calibration, turns: int) -> Calibration:
     w, h = calibration.camera_size
     k1, k2, p1, p2, k3 = np.asarray(calibration.camera_distortion, dtype=np.float64).reshape(5)
     matrix = np.array([[k[1, 1], 0.0, k[1, 2]], [0.0, k[0, 0], (w - 1) - k[0, 2]], [0.0, 0.0, 1.0]])
+    world = calibration.world_to_camera
+    if world is not None:
+        turn4 = np.eye(4)
+        turn4[:3, :3] = QUARTER_TURN
+        world = turn4 @ world
     return dataclasses.replace(calibration, camera_matrix=matrix, camera_distortion=np.array([k1, k2, -p2, p1, k3]),
-                               camera_size=(h, w), R=calibration.R @ QUARTER_TURN.T)
+                               camera_size=(h, w), R=calibration.R @ QUARTER_TURN.T, world_to_camera=world)
 
 
 def turn(images: np.ndarray, turns: int) -> np.ndarray:

@@ -131,6 +131,10 @@ class SequenceDecoder:
             raise DecodeError(f"decoder: expected a Decoder with absolute_phase 'geometric-unwrapped' (its depth "
                               f"range decodes the first set; its unwrapped components carry the orders), got "
                               f"{decoder.absolute_phase!r}")
+        if decoder._turns:
+            raise DecodeError("decoder: marker-less sequences need a rig whose projector sits beside the camera (its "
+                              "epipolar lines along the image rows); this calibration's projector sits above or below "
+                              "it")
         if not (0 < margin < math.pi / 2):
             raise DecodeError(f"margin: expected a value in (0, pi/2) rad, got {margin}")
         if not (fill_radius >= 0 and math.isfinite(fill_radius)):
