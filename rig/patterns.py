@@ -20,13 +20,15 @@ lowers the fringe modulation but not the average intensity, so:
   surface albedo and camera exposure, so it is found by a ratio test against
   its neighbourhood, searched along the epipolar line of its centre.
 
-Further crosses of the same shape (``marker.extra_centers``; by default three:
-``(456, 228)`` on the forehead, ``(456, 998)`` and ``(536, 998)`` on the neck of a
-face at the rig's working distance, see :func:`default_extra_centers`) give
-their absolute phase to the surfaces the main one misses: the decoder anchors
-the unwrapped component each one falls on (:mod:`rig.decode.marker`). A
-specification whose marker leaves ``extra_centers`` out gets that default
-layout; ``extra_centers: []`` projects the main cross alone.
+Further crosses of the same shape (``marker.extra_centers``; by default a
+lattice of 32 over the whole projector frame, no two on one row or column, see
+:func:`default_extra_centers`) give their absolute phase to the surfaces the
+main one misses, and check the fringe order of every surface they fall on: the
+decoder anchors the unwrapped component each one is found on
+(:mod:`rig.decode.marker`) and tests every anchored one for the crosses its
+order puts on it (:mod:`rig.decode.verify`). A specification whose marker
+leaves ``extra_centers`` out gets the default lattice; ``extra_centers: []``
+projects the main cross alone.
 
 The specification is a JSON or YAML file whose keys are the fields of
 :class:`PatternSpec` (all optional), for example::
@@ -34,7 +36,7 @@ The specification is a JSON or YAML file whose keys are the fields of
     {"pitch": 24, "shifts": [-2.0944, 0.0, 2.0944], "orientation": "vertical",
      "width": 912, "height": 1140, "bit_depth": 8,
      "marker": {"center": [456, 570], "arm_length": 33, "arm_width": 5, "contrast": 0.5,
-                "extra_centers": [[456, 228], [456, 998], [536, 998]]}}
+                "extra_centers": [[86, 33], [218, 67], [350, 100]]}}
 
 ``shifts`` are radians. ``marker: null`` projects no marker.
 
@@ -93,8 +95,8 @@ class MarkerSpec(BaseModel):
     contrast: Annotated[float, Field(gt=0.1, lt=0.95, description="modulation inside the marker / outside")] = 0.5
     extra_centers: tuple[tuple[float, float], ...] | None = Field(None, description=(
         "projector pixels (u, v) of further crosses of the same shape, each anchoring the surface it falls "
-        "on; in a PatternSpec None (the default) gives the default layout (default_extra_centers: the "
-        "forehead and the neck of a face), () the main cross alone"))
+        "on; in a PatternSpec None (the default) gives the default layout (default_extra_centers: a "
+        "lattice over the whole projector frame), () the main cross alone"))
 
 
 class PatternSpec(BaseModel):
@@ -217,37 +219,44 @@ class PatternSpec(BaseModel):
 #: crosses stand at least this many arm lengths apart along u or v (the marker search tests each
 #: one's footprint and a ring around it, which must not hold another)
 _MIN_CROSS_GAP = 2
-#: the default further crosses: (offset across the fringes from the main cross, as a fraction of
-#: the projector's width; position along the fringes, as a fraction of its height), for vertical
-#: fringes (width and height swap for horizontal ones)
-_DEFAULT_EXTRA_LAYOUT = ((0.0, 0.2), (0.0, 0.875), (0.0877, 0.875))
+#: the default further crosses: a lattice of this many places over the projector's frame (one of
+#: them, the middle one, is the main cross's), and the step of its permutation (coprime to it)
+_LATTICE_SIZE = 33
+_LATTICE_STEP = 5
 
 
 def default_extra_centers(center, arm_length: int, width: int, height: int,
                           orientation: Orientation | str = Orientation.vertical) -> tuple[tuple[float, float], ...]:
     """The default further crosses of a marker centred at ``center`` (u, v), projector pixels.
 
-    For vertical fringes: one on the centre's column at a fifth of the height (row 228 of the
-    DLPC350's 1140: the forehead of a face that fills the camera), two at seven eighths of it (row
-    998: the neck), on the centre's column and 0.0877 of the width (80 of 912 columns) to its
-    right. The neck lies behind the face, so a projector on the camera's right sees it at larger
-    columns than the face: on 34 simulated head poses (yaw -30..30, pitch -12..12, distance
-    700..950 mm) it spans columns 340-665 at row 998, and one of the two crosses lies on it in
-    each. For horizontal fringes rows and columns swap. A position whose cross would not fit inside
-    the projector, or would come closer than ``_MIN_CROSS_GAP`` arm lengths to another cross, is
-    left out.
+    A lattice over the whole projector frame, whatever the rig and wherever the subject sits: a
+    cross every ``1 / 33`` of the height, its column a permutation of the same ``1 / 33`` steps of
+    the width (the ``i``-th row's column is ``(16 + 5 (i - 16)) mod 33`` steps), so that the crosses
+    spread evenly in two dimensions and no two share a column or a row. A cross the decoder tests
+    at a hypothesis a whole number of fringes off sits a whole number of periods away along the
+    fringes' phase, on the same epipolar line: for a projector beside the camera (vertical fringes)
+    a row, above or below it (horizontal fringes) a column. Since no two crosses share either, such
+    a hypothesis never lands on another cross, and every surface in view larger than about a
+    thirtieth of the frame holds one to anchor and check its fringe order (:mod:`rig.decode.verify`).
+    The middle place is the main cross's; a place within ``_MIN_CROSS_GAP`` arm lengths of the main
+    cross (when it is not at the centre), or whose cross would not fit inside the projector, is left
+    out. ``orientation`` is accepted for the specification's validator: the lattice is the same for
+    both.
     """
-    u, v = (float(c) for c in center)
-    vertical = Orientation(orientation) is Orientation.vertical
-    across, along = (width, height) if vertical else (height, width)
-    half = arm_length / 2
+    Orientation(orientation)  # a bad orientation is the specification's error, raised here as there
+    u0, v0 = (float(c) for c in center)
+    n, k = _LATTICE_SIZE, _LATTICE_STEP
+    middle = (n - 1) // 2
+    margin = float(arm_length)
     out: list[tuple[float, float]] = []
-    for f_across, f_along in _DEFAULT_EXTRA_LAYOUT:
-        a = (u if vertical else v) + float(round(f_across * across))
-        t = float(round(f_along * along))
-        c = (a, t) if vertical else (t, a)
-        fits = half <= a <= across - 1 - half and half <= t <= along - 1 - half
-        apart = all(max(abs(c[0] - o[0]), abs(c[1] - o[1])) >= _MIN_CROSS_GAP * arm_length for o in [(u, v), *out])
+    for i in range(n):
+        if i == middle:
+            continue
+        s = (middle + (i - middle) * k) % n
+        c = (float(round(margin + (width - 1 - 2 * margin) * s / (n - 1))),
+             float(round(margin + (height - 1 - 2 * margin) * i / (n - 1))))
+        fits = arm_length / 2 <= c[0] <= width - 1 - arm_length / 2 and arm_length / 2 <= c[1] <= height - 1 - arm_length / 2
+        apart = all(max(abs(c[0] - o[0]), abs(c[1] - o[1])) >= _MIN_CROSS_GAP * arm_length for o in [(u0, v0), *out])
         if fits and apart:
             out.append(c)
     return tuple(out)
