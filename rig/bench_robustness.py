@@ -68,12 +68,13 @@ import os
 import sys
 import time
 from dataclasses import asdict, dataclass
+from typing import NamedTuple
 from pathlib import Path
 
 import numpy as np
 
 __all__ = ["BenchError", "heads_path_from", "CaseTruth", "CaseScore", "true_phase_of", "pixel_regions",
-           "score_scan", "draw_expression", "draw_placement", "run_robustness", "load_case", "rescore_case",
+           "score_scan", "draw_expression", "draw_placement", "RenderedCase", "render_case", "run_robustness", "load_case", "rescore_case",
            "add_parser", "robustness_command"]
 
 #: Shapes one of which every non-neutral case has (smile and cheek puff on both sides).
@@ -337,8 +338,8 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
     from rig.calibration import CalibrationError
     from rig.decode import DecodeError, Decoder
     from rig.patterns import fringe_patterns
-    from rig.sim.area import AreaRenderer, exposure_gain
-    from rig.sim.heads import REGIONS, HeadModel
+    from rig.sim.area import AreaRenderer
+    from rig.sim.heads import HeadModel
     from rig.sim.lab_calibration import calibrate_rig
     from rig.sim.rigs import random_rig
 
@@ -376,22 +377,10 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
         return out
     model = HeadModel(heads_path)
     patterns = fringe_patterns(rig.spec)
-    face = REGIONS.index("face")
     for index in case_indices:
         t = time.perf_counter()
-        crng = np.random.default_rng(_seed(seed, rig_index, index))
-        identity = model.random_identity(crng)
-        expression = draw_expression(model.expression_names, crng)
-        placement = draw_placement(rig.working_distance_mm, crng)
-        head = model.head(identity, expression, rng=crng)
-        scene = model.scene(head, placement)
-        g = area.geometry(scene.mesh_at(0.0))
-        region = pixel_regions(area.centre_values(g.triangle), area.centre_values(g.barycentric), head.faces,
-                               head.region)
-        exposure = exposure_gain(area.full_white(g), area.centre_values(g.lit) & (region == face))
-        exposure_us = rig.settings.reference_exposure_us * exposure.exposure_scale
-        rendered = area.render_set(scene, patterns, SET_TIMES, exposure_us=exposure_us, gain=exposure.gain, rng=crng)
-        truth = CaseTruth.from_rendered(rendered, region, rig.spec)
+        case = render_case(model, rig, area, patterns, seed, rig_index, index)
+        rendered, truth, placement, expression, exposure, exposure_us, identity = case
         seconds["render"] += time.perf_counter() - t
         t = time.perf_counter()
         scan = decoder.decode(rendered.images)
@@ -405,6 +394,8 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
                   "n_marker_anchored": int(scan.status.n_marker_anchored),
                   "n_components_dropped": int(scan.status.n_components_dropped),
                   "pixels_dropped": int(scan.status.pixels_dropped),
+                  "n_contradicted": int(scan.status.n_contradicted),
+                  "pixels_contradicted": int(scan.status.pixels_contradicted),
                   "yaw_deg": placement.yaw_deg, "pitch_deg": placement.pitch_deg, "roll_deg": placement.roll_deg,
                   "distance_mm": placement.distance_mm, "offset_mm": list(placement.offset_mm),
                   "expression": expression, "gain": exposure.gain, "gain_clipped": exposure.clipped,
@@ -418,6 +409,41 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
             seconds["save"] += time.perf_counter() - t
         out["cases"].append(record)
     return out
+
+
+class RenderedCase(NamedTuple):
+    """One case of :func:`render_case`: the images and their truth, and what was drawn."""
+
+    rendered: object  #: rig.sim.area.AreaRenderedSet
+    truth: CaseTruth
+    placement: object  #: rig.sim.heads.HeadPlacement
+    expression: dict
+    exposure: object  #: rig.sim.area.ExposureGain
+    exposure_us: float
+    identity: np.ndarray
+
+
+def render_case(model, rig, area, patterns, seed: int, rig_index: int, index: int) -> RenderedCase:
+    """Case ``index`` of rig ``rig_index`` of ``seed``: a head of ``model`` (rig.sim.heads.HeadModel) with a
+    random identity, expression and placement, exposed for its face and rendered by ``area`` (an
+    AreaRenderer of ``rig``) with ``patterns``; the same case whatever the other cases."""
+    from rig.sim.area import exposure_gain
+    from rig.sim.heads import REGIONS
+
+    crng = np.random.default_rng(_seed(seed, rig_index, index))
+    identity = model.random_identity(crng)
+    expression = draw_expression(model.expression_names, crng)
+    placement = draw_placement(rig.working_distance_mm, crng)
+    head = model.head(identity, expression, rng=crng)
+    scene = model.scene(head, placement)
+    g = area.geometry(scene.mesh_at(0.0))
+    region = pixel_regions(area.centre_values(g.triangle), area.centre_values(g.barycentric), head.faces,
+                           head.region)
+    exposure = exposure_gain(area.full_white(g), area.centre_values(g.lit) & (region == REGIONS.index("face")))
+    exposure_us = rig.settings.reference_exposure_us * exposure.exposure_scale
+    rendered = area.render_set(scene, patterns, SET_TIMES, exposure_us=exposure_us, gain=exposure.gain, rng=crng)
+    return RenderedCase(rendered, CaseTruth.from_rendered(rendered, region, rig.spec), placement, expression,
+                        exposure, exposure_us, identity)
 
 
 def _run_rig_job(job: dict) -> dict:

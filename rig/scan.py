@@ -52,6 +52,9 @@ class ScanStatus:
     n_rejected : int, pixels the unwrapping refused (neighbours disagreed on their fringe order)
     n_marker_anchored : int, components anchored through a further cross of the marker (the
         surfaces the main cross and the links between components miss, such as the neck)
+    n_contradicted : int, anchored components whose fringe order a cross of the marker contradicts
+        (left out, or cut down to the part the crosses confirm; the warnings name each)
+    pixels_contradicted : int, their pixels left out
     warnings : tuple of str, what went wrong or needs attention, in words
     """
 
@@ -68,6 +71,8 @@ class ScanStatus:
     pixels_dropped: int = 0
     n_rejected: int = 0
     n_marker_anchored: int = 0
+    n_contradicted: int = 0
+    pixels_contradicted: int = 0
     warnings: tuple[str, ...] = field(default_factory=tuple)
 
     def to_json(self) -> str:

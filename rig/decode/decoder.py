@@ -58,6 +58,7 @@ from rig.decode.marker import MarkerResult, anchor_with_crosses, find_further_ma
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
 from rig.decode.texture import correct_texture_in_place, cross_texture_model
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
+from rig.decode.verify import Verification, cross_lookup, verify_anchors
 from rig.patterns import PatternSpec
 from rig.scan import Scan, ScanStatus
 
@@ -75,6 +76,15 @@ class CalibrationMismatchError(DecodeError, CalibrationError):
 #: (12 %, 4 DN, 2 px dropped around phase cuts) suit real data with mixed pixels at silhouettes, at
 #: the cost of more of the face.
 FACE_UNWRAP = UnwrapSettings(texture_step=0.2, texture_min_dn=8.0, cut_drop_radius=1)
+
+
+#: The unwrapping settings a component whose crosses contradict each other is unwrapped again with, in turn
+#: (each over the decoder's own): the reliability measure, the shading step, the cut margin and the largest
+#: step crossed stricter, until the pieces part the confirmed crosses from the absent ones
+#: (:func:`rig.decode.verify.verify_anchors`).
+STRICTER_UNWRAP = (dict(max_curvature=0.8), dict(max_curvature=0.8, texture_step=0.12, cut_margin=4),
+                   dict(max_curvature=0.6, texture_step=0.12, cut_margin=4, max_jump=1.5),
+                   dict(max_curvature=0.6, texture_step=0.1, cut_margin=6, max_jump=1.5))
 
 
 #: ``shift`` of a component that :func:`_cloud_kernel` does not fold into the triangulated one.
@@ -164,6 +174,17 @@ def _fold_shifts(anchors: ComponentAnchors, target: int) -> np.ndarray:
     shift = np.where(anchors.anchored, anchors.offsets - anchors.offsets[target], _NO_SHIFT).astype(np.int32)
     shift[target] = _NO_SHIFT
     return shift
+
+
+def _alone(component: int, offset: int) -> ComponentAnchors:
+    """ComponentAnchors of the marker's component alone (the only one unwrapped)."""
+    n = component + 1
+    offsets = np.zeros(n, np.int32)
+    offsets[component] = offset
+    anchored = np.zeros(n, bool)
+    anchored[component] = True
+    return ComponentAnchors(offsets=offsets, anchored=anchored, n_anchored=1, votes=np.zeros(n, np.int64),
+                            dissent=np.zeros(n), residual=np.zeros(n), via=np.full(n, -1, np.int8))
 
 
 def vote_offsets(labels: np.ndarray, difference: np.ndarray, voters: np.ndarray, n_components: int,
@@ -264,6 +285,9 @@ class Decoder:
         set ("fitted", for scenes at another focus than the board), or not at all; "auto" is
         "table" when the calibration has one and "off" otherwise. With ``projector_gamma`` in the
         calibration (and a table in use) the texture is corrected for the gamma too.
+    verify : bool; with the marker, check every anchored component against the crosses its fringe
+        order puts on it (:mod:`rig.decode.verify`): a component a cross contradicts is cut down to
+        the parts the crosses confirm, or left out (default True)
 
     Raises
     ------
@@ -291,7 +315,7 @@ class Decoder:
                  saturation_level: float | None = None, unwrap: UnwrapSettings = FACE_UNWRAP,
                  strict: bool = False, anchor: AnchorSettings | None = AnchorSettings(),
                  absolute_phase: str = "marker", depth_frame: str = "camera",
-                 phase_correction: str = "auto"):
+                 phase_correction: str = "auto", verify: bool = True):
         if not isinstance(calibration, Calibration):
             raise DecodeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
         spec = PatternSpec() if spec is None else spec
@@ -337,6 +361,9 @@ class Decoder:
         self.ordering = ordering_sign(calibration, spec, self.depth_range)
         self._table = np.ascontiguousarray(self.phase_to_depth.table)
         self._cross_texture = cross_texture_model(calibration, spec, self.depth_range, calibration.projector_gamma)
+        self.verify = bool(verify) and self.marker is not None
+        self._lookup = cross_lookup(self.marker, calibration.projector_size) if self.verify else None
+        self._split_workspace = None
         w, h = calibration.camera_size
         self._shape = (h, w)  # of the working frame
         self._workspace = Workspace(h, w)
@@ -405,6 +432,43 @@ class Decoder:
         triangulated pixels (:mod:`rig.decode.texture`)."""
         correct_texture_in_place(f.texture, f.avg_pad, f.mod_pad, f.phi_pad, xyz, absolute, self._cross_texture)
         return f.texture
+
+    def _verify_anchors(self, f, reg, anchors: ComponentAnchors, gamma: float) -> Verification:
+        """The anchored components checked against the crosses their orders put on them, those a cross
+        contradicts cut down or left out (:func:`rig.decode.verify.verify_anchors`)."""
+        return verify_anchors(self.marker, self._table, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad, reg.ord_pad,
+                              anchors, gamma, self._lookup, self._reunwrap)
+
+    def _reunwrap(self, mask_pad: np.ndarray, level: int):
+        """The pixels ``mask_pad`` ((H+2, W+2) bool) unwrapped alone with the ``level``-th of
+        :data:`STRICTER_UNWRAP`, in a workspace of their own: (labels, orders) padded, or None past the last."""
+        if level >= len(STRICTER_UNWRAP):
+            return None
+        if self._split_workspace is None:
+            self._split_workspace = Workspace(*self._shape)
+        ws, own = self._workspace, self._split_workspace
+        own.phi_pad[...] = ws.phi_pad
+        np.logical_and(mask_pad, ws.valid_pad, out=own.valid_pad, casting="unsafe")
+        current = self.unwrap_settings
+        stricter = {k: min(v, getattr(current, k)) if k != "cut_margin" else max(v, current.cut_margin)
+                    for k, v in STRICTER_UNWRAP[level].items()}
+        reg = _unwrap_regions(own, ws.avg_pad, None, self.ordering, current._replace(**stricter))
+        return reg.lab_pad, reg.ord_pad
+
+    def _camera_xy(self, x: float, y: float) -> tuple[float, float]:
+        """A pixel (x, y) of the working frame in the camera image."""
+        return (x, y) if self._turns == 0 else (self.image_shape[1] - 1 - y, x)
+
+    def _contradiction_warning(self, c) -> str:
+        x, y = self._camera_xy(*c.centre)
+        where = f"the component of {c.pixels} px around pixel ({x:.0f}, {y:.0f})"
+        if c.left_out == c.pixels:
+            why = (f"{c.absent} crosses of the marker are absent where its fringe order puts them"
+                   + (f" ({c.confirmed} confirmed elsewhere on it, and no stricter unwrapping parts them)"
+                      if c.confirmed else ", none confirmed"))
+            return f"{where}: {why}: its fringe order is uncertain and it is left out"
+        return (f"{where}: {c.absent} crosses of the marker are absent where its fringe order puts them and "
+                f"{c.confirmed} confirmed: the {c.left_out} px off the confirmed part are left out")
 
     @property
     def image_shape(self) -> tuple[int, int]:
@@ -518,13 +582,14 @@ class Decoder:
                                           reg.sizes)
             if further.found:
                 warnings.append(f"the marker's main cross is not seen whole ({found.reason}); the absolute phase "
-                                f"comes from a further cross at ({further.pixel[0]:.1f}, {further.pixel[1]:.1f})")
+                                "comes from a further cross at ({:.1f}, {:.1f})".format(*self._camera_xy(*further.pixel)))
                 found = further
         t3 = clock()
         component = found.component if found.found else 0
         n_anchored = 1 if found.found else 0
         crosses = None
         shift = None
+        contradicted = ()
         if found.found and self.anchor_settings is not None:
             ws = self._workspace
             anchored = np.zeros(reg.n_components + 1, bool)
@@ -540,21 +605,37 @@ class Decoder:
                                               component, found.gamma, self.ordering, self.shadow_side,
                                               self.anchor_settings, row_lo=reg.row_lo, row_hi=reg.row_hi)
                 anchors = crosses.anchors
+            else:
+                anchors = _alone(component, found.fringe_offset)
+            if self.verify:
+                check = self._verify_anchors(f, reg, anchors, found.gamma)
+                anchors = check.anchors
+                contradicted = check.contradicted
+                if not anchors.anchored[component]:
+                    confirmed = int(check.evidence.confirmed[component])
+                    found = MarkerResult.not_found(
+                        f"the marker's fringe order is contradicted: {int(check.evidence.absent[component])} crosses "
+                        "are absent where it puts them on the marker's surface, " +
+                        (f"{confirmed} confirmed, and no stricter unwrapping parts them" if confirmed else
+                         "none confirmed"))
+                    component = 0
+            if found.found:
                 anchored = anchors.anchored.copy()
                 n_anchored = anchors.n_anchored
                 # islands of the marker's surface join it before the holes are filled (a hole between
                 # them is inside one surface); components behind a shadow stay apart until after
-                merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
-                anchored[anchors.via == 0] = False
-            near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
-            fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad, near, reg.lab_pad,
-                       reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
-                       min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
-                       scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
-                       offsets=anchors.offsets if reg.n_components > 1 else None)
-            if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own,
-                # folded into the marker's component by the cloud kernel
-                shift = _fold_shifts(anchors, component)
+                if reg.n_components > 1:
+                    merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
+                    anchored[anchors.via == 0] = False
+                near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
+                fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad, near, reg.lab_pad,
+                           reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
+                           min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
+                           scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
+                           offsets=anchors.offsets if reg.n_components > 1 else None)
+                if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own,
+                    # folded into the marker's component by the cloud kernel
+                    shift = _fold_shifts(anchors, component)
         t4 = clock()
         cloud = self._triangulate(f, reg.lab_pad, reg.ord_pad, component, found.fringe_offset, shift=shift)
         xyz, absolute, wrapped, quality, mask, n_points, n_other = cloud
@@ -569,6 +650,7 @@ class Decoder:
             if dropped_components:
                 warnings.append(f"{dropped_components} unwrapped components ({pixels_dropped} px) can't be anchored "
                                 "by the marker or to an anchored component and are left out")
+            warnings.extend(self._contradiction_warning(c) for c in contradicted)
             if crosses is not None and crosses.n_conflicts:
                 warnings.append(f"{crosses.n_conflicts} further marker crosses disagree with the fringe order the "
                                 "links (or another cross) give their component: neither is trusted")
@@ -580,7 +662,8 @@ class Decoder:
                             n_components_dropped=dropped_components, pixels_dropped=pixels_dropped,
                             n_rejected=reg.n_rejected,
                             n_marker_anchored=0 if crosses is None else crosses.n_marker_anchored,
-                            warnings=tuple(warnings))
+                            n_contradicted=len(contradicted),
+                            pixels_contradicted=sum(c.left_out for c in contradicted), warnings=tuple(warnings))
         if not found.found:
             return self._fail(status, texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
         return Scan(xyz=xyz, texture=texture, quality=quality, mask=mask, wrapped_phase=wrapped,

@@ -25,11 +25,12 @@ import numba
 import numpy as np
 
 from rig.decode._kernels import project_distorted
+from rig.decode.components import ComponentAnchors
 from rig.decode.errors import DecodeError
 from rig.decode.marker import MarkerSearch, expected_marker_ratios
 from rig.patterns import Orientation
 
-__all__ = ["CrossEvidence", "cross_evidence", "cross_lookup"]
+__all__ = ["CrossEvidence", "cross_evidence", "cross_lookup", "Contradiction", "Verification", "verify_anchors"]
 
 #: phase bins of the footprint statistics (as the marker search's)
 _N_BINS = 24
@@ -153,6 +154,13 @@ def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, offsets, anchored, tabl
                 hist_out[c, k, b] += 1.0
 
 
+def _expected(hist_in, hist_out, mean_out, gamma, search) -> tuple[float, float]:
+    """(r0, rm) of :func:`rig.decode.marker.expected_marker_ratios` (1 and the contrast for a linear projector)."""
+    if gamma == 1.0:
+        return 1.0, float(search.contrast)
+    return expected_marker_ratios(hist_in, hist_out, mean_out, gamma, search)
+
+
 def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
                    avg_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, offsets: np.ndarray,
                    anchored: np.ndarray, gamma: float, lookup: tuple[np.ndarray, np.ndarray]) -> CrossEvidence:
@@ -194,12 +202,12 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         mean_out = s[2] / s[3]
         if not mean_out > 0:
             continue
-        r0, rm = expected_marker_ratios(hist_in[c, kk].sum(axis=0), hist_out[c, kk], mean_out, gamma, search)
+        r0, rm = _expected(hist_in[c, kk].sum(axis=0), hist_out[c, kk], mean_out, gamma, search)
         if not r0 - rm > 1e-3:
             continue
         best = (r0 - s[0] / s[1] / mean_out) / (r0 - rm)
         for arm in (0, 1):  # a cross darkens both its arms: each must dip on its own
-            a0, am = expected_marker_ratios(hist_in[c, kk, arm], hist_out[c, kk], mean_out, gamma, search)
+            a0, am = _expected(hist_in[c, kk, arm], hist_out[c, kk], mean_out, gamma, search)
             if a0 - am > 1e-3:
                 best = min(best, (a0 - s[4 + 2 * arm] / s[5 + 2 * arm] / mean_out) / (a0 - am))
         score[c, kk] = best
@@ -208,3 +216,127 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         confirmed = (score >= search.min_score).sum(axis=1)
         absent = (score <= ABSENT_SCORE).sum(axis=1)
     return CrossEvidence(score, pixel, confirmed.astype(np.int64), absent.astype(np.int64))
+
+
+class Contradiction(NamedTuple):
+    """One anchored component whose fringe order a cross contradicts.
+
+    Attributes
+    ----------
+    component : int, its label
+    pixels : int, its size, px
+    centre : (x, y) float, its mean pixel (the decoder's working frame)
+    absent, confirmed : int, crosses absent where its order puts them, and confirmed
+    left_out : int, pixels left out (all of them, or those off the part the confirmed crosses hold)
+    """
+
+    component: int
+    pixels: int
+    centre: tuple[float, float]
+    absent: int
+    confirmed: int
+    left_out: int
+
+
+class Verification(NamedTuple):
+    """The anchored components after the crosses' check (:func:`verify_anchors`).
+
+    Attributes
+    ----------
+    anchors : ComponentAnchors, the components whose order the crosses contradict taken out
+        (``anchored`` False), or cut down to the parts the crosses confirm
+    evidence : CrossEvidence of the components as they were anchored
+    contradicted : tuple of Contradiction, the components left out whole (``left_out == pixels``:
+        crosses absent where their order puts them, and none confirmed, or no stricter unwrapping that
+        parts them) or cut down (crosses confirmed on a part, absent on another)
+    """
+
+    anchors: ComponentAnchors
+    evidence: CrossEvidence
+    contradicted: tuple[Contradiction, ...]
+
+
+def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
+                   avg_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, anchors: ComponentAnchors,
+                   gamma: float, lookup: tuple[np.ndarray, np.ndarray], reunwrap) -> Verification:
+    """Check every anchored component against the crosses its fringe order puts on it.
+
+    A component on which some cross is absent where its order puts one, and none confirmed, is
+    left out. One with crosses confirmed on one part and absent on another holds two surfaces
+    joined with a wrong relative order (a depth step of a whole number of fringes the unwrapping
+    could not see): it is unwrapped again alone, with stricter thresholds (``reunwrap(mask_pad,
+    level)`` -> (labels_pad, orders_pad), for levels 0, 1, ... until it returns None), until no
+    piece holds both a confirmed and an absent cross; the pieces that hold confirmed crosses stay,
+    in the component's frame, and the rest of it is left out. When no level separates them, the
+    component is left out whole.
+
+    ``comp_pad`` (and the pixels it labels) is modified in place; see :func:`cross_evidence` for
+    the other parameters.
+    """
+    evidence = cross_evidence(search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, anchors.offsets,
+                              anchors.anchored, gamma, lookup)
+    anchored = anchors.anchored.copy()
+    contradicted = []
+    for c in np.flatnonzero(anchored & (evidence.absent > 0)):
+        rows, cols = np.nonzero(comp_pad == c)
+        size = int(rows.size)
+        left_out = size
+        if evidence.confirmed[c] > 0:
+            left_out = _cut_down(int(c), evidence, search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad,
+                                 anchors, gamma, lookup, reunwrap)
+        if left_out < 0 or left_out == size:
+            anchored[c] = False
+            left_out = size
+        centre = (float(cols.mean()) - 1.0, float(rows.mean()) - 1.0) if size else (math.nan, math.nan)
+        contradicted.append(Contradiction(int(c), size, centre, int(evidence.absent[c]), int(evidence.confirmed[c]),
+                                          left_out))
+    offsets = np.where(anchored, anchors.offsets, 0).astype(anchors.offsets.dtype)
+    out = anchors._replace(anchored=anchored, offsets=offsets, n_anchored=int(anchored.sum()),
+                           via=np.where(anchored, anchors.via, -1).astype(anchors.via.dtype))
+    return Verification(out, evidence, tuple(contradicted))
+
+
+def _label_near(labels: np.ndarray, x: float, y: float, r: int = 3) -> int:
+    """The most common non-zero label of ``labels`` (padded) within ``r`` pixels of camera pixel (x, y)."""
+    i, j = int(round(y)) + 1, int(round(x)) + 1
+    win = labels[max(i - r, 0):i + r + 1, max(j - r, 0):j + r + 1]
+    win = win[win > 0]
+    if win.size == 0:
+        return 0
+    values, counts = np.unique(win, return_counts=True)
+    return int(values[counts.argmax()])
+
+
+def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad,
+              anchors, gamma, lookup, reunwrap) -> int:
+    """Cut component ``c`` down to its pieces that hold confirmed crosses (see :func:`verify_anchors`):
+    the pixels left out, or -1 when no level separates the confirmed crosses from the absent ones."""
+    score = evidence.score[c]
+    good = [evidence.pixel[c, k] for k in np.flatnonzero(score >= search.min_score)]
+    bad = [evidence.pixel[c, k] for k in np.flatnonzero(score <= ABSENT_SCORE)]
+    mask = comp_pad == c
+    level = 0
+    while True:
+        pieces = reunwrap(mask, level)
+        if pieces is None:
+            return -1
+        level += 1
+        labels, orders = pieces
+        g = {_label_near(labels, x, y) for x, y in good} - {0}
+        b = {_label_near(labels, x, y) for x, y in bad}
+        if not g or g & b:
+            continue
+        keep = np.zeros(mask.shape, bool)
+        for piece in g:
+            inside = mask & (labels == piece)
+            shift = ord_pad[inside] - orders[inside]  # one constant where both unwrappings agree
+            values, counts = np.unique(shift, return_counts=True)
+            keep |= inside & (ord_pad - orders == values[counts.argmax()])
+        comp_pad[mask & ~keep] = 0
+        check = np.zeros_like(anchors.anchored)
+        check[c] = True
+        again = cross_evidence(search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, anchors.offsets, check,
+                               gamma, lookup)
+        if again.absent[c] == 0:
+            return int((mask & ~keep).sum())
+        comp_pad[mask] = c  # not yet: back to the whole component, a stricter level

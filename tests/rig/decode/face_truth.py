@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from rig.patterns import fringe_patterns
+from rig.patterns import fringe_patterns, marker_mask
 from rig.sim.scenes import face_scene, head_pose
 
 #: Capture times of the three patterns (s): a 120 Hz camera
@@ -41,3 +41,19 @@ def assert_decoded_right(scan, truth, spec) -> None:
     assert scan.status.ok and scan.status.marker_found, scan.status.warnings
     assert not (scan.mask & ~truth.lit).any()
     assert wrong_orders(scan, truth, spec) == 0
+
+
+def cross_pixels(truth, spec, mask):
+    """(on a cross, within 1.5 projector px of one) of the scan's pixels, from the true projector point."""
+    uv = truth.projector_uv
+    seen = mask & np.isfinite(uv[..., 0])
+    u = np.clip(np.nan_to_num(np.round(uv[..., 0])).astype(int), 0, spec.width - 1)
+    v = np.clip(np.nan_to_num(np.round(uv[..., 1])).astype(int), 0, spec.height - 1)
+    on = seen & marker_mask(spec)[v, u]
+    near = np.zeros_like(seen)
+    half_len, half_w = spec.marker.arm_length / 2 + 1.5, spec.marker.arm_width / 2 + 1.5
+    with np.errstate(invalid="ignore"):
+        for cu, cv in spec.marker_centers():
+            du, dv = np.abs(uv[..., 0] - cu), np.abs(uv[..., 1] - cv)
+            near |= ((du < half_len) & (dv < half_w)) | ((du < half_w) & (dv < half_len))
+    return on, near & seen

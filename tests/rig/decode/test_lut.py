@@ -14,6 +14,7 @@ from rig.decode.lut import (PhaseErrorTable, build_phase_error_table, calibrate_
 from rig.patterns import PatternSpec, fringe_patterns
 from rig.sim.render import Renderer, RenderSettings
 from rig.sim.scenes import plane_scene, sphere_scene
+from tests.rig.decode.face_truth import cross_pixels
 
 TIMES = [0.0, 1 / 120, 2 / 120]
 GAMMA = 2.2
@@ -88,7 +89,9 @@ def test_the_phase_error_falls_at_least_5x_with_the_table(scenes, spec, decoders
     after = np.sqrt(np.mean(_wrap(b.wrapped_phase - truth)[m] ** 2))
     assert before > 0.15
     assert before / after >= 5.0, (before, after)
-    # the systematic part alone (noiseless images): the table takes out more than 95 % of it
+    # the systematic part of the fringes alone (noiseless images, off the marker's crosses, whose levels
+    # differ): the table takes out more than 95 % of it
+    m &= ~cross_pixels(rendered.truth, spec, m)[1]
     f = analyze_fringes(rendered.truth.images, spec.shifts, min_modulation=8)
     sys_before = np.sqrt(np.mean(_wrap(f.wrapped_phase - truth)[m] ** 2))
     sys_after = np.sqrt(np.mean(_wrap(correct_phase(f.wrapped_phase, corrected.phase_error_table) - truth)[m] ** 2))

@@ -63,7 +63,9 @@ def _arguments_of_anchor_with_crosses(monkeypatch, decoder, images):
 
 def test_each_further_cross_gets_its_own_epipolar_curve(calibration, spec):
     search = marker_search(calibration, spec, (400.0, 1600.0))
-    assert [c.center for c in search.extra] == list(spec.marker.extra_centers)
+    # the crosses the camera can see, in the spec's order (the lattice's corners may lie off its view)
+    kept = [c.center for c in search.extra]
+    assert kept == [c for c in spec.marker.extra_centers if c in kept] and len(kept) >= 0.75 * len(spec.marker.extra_centers)
     for cross in search.extra:
         u, v = cross.center
         assert cross.marker_phase == pytest.approx(2 * np.pi * u / spec.pitch)
@@ -75,6 +77,8 @@ def test_each_further_cross_gets_its_own_epipolar_curve(calibration, spec):
                 continue
             # the projector's lens distortion bends the ray a little off the pinhole one: < 2 px at 800 mm
             pixel = calibration.project_to_camera(point[None, :])[0]
+            if not (0 <= pixel[0] <= calibration.camera_size[0] - 1 and 0 <= pixel[1] <= calibration.camera_size[1] - 1):
+                continue  # off the camera's view: the curve keeps what the camera sees
             assert np.hypot(*(cross.curve - pixel).T).min() < 3.0
         # the box of the cross: about 33 projector columns (~29 camera px) by 33 rows (~15 px) at 800 mm
         at_800 = np.argmin(np.abs(cross.curve_depth - 800.0))
@@ -108,12 +112,16 @@ def test_with_the_main_cross_alone_the_neck_is_left_out(turned, calibration, spe
 
 
 def test_a_set_without_the_further_crosses_is_not_anchored_by_them(turned, decoder, spec):
-    """The default decoder searches the neck for crosses the projector did not show: no false anchor."""
+    """The default decoder looks for crosses the projector did not show: no false anchor, and (they are
+    absent where the marker's fringe order puts them) the order is not trusted."""
     _, (captured, neck) = turned
+    unverified = Decoder(decoder.calibration, spec, verify=False).decode(captured.images)
+    assert unverified.status.marker_found and unverified.status.n_marker_anchored == 0
+    assert not (unverified.mask & neck).any()
+    assert _wrong_orders(unverified, captured.truth, spec) == 0
     scan = decoder.decode(captured.images)
-    assert scan.status.marker_found and scan.status.n_marker_anchored == 0
-    assert not (scan.mask & neck).any()
-    assert _wrong_orders(scan, captured.truth, spec) == 0
+    assert not scan.status.ok and not scan.mask.any()
+    assert "the marker's fringe order is contradicted" in scan.status.warnings[-1]
 
 
 def test_the_cross_found_on_the_neck_scores_clear_of_the_wrong_orders(monkeypatch, turned, decoder):

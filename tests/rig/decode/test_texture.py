@@ -6,8 +6,8 @@ import pytest
 from rig.decode.fringe import analyze_fringes
 from rig.decode.lut import texture_gain_table
 from rig.decode.texture import cross_texture_model, uncross_texture
-from rig.patterns import PatternSpec, marker_mask
-from tests.rig.decode.face_truth import TIMES, capture_face
+from rig.patterns import PatternSpec
+from tests.rig.decode.face_truth import TIMES, capture_face, cross_pixels
 
 
 def _full_white(renderer, scene, spec):
@@ -16,27 +16,11 @@ def _full_white(renderer, scene, spec):
     return renderer.render_set(scene, white, [TIMES[1]], rng=0).truth.images[0]
 
 
-def _cross_pixels(truth, spec, mask):
-    """(on a cross, within 1.5 projector px of one) of the scan's pixels, from the true projector point."""
-    uv = truth.projector_uv
-    seen = mask & np.isfinite(uv[..., 0])
-    u = np.clip(np.nan_to_num(np.round(uv[..., 0])).astype(int), 0, spec.width - 1)
-    v = np.clip(np.nan_to_num(np.round(uv[..., 1])).astype(int), 0, spec.height - 1)
-    on = seen & marker_mask(spec)[v, u]
-    near = np.zeros_like(seen)
-    half_len, half_w = spec.marker.arm_length / 2 + 1.5, spec.marker.arm_width / 2 + 1.5
-    with np.errstate(invalid="ignore"):
-        for cu, cv in spec.marker_centers():
-            du, dv = np.abs(uv[..., 0] - cu), np.abs(uv[..., 1] - cv)
-            near |= ((du < half_len) & (dv < half_w)) | ((du < half_w) & (dv < half_len))
-    return on, near & seen
-
-
 @pytest.mark.parametrize("pose", [{}, {"yaw_deg": 20.0, "distance_mm": 900.0}])
 def test_the_crosses_leave_no_mark_on_the_texture(face, renderer, spec, decoder, pose):
     scene, captured = capture_face(face, renderer, spec, pose, seed=5)
     scan = decoder.decode(captured.images)
-    on, near = _cross_pixels(captured.truth, spec, scan.mask)
+    on, near = cross_pixels(captured.truth, spec, scan.mask)
     assert on.sum() > 300  # the main and the forehead crosses fall on the face
     ratio = scan.texture / np.maximum(_full_white(renderer, scene, spec), 1.0)
     elsewhere = scan.mask & ~near
@@ -54,7 +38,7 @@ def test_the_texture_off_the_crosses_is_the_fringe_kernels(face, renderer, spec,
     _, captured = capture_face(face, renderer, spec, {"pitch_deg": -6.0}, seed=6)
     scan = decoder.decode(captured.images)
     f = analyze_fringes(captured.images, spec.shifts)
-    _, near = _cross_pixels(captured.truth, spec, scan.mask)
+    _, near = cross_pixels(captured.truth, spec, scan.mask)
     np.testing.assert_array_equal(scan.texture[~near], f.texture[~near])
     assert (scan.texture[near] != f.texture[near]).mean() > 0.5
 
@@ -69,9 +53,13 @@ def test_the_level_tables_are_the_patterns(calibration, spec):
     gamma = cross_texture_model(calibration, spec, (400.0, 1600.0), gamma=2.2)
     a, b = gamma.levels[0]
     np.testing.assert_allclose((1 - a) / b, texture_gain_table(2.2, spec), rtol=1e-12)
-    # each cross can be seen on a band of camera rows inside the image, the main one around its middle
+    # each cross the camera can see is seen on a band of camera rows inside the image, the main one around
+    # its middle; the lattice's crosses off the camera's view on no row
     assert linear.centers.shape == (len(spec.marker_centers()), 2)
-    assert np.all((linear.rows[:, 0] >= 0) & (linear.rows[:, 1] <= 480) & (linear.rows[:, 1] > linear.rows[:, 0]))
+    seen = linear.rows[:, 1] > linear.rows[:, 0]
+    assert np.all((linear.rows[seen, 0] >= 0) & (linear.rows[seen, 1] <= 480))
+    assert np.all(linear.rows[~seen, 1] == linear.rows[~seen, 0])
+    assert seen.sum() >= 0.75 * len(seen)
     assert linear.rows[0, 0] < 240 < linear.rows[0, 1]
 
 
