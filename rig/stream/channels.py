@@ -23,7 +23,8 @@ service. A PUSH blocks (up to a timeout) rather than drop.
 
 Every receiver drops a message that isn't wire format (:class:`rig.stream.wire.WireError`),
 counts it in ``malformed`` and goes on. Sockets are closed with ``linger=0``
-by ``close()`` or the context manager, never in ``__del__``.
+by ``close()`` or the context manager, never in ``__del__``; only the worker's
+:class:`ScanClient` lingers up to a second, so its last acks arrive.
 """
 
 from __future__ import annotations
@@ -308,6 +309,15 @@ class ScanClient(_Owned):
     def ack(self, seq: int) -> None:
         """The scan ``seq`` is finished: one more may come."""
         self._send_control("credit", credit=1, ack=[int(seq)])
+
+    def close(self, linger_s: float = 1.0) -> None:
+        """Close, giving the last acks up to ``linger_s`` to leave (the context's term waits that long at most).
+
+        With no linger a worker that acks its last scan and exits at once drops that ack, and the
+        decoder waits for it in vain (it would send the scan again to the next worker).
+        """
+        if not self.socket.closed:
+            self.socket.close(linger=max(0, int(linger_s * 1000)))
 
 
 class PreviewPublisher(_Owned):
