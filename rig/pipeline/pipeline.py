@@ -430,7 +430,7 @@ class Pipeline:
             self._source_proc = subprocess.Popen([sys.executable, "-m", "rig.pipeline.source",
                                                   json.dumps(asdict(config))], stdin=subprocess.DEVNULL)
             self._run_session(events, previews, writer)
-            self._end_session(events, writer)
+            self._end_session(events, previews, writer)
         except Exception as exc:  # the session fails with the reason in its status; the thread ends
             self._t_end = time.time()
             self._set_state("failed", f"{type(exc).__name__}: {exc}")
@@ -516,22 +516,42 @@ class Pipeline:
             raise PipelineError(f"decoder process: {meta.get('error')}")
         return False
 
-    def _read_previews(self, previews) -> None:
-        while (msg := previews.recv(0)) is not None:
+    def _read_previews(self, previews, timeout_s: float = 0.0) -> None:
+        """Emit the previews queued (waiting up to ``timeout_s`` for the first)."""
+        wait = timeout_s
+        while (msg := previews.recv(wait)) is not None:
+            wait = 0.0
             self._emit(Event("preview", {**dict(msg.meta), "texture": np.array(msg.arrays["texture"]),
                                          "points": np.array(msg.arrays["points"]) if "points" in msg.arrays
                                          else None}))
         with self._lock:
             self._preview_stats = dict(previews.stats)
 
-    def _end_session(self, events, writer) -> None:
-        """After the decoder's ``done``: the worker's last results, both processes' exits, the results file closed."""
+    def _last_previews(self, previews, timeout_s: float = 2.0) -> None:
+        """After the decoder process exited: the previews it made that are still on their way.
+
+        Its "done" (on the event channel) says how many it made, and comes on another connection than the
+        previews, unordered with them: its last previews often arrive after it. The process lingers on
+        its publisher until they left, so they come within moments; what doesn't is counted as dropped.
+        """
+        made = int((self._done or {}).get("previews_made", 0))
+        deadline = time.monotonic() + timeout_s
+        while previews.outstanding(made) and time.monotonic() < deadline:
+            self._read_previews(previews, timeout_s=0.05)
+        previews.give_up(made)
+        with self._lock:
+            self._preview_stats = dict(previews.stats)
+
+    def _end_session(self, events, previews, writer) -> None:
+        """After the decoder's ``done``: the worker's last results, both processes' exits, the last previews,
+        the results file closed."""
         # The decoder is done and has told the worker to stop. The worker's last results come on
         # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
         # until the worker has exited and nothing more is queued.
         deadline = time.monotonic() + 15.0
         while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
             self._read_results(events, writer, timeout_s=0.1)
+            self._read_previews(previews)
         if self._worker is not None and self._worker.poll() is None:
             self._kill_worker()
         while self._read_results(events, writer, timeout_s=0.2):
@@ -540,6 +560,7 @@ class Pipeline:
             self._source_proc.wait(timeout=15)
         except subprocess.TimeoutExpired:
             self._source_proc.kill()
+        self._last_previews(previews)
         if writer is not None:
             writer.close()
         self._t_end = time.time()

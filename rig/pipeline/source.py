@@ -455,7 +455,8 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         work.sync_channel_stats()
         stats.update(malformed=server.stats["malformed"])
         server.send_control("stop")
-        events.send("control", {"command": "done", "drained": drained, "stats": dict(stats)})
+        events.send("control", {"command": "done", "drained": drained, "stats": dict(stats),
+                                "previews_made": preview.made})
     except Exception as exc:  # the service must learn why the session failed; then the process ends
         local_stop.set()
         try:

@@ -22,8 +22,10 @@ in the publisher's ``seq``.
 service. A PUSH blocks (up to a timeout) rather than drop.
 
 Every receiver drops a message that isn't wire format (:class:`rig.stream.wire.WireError`),
-counts it in ``malformed`` and goes on. Sockets are closed with ``linger=0``
-by ``close()`` or the context manager, never in ``__del__``.
+counts it in ``malformed`` and goes on. Sockets are closed by ``close()`` or the context manager,
+never in ``__del__``: with ``linger=0``, but for the senders whose last message must leave (an
+:class:`EventSender`'s last result, a :class:`PreviewPublisher`'s last preview), which linger a
+bounded time.
 """
 
 from __future__ import annotations
@@ -318,13 +320,27 @@ class PreviewPublisher(_Owned):
     stats : dict: published, dropped (refused by the socket at once)
     """
 
+    #: ms a closing publisher goes on sending what it queued: the session's last preview leaves before the
+    #: decoder process does (a subscriber that is gone holds the close up no longer than this)
+    LINGER_MS = 1000
+
     def __init__(self, context: zmq.Context, endpoint: str, hwm: int = 4):
         self.socket = context.socket(zmq.PUB)
-        self.socket.setsockopt(zmq.LINGER, 0)
+        self.socket.setsockopt(zmq.LINGER, self.LINGER_MS)
         self.socket.setsockopt(zmq.SNDHWM, int(hwm))
         self.socket.connect(endpoint)
         self._seq = 0
         self.stats = {"published": 0, "dropped": 0}
+
+    @property
+    def made(self) -> int:
+        """Previews made so far, published or dropped (the next one's ``seq``)."""
+        return self._seq
+
+    def close(self) -> None:
+        """Close, sending what is queued for up to :attr:`LINGER_MS`."""
+        if not self.socket.closed:
+            self.socket.close(linger=self.LINGER_MS)
 
     def publish(self, meta: Mapping, arrays: Mapping[str, np.ndarray]) -> None:
         frames = encode("preview", self._seq, meta, arrays)
@@ -370,6 +386,17 @@ class PreviewSubscriber(_Owned):
         self._last = msg.seq
         self.stats["received"] += 1
         return msg
+
+    def outstanding(self, made: int) -> int:
+        """Of a publisher's ``made`` previews (:attr:`PreviewPublisher.made`), those neither received nor
+        counted as dropped: still on their way."""
+        return max(0, int(made) - (0 if self._last is None else self._last + 1))
+
+    def give_up(self, made: int) -> None:
+        """Count the previews still outstanding of ``made`` as dropped (their publisher is gone)."""
+        self.stats["dropped"] += self.outstanding(made)
+        if made:
+            self._last = max(int(made) - 1, -1 if self._last is None else self._last)
 
 
 def _receive(socket: zmq.Socket, stats: dict, timeout_s: float) -> Message | None:

@@ -4,8 +4,11 @@ Roles:
   consume ENDPOINT N DELAY_S   a worker end: take N scans, DELAY_S each, ack them; print "seq set_index" per scan
   hold ENDPOINT N              take N scans and never ack them (then wait to be killed)
   publish ENDPOINT N           publish N previews as fast as possible, then one more after a pause
+  last ENDPOINT N              publish probes (set_index -1) until a line comes on stdin, then N previews
+                               (2048x2048), and exit at once (as the decoder process ends a session)
 """
 
+import os
 import sys
 import time
 
@@ -48,6 +51,18 @@ def main(argv):
             time.sleep(1.0)
             pub.publish({"set_index": n}, {"texture": image})
             time.sleep(5.0)
+    elif role == "last":
+        n = int(argv[2])
+        pub = PreviewPublisher(context, endpoint)
+        probe = np.zeros((1, 1), np.uint8)
+        os.set_blocking(sys.stdin.fileno(), False)
+        while not sys.stdin.buffer.read1(64):  # the subscription reached us once the test saw a probe
+            pub.publish({"set_index": -1}, {"texture": probe})
+            time.sleep(0.05)
+        image = np.zeros((2048, 2048), np.uint8)  # large: still on its way when the process ends
+        for k in range(n):
+            pub.publish({"set_index": k}, {"texture": image})
+        pub.close()
     context.term()
     return 0
 

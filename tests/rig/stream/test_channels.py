@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zmq
 
-from rig.stream import EventReceiver, PreviewSubscriber, ScanServer, encode
+from rig.stream import EventReceiver, PreviewPublisher, PreviewSubscriber, ScanServer, encode
 
 ROOT = Path(__file__).resolve().parents[3]
 
@@ -129,6 +129,58 @@ def test_preview_drops_are_counted_from_sequence_gaps(context, peers):
     assert sub.stats["dropped"] > 0  # a slow subscriber loses previews...
     assert sub.stats["received"] + sub.stats["dropped"] == n + 1  # ...and every loss is counted (seq 0..n)
     assert seen == sorted(seen)
+
+
+def _subscribed(sub, pub, timeout_s: float = 20.0) -> None:
+    """Publish probes (``set_index`` -1) until one arrives: the subscription has reached the publisher."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        pub.publish({"set_index": -1}, {"texture": np.zeros((1, 1), np.uint8)})
+        if sub.recv(0.05) is not None:
+            return
+    raise AssertionError("the subscription never reached the publisher")
+
+
+def test_a_publisher_that_exits_at_once_still_delivers_its_last_previews(context):
+    # The decoder process publishes a session's last previews and exits: they must leave before it does.
+    n = 2  # within the publisher's high-water mark (4): none dropped there
+    with PreviewSubscriber(context) as sub:
+        peer = subprocess.Popen([sys.executable, "-m", "tests.rig.stream._peer", "last", sub.endpoint, str(n)],
+                                cwd=ROOT, stdin=subprocess.PIPE)
+        try:
+            got = []
+            deadline = time.monotonic() + 30
+            while time.monotonic() < deadline and sub.recv(0.1) is None:  # a probe: the subscription is there
+                pass
+            peer.stdin.write(b"go\n")
+            peer.stdin.close()
+            assert peer.wait(timeout=30) == 0
+            while len(got) < n and time.monotonic() < deadline:
+                msg = sub.recv(0.1)
+                if msg is not None and msg.meta["set_index"] >= 0:
+                    got.append(msg.meta["set_index"])
+        finally:
+            if peer.poll() is None:
+                peer.kill()
+            peer.wait(timeout=10)
+    assert got == list(range(n))
+
+
+def test_previews_that_never_come_are_counted_as_dropped(context):
+    # The subscriber knows how many previews its publisher made (the decoder's "done" says so); those still
+    # outstanding when it gives up are drops, so received + dropped is every preview made.
+    with PreviewSubscriber(context) as sub:
+        pub = PreviewPublisher(context, sub.endpoint)
+        _subscribed(sub, pub)
+        while sub.recv(0.2) is not None:  # the other probes
+            pass
+        assert sub.outstanding(pub.made) == 0
+        made = pub.made + 3  # three more made that will never arrive (lost on the way)
+        pub.close()
+        assert sub.outstanding(made) == 3
+        before = sub.stats["received"] + sub.stats["dropped"]
+        sub.give_up(made)
+        assert sub.outstanding(made) == 0 and sub.stats["received"] + sub.stats["dropped"] == before + 3 == made
 
 
 def test_a_malformed_event_is_dropped_and_counted_and_the_next_one_arrives(context):
