@@ -326,7 +326,9 @@ class Pipeline:
             started = s.get("capture_started") or 0.0
             last_capture = s.get("last_capture") or 0.0
             cap_span = last_capture - started if started and last_capture else 0.0
-            sent = int(s.get("sent", 0))
+            # the decoder's counts come with its heartbeats (every heartbeat_s), the results as they are
+            # tracked: a scan with a result was decoded and sent, whatever the last heartbeat said
+            sent = max(int(s.get("sent", 0)), len(self._results))
             return PipelineStatus(
                 state=self._state,
                 error=self._error,
@@ -334,7 +336,7 @@ class Pipeline:
                 elapsed_s=elapsed,
                 frames_captured=int(s.get("captured", 0)),
                 frames_recorded=int(s.get("recorded", 0)),
-                sets=int(s.get("sets", 0)),
+                sets=max(int(s.get("sets", 0)), sent),
                 scans_sent=sent,
                 untracked_sets=int(s.get("untracked", 0)),
                 tracking=bool(self._config["track"]),
@@ -501,7 +503,8 @@ class Pipeline:
             self._scans_endpoint = str(meta["scans"])
             self._source_ready = True
             self._signal_source()
-            if self._config["track"]:
+            # a stop asked before the decoder was ready: it captures nothing, so no worker is started
+            if self._config["track"] and not self._stop_requested.is_set():
                 self._spawn_worker(self._scans_endpoint, events_endpoint)
             if not self._stop_requested.is_set():
                 self._set_state("running")
@@ -547,7 +550,11 @@ class Pipeline:
         the results file closed."""
         # The decoder is done and has told the worker to stop. The worker's last results come on
         # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
-        # until the worker has exited and nothing more is queued.
+        # until the worker has exited and nothing more is queued. A worker the decoder's stop didn't
+        # reach (started just before a stop, it connected after the decoder ended) was sent no scan:
+        # nobody else would tell it to stop, so it is stopped now.
+        if not self._done.get("worker_stopped", True):
+            self._kill_worker()
         deadline = time.monotonic() + 15.0
         while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
             self._read_results(events, writer, timeout_s=0.1)

@@ -454,9 +454,10 @@ def run_source(config: SourceConfig, stop_event, parent_pid: int | None = None) 
         drained = server.drain(stop=None if config.drain else stop_event)
         work.sync_channel_stats()
         stats.update(malformed=server.stats["malformed"])
-        server.send_control("stop")
+        # a worker that connects after this never hears it: "done" says so, and the service stops that one
+        worker_stopped = server.send_control("stop")
         events.send("control", {"command": "done", "drained": drained, "stats": dict(stats),
-                                "previews_made": preview.made})
+                                "previews_made": preview.made, "worker_stopped": worker_stopped})
     except Exception as exc:  # the service must learn why the session failed; then the process ends
         local_stop.set()
         try:

@@ -53,12 +53,14 @@ class SessionState(str, enum.Enum):
     recording = "recording"  #: recording raw fringe frames (without tracking)
     tracking = "tracking"  #: live capture, tracked (and recorded, when asked)
     replaying = "replaying"  #: a recording played back through decode -> stream -> track
+    stopping = "stopping"  #: a stop was asked; the run is finishing what it captured and closing its files
     completed = "completed"  #: the last run ended normally
     failed = "failed"  #: the last run stopped on an error (see ``error``)
     interrupted = "interrupted"  #: the service stopped (crash, kill) while a run was going on
 
 
-ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying})
+ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying,
+                           SessionState.stopping})
 
 
 class RunKind(str, enum.Enum):
@@ -176,7 +178,8 @@ class Status(BaseModel):
 
     session: str
     state: SessionState
-    running: bool
+    running: bool = Field(description="a run is going on: true exactly while the session's state is recording, "
+                          "tracking, replaying or stopping")
     elapsed_s: float = Field(0.0, ge=0.0, description="time since the run started, s")
     frames: int = Field(0, ge=0, description="camera frames received")
     recorded_frames: int = Field(0, ge=0, description="camera frames written to the recording")

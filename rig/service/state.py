@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 from rig.service.controller import Controller, Run, RunStatus
 from rig.service.live import LiveHub, SessionSink
-from rig.service.models import RunKind, Session, SessionState, Status
+from rig.service.models import ACTIVE_STATES, RunKind, Session, SessionState, Status
 from rig.service.store import SessionStore, StoreError
 
 __all__ = ["ActiveRun", "ServiceState", "monitor"]
@@ -44,10 +44,16 @@ class ServiceState:
         self.run_lock = threading.RLock()
 
     def status_of(self, name: str) -> Status:
+        """The session's figures: the run's while one is active, else the last run's final ones.
+
+        ``running`` follows the session's state (the run is going on until the monitor has recorded its end),
+        so the two never disagree, whatever the run's own figures say in its last moments.
+        """
         session = self.store.get(name)
         active = self.active.get(name)
         if active is not None:
             st = active.run.status()
+            st = RunStatus(**{**st.as_dict(), "running": session.state in ACTIVE_STATES})
         elif session.runs and session.runs[-1].final_status:
             known = set(RunStatus.__dataclass_fields__)
             st = RunStatus(**{k: v for k, v in session.runs[-1].final_status.items() if k in known})
@@ -58,6 +64,17 @@ class ServiceState:
         if session.state is SessionState.failed or session.state is SessionState.interrupted:
             d["error"] = d.get("error") or session.error
         return Status(session=name, state=session.state, **d)
+
+    def mark_stopping(self, active: ActiveRun) -> Session:
+        """Record that ``active`` was asked to stop (state ``stopping``), unless its end is recorded already."""
+        with self.run_lock:
+            if self.active.get(active.session) is not active:
+                return self.store.get(active.session)
+            session = self.store.get(active.session)
+            if session.state is not SessionState.stopping:
+                session = self.store.update(active.session, state=SessionState.stopping)
+                self.hub.publish(active.session, "session", session.model_dump(mode="json"))
+            return session
 
     def finish(self, active: ActiveRun) -> Session:
         """Record a run that ended (by the monitor, on stop or on shutdown; once per run)."""

@@ -5,11 +5,12 @@ One run at a time: the rig has one camera, and a replay takes the machine's core
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Body, HTTPException
+from fastapi import APIRouter, Body, HTTPException, Response
 
 from rig.service.controller import ControllerError, Job, JobKind
 from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
@@ -92,18 +93,38 @@ def _start(state: ServiceState, name: str, kind: RunKind, *, record: bool, durat
         return session
 
 
-def _stop(state: ServiceState, session: Session, kind: RunKind | None, wait_s: float = 30.0) -> Session:
+#: s a stop waits for the run to end before it answers 202 (the run then ends in the background)
+STOP_WAIT_S = 0.5
+
+_STOP_RESPONSES = {
+    200: {"description": "the run ended (its files are closed): the session, completed or failed"},
+    202: {"model": Session, "description": "the run was asked to stop and is finishing in the background: "
+          "the session, state `stopping` (then `completed` or `failed`, in its events and its record)"}}
+
+
+async def _stop(state: ServiceState, session: Session, kind: RunKind | None, response: Response) -> Session:
+    """Ask the session's run to stop; its end if it comes within :data:`STOP_WAIT_S`, else 202 ``stopping``.
+
+    Never waits longer (a live run drains what it captured, which takes seconds) and holds no worker
+    thread while it waits, so any number of stops leave the service answering.
+    """
     name = session.name
     active = state.active.get(name)
     if active is None or (kind is not None and active.kind is not kind):
         what = "anything" if kind is None else {RunKind.record: "recording", RunKind.track: "tracking"}[kind]
         raise HTTPException(409, f"session {name!r}: is not {what} (state {session.state.value})")
     active.stop_requested = True
-    active.run.stop()
-    active.run.wait(wait_s)
-    if not active.run.done():
-        return state.store.get(name)  # still closing its files; the monitor records the end
-    return state.finish(active)
+    active.run.stop()  # returns at once (the Run contract)
+    deadline = time.monotonic() + STOP_WAIT_S
+    while not active.run.done() and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    try:
+        if active.run.done():
+            return await asyncio.to_thread(state.finish, active)
+        response.status_code = 202
+        return await asyncio.to_thread(state.mark_stopping, active)
+    except StoreError as exc:
+        raise http_error(exc) from exc
 
 
 @router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_507},
@@ -114,9 +135,10 @@ def start_recording(name: NameParam, state: StateDep,
     return _start(state, name, RunKind.record, record=True, duration_s=body.duration_s)
 
 
-@router.post("/recording/stop", response_model=Session, summary="Stop recording (the file is closed when it returns)")
-def stop_recording(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, RunKind.record)
+@router.post("/recording/stop", response_model=Session, responses=_STOP_RESPONSES,
+             summary="Stop recording (200: the file is closed; 202: it is being closed)")
+async def stop_recording(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, RunKind.record, response)
 
 
 @router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_507},
@@ -127,9 +149,9 @@ def start_tracking(name: NameParam, state: StateDep,
     return _start(state, name, RunKind.track, record=body.record, duration_s=body.duration_s, mode=body.mode)
 
 
-@router.post("/tracking/stop", response_model=Session, summary="Stop live tracking")
-def stop_tracking(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, RunKind.track)
+@router.post("/tracking/stop", response_model=Session, responses=_STOP_RESPONSES, summary="Stop live tracking")
+async def stop_tracking(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, RunKind.track, response)
 
 
 @router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_507},
@@ -140,9 +162,9 @@ def replay(name: NameParam, state: StateDep, body: Annotated[ReplayRequest | Non
                   source=body.source, overwrite=body.overwrite)
 
 
-@router.post("/stop", response_model=Session, summary="Stop whatever the session runs")
-def stop(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, None)
+@router.post("/stop", response_model=Session, responses=_STOP_RESPONSES, summary="Stop whatever the session runs")
+async def stop(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, None, response)
 
 
 @router.get("/status", response_model=Status,

@@ -79,7 +79,7 @@ async function refreshSessions() {
   if (cur) showSession(cur);
 }
 
-const RUNNING = new Set(["recording", "tracking", "replaying"]);
+const RUNNING = new Set(["recording", "tracking", "replaying", "stopping"]);
 const DOWNLOADS = ["meshes.h5", "meshes_obj.zip", "meshes_ply.zip", "parameters.json", "parameters.csv",
   "markers.json", "markers.csv"];
 
@@ -96,7 +96,7 @@ function showSession(s) {
   $("btn-record").disabled = running || !!s.recording;
   $("btn-track").disabled = running || !!s.results;
   $("btn-replay").disabled = running || $("replay-source").options.length === 0;
-  $("btn-stop").disabled = !running;
+  $("btn-stop").disabled = !running || s.state === "stopping";
   const files = $("files");
   files.replaceChildren();
   const links = [];

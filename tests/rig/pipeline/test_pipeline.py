@@ -141,6 +141,20 @@ def test_a_record_only_session_counts_the_sets_it_decodes_for_the_preview(tmp_pa
     assert s["decode_fps"] > 0 and s["decode_failed"] == 0
 
 
+def test_a_stop_right_after_the_start_starts_no_worker_and_ends_at_once(tmp_path):
+    """A stop asked before the decoder process is ready (its first second): nothing is captured, so no
+    tracking worker is started, none is left for the supervisor to wait out, and the session ends."""
+    p = Pipeline("simulated", n_sets=None, subject=SUBJECT, recording_path=tmp_path / "rec.h5",
+                 results_path=tmp_path / "results.h5", seed=1)
+    p.start()
+    p.stop()  # the decoder process is still starting: its "ready" comes after the stop
+    assert p.wait(120), p.status()
+    s = p.status()
+    assert s.state == "finished", s.error
+    assert s.worker.pids == () and s.results == 0 and s.frames_captured == 0
+    assert p.results().frame_index.size == 0
+
+
 def test_a_killed_worker_is_restarted_and_a_stopped_session_loses_nothing(tmp_path):
     """Capture until stopped; SIGKILL the worker after the second result; stop after the fourth."""
     p = Pipeline("simulated", n_sets=None, subject=SUBJECT, recording_path=tmp_path / "rec.h5",

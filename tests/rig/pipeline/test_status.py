@@ -35,3 +35,27 @@ def test_clock_and_source_take_their_strings():
     assert Pipeline("simulated", clock="simulated")._config["clock"] is ClockKind.simulated
     with pytest.raises(PipelineError, match="clock: expected 'simulated' or 'realtime', got 'sundial'"):
         Pipeline("simulated", clock="sundial")
+
+
+class _Result:
+    """A result message as the supervisor gets it (kind result, its meta, no arrays)."""
+
+    kind = "result"
+    arrays: dict = {}
+
+    def __init__(self, index: int):
+        self.meta = {"set_index": index, "host_time": 0.0, "failed": False, "residual_rms_mm": 0.1}
+
+
+def test_the_counts_never_say_fewer_scans_than_results():
+    # The decoder's counts come with its heartbeats, the results at once: between two heartbeats the
+    # results are ahead of the last count. A tracked scan was decoded and sent.
+    p = Pipeline("simulated")
+    p._on_heartbeat({"role": "decoder", "stats": {"sets": 2, "sent": 2}})
+    for k in range(5):
+        p._on_result(_Result(k), writer=None)
+    s = p.status()
+    assert s.results == 5 and s.scans_sent >= 5 and s.sets >= s.scans_sent
+    p._on_heartbeat({"role": "decoder", "stats": {"sets": 9, "sent": 7}})
+    s = p.status()
+    assert (s.sets, s.scans_sent, s.results) == (9, 7, 5)

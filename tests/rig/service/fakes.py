@@ -64,11 +64,16 @@ def camera_frame(k: int) -> np.ndarray:
 
 
 class FakeRun:
-    def __init__(self, job: Job, sink, rate_hz: float, fail_after: int | None = None):
+    """One fake run; with a ``drain`` event, a stopped run goes on (as a live run drains what it captured)
+    until that event is set."""
+
+    def __init__(self, job: Job, sink, rate_hz: float, fail_after: int | None = None,
+                 drain: threading.Event | None = None):
         self.job = job
         self.sink = sink
         self.rate_hz = rate_hz
         self.fail_after = fail_after
+        self.drain = drain
         self._stop = threading.Event()
         self._done = threading.Event()
         self._lock = threading.Lock()
@@ -132,7 +137,7 @@ class FakeRun:
             rec, res = self._open()
             if res is not None:
                 self.sink.topology(faces())
-            while not self._stop.is_set():
+            while not self._stop.is_set() or (self.drain is not None and not self.drain.is_set()):
                 if self.job.duration_s is not None and time.monotonic() - self.t0 >= self.job.duration_s:
                     break
                 if self._n_replay is not None and k >= self._n_replay:
@@ -188,10 +193,13 @@ class FakeController:
 
     description = "fake controller (tests)"
 
-    def __init__(self, rate_hz: float = 20.0, fail_after: int | None = None, refuse: str | None = None):
+    def __init__(self, rate_hz: float = 20.0, fail_after: int | None = None, refuse: str | None = None,
+                 slow_stop: bool = False):
         self.rate_hz = rate_hz
         self.fail_after = fail_after
         self.refuse = refuse
+        #: with ``slow_stop``, a stopped run ends only once this is set (``finish_stops()``)
+        self.drained = threading.Event() if slow_stop else None
         self.jobs: list[Job] = []
         self.runs: list[FakeRun] = []
         self.closed = False
@@ -200,11 +208,17 @@ class FakeController:
         if self.refuse:
             raise ControllerError(self.refuse)
         self.jobs.append(job)
-        run = FakeRun(job, sink, self.rate_hz, self.fail_after)
+        run = FakeRun(job, sink, self.rate_hz, self.fail_after, drain=self.drained)
         self.runs.append(run)
         return run
 
+    def finish_stops(self) -> None:
+        """Let the stopped runs of a ``slow_stop`` controller end."""
+        if self.drained is not None:
+            self.drained.set()
+
     def close(self) -> None:
+        self.finish_stops()
         for run in self.runs:
             run.stop()
         for run in self.runs:
