@@ -26,7 +26,8 @@ GET      /                                           the dashboard (static/)
 =======  ==========================================  ====================================
 
 Errors are 4xx with ``{"detail": "..."}`` naming what was wrong (422: the
-request's fields, FastAPI's validation format). One run at a time: the rig
+request's fields, FastAPI's validation format without the values that came;
+413: a body over ``max_body_bytes``). One run at a time: the rig
 has one camera, and a replay takes the machine's cores. With a ``token``,
 every request must carry it: ``Authorization: Bearer <token>``, or
 ``?token=<token>`` (the dashboard's first page load, which sets an HttpOnly
@@ -47,6 +48,7 @@ import contextlib
 from pathlib import Path
 
 from fastapi import FastAPI
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse
 from fastapi.staticfiles import StaticFiles
 
@@ -54,6 +56,7 @@ from rig.service import routers
 from rig.service.auth import TokenMiddleware
 from rig.service.controller import Controller
 from rig.service.errors import ERR_401, ServiceError
+from rig.service.limits import DEFAULT_MAX_BODY_BYTES, BodyLimitMiddleware, validation_error_handler
 from rig.service.live import LiveHub
 from rig.service.models import Health
 from rig.service.settings import ServiceSettings
@@ -95,7 +98,7 @@ def _lifespan(state: ServiceState):
 
 
 def create_app(data_dir: str | Path, token: str | None = None, controller: Controller | None = None,
-               poll_s: float = 0.25) -> FastAPI:
+               poll_s: float = 0.25, max_body_bytes: int = DEFAULT_MAX_BODY_BYTES) -> FastAPI:
     """The service's FastAPI app.
 
     Parameters
@@ -105,8 +108,9 @@ def create_app(data_dir: str | Path, token: str | None = None, controller: Contr
     token : when given, every request must carry it (see the module docstring)
     controller : what drives the rig (default: :func:`rig.service.pipeline_controller.default_controller`)
     poll_s : s, how often the running session's figures are published and its end checked
+    max_body_bytes : the largest request body taken (a larger one gets 413)
     """
-    settings = ServiceSettings.checked(data_dir=data_dir, token=token, poll_s=poll_s)
+    settings = ServiceSettings.checked(data_dir=data_dir, token=token, poll_s=poll_s, max_body_bytes=max_body_bytes)
     store = SessionStore(settings.data_dir)
     try:
         store.open()
@@ -123,8 +127,10 @@ def create_app(data_dir: str | Path, token: str | None = None, controller: Contr
                   "status, results and live updates of the structured-light rig.")
     app.state.service = state
     app.state.settings = settings
+    app.add_exception_handler(RequestValidationError, validation_error_handler)
     if settings.token is not None:
         app.add_middleware(TokenMiddleware, token=settings.token)
+    app.add_middleware(BodyLimitMiddleware, max_bytes=settings.max_body_bytes)  # outermost: before the token
 
     @app.get("/api/health", response_model=Health, tags=["service"], responses=ERR_401, summary="The service is up")
     def health() -> Health:

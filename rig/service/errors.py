@@ -13,7 +13,7 @@ from fastapi import HTTPException
 from rig.service.models import ErrorBody
 from rig.service.store import SessionExists, SessionNotFound, StoreError
 
-__all__ = ["ServiceError", "http_error", "ERR_400", "ERR_401", "ERR_404", "ERR_409", "ERR_507"]
+__all__ = ["ServiceError", "http_error", "ERR_400", "ERR_401", "ERR_404", "ERR_409", "ERR_413", "ERR_507"]
 
 
 class ServiceError(RuntimeError):
@@ -25,6 +25,7 @@ ERR_400 = {400: {**_E, "description": "the body is not valid JSON"}}
 ERR_401 = {401: {**_E, "description": "the service demands a token and the request carried none or a wrong one"}}
 ERR_404 = {404: {**_E, "description": "no such session (or file)"}}
 ERR_409 = {409: {**_E, "description": "the request conflicts with the session's state (running, files present, ...)"}}
+ERR_413 = {413: {**_E, "description": "the body is larger than the service takes (max_body_bytes)"}}
 ERR_507 = {507: {**_E, "description": "the data folder refused the write (unwritable, full)"}}
 
 

@@ -61,6 +61,8 @@ class ServiceSettings(BaseModel):
     """uvicorn's log level."""
     poll_s: float = Field(0.25, gt=0.0, le=60.0)
     """How often the running session's figures are published and its end checked, s."""
+    max_body_bytes: int = Field(64 * 1024, ge=1024, le=16 * 1024 * 1024)
+    """The largest request body taken, bytes (a larger one gets 413; the service's bodies are a few hundred)."""
 
     @field_validator("data_dir")
     @classmethod

@@ -14,7 +14,7 @@ from fastapi import APIRouter, Body, HTTPException, Response
 
 from rig.service.controller import ControllerError, Job, JobKind
 from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
-from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_507, http_error
+from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_413, ERR_507, http_error
 from rig.service.live import SessionSink
 from rig.service.models import (RecordRequest, ReplayRequest, RunKind, RunRecord, Session, SessionState, Status,
                                 TrackRequest)
@@ -127,7 +127,7 @@ async def _stop(state: ServiceState, session: Session, kind: RunKind | None, res
         raise http_error(exc) from exc
 
 
-@router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Record raw fringe frames from the rig into the session's recording.h5")
 def start_recording(name: NameParam, state: StateDep,
                     body: Annotated[RecordRequest | None, Body()] = None) -> Session:
@@ -141,7 +141,7 @@ async def stop_recording(session: SessionDep, state: StateDep, response: Respons
     return await _stop(state, session, RunKind.record, response)
 
 
-@router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Live capture, decode and tracking (and recording, unless record=false)")
 def start_tracking(name: NameParam, state: StateDep,
                    body: Annotated[TrackRequest | None, Body()] = None) -> Session:
@@ -154,7 +154,7 @@ async def stop_tracking(session: SessionDep, state: StateDep, response: Response
     return await _stop(state, session, RunKind.track, response)
 
 
-@router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Replay a recording (this session's or another's) through decode, stream and track")
 def replay(name: NameParam, state: StateDep, body: Annotated[ReplayRequest | None, Body()] = None) -> Session:
     body = body or ReplayRequest()

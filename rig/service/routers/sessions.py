@@ -5,7 +5,7 @@ from __future__ import annotations
 from fastapi import APIRouter
 
 from rig.service.deps import SessionDep, StateDep
-from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_507, http_error
+from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_413, ERR_507, http_error
 from rig.service.models import Session, SessionCreate, SessionList
 from rig.service.store import SessionExists, StoreError
 
@@ -14,7 +14,7 @@ __all__ = ["router"]
 router = APIRouter(prefix="/api/sessions", tags=["sessions"], responses=ERR_401)
 
 
-@router.post("", status_code=201, response_model=Session, responses={**ERR_400, **ERR_409, **ERR_507},
+@router.post("", status_code=201, response_model=Session, responses={**ERR_400, **ERR_409, **ERR_413, **ERR_507},
              summary="Create a session")
 def create_session(body: SessionCreate, state: StateDep) -> Session:
     try:
