@@ -29,9 +29,9 @@ Errors are 4xx with ``{"detail": "..."}`` naming what was wrong (422: the
 request's fields, FastAPI's validation format without the values that came;
 413: a body over ``max_body_bytes``). One run at a time: the rig
 has one camera, and a replay takes the machine's cores. With a ``token``,
-every request must carry it: ``Authorization: Bearer <token>``, or
-``?token=<token>`` (the dashboard's first page load, which sets an HttpOnly
-same-site cookie for the page's own requests and its event stream).
+every request must carry it: ``Authorization: Bearer <token>``, or the HttpOnly
+same-site cookie set by the dashboard's first page load, ``/?token=<token>``
+(the one URL that may carry it: answered with a redirect to ``/`` without it).
 
 The app is laid out as FastAPI's examples lay one out: one router per resource
 (:mod:`rig.service.routers`: sessions, control, files, events), the handlers'

@@ -2,8 +2,8 @@
 // (texture preview, 3D view, plots and figures) fed by its Server-Sent Event stream.
 "use strict";
 
-const params = new URLSearchParams(location.search);
-const TOKEN = params.get("token");
+// With a token, the service set an HttpOnly cookie at the page's first load (/?token=..., redirected to /):
+// the page's requests, its event stream and its downloads carry that cookie, never the token itself.
 const $ = (id) => document.getElementById(id);
 const ui = {
   selected: null,
@@ -15,14 +15,9 @@ const ui = {
   previewUpdates: 0,
 };
 
-function withToken(path) {
-  return TOKEN ? `${path}${path.includes("?") ? "&" : "?"}token=${encodeURIComponent(TOKEN)}` : path;
-}
-
 async function api(method, path, body) {
   const headers = { Accept: "application/json" };
   if (body !== undefined) headers["Content-Type"] = "application/json";
-  if (TOKEN) headers.Authorization = `Bearer ${TOKEN}`;
   const r = await fetch(path, { method, headers, body: body === undefined ? undefined : JSON.stringify(body) });
   let data = null;
   try { data = await r.json(); } catch (e) { data = null; }
@@ -104,7 +99,7 @@ function showSession(s) {
   if (s.results && !running) for (const f of DOWNLOADS) links.push([`/api/sessions/${s.name}/results/${f}`, f]);
   for (const [href, text] of links) {
     const a = document.createElement("a");
-    a.href = withToken(href);
+    a.href = href;
     a.textContent = text;
     a.download = "";
     files.append(a);
@@ -127,7 +122,7 @@ function connect(name) {
   ui.plots.clear();
   ui.t0 = null;
   ui.view.setMesh(null); ui.view.setCloud(null); ui.view.setFaces(null); ui.view.reset();
-  const es = new EventSource(withToken(`/api/sessions/${encodeURIComponent(name)}/events`));
+  const es = new EventSource(`/api/sessions/${encodeURIComponent(name)}/events`);
   ui.source = es;
   const conn = $("connection");
   es.onopen = () => { conn.textContent = "live"; conn.className = "badge on"; };

@@ -98,3 +98,23 @@ def test_start_stop_and_live_view(tmp_path, browser):
             s = client.get("/api/sessions/smile-ui").json()
         assert s["state"] == "completed" and s["results"]["n_frames"] >= 5
         assert errors == []
+
+
+def test_with_a_token_the_page_works_from_the_cookie_and_its_url_loses_the_token(tmp_path, browser):
+    token = "s3cret-token-for-the-dashboard"
+    with LiveServer(tmp_path / "data", controller=FakeController(rate_hz=20), token=token) as live:
+        with httpx.Client(base_url=live.url, headers={"Authorization": f"Bearer {token}"}) as client:
+            client.post("/api/sessions", json={"name": "with-token"})
+        page = browser.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{live.url}/?token={token}")
+        assert page.url == live.url + "/"  # the token is out of the address bar and the history
+        page.wait_for_selector("#sessions li[data-name='with-token'].selected")  # the API, by the cookie
+        page.wait_for_function("document.getElementById('connection').textContent === 'live'")  # the events too
+        page.click("#btn-track")
+        page.wait_for_function("document.getElementById('session-state').textContent === 'tracking'")
+        page.click("#btn-stop")
+        page.wait_for_function("document.getElementById('session-state').textContent === 'completed'", timeout=10000)
+        href = page.eval_on_selector("#files a", "a => a.href")
+        assert token not in href and errors == []

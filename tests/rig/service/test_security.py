@@ -94,9 +94,10 @@ def test_token_checked_on_every_request(tmp_path):
         # The browser's way: ?token= on the first load sets an HttpOnly same-site cookie for the page's requests.
         with httpx.Client(base_url=live.url, timeout=10) as browser:
             r = browser.get(f"/?token={TOKEN}")
-            assert r.status_code == 200
+            assert r.status_code == 303 and r.headers["location"] == "/"
             cookie = r.headers["set-cookie"]
-            assert "HttpOnly" in cookie and "SameSite=Strict" in cookie
+            assert "HttpOnly" in cookie and "SameSite=strict" in cookie
+            assert browser.get("/").status_code == 200
             assert browser.get("/api/sessions").json()["sessions"][0]["name"] == "x"
             assert browser.get("/static/app.js").status_code == 200
             with browser.stream("GET", "/api/sessions/x/events") as events:
@@ -105,3 +106,28 @@ def test_token_checked_on_every_request(tmp_path):
                 for line in events.iter_lines():
                     if line.startswith("event: session"):
                         break
+
+
+def test_a_token_in_the_url_counts_only_on_the_dashboards_first_load_and_is_stripped(tmp_path):
+    with LiveServer(tmp_path / "data", token=TOKEN) as live:
+        with httpx.Client(base_url=live.url, timeout=10) as anon:
+            # Anywhere but the dashboard's page, ?token= counts for nothing (URLs leak: history, logs).
+            for path in ("/api/sessions", "/api/health", "/static/app.js", "/openapi.json", "/docs"):
+                r = anon.get(f"{path}?token={TOKEN}")
+                assert r.status_code == 401, path
+                assert "only on the dashboard's first page load" in r.json()["detail"] and TOKEN not in r.text
+            assert anon.post(f"/api/sessions?token={TOKEN}", json={"name": "x"}).status_code == 401
+            assert anon.get(f"/?token={TOKEN[:-1]}").status_code == 401 and "set-cookie" not in anon.get("/").headers
+        with httpx.Client(base_url=live.url, timeout=10) as browser:
+            # The first load: a redirect to the page without the token (other parameters kept), setting the cookie.
+            r = browser.get(f"/?session=a&token={TOKEN}")
+            assert r.status_code == 303 and r.headers["location"] == "/?session=a"
+            assert TOKEN in r.headers["set-cookie"] and TOKEN not in r.headers["location"]
+            page = browser.get(r.headers["location"])
+            assert page.status_code == 200 and "set-cookie" not in page.headers
+            assert browser.get("/api/sessions").status_code == 200
+            # Loaded again with the token (a bookmark): stripped again, the cookie not set again.
+            r = browser.get(f"/?token={TOKEN}")
+            assert r.status_code == 303 and r.headers["location"] == "/" and "set-cookie" not in r.headers
+        with httpx.Client(base_url=live.url, timeout=10, headers={"Authorization": f"Bearer {TOKEN}"}) as c:
+            assert c.get(f"/api/sessions?token={TOKEN}").status_code == 200  # the header counts, the URL doesn't
