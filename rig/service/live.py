@@ -10,7 +10,8 @@ current preview, mesh and figures at once.
 gets: it throttles (at most ``rates`` events per second of each kind),
 encodes (JPEG previews, base64 float32 arrays) and publishes.
 
-Event kinds and their ``data`` (JSON):
+Event kinds and their ``data`` (JSON; the models of :mod:`rig.service.models`, and the OpenAPI
+document's schema of ``GET /api/sessions/{name}/events``):
 
 * ``session``: a :class:`~rig.service.models.Session`;
 * ``status``: a :class:`~rig.service.models.Status`;
@@ -18,7 +19,7 @@ Event kinds and their ``data`` (JSON):
 * ``cloud``: ``{"frame", "n", "points"}`` (base64 little-endian float32, (n, 3), mm);
 * ``topology``: ``{"n_faces", "faces"}`` (base64 little-endian int32, (n_faces, 3));
 * ``mesh``: ``{"frame", "n", "vertices", "residual_rms_mm", "inlier_fraction", "latency_ms"}``;
-* ``message``: ``{"text"}``.
+* ``message``: ``{"text", "time"}``.
 """
 
 from __future__ import annotations

@@ -28,6 +28,11 @@ __all__ = [
     "Session",
     "SessionList",
     "Status",
+    "PreviewData",
+    "CloudData",
+    "TopologyData",
+    "MeshData",
+    "MessageData",
     "Health",
 ]
 
@@ -196,6 +201,48 @@ class Status(BaseModel):
     inlier_fraction: float | None = Field(None, description="share of the mesh samples with a correspondence")
     worker_restarts: int = Field(0, ge=0, description="times the tracking worker died and was restarted")
     error: str | None = None
+
+
+class PreviewData(BaseModel):
+    """A ``preview`` event: the fringe-free texture of a 3D frame, scaled down, as a JPEG."""
+
+    frame: int = Field(description="the 3D frame's index")
+    width: int = Field(ge=1, description="px")
+    height: int = Field(ge=1, description="px")
+    jpeg: str = Field(description="base64 JPEG, 8-bit grayscale")
+
+
+class CloudData(BaseModel):
+    """A ``cloud`` event: the decoded point cloud of a 3D frame, subsampled."""
+
+    frame: int = Field(description="the 3D frame's index")
+    n: int = Field(ge=0, description="points")
+    points: str = Field(description="base64 little-endian float32, (n, 3), mm, camera frame")
+
+
+class TopologyData(BaseModel):
+    """A ``topology`` event: the tracked mesh's triangles, once per run before its first ``mesh``."""
+
+    n_faces: int = Field(ge=0)
+    faces: str = Field(description="base64 little-endian int32, (n_faces, 3), vertex indices")
+
+
+class MeshData(BaseModel):
+    """A ``mesh`` event: a tracked mesh (the triangles of the run's ``topology``)."""
+
+    frame: int = Field(description="the 3D frame's index")
+    n: int = Field(ge=0, description="vertices")
+    vertices: str = Field(description="base64 little-endian float32, (n, 3), mm, camera frame")
+    residual_rms_mm: float | None = Field(None, description="tracker residual, mm RMS")
+    inlier_fraction: float | None = None
+    latency_ms: float | None = Field(None, description="camera frame -> tracked mesh, ms")
+
+
+class MessageData(BaseModel):
+    """A ``message`` event: a line for the people watching (worker restarted, a frame not tracked, ...)."""
+
+    text: str
+    time: float = Field(description="s since the epoch")
 
 
 class Health(BaseModel):

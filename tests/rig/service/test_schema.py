@@ -1,8 +1,8 @@
 """Schemathesis against the service's own OpenAPI schema: no 5xx, no response outside the schema.
 
 Runs on a real uvicorn server (fake controller) with a few examples per operation, so that it takes
-seconds. The event stream (text/event-stream, never ends by design) is checked in test_security and
-test_dashboard instead.
+seconds. The event stream (text/event-stream, never ends by design) is read for its first events: each
+one against the schema of its kind.
 """
 
 from __future__ import annotations
@@ -95,3 +95,34 @@ def test_operations_on_a_session_with_files_conform(server):
     for operation in _operations(server):
         if "{name}" in operation.path:
             _run(operation, GenerationMode.POSITIVE, CHECKS, 10, path_parameters={"name": "full"})
+
+
+def test_the_event_stream_conforms_to_its_schema(server):
+    # Each event of text/event-stream, as a schema-checking client reads it ({event, id, data}), against the
+    # schema of its kind; the data is JSON of that kind's model. A running session sends every kind.
+    import httpx
+    from schemathesis.config import SchemathesisConfig
+
+    from tests.rig.service.conftest import wait_for
+
+    with httpx.Client(base_url=server.url, timeout=10) as c:
+        c.post("/api/sessions", json={"name": "streaming"})
+        assert c.post("/api/sessions/streaming/tracking/start", json={}).status_code == 200
+        seen: set = set()
+        with c.stream("GET", "/api/sessions/streaming/events") as r:  # the fake run sends every kind soon
+            for line in r.iter_lines():
+                if line.startswith("event: "):
+                    seen.add(line[7:])
+                if {"session", "status", "preview", "cloud", "topology", "mesh"} <= seen:
+                    break
+        config = SchemathesisConfig.from_dict({"max-stream-events": 12})
+        schema = schemathesis.openapi.from_url(f"{server.url}/openapi.json", config=config)
+        events = schema["/api/sessions/{name}/events"]["GET"]
+        case = events.Case(path_parameters={"name": "streaming"})
+        response = case.call(timeout=10)
+        assert response.headers["content-type"][0].startswith("text/event-stream")
+        kinds = {line[7:] for line in response.text.splitlines() if line.startswith("event: ")}
+        assert {"session", "status", "preview", "cloud", "topology", "mesh"} <= kinds, kinds
+        case.validate_response(response, checks=CHECKS)
+        c.post("/api/sessions/streaming/stop")
+        wait_for(lambda: c.get("/api/sessions/streaming").json()["state"] == "completed", what="the run's end")
