@@ -29,6 +29,9 @@ Contract, for implementers:
   pipeline likes; they never block (they drop what the browsers can't take).
   ``sink.wants(kind)`` says whether a call would be used now, so a producer
   can skip the cost of making a preview nobody will see.
+* ``Controller.check_recording(path)`` says, before a replay is started, whether the controller can
+  play that recording: :class:`RecordingUnreadable` with the reason when not (the service answers 422
+  and starts nothing, so no file is touched).
 * ``Controller.close()`` stops every run and frees the devices (service shutdown).
 """
 
@@ -43,6 +46,7 @@ import numpy as np
 
 __all__ = [
     "ControllerError",
+    "RecordingUnreadable",
     "JobKind",
     "Job",
     "RunStatus",
@@ -55,6 +59,11 @@ __all__ = [
 
 class ControllerError(RuntimeError):
     """A run that can't start (device busy, unreadable recording, ...); the message is for the user."""
+
+
+class RecordingUnreadable(ControllerError):
+    """A recording the controller can't replay (not a recording, damaged, of another version); the message
+    says why."""
 
 
 class JobKind(str, enum.Enum):
@@ -190,6 +199,9 @@ class Controller(Protocol):
 
     def start(self, job: Job, sink: LiveSink) -> Run:
         """Start ``job`` in the background and return its handle; ControllerError if it can't start."""
+
+    def check_recording(self, path: Path) -> None:
+        """Raise RecordingUnreadable (saying why) when the recording at ``path`` can't be replayed."""
 
     def close(self) -> None:
         """Stop every run and free the devices."""

@@ -44,7 +44,7 @@ import numpy as np
 
 from rig.sim.clock import ClockKind
 from rig.pipeline.status import PipelineStatus
-from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RunStatus
+from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RecordingUnreadable, RunStatus
 from rig.service.errors import ServiceError
 
 __all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers", "load_landmarks_file"]
@@ -339,6 +339,19 @@ class PipelineController:
         with self._lock:
             self._runs = [r for r in self._runs if not r.done()] + [run]
         return run
+
+    def check_recording(self, path: Path) -> None:
+        """The recording opens as one (:meth:`rig.record.Recording.open`) and holds frames; else
+        RecordingUnreadable naming the file and the reason."""
+        from rig.record import Recording, RecordingError
+
+        try:
+            with Recording.open(path) as recording:
+                n_frames = recording.n_frames
+        except (RecordingError, OSError, ValueError, KeyError) as exc:
+            raise RecordingUnreadable(str(exc)) from exc
+        if n_frames == 0:
+            raise RecordingUnreadable(f"recording {path}: holds no frame")
 
     def close(self) -> None:
         with self._lock:

@@ -250,7 +250,8 @@ class SessionStore:
 
     def _index_files(self, name: str) -> None:
         folder = self.session_dir(name)
-        for table, file_name, frames in (("recordings", RECORDING_NAME, "frames"), ("results", RESULTS_NAME, "vertices")):
+        for table, file_name, frames in (("recordings", RECORDING_NAME, "frames"),
+                                         ("results", RESULTS_NAME, "frame_index")):
             info = _h5_info(folder / file_name, frames)
             if info is None:
                 self._db.execute(f"DELETE FROM {table} WHERE session = ?", (name,))

@@ -11,8 +11,9 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, Body, HTTPException, Response
+from fastapi.exceptions import RequestValidationError
 
-from rig.service.controller import ControllerError, Job, JobKind
+from rig.service.controller import ControllerError, Job, JobKind, RecordingUnreadable
 from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
 from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_413, ERR_507, http_error
 from rig.service.live import SessionSink
@@ -30,14 +31,27 @@ _ACTIVE_STATE = {RunKind.record: SessionState.recording, RunKind.track: SessionS
 
 
 def _replay_source(state: ServiceState, session: Session, source: str | None):
-    """The recording a replay into ``session`` plays: its own, or session ``source``'s (409 when it has none)."""
+    """The recording a replay into ``session`` plays: its own, or session ``source``'s.
+
+    409 when it has none; 422 (FastAPI's validation format, at ``source`` or at the path's ``name``)
+    naming the file and the reason when the controller can't play it: refused now, before anything is
+    started or any file touched, rather than failing later in the background.
+    """
     source_name = source or session.name
     src = session if source_name == session.name else session_or_404(state, source_name)
     if src.recording is None:
         raise HTTPException(409, f"session {source_name!r}: has no recording to replay")
     if src.recording.n_frames == 0:
         raise HTTPException(409, f"session {source_name!r}: its recording holds no frame")
-    return state.store.session_dir(source_name) / RECORDING_NAME
+    path = state.store.session_dir(source_name) / RECORDING_NAME
+    try:
+        state.controller.check_recording(path)
+    except RecordingUnreadable as exc:
+        where = ["body", "source"] if source else ["path", "name"]
+        raise RequestValidationError([{"loc": where, "type": "recording_unreadable",
+                                       "msg": f"session {source_name!r}: its {RECORDING_NAME} can't be "
+                                              f"replayed: {exc}"}]) from exc
+    return path
 
 
 def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, duration_s: float | None,
@@ -51,7 +65,9 @@ def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, 
     if recording_path is not None and session.recording is not None:
         raise HTTPException(409, f"session {name!r}: has a recording already ({session.recording.n_frames} "
                             "frames); create a new session to record again")
-    if results_path is not None and session.results is not None and not overwrite:
+    # results that hold no frame (a run that failed before its first) are in nobody's way
+    has_results = session.results is not None and session.results.n_frames != 0
+    if results_path is not None and has_results and not overwrite:
         hint = "; replay with overwrite=true to replace them" if kind is RunKind.replay else \
             "; create a new session, or replay its recording with overwrite=true"
         raise HTTPException(409, f"session {name!r}: has tracked results already{hint}")

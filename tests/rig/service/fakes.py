@@ -18,7 +18,7 @@ import time
 import h5py
 import numpy as np
 
-from rig.service.controller import ControllerError, Job, JobKind, RunStatus
+from rig.service.controller import ControllerError, Job, JobKind, RecordingUnreadable, RunStatus
 
 GRID = (24, 32)  # rows, cols of the fake mesh
 FRAME_SHAPE = (48, 64)  # camera frames of the fake recording
@@ -211,6 +211,16 @@ class FakeController:
         run = FakeRun(job, sink, self.rate_hz, self.fail_after, drain=self.drained)
         self.runs.append(run)
         return run
+
+    def check_recording(self, path) -> None:
+        """A fake recording opens and has its frames (the fake's own layout, not rig.record's)."""
+        try:
+            with h5py.File(path, "r", locking=False) as f:
+                n = int(f["frames"].shape[0])
+        except (OSError, KeyError) as exc:
+            raise RecordingUnreadable(f"recording {path}: not a readable HDF5 file ({exc})") from exc
+        if n == 0:
+            raise RecordingUnreadable(f"recording {path}: holds no frame")
 
     def finish_stops(self) -> None:
         """Let the stopped runs of a ``slow_stop`` controller end."""

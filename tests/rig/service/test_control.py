@@ -106,3 +106,45 @@ def test_the_status_says_running_exactly_while_the_session_runs(tmp_path):
         wait_for(lambda: c.get("/api/sessions/s").json()["state"] == "completed", what="the run's end")
         status = c.get("/api/sessions/s/status").json()
         assert status["state"] == "completed" and status["running"] is False
+
+
+def _recorded(client, name: str) -> dict:
+    client.post("/api/sessions", json={"name": name})
+    client.post(f"/api/sessions/{name}/recording/start", json={})
+    wait_for(lambda: client.get(f"/api/sessions/{name}/status").json()["recorded_frames"] >= 3, what="3 frames")
+    return wait_for(lambda: client.post(f"/api/sessions/{name}/stop").status_code == 200
+                    and client.get(f"/api/sessions/{name}").json(), what="the recording's end")
+
+
+def test_a_replay_of_an_unreadable_recording_is_refused_naming_it_and_leaves_nothing(client, live, tmp_path):
+    _recorded(client, "rec")
+    path = tmp_path / "data" / "sessions" / "rec" / "recording.h5"
+    path.write_bytes(b"\0" * 4096 + path.read_bytes()[4096:])  # its header overwritten
+    client.post("/api/sessions", json={"name": "again"})
+    jobs = len(live.controller.jobs)
+    for name, body, loc in (("again", {"source": "rec"}, ["body", "source"]), ("rec", {}, ["path", "name"])):
+        before = client.get(f"/api/sessions/{name}").json()
+        r = client.post(f"/api/sessions/{name}/replay", json=body)
+        assert r.status_code == 422, r.text
+        [detail] = r.json()["detail"]
+        assert detail["loc"] == loc and detail["type"] == "recording_unreadable"
+        assert "session 'rec': its recording.h5 can't be replayed" in detail["msg"]
+        assert "not a readable HDF5 file" in detail["msg"]
+        # nothing started, nothing written: the next replay isn't in the way of anything
+        assert not (tmp_path / "data" / "sessions" / name / "results.h5").exists()
+        assert client.get(f"/api/sessions/{name}").json() == before
+    assert len(live.controller.jobs) == jobs
+
+
+def test_results_that_hold_no_frame_are_not_in_the_way_of_the_next_replay(client, live, tmp_path):
+    _recorded(client, "rec")
+    live.controller.fail_after = 0  # the replay fails before its first frame
+    assert client.post("/api/sessions/rec/replay", json={}).status_code == 200
+    failed = wait_for(lambda: (s := client.get("/api/sessions/rec").json())["state"] == "failed" and s,
+                      what="the replay to fail")
+    assert failed["results"]["n_frames"] == 0
+    live.controller.fail_after = None
+    assert client.post("/api/sessions/rec/replay", json={}).status_code == 200  # no overwrite needed
+    done = wait_for(lambda: (s := client.get("/api/sessions/rec").json())["state"] == "completed" and s,
+                    what="the replay")
+    assert done["results"]["n_frames"] == done["recording"]["n_frames"]

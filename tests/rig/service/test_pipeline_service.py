@@ -92,3 +92,29 @@ def test_live_tracking_recording_downloads_and_replay(tmp_path):
         np.testing.assert_allclose(np.array(m2["error_mm"], float), np.array(m["error_mm"], float), atol=0.05)
         print(json.dumps({"marker_rms_mm": rms, "latency_p50_ms": status["latency_p50_ms"],
                           "fps": status["fps"]}))
+
+
+def test_the_pipeline_controller_refuses_a_recording_it_cannot_replay(tmp_path):
+    from rig.devices import Frame
+    from rig.patterns import PatternSpec
+    from rig.record import Recorder
+    from rig.service.controller import RecordingUnreadable
+    from rig.sim.calibration import simulated_calibration
+
+    controller = PipelineController(clock="simulated")
+    calibration = simulated_calibration()
+    good = tmp_path / "good.h5"
+    with Recorder(good, calibration, PatternSpec()) as rec:
+        w, h = calibration.camera_size
+        for k in range(3):
+            rec.write(Frame(image=np.zeros((h, w), np.uint8), trigger_index=k, timestamp=k / 120,
+                            pattern_index=k, exposure_us=8000.0))
+    controller.check_recording(good)
+    bad = tmp_path / "bad.h5"
+    bad.write_bytes(b"\0" * 4096 + good.read_bytes()[4096:])
+    with pytest.raises(RecordingUnreadable, match=r"bad\.h5: not a readable HDF5 file"):
+        controller.check_recording(bad)
+    with h5py.File(tmp_path / "other.h5", "w") as f:
+        f["frames"] = np.zeros((3, 4, 4), np.uint8)
+    with pytest.raises(RecordingUnreadable, match=r"other\.h5"):
+        controller.check_recording(tmp_path / "other.h5")
