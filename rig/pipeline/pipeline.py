@@ -45,7 +45,7 @@ import zmq
 
 from rig.pipeline.modes import SourceMode
 from rig.sim.clock import ClockKind
-from rig.pipeline.results import ResultsWriter, load_results
+from rig.pipeline.results import ResultsError, ResultsWriter, load_results
 from rig.pipeline.status import DropFigures, LatencyFigures, PipelineStatus, ResidualFigures, WorkerFigures
 from rig.stream import EventReceiver, PreviewSubscriber
 
@@ -440,7 +440,11 @@ class Pipeline:
             self._kill_worker()
             self._end_source()
             if writer is not None:
-                writer.close()
+                try:
+                    writer.close()
+                except ResultsError as exc:  # what was flushed stays in the file
+                    if self._state != "failed":
+                        self._set_state("failed", str(exc))
             for sock in (events, previews):
                 if sock is not None:
                     sock.close()
@@ -463,6 +467,8 @@ class Pipeline:
             if finished:
                 return
             self._check_processes(self._scans_endpoint, events.endpoint)
+            if writer is not None:
+                writer.flush_if_due()  # a block of results waits no longer than its flush interval
             now = time.monotonic()
             if now - last_status > 0.5:
                 last_status = now

@@ -142,7 +142,10 @@ def read_results(path: str | Path) -> Results:
     if not path.is_file():
         raise ResultsError(f"results {path.name}: no such file")
     try:
-        f = h5py.File(path, "r", locking=False)
+        try:  # also a file still being written, or whose writer was killed (written in SWMR mode)
+            f = h5py.File(path, "r", swmr=True, locking=False)
+        except (OSError, ValueError):
+            f = h5py.File(path, "r", locking=False)
     except OSError as exc:
         raise ResultsError(f"results {path.name}: not a readable HDF5 file ({exc})") from exc
     with f:

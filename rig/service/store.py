@@ -77,7 +77,11 @@ def _h5_info(path: Path, frames_dataset: str) -> FileInfo | None:
     try:
         import h5py
 
-        with h5py.File(path, "r", locking=False) as f:
+        try:  # also a file still being written, or whose writer was killed (both written in SWMR mode)
+            f = h5py.File(path, "r", swmr=True, locking=False)
+        except (OSError, ValueError):
+            f = h5py.File(path, "r", locking=False)
+        with f:
             if frames_dataset in f:
                 n_frames = int(f[frames_dataset].shape[0])
             if "complete" in f.attrs:
@@ -299,6 +303,9 @@ class SessionStore:
         record["state"] = SessionState.interrupted.value
         record["error"] = (f"interrupted: the service stopped while this session was {was}; "
                            "its files hold what was written before that")
+        if was == SessionState.tracking.value and (folder / RECORDING_NAME).is_file():
+            record["error"] += ("; a replay of its recording (overwrite=true, or rig replay) tracks every "
+                                "frame it holds again")
         for run in record["runs"]:
             if run.get("outcome") is None:
                 run["outcome"] = "interrupted"

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import h5py
 import httpx
+import numpy as np
 import pytest
 
 from rig.service.app import create_app
@@ -26,10 +27,11 @@ ROOT = Path(__file__).resolve().parents[3]
 class ServiceProcess:
     """The service with the fake controller in a child process on 127.0.0.1."""
 
-    def __init__(self, data_dir: Path, tmp: Path):
+    def __init__(self, data_dir: Path, tmp: Path, pipeline: bool = False):
         self.port_file = tmp / f"port-{time.monotonic_ns()}"
         self.proc = subprocess.Popen([sys.executable, "-m", "tests.rig.service.serve_fake", str(data_dir),
-                                      str(self.port_file)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                                      str(self.port_file), *(["--pipeline"] if pipeline else [])], cwd=ROOT,
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
         port = wait_for(lambda: self.port_file.is_file() and self.port_file.read_text(), timeout_s=30,
                         what="the service process to listen")
         self.client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
@@ -89,6 +91,57 @@ def test_killed_service_leaves_its_running_session_interrupted(tmp_path):
         assert second.client.post("/api/sessions/again/replay", json={"source": "done"}).status_code == 200
     finally:
         second.kill(signal.SIGTERM)
+
+
+def _flushed_frames(path: Path) -> int:
+    """Frames a results file being written holds (its flushed blocks), read as another process would."""
+    try:
+        with h5py.File(path, "r", swmr=True, locking=False) as f:
+            return int(f["frame_index"].shape[0])
+    except (OSError, KeyError, ValueError):
+        return 0
+
+
+@pytest.mark.slow
+def test_a_service_killed_while_tracking_leaves_results_that_open_with_every_flushed_frame(tmp_path):
+    from rig.cli import main as rig
+    from rig.pipeline import load_results
+
+    data = tmp_path / "data"
+    folder = data / "sessions" / "live"
+    first = ServiceProcess(data, tmp_path, pipeline=True)
+    try:
+        c = first.client
+        c.post("/api/sessions", json={"name": "live"})
+        assert c.post("/api/sessions/live/tracking/start", json={}).status_code == 200
+        # what the file holds was flushed: once it holds a few frames, kill the service at once
+        results = folder / "results.h5"
+        flushed = wait_for(lambda: _flushed_frames(results) >= 3 and _flushed_frames(results), timeout_s=240,
+                           what="3 flushed frames")
+    finally:
+        assert first.kill() == -signal.SIGKILL
+    kept = load_results(folder / "results.h5")
+    assert not kept.complete and kept.frame_index.size >= flushed
+    assert kept.frame_index.tolist() == list(range(kept.frame_index.size))
+    assert np.isfinite(kept.vertices[kept.scan_ok]).all() and kept.faces.shape[0] > 0
+
+    # The restarted service lists what the file holds.
+    second = ServiceProcess(data, tmp_path)
+    try:
+        live = second.client.get("/api/sessions/live").json()
+        assert live["state"] == "interrupted" and "replay" in live["error"]
+        assert live["results"] == {"name": "results.h5", "size_bytes": (folder / "results.h5").stat().st_size,
+                                   "n_frames": kept.frame_index.size, "complete": False}
+    finally:
+        second.kill(signal.SIGTERM)
+
+    # rig replay of the session's recording rebuilds the rest: the same meshes for the frames kept, and more.
+    rebuilt_path = tmp_path / "rebuilt.h5"
+    assert rig(["replay", str(folder / "recording.h5"), "--results", str(rebuilt_path)]) == 0
+    rebuilt = load_results(rebuilt_path)
+    n = kept.frame_index.size
+    assert rebuilt.complete and rebuilt.frame_index.size >= n
+    np.testing.assert_allclose(rebuilt.vertices[:n], kept.vertices, atol=0.05)
 
 
 def test_stopping_the_service_ends_the_run_cleanly(tmp_path):
