@@ -199,6 +199,7 @@ class Recorder:
         self._fd = -1
         self._reserved = 0
         self._eoa = 0
+        self._named = False  # the file has its name (before: a partial file, removed on a failure)
         tmp = path.parent / f".{path.name}.{os.getpid()}.partial"
         try:
             self._file = h5py.File(tmp, "w", libver="latest")
@@ -213,6 +214,7 @@ class Recorder:
             self._eoa = _superblock_eoa(self._fd) or os.fstat(self._fd).st_size
             self._reserve(self._frame_bytes * flush_every)
             os.replace(tmp, path)
+            self._named = True
         except BaseException as exc:
             self._abandon()
             _remove(tmp)
@@ -328,35 +330,58 @@ class Recorder:
             self.frames_lost += b
             self._n_buffered = 0
             self._fail(_reason(exc))
-            raise RecordingError(f"recording {self.path}: writing failed ({_reason(exc)}); the file keeps the "
-                                 f"{self.n_flushed} frames flushed before") from exc
+            raise RecordingError(f"recording {self.path}: writing failed ({_reason(exc)}); "
+                                 f"{self._kept()}") from exc
         self.n_flushed = z
         self._n_buffered = 0
         self._eoa = _superblock_eoa(self._fd) or self._eoa + b * self._frame_bytes
 
     def _reserve(self, block_bytes: int) -> None:
-        """Make sure the disk holds the next block and the metadata after it, before HDF5 writes them."""
+        """Make sure the disk holds the next block and the metadata after it, before HDF5 writes them.
+
+        It reserves two blocks ahead when it can (fewer calls), and just the next one when only that fits;
+        it fails only when the next block doesn't fit, and then says how much that needs.
+        """
         need = self._eoa + block_bytes + _RESERVE_MARGIN
         if need <= self._reserved:
             return
-        target = self._eoa + 2 * self._frame_bytes * self.flush_every + _RESERVE_MARGIN
-        target = max(target, need)
-        try:
-            os.posix_fallocate(self._fd, 0, target)
-        except OSError as exc:
-            if exc.errno in _FULL_ERRNOS:
-                what = ("the file reached the size limit" if exc.errno == errno.EFBIG else
-                        f"the disk is full ({_mb(_free_bytes(self.path.parent))} free")
-                what += (", " if exc.errno != errno.EFBIG else " (") + f"the next block needs {_mb(need - self._eoa)})"
-                raise RecordingError(f"recording {self.path}: {what}; the file keeps the {self.n_flushed} frames "
-                                     f"flushed before ({exc.strerror})") from exc
-            if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
-                raise RecordingError(f"recording {self.path}: can't reserve disk space ({exc.strerror})") from exc
-            if _free_bytes(self.path.parent) < need - self._eoa:  # no fallocate on this filesystem: check
-                raise RecordingError(f"recording {self.path}: the disk is full; the file keeps the "
-                                     f"{self.n_flushed} frames flushed before") from exc
+        ahead = max(self._eoa + 2 * self._frame_bytes * self.flush_every + _RESERVE_MARGIN, need)
+        for target in dict.fromkeys((ahead, need)):
+            try:
+                os.posix_fallocate(self._fd, 0, target)
+            except OSError as exc:
+                if exc.errno in _FULL_ERRNOS and target > need:
+                    continue  # two blocks don't fit: the next one may
+                if exc.errno in _FULL_ERRNOS:
+                    raise RecordingError(f"recording {self.path}: {self._no_room(exc.errno, need - self._eoa)}; "
+                                         f"{self._kept()} ({exc.strerror})") from exc
+                if exc.errno not in (errno.EOPNOTSUPP, errno.EINVAL, errno.ENOSYS):
+                    raise RecordingError(f"recording {self.path}: can't reserve disk space ({exc.strerror})") from exc
+                if _free_bytes(self.path.parent) < need - self._eoa:  # no fallocate on this filesystem: check
+                    raise RecordingError(f"recording {self.path}: {self._no_room(errno.ENOSPC, need - self._eoa)}; "
+                                         f"{self._kept()}") from exc
+                return
+            self._reserved = target
             return
-        self._reserved = target
+
+    def _no_room(self, error: int, block: int) -> str:
+        """Why the next ``block`` bytes found no room, in numbers that agree with each other."""
+        if error == errno.EFBIG:
+            return f"the file reached the size limit (the next block needs {_mb(block)})"
+        if error == errno.EDQUOT:
+            return f"the disk quota is used up (the next block needs {_mb(block)})"
+        free = _free_bytes(self.path.parent)
+        if free < block:
+            return f"the disk is full ({_mb(free)} free, the next block needs {_mb(block)})"
+        return f"the disk refused the {_mb(block)} of the next block (it reports {_mb(free)} free)"
+
+    def _kept(self) -> str:
+        """What a failed write leaves: no recording at all (while it is being made), or its flushed frames."""
+        if not self._named:
+            return "no recording was made"
+        if self.n_flushed == 0:
+            return "the file holds no frame"
+        return f"the file keeps the {self.n_flushed} frames flushed before"
 
     def _fail(self, reason: str = "the disk is full") -> None:
         """Close after an error: the file keeps what was flushed, marked incomplete."""
@@ -422,8 +447,8 @@ class Recorder:
             self._file.close()
         except (OSError, RuntimeError) as exc:
             self._fail(_reason(exc))
-            raise RecordingError(f"recording {self.path}: closing failed ({_reason(exc)}); the file keeps "
-                                 f"the {self.n_flushed} frames flushed before") from exc
+            raise RecordingError(f"recording {self.path}: closing failed ({_reason(exc)}); "
+                                 f"{self._kept()}") from exc
         self._closed = True
         self._trim()
 

@@ -193,9 +193,78 @@ def test_no_room_for_the_first_block_gives_a_clear_error_and_no_file(tmp_path, c
         raise OSError(errno.ENOSPC, "No space left on device")
 
     monkeypatch.setattr(os, "posix_fallocate", full)
-    with pytest.raises(RecordingError, match=r"rec.h5: the disk is full .*the file keeps the 0 frames"):
+    with pytest.raises(RecordingError, match=r"rec.h5: the disk .*; no recording was made \(No space left"):
         Recorder(tmp_path / "rec.h5", calibration, SPEC)
     assert list(tmp_path.iterdir()) == []  # neither the name nor a partial file
+
+
+class _Disk:
+    """A disk with ``free`` bytes left: posix_fallocate takes what fits, refuses the rest (ENOSPC)."""
+
+    def __init__(self, free: int):
+        self.free = free
+
+    def fallocate(self, fd, offset, length):
+        import errno
+        import os
+
+        grow = offset + length - os.fstat(fd).st_size
+        if grow > self.free:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        os.truncate(fd, max(os.fstat(fd).st_size, offset + length))
+        self.free -= max(0, grow)
+
+    def free_bytes(self, folder) -> int:
+        return self.free
+
+
+def _record_until_full(path, calibration, disk, n: int = 200):
+    w, h = calibration.camera_size
+    image = np.zeros((h, w), np.uint8)
+    rec = Recorder(path, calibration, SPEC, flush_every=10, flush_interval_s=None)
+    for t in range(n):
+        rec.write(Frame(image, t, t / 120, 8000.0))
+
+
+def test_the_numbers_of_a_full_disk_agree(tmp_path, calibration, monkeypatch):
+    import os
+    import re
+
+    import rig.record.recording as recording
+
+    block = 10 * 640 * 480
+    disk = _Disk(free=int(5.5 * block))
+    monkeypatch.setattr(os, "posix_fallocate", disk.fallocate)
+    monkeypatch.setattr(recording, "_free_bytes", disk.free_bytes)
+    with pytest.raises(RecordingError) as failed:
+        _record_until_full(tmp_path / "rec.h5", calibration, disk)
+    message = str(failed.value)
+    numbers = re.search(r"the disk is full \(([0-9.]+) MB free, the next block needs ([0-9.]+) MB\)", message)
+    assert numbers, message
+    assert float(numbers[1]) < float(numbers[2])  # not "13.3 MB free, the next block needs 10.3 MB"
+    with Recording.open(tmp_path / "rec.h5") as r:
+        # every block that fitted was written: two blocks ahead when they fit, then the last one alone
+        assert r.n_frames == 50 and f"the file keeps the {r.n_frames} frames flushed before" in message
+
+
+def test_room_for_one_block_is_enough_to_start(tmp_path, calibration, monkeypatch):
+    # The issue's numbers: 30 frames of 640x480 a block (9.2 MB) and the 1 MiB margin need 10.3 MB; with
+    # 13.3 MB free a start was refused, "13.3 MB free, the next block needs 10.3 MB" (the reserve asked for two).
+    import os
+
+    import rig.record.recording as recording
+
+    disk = _Disk(free=13_300_000)
+    monkeypatch.setattr(os, "posix_fallocate", disk.fallocate)
+    monkeypatch.setattr(recording, "_free_bytes", disk.free_bytes)
+    w, h = calibration.camera_size
+    rec = Recorder(tmp_path / "rec.h5", calibration, SPEC, flush_interval_s=None)  # 30 frames a block
+    with pytest.raises(RecordingError, match=r"the disk is full \(3\.\d MB free, the next block needs 10\.3 MB\); "
+                                             r"the file keeps the 30 frames flushed before"):
+        for t in range(60):
+            rec.write(Frame(np.zeros((h, w), np.uint8), t, t / 120, 8000.0))
+    with Recording.open(tmp_path / "rec.h5") as r:
+        assert r.n_frames == 30
 
 
 def test_sixteen_bit_frames_round_trip(tmp_path, calibration):
