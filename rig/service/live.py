@@ -95,6 +95,11 @@ class LiveHub:
         except RuntimeError:
             pass  # the loop closed between the check and the call: nobody is listening any more
 
+    def forget_all(self) -> None:
+        """Drop every session's sticky events (their sessions are gone)."""
+        with self._lock:
+            self._sticky.clear()
+
     def forget(self, session: str, kinds=("preview", "cloud", "topology", "mesh")) -> None:
         """Drop the sticky live data of a session (a new run starts)."""
         with self._lock:

@@ -89,7 +89,7 @@ class SessionCreate(BaseModel):
 
     name: str = Field(description="session name: 1-64 letters, digits, '.', '_' or '-', starting with a letter "
                       "or digit (it names a folder, so no path separator and no '..')",
-                      examples=["smile-01"], max_length=64)
+                      examples=["smile-01"], min_length=1, max_length=64, pattern=SESSION_NAME_PATTERN)
     description: str = Field("", max_length=1000, description="free text, for people")
 
     @field_validator("name")
@@ -124,7 +124,7 @@ class ReplayRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    source: str | None = Field(None, max_length=64,
+    source: str | None = Field(None, min_length=1, max_length=64, pattern=SESSION_NAME_PATTERN,
                                description="session whose recording to replay; null: this session's own")
     realtime: bool = Field(False, description="pace the frames at their recorded timestamps; false: as fast as possible")
     mode: str = Field("set", pattern=r"^(set|sliding)$", description="as in TrackRequest")
