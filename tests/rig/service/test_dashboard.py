@@ -68,9 +68,9 @@ def test_start_stop_and_live_view(tmp_path, browser):
         page.wait_for_function("+document.getElementById('view3d').dataset.meshFrame >= 4", timeout=10000)
         page.wait_for_function("+document.getElementById('plots').dataset.samples >= 5", timeout=10000)
         first_mesh = _data(page, "#view3d", "mesh-frame")
-        page.wait_for_timeout(700)
-        assert _data(page, "#preview", "frame") > first_preview
-        assert _data(page, "#view3d", "mesh-frame") > first_mesh
+        # newer frames come (waited for, not assumed after a fixed time: a loaded machine renders late)
+        page.wait_for_function(f"+document.getElementById('preview').dataset.frame > {first_preview}", timeout=10000)
+        page.wait_for_function(f"+document.getElementById('view3d').dataset.meshFrame > {first_mesh}", timeout=10000)
         assert _data(page, "#view3d", "cloud-points") == 24 * 32
         front = page.evaluate(_PIXELS, "view3d")
         assert front["mesh"] > 5000 and front["cloud"] > 500, front  # a shaded mesh with the cloud's dots on it
@@ -84,7 +84,8 @@ def test_start_stop_and_live_view(tmp_path, browser):
         page.mouse.down()
         page.mouse.move(box["x"] + 340, box["y"] + 230, steps=5)
         page.mouse.up()
-        page.wait_for_timeout(300)
+        page.wait_for_function(f"() => {{ const p = ({_PIXELS})('view3d'); return p.hash !== {front['hash']}; }}",
+                               timeout=10000)  # the next animation frame drew the turned view
         turned = page.evaluate(_PIXELS, "view3d")
         assert turned["hash"] != front["hash"] and turned["mesh"] > 2000, turned
         page.screenshot(path=str(tmp_path / "dashboard.png"))  # to look at: pytest --basetemp=DIR
