@@ -68,9 +68,9 @@ def test_start_stop_and_live_view(tmp_path, browser):
         page.wait_for_function("+document.getElementById('view3d').dataset.meshFrame >= 4", timeout=10000)
         page.wait_for_function("+document.getElementById('plots').dataset.samples >= 5", timeout=10000)
         first_mesh = _data(page, "#view3d", "mesh-frame")
-        page.wait_for_timeout(700)
-        assert _data(page, "#preview", "frame") > first_preview
-        assert _data(page, "#view3d", "mesh-frame") > first_mesh
+        # newer frames come (waited for, not assumed after a fixed time: a loaded machine renders late)
+        page.wait_for_function(f"+document.getElementById('preview').dataset.frame > {first_preview}", timeout=10000)
+        page.wait_for_function(f"+document.getElementById('view3d').dataset.meshFrame > {first_mesh}", timeout=10000)
         assert _data(page, "#view3d", "cloud-points") == 24 * 32
         front = page.evaluate(_PIXELS, "view3d")
         assert front["mesh"] > 5000 and front["cloud"] > 500, front  # a shaded mesh with the cloud's dots on it
@@ -84,7 +84,8 @@ def test_start_stop_and_live_view(tmp_path, browser):
         page.mouse.down()
         page.mouse.move(box["x"] + 340, box["y"] + 230, steps=5)
         page.mouse.up()
-        page.wait_for_timeout(300)
+        page.wait_for_function(f"() => {{ const p = ({_PIXELS})('view3d'); return p.hash !== {front['hash']}; }}",
+                               timeout=10000)  # the next animation frame drew the turned view
         turned = page.evaluate(_PIXELS, "view3d")
         assert turned["hash"] != front["hash"] and turned["mesh"] > 2000, turned
         page.screenshot(path=str(tmp_path / "dashboard.png"))  # to look at: pytest --basetemp=DIR
@@ -98,3 +99,23 @@ def test_start_stop_and_live_view(tmp_path, browser):
             s = client.get("/api/sessions/smile-ui").json()
         assert s["state"] == "completed" and s["results"]["n_frames"] >= 5
         assert errors == []
+
+
+def test_with_a_token_the_page_works_from_the_cookie_and_its_url_loses_the_token(tmp_path, browser):
+    token = "s3cret-token-for-the-dashboard"
+    with LiveServer(tmp_path / "data", controller=FakeController(rate_hz=20), token=token) as live:
+        with httpx.Client(base_url=live.url, headers={"Authorization": f"Bearer {token}"}) as client:
+            client.post("/api/sessions", json={"name": "with-token"})
+        page = browser.new_page()
+        errors = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(f"{live.url}/?token={token}")
+        assert page.url == live.url + "/"  # the token is out of the address bar and the history
+        page.wait_for_selector("#sessions li[data-name='with-token'].selected")  # the API, by the cookie
+        page.wait_for_function("document.getElementById('connection').textContent === 'live'")  # the events too
+        page.click("#btn-track")
+        page.wait_for_function("document.getElementById('session-state').textContent === 'tracking'")
+        page.click("#btn-stop")
+        page.wait_for_function("document.getElementById('session-state').textContent === 'completed'", timeout=10000)
+        href = page.eval_on_selector("#files a", "a => a.href")
+        assert token not in href and errors == []
