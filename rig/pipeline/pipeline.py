@@ -45,7 +45,7 @@ import zmq
 
 from rig.pipeline.modes import SourceMode
 from rig.sim.clock import ClockKind
-from rig.pipeline.results import ResultsWriter, load_results
+from rig.pipeline.results import ResultsError, ResultsWriter, load_results
 from rig.pipeline.status import DropFigures, LatencyFigures, PipelineStatus, ResidualFigures, WorkerFigures
 from rig.stream import EventReceiver, PreviewSubscriber
 
@@ -332,7 +332,9 @@ class Pipeline:
             started = s.get("capture_started") or 0.0
             last_capture = s.get("last_capture") or 0.0
             cap_span = last_capture - started if started and last_capture else 0.0
-            sent = int(s.get("sent", 0))
+            # the decoder's counts come with its heartbeats (every heartbeat_s), the results as they are
+            # tracked: a scan with a result was decoded and sent, whatever the last heartbeat said
+            sent = max(int(s.get("sent", 0)), len(self._results))
             return PipelineStatus(
                 state=self._state,
                 error=self._error,
@@ -340,7 +342,7 @@ class Pipeline:
                 elapsed_s=elapsed,
                 frames_captured=int(s.get("captured", 0)),
                 frames_recorded=int(s.get("recorded", 0)),
-                sets=int(s.get("sets", 0)),
+                sets=max(int(s.get("sets", 0)), sent),
                 scans_sent=sent,
                 untracked_sets=int(s.get("untracked", 0)),
                 tracking=bool(self._config["track"]),
@@ -436,7 +438,7 @@ class Pipeline:
             self._source_proc = subprocess.Popen([sys.executable, "-m", "rig.pipeline.source",
                                                   json.dumps(asdict(config))], stdin=subprocess.DEVNULL)
             self._run_session(events, previews, writer)
-            self._end_session(events, writer)
+            self._end_session(events, previews, writer)
         except Exception as exc:  # the session fails with the reason in its status; the thread ends
             self._t_end = time.time()
             self._set_state("failed", f"{type(exc).__name__}: {exc}")
@@ -444,7 +446,11 @@ class Pipeline:
             self._kill_worker()
             self._end_source()
             if writer is not None:
-                writer.close()
+                try:
+                    writer.close()
+                except ResultsError as exc:  # what was flushed stays in the file
+                    if self._state != "failed":
+                        self._set_state("failed", str(exc))
             for sock in (events, previews):
                 if sock is not None:
                     sock.close()
@@ -467,6 +473,8 @@ class Pipeline:
             if finished:
                 return
             self._check_processes(self._scans_endpoint, events.endpoint)
+            if writer is not None:
+                writer.flush_if_due()  # a block of results waits no longer than its flush interval
             now = time.monotonic()
             if now - last_status > 0.5:
                 last_status = now
@@ -507,7 +515,8 @@ class Pipeline:
             self._scans_endpoint = str(meta["scans"])
             self._source_ready = True
             self._signal_source()
-            if self._config["track"]:
+            # a stop asked before the decoder was ready: it captures nothing, so no worker is started
+            if self._config["track"] and not self._stop_requested.is_set():
                 self._spawn_worker(self._scans_endpoint, events_endpoint)
             if not self._stop_requested.is_set():
                 self._set_state("running")
@@ -522,22 +531,46 @@ class Pipeline:
             raise PipelineError(f"decoder process: {meta.get('error')}")
         return False
 
-    def _read_previews(self, previews) -> None:
-        while (msg := previews.recv(0)) is not None:
+    def _read_previews(self, previews, timeout_s: float = 0.0) -> None:
+        """Emit the previews queued (waiting up to ``timeout_s`` for the first)."""
+        wait = timeout_s
+        while (msg := previews.recv(wait)) is not None:
+            wait = 0.0
             self._emit(Event("preview", {**dict(msg.meta), "texture": np.array(msg.arrays["texture"]),
                                          "points": np.array(msg.arrays["points"]) if "points" in msg.arrays
                                          else None}))
         with self._lock:
             self._preview_stats = dict(previews.stats)
 
-    def _end_session(self, events, writer) -> None:
-        """After the decoder's ``done``: the worker's last results, both processes' exits, the results file closed."""
+    def _last_previews(self, previews, timeout_s: float = 2.0) -> None:
+        """After the decoder process exited: the previews it made that are still on their way.
+
+        Its "done" (on the event channel) says how many it made, and comes on another connection than the
+        previews, unordered with them: its last previews often arrive after it. The process lingers on
+        its publisher until they left, so they come within moments; what doesn't is counted as dropped.
+        """
+        made = int((self._done or {}).get("previews_made", 0))
+        deadline = time.monotonic() + timeout_s
+        while previews.outstanding(made) and time.monotonic() < deadline:
+            self._read_previews(previews, timeout_s=0.05)
+        previews.give_up(made)
+        with self._lock:
+            self._preview_stats = dict(previews.stats)
+
+    def _end_session(self, events, previews, writer) -> None:
+        """After the decoder's ``done``: the worker's last results, both processes' exits, the last previews,
+        the results file closed."""
         # The decoder is done and has told the worker to stop. The worker's last results come on
         # their own connection, which ZeroMQ doesn't order with the decoder's "done": read them
-        # until the worker has exited and nothing more is queued.
+        # until the worker has exited and nothing more is queued. A worker the decoder's stop didn't
+        # reach (started just before a stop, it connected after the decoder ended) was sent no scan:
+        # nobody else would tell it to stop, so it is stopped now.
+        if not self._done.get("worker_stopped", True):
+            self._kill_worker()
         deadline = time.monotonic() + 15.0
         while self._worker is not None and self._worker.poll() is None and time.monotonic() < deadline:
             self._read_results(events, writer, timeout_s=0.1)
+            self._read_previews(previews)
         if self._worker is not None and self._worker.poll() is None:
             self._kill_worker()
         while self._read_results(events, writer, timeout_s=0.2):
@@ -546,6 +579,7 @@ class Pipeline:
             self._source_proc.wait(timeout=15)
         except subprocess.TimeoutExpired:
             self._source_proc.kill()
+        self._last_previews(previews)
         if writer is not None:
             writer.close()
         self._t_end = time.time()

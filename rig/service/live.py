@@ -10,7 +10,8 @@ current preview, mesh and figures at once.
 gets: it throttles (at most ``rates`` events per second of each kind),
 encodes (JPEG previews, base64 float32 arrays) and publishes.
 
-Event kinds and their ``data`` (JSON):
+Event kinds and their ``data`` (JSON; the models of :mod:`rig.service.models`, and the OpenAPI
+document's schema of ``GET /api/sessions/{name}/events``):
 
 * ``session``: a :class:`~rig.service.models.Session`;
 * ``status``: a :class:`~rig.service.models.Status`;
@@ -18,7 +19,7 @@ Event kinds and their ``data`` (JSON):
 * ``cloud``: ``{"frame", "n", "points"}`` (base64 little-endian float32, (n, 3), mm);
 * ``topology``: ``{"n_faces", "faces"}`` (base64 little-endian int32, (n_faces, 3));
 * ``mesh``: ``{"frame", "n", "vertices", "residual_rms_mm", "inlier_fraction", "latency_ms"}``;
-* ``message``: ``{"text"}``.
+* ``message``: ``{"text", "time"}``.
 """
 
 from __future__ import annotations
@@ -93,6 +94,11 @@ class LiveHub:
             loop.call_soon_threadsafe(self._deliver, session, event)
         except RuntimeError:
             pass  # the loop closed between the check and the call: nobody is listening any more
+
+    def forget_all(self) -> None:
+        """Drop every session's sticky events (their sessions are gone)."""
+        with self._lock:
+            self._sticky.clear()
 
     def forget(self, session: str, kinds=("preview", "cloud", "topology", "mesh")) -> None:
         """Drop the sticky live data of a session (a new run starts)."""

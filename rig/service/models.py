@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import enum
 import re
+from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
 
 __all__ = [
     "SESSION_NAME_PATTERN",
@@ -29,6 +30,11 @@ __all__ = [
     "Session",
     "SessionList",
     "Status",
+    "PreviewData",
+    "CloudData",
+    "TopologyData",
+    "MeshData",
+    "MessageData",
     "Health",
 ]
 
@@ -37,6 +43,7 @@ __all__ = [
 #: (every '.' is followed by a character other than '.', or ends the name; at most 64 characters)
 SESSION_NAME_PATTERN = r"^[A-Za-z0-9](?:[A-Za-z0-9_-]|\.[A-Za-z0-9_-])*\.?$"
 _NAME_RE = re.compile(SESSION_NAME_PATTERN)
+_SessionNameItem = Annotated[str, StringConstraints(min_length=1, max_length=64, pattern=SESSION_NAME_PATTERN)]
 
 
 def check_session_name(name: str) -> str:
@@ -55,13 +62,14 @@ class SessionState(str, enum.Enum):
     tracking = "tracking"  #: live capture, tracked (and recorded, when asked)
     replaying = "replaying"  #: a recording played back through decode -> stream -> track
     batch = "batch"  #: re-tracking a set of sessions' recordings as one batch (rig.batch, on Dask)
+    stopping = "stopping"  #: a stop was asked; the run is finishing what it captured and closing its files
     completed = "completed"  #: the last run ended normally
     failed = "failed"  #: the last run stopped on an error (see ``error``)
     interrupted = "interrupted"  #: the service stopped (crash, kill) while a run was going on
 
 
 ACTIVE_STATES = frozenset({SessionState.recording, SessionState.tracking, SessionState.replaying,
-                           SessionState.batch})
+                           SessionState.batch, SessionState.stopping})
 
 
 class RunKind(str, enum.Enum):
@@ -86,7 +94,7 @@ class SessionCreate(BaseModel):
 
     name: str = Field(description="session name: 1-64 letters, digits, '.', '_' or '-', starting with a letter "
                       "or digit (it names a folder, so no path separator and no '..')",
-                      examples=["smile-01"], max_length=64)
+                      examples=["smile-01"], min_length=1, max_length=64, pattern=SESSION_NAME_PATTERN)
     description: str = Field("", max_length=1000, description="free text, for people")
 
     @field_validator("name")
@@ -121,7 +129,7 @@ class ReplayRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    source: str | None = Field(None, max_length=64,
+    source: str | None = Field(None, min_length=1, max_length=64, pattern=SESSION_NAME_PATTERN,
                                description="session whose recording to replay; null: this session's own")
     realtime: bool = Field(False, description="pace the frames at their recorded timestamps; false: as fast as possible")
     mode: str = Field("set", pattern=r"^(set|sliding)$", description="as in TrackRequest")
@@ -139,7 +147,7 @@ class BatchRequest(BaseModel):
 
     model_config = ConfigDict(extra="forbid")
 
-    sessions: list[str] | None = Field(None, min_length=1, max_length=1000,
+    sessions: list[_SessionNameItem] | None = Field(None, min_length=1, max_length=1000,
                                        description="the sessions whose recordings to re-track; null: this "
                                        "session's own")
     workers: int | None = Field(None, ge=1, le=256, description="worker processes of the local Dask cluster; "
@@ -206,7 +214,8 @@ class Status(BaseModel):
 
     session: str
     state: SessionState
-    running: bool
+    running: bool = Field(description="a run is going on: true exactly while the session's state is recording, "
+                          "tracking, replaying or stopping")
     elapsed_s: float = Field(0.0, ge=0.0, description="time since the run started, s")
     frames: int = Field(0, ge=0, description="camera frames received")
     recorded_frames: int = Field(0, ge=0, description="camera frames written to the recording")
@@ -227,6 +236,48 @@ class Status(BaseModel):
     batch_skipped: int = Field(0, ge=0, description="batch: recordings whose results were up to date")
     batch_failed: int = Field(0, ge=0, description="batch: recordings that could not be tracked")
     error: str | None = None
+
+
+class PreviewData(BaseModel):
+    """A ``preview`` event: the fringe-free texture of a 3D frame, scaled down, as a JPEG."""
+
+    frame: int = Field(description="the 3D frame's index")
+    width: int = Field(ge=1, description="px")
+    height: int = Field(ge=1, description="px")
+    jpeg: str = Field(description="base64 JPEG, 8-bit grayscale")
+
+
+class CloudData(BaseModel):
+    """A ``cloud`` event: the decoded point cloud of a 3D frame, subsampled."""
+
+    frame: int = Field(description="the 3D frame's index")
+    n: int = Field(ge=0, description="points")
+    points: str = Field(description="base64 little-endian float32, (n, 3), mm, camera frame")
+
+
+class TopologyData(BaseModel):
+    """A ``topology`` event: the tracked mesh's triangles, once per run before its first ``mesh``."""
+
+    n_faces: int = Field(ge=0)
+    faces: str = Field(description="base64 little-endian int32, (n_faces, 3), vertex indices")
+
+
+class MeshData(BaseModel):
+    """A ``mesh`` event: a tracked mesh (the triangles of the run's ``topology``)."""
+
+    frame: int = Field(description="the 3D frame's index")
+    n: int = Field(ge=0, description="vertices")
+    vertices: str = Field(description="base64 little-endian float32, (n, 3), mm, camera frame")
+    residual_rms_mm: float | None = Field(None, description="tracker residual, mm RMS")
+    inlier_fraction: float | None = None
+    latency_ms: float | None = Field(None, description="camera frame -> tracked mesh, ms")
+
+
+class MessageData(BaseModel):
+    """A ``message`` event: a line for the people watching (worker restarted, a frame not tracked, ...)."""
+
+    text: str
+    time: float = Field(description="s since the epoch")
 
 
 class Health(BaseModel):

@@ -5,15 +5,17 @@ One run at a time: the rig has one camera, and a replay takes the machine's core
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import time
 from typing import Annotated
 
-from fastapi import APIRouter, Body, HTTPException
+from fastapi import APIRouter, Body, HTTPException, Response
+from fastapi.exceptions import RequestValidationError
 
-from rig.service.controller import ControllerError, Job, JobKind
+from rig.service.controller import ControllerError, Job, JobKind, RecordingUnreadable
 from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
-from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_507, http_error
+from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_413, ERR_507, http_error
 from rig.service.live import SessionSink
 from rig.service.models import (RecordRequest, ReplayRequest, RunKind, RunRecord, Session, SessionState, Status,
                                 TrackRequest)
@@ -29,14 +31,27 @@ _ACTIVE_STATE = {RunKind.record: SessionState.recording, RunKind.track: SessionS
 
 
 def _replay_source(state: ServiceState, session: Session, source: str | None):
-    """The recording a replay into ``session`` plays: its own, or session ``source``'s (409 when it has none)."""
+    """The recording a replay into ``session`` plays: its own, or session ``source``'s.
+
+    409 when it has none; 422 (FastAPI's validation format, at ``source`` or at the path's ``name``)
+    naming the file and the reason when the controller can't play it: refused now, before anything is
+    started or any file touched, rather than failing later in the background.
+    """
     source_name = source or session.name
     src = session if source_name == session.name else session_or_404(state, source_name)
     if src.recording is None:
         raise HTTPException(409, f"session {source_name!r}: has no recording to replay")
     if src.recording.n_frames == 0:
         raise HTTPException(409, f"session {source_name!r}: its recording holds no frame")
-    return state.store.session_dir(source_name) / RECORDING_NAME
+    path = state.store.session_dir(source_name) / RECORDING_NAME
+    try:
+        state.controller.check_recording(path)
+    except RecordingUnreadable as exc:
+        where = ["body", "source"] if source else ["path", "name"]
+        raise RequestValidationError([{"loc": where, "type": "recording_unreadable",
+                                       "msg": f"session {source_name!r}: its {RECORDING_NAME} can't be "
+                                              f"replayed: {exc}"}]) from exc
+    return path
 
 
 def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, duration_s: float | None,
@@ -50,7 +65,9 @@ def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, 
     if recording_path is not None and session.recording is not None:
         raise HTTPException(409, f"session {name!r}: has a recording already ({session.recording.n_frames} "
                             "frames); create a new session to record again")
-    if results_path is not None and session.results is not None and not overwrite:
+    # results that hold no frame (a run that failed before its first) are in nobody's way
+    has_results = session.results is not None and session.results.n_frames != 0
+    if results_path is not None and has_results and not overwrite:
         hint = "; replay with overwrite=true to replace them" if kind is RunKind.replay else \
             "; create a new session, or replay its recording with overwrite=true"
         raise HTTPException(409, f"session {name!r}: has tracked results already{hint}")
@@ -92,21 +109,41 @@ def _start(state: ServiceState, name: str, kind: RunKind, *, record: bool, durat
         return session
 
 
-def _stop(state: ServiceState, session: Session, kind: RunKind | None, wait_s: float = 30.0) -> Session:
+#: s a stop waits for the run to end before it answers 202 (the run then ends in the background)
+STOP_WAIT_S = 0.5
+
+_STOP_RESPONSES = {
+    200: {"description": "the run ended (its files are closed): the session, completed or failed"},
+    202: {"model": Session, "description": "the run was asked to stop and is finishing in the background: "
+          "the session, state `stopping` (then `completed` or `failed`, in its events and its record)"}}
+
+
+async def _stop(state: ServiceState, session: Session, kind: RunKind | None, response: Response) -> Session:
+    """Ask the session's run to stop; its end if it comes within :data:`STOP_WAIT_S`, else 202 ``stopping``.
+
+    Never waits longer (a live run drains what it captured, which takes seconds) and holds no worker
+    thread while it waits, so any number of stops leave the service answering.
+    """
     name = session.name
     active = state.active.get(name)
     if active is None or (kind is not None and active.kind is not kind):
         what = "anything" if kind is None else {RunKind.record: "recording", RunKind.track: "tracking"}[kind]
         raise HTTPException(409, f"session {name!r}: is not {what} (state {session.state.value})")
     active.stop_requested = True
-    active.run.stop()
-    active.run.wait(wait_s)
-    if not active.run.done():
-        return state.store.get(name)  # still closing its files; the monitor records the end
-    return state.finish(active)
+    active.run.stop()  # returns at once (the Run contract)
+    deadline = time.monotonic() + STOP_WAIT_S
+    while not active.run.done() and time.monotonic() < deadline:
+        await asyncio.sleep(0.02)
+    try:
+        if active.run.done():
+            return await asyncio.to_thread(state.finish, active)
+        response.status_code = 202
+        return await asyncio.to_thread(state.mark_stopping, active)
+    except StoreError as exc:
+        raise http_error(exc) from exc
 
 
-@router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/recording/start", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Record raw fringe frames from the rig into the session's recording.h5")
 def start_recording(name: NameParam, state: StateDep,
                     body: Annotated[RecordRequest | None, Body()] = None) -> Session:
@@ -114,12 +151,13 @@ def start_recording(name: NameParam, state: StateDep,
     return _start(state, name, RunKind.record, record=True, duration_s=body.duration_s)
 
 
-@router.post("/recording/stop", response_model=Session, summary="Stop recording (the file is closed when it returns)")
-def stop_recording(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, RunKind.record)
+@router.post("/recording/stop", response_model=Session, responses=_STOP_RESPONSES,
+             summary="Stop recording (200: the file is closed; 202: it is being closed)")
+async def stop_recording(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, RunKind.record, response)
 
 
-@router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/tracking/start", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Live capture, decode and tracking (and recording, unless record=false)")
 def start_tracking(name: NameParam, state: StateDep,
                    body: Annotated[TrackRequest | None, Body()] = None) -> Session:
@@ -127,12 +165,12 @@ def start_tracking(name: NameParam, state: StateDep,
     return _start(state, name, RunKind.track, record=body.record, duration_s=body.duration_s, mode=body.mode)
 
 
-@router.post("/tracking/stop", response_model=Session, summary="Stop live tracking")
-def stop_tracking(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, RunKind.track)
+@router.post("/tracking/stop", response_model=Session, responses=_STOP_RESPONSES, summary="Stop live tracking")
+async def stop_tracking(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, RunKind.track, response)
 
 
-@router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_507},
+@router.post("/replay", response_model=Session, responses={**ERR_400, **ERR_413, **ERR_507},
              summary="Replay a recording (this session's or another's) through decode, stream and track")
 def replay(name: NameParam, state: StateDep, body: Annotated[ReplayRequest | None, Body()] = None) -> Session:
     body = body or ReplayRequest()
@@ -140,9 +178,9 @@ def replay(name: NameParam, state: StateDep, body: Annotated[ReplayRequest | Non
                   source=body.source, overwrite=body.overwrite)
 
 
-@router.post("/stop", response_model=Session, summary="Stop whatever the session runs")
-def stop(session: SessionDep, state: StateDep) -> Session:
-    return _stop(state, session, None)
+@router.post("/stop", response_model=Session, responses=_STOP_RESPONSES, summary="Stop whatever the session runs")
+async def stop(session: SessionDep, state: StateDep, response: Response) -> Session:
+    return await _stop(state, session, None, response)
 
 
 @router.get("/status", response_model=Status,

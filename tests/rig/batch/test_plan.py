@@ -40,7 +40,8 @@ def _results(path, mtime_ns: int, *, complete=True, calibration=None, landmarks=
     if complete:
         w.close()
     else:
-        w._file.close()  # the writer died: complete stays False
+        w.flush()
+        w._file.close()  # the writer died after its last flush: complete stays False
     os.utime(path, ns=(mtime_ns, mtime_ns))
 
 
