@@ -11,6 +11,7 @@ from rig.patterns import (
     Orientation,
     PatternSpec,
     PatternSpecError,
+    default_extra_centers,
     fringe_patterns,
     load_spec,
     marker_mask,
@@ -68,9 +69,9 @@ def test_marker_lowers_modulation_only():
     spec = PatternSpec()
     a, b, phase = _fit(fringe_patterns(spec), spec)
     inside = marker_mask(spec)
-    # four thin crosses (the main one and the three further ones): a few hundred pixels each of the
-    # 1M projector pixels
-    assert 4 * 200 < inside.sum() < 4 * 400
+    # thin crosses (the main one and the lattice of further ones), apart: 33 x 5 twice, less the
+    # shared middle, each, of the 1M projector pixels
+    assert inside.sum() == len(spec.marker_centers()) * (33 * 5 * 2 - 25)
     np.testing.assert_allclose(b[inside], 0.5 * 127.5, atol=0.8)
     np.testing.assert_allclose(a[inside], 127.5, atol=0.5)
     u = np.broadcast_to(np.arange(spec.width), inside.shape)[inside]
@@ -78,6 +79,17 @@ def test_marker_lowers_modulation_only():
     cu, cv = spec.marker.center
     assert inside[int(cv), int(cu)] and not inside[int(cv) + 20, int(cu) + 20]
     assert spec.marker_absolute_phase() == pytest.approx(2 * np.pi * cu / spec.pitch)
+
+
+def _lattice_holds(spec: PatternSpec) -> None:
+    """The default crosses' rules: inside the projector, apart, no two on one row or one column."""
+    centres = np.array(spec.marker_centers())
+    half = spec.marker.arm_length / 2
+    assert np.all((centres[:, 0] >= half) & (centres[:, 0] <= spec.width - 1 - half))
+    assert np.all((centres[:, 1] >= half) & (centres[:, 1] <= spec.height - 1 - half))
+    assert len(set(centres[:, 0])) == len(centres) and len(set(centres[:, 1])) == len(centres)
+    gap = np.max(np.abs(centres[:, None] - centres[None]), axis=2) + np.eye(len(centres)) * 1e9
+    assert gap.min() > spec.marker.arm_length  # their boxes apart
 
 
 @pytest.mark.parametrize("bits", [1, 4, 7])
@@ -98,11 +110,17 @@ def test_spec_files_json_and_yaml(tmp_path):
     assert load_spec(None) == PatternSpec()
 
 
-def test_the_default_marker_has_crosses_on_the_forehead_and_the_neck():
+def test_the_default_crosses_are_a_lattice_over_the_whole_frame():
     spec = PatternSpec()
     assert spec.marker.center == (456.0, 570.0)
-    assert spec.marker.extra_centers == ((456.0, 228.0), (456.0, 998.0), (536.0, 998.0))
-    assert spec.marker_centers() == ((456.0, 570.0), (456.0, 228.0), (456.0, 998.0), (536.0, 998.0))
+    assert len(spec.marker.extra_centers) == 32
+    _lattice_holds(spec)
+    # one cross in every 1/33 of the height, and every quarter of the frame (4 x 4) holds one
+    centres = np.array(spec.marker_centers())
+    rows = np.sort(centres[:, 1])
+    assert np.diff(rows).max() < 1.2 * spec.height / 33
+    cells = {(int(4 * u / spec.width), int(4 * v / spec.height)) for u, v in centres}
+    assert len(cells) == 16
     mask = marker_mask(spec)
     expected = np.zeros_like(mask)
     for c in spec.marker_centers():
@@ -130,15 +148,17 @@ def test_spec_files_without_extra_centers_get_the_default_layout_and_can_ask_for
     (tmp_path / "one.yaml").write_text("marker:\n  extra_centers: []\n")
     (tmp_path / "mine.yaml").write_text("marker:\n  extra_centers: [[456, 900], [300, 570]]\n")
     old, one, mine = (load_spec(tmp_path / n) for n in ("old.json", "one.yaml", "mine.yaml"))
-    # rows 0.2 and 0.875 of 600 on the centre's column; 0.0877 of 800 = 70 columns to its right
-    assert old.marker.extra_centers == ((400.0, 120.0), (400.0, 525.0), (470.0, 525.0))
+    assert old.marker.extra_centers == default_extra_centers((400, 300), old.marker.arm_length, 800, 600)
+    assert len(old.marker.extra_centers) >= 20
+    _lattice_holds(old)
     assert one.marker_centers() == ((456.0, 570.0),)
     assert mine.marker_centers() == ((456.0, 570.0), (456.0, 900.0), (300.0, 570.0))
     assert marker_mask(one).sum() == 33 * 5 * 2 - 25
     assert PatternSpec(marker=None).marker_centers() == ()
-    # a MarkerSpec without extra_centers, in code, gets the layout of its centre's column too
-    assert PatternSpec(marker=MarkerSpec(center=(400.0, 600.0))).marker.extra_centers == (
-        (400.0, 228.0), (400.0, 998.0), (480.0, 998.0))
+    # a MarkerSpec without extra_centers, in code, gets the lattice around its centre too
+    moved = PatternSpec(marker=MarkerSpec(center=(400.0, 600.0)))
+    assert moved.marker.extra_centers == default_extra_centers((400.0, 600.0), 33, 912, 1140)
+    _lattice_holds(moved)
     # the specification round-trips through its JSON with the crosses it resolved
     for spec in (old, one, mine):
         path = tmp_path / "again.json"
@@ -147,11 +167,11 @@ def test_spec_files_without_extra_centers_get_the_default_layout_and_can_ask_for
 
 
 def test_a_small_projector_gets_only_the_crosses_that_fit():
-    # 8 rows: no room for another cross along the column; horizontal fringes: along the row
+    # 8 rows: no room for another cross
     assert PatternSpec(width=64, height=8).marker.extra_centers == ()
     spec = PatternSpec(width=640, height=400, orientation="horizontal")
-    # columns 0.2 and 0.875 of 640 on the centre's row; the third (35 rows off) would touch the second
-    assert spec.marker.extra_centers == ((128.0, 200.0), (560.0, 200.0))
+    assert len(spec.marker.extra_centers) >= 12
+    _lattice_holds(spec)
 
 
 @pytest.mark.parametrize(
