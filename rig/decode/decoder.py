@@ -462,6 +462,9 @@ class Decoder:
     def _contradiction_warning(self, c) -> str:
         x, y = self._camera_xy(*c.centre)
         where = f"the component of {c.pixels} px around pixel ({x:.0f}, {y:.0f})"
+        if c.absent == 0 and c.confirmed == 0:
+            return (f"{where}: the further cross that gave its fringe order is not seen whole where that order "
+                    "puts it: its order is uncertain and it is left out")
         if c.left_out == c.pixels:
             why = (f"{c.absent} crosses of the marker are absent where its fringe order puts them"
                    + (f" ({c.confirmed} confirmed elsewhere on it, and no stricter unwrapping parts them)"

@@ -27,7 +27,7 @@ import numpy as np
 from rig.decode._kernels import project_distorted
 from rig.decode.components import ComponentAnchors
 from rig.decode.errors import DecodeError
-from rig.decode.marker import MarkerSearch, expected_marker_ratios
+from rig.decode.marker import VIA_CROSS, MarkerSearch, expected_marker_ratios
 from rig.patterns import Orientation
 
 __all__ = ["CrossEvidence", "cross_evidence", "cross_lookup", "Contradiction", "Verification", "verify_anchors"]
@@ -268,7 +268,9 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     level)`` -> (labels_pad, orders_pad), for levels 0, 1, ... until it returns None), until no
     piece holds both a confirmed and an absent cross; the pieces that hold confirmed crosses stay,
     in the component's frame, and the rest of it is left out. When no level separates them, the
-    component is left out whole.
+    component is left out whole. A component whose order came from a further cross
+    (``via`` :data:`rig.decode.marker.VIA_CROSS`) that is not confirmed at the place that order puts
+    it (not seen whole there) is left out too: nothing confirms it.
 
     ``comp_pad`` (and the pixels it labels) is modified in place; see :func:`cross_evidence` for
     the other parameters.
@@ -290,6 +292,13 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         centre = (float(cols.mean()) - 1.0, float(rows.mean()) - 1.0) if size else (math.nan, math.nan)
         contradicted.append(Contradiction(int(c), size, centre, int(evidence.absent[c]), int(evidence.confirmed[c]),
                                           left_out))
+    # a further cross that gave a component its order but is not seen whole at the place that order
+    # puts it: the anchor rests on part of a footprint, and nothing confirms it
+    for c in np.flatnonzero(anchored & (anchors.via == VIA_CROSS) & (evidence.confirmed == 0)):
+        rows, cols = np.nonzero(comp_pad == c)
+        centre = (float(cols.mean()) - 1.0, float(rows.mean()) - 1.0) if rows.size else (math.nan, math.nan)
+        anchored[c] = False
+        contradicted.append(Contradiction(int(c), int(rows.size), centre, int(evidence.absent[c]), 0, int(rows.size)))
     offsets = np.where(anchored, anchors.offsets, 0).astype(anchors.offsets.dtype)
     out = anchors._replace(anchored=anchored, offsets=offsets, n_anchored=int(anchored.sum()),
                            via=np.where(anchored, anchors.via, -1).astype(anchors.via.dtype))

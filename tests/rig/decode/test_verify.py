@@ -16,6 +16,7 @@ import pytest
 
 from rig.bench_robustness import BenchError, _seed, heads_path_from, render_case, score_scan
 from rig.decode import Decoder
+from rig.decode.marker import VIA_CROSS
 from rig.decode.verify import ABSENT_SCORE, cross_evidence, cross_lookup
 from rig.patterns import fringe_patterns
 from rig.sim.heads import REGIONS
@@ -108,3 +109,29 @@ def test_a_fringe_order_off_by_one_shows_no_cross_where_it_puts_them(case):
         assert np.nanmedian(seen[off].score[main]) <= ABSENT_SCORE
         assert np.nanmedian(seen[0].score[main]) >= decoder.marker.min_score
     assert ABSENT_SCORE < decoder.marker.min_score
+
+
+def test_a_further_cross_anchor_that_no_whole_cross_confirms_is_left_out(case):
+    # A small component given an order "by a further cross" (here made up: the unwrapping's largest
+    # unanchored component, offset like the marker's) on which the check sees no cross whole: uncertain.
+    rig, images, _ = case
+    decoder = Decoder(rig.calibration, rig.spec)
+    verify = decoder._verify_anchors
+    picked = {}
+
+    def spy(f, reg, anchors, gamma):
+        free = np.flatnonzero(~anchors.anchored[1:]) + 1
+        c = int(free[np.argmax(reg.sizes[free])])
+        anchored, via, offsets = anchors.anchored.copy(), anchors.via.copy(), anchors.offsets.copy()
+        anchored[c], via[c], offsets[c] = True, VIA_CROSS, offsets[int(np.argmax(reg.sizes))]
+        picked.update(c=c, size=int((reg.lab_pad == c).sum()), mask=(reg.lab_pad == c)[1:-1, 1:-1].copy())
+        out = verify(f, reg, anchors._replace(anchored=anchored, via=via, offsets=offsets), gamma)
+        picked["tested"] = int(np.isfinite(out.evidence.score[c]).sum())
+        return out
+
+    decoder._verify_anchors = spy
+    scan = decoder.decode(images)
+    assert scan.status.ok and picked["size"] > 50 and picked["tested"] == 0
+    assert not scan.mask[picked["mask"]].any() and np.isnan(scan.xyz[picked["mask"]]).all()
+    assert any(f"the component of {picked['size']} px" in w and "is not seen whole" in w
+               for w in scan.status.warnings), scan.status.warnings
