@@ -436,8 +436,8 @@ class Decoder:
     def _verify_anchors(self, f, reg, anchors: ComponentAnchors, gamma: float) -> Verification:
         """The anchored components checked against the crosses their orders put on them, those a cross
         contradicts cut down or left out (:func:`rig.decode.verify.verify_anchors`)."""
-        return verify_anchors(self.marker, self._table, f.phi_pad, f.mod_pad, f.avg_pad, reg.lab_pad, reg.ord_pad,
-                              anchors, gamma, self._lookup, self._reunwrap)
+        return verify_anchors(self.marker, self._table, f.phi_pad, f.mod_pad, f.avg_pad, self._workspace.valid_pad,
+                              reg.lab_pad, reg.ord_pad, anchors, gamma, self._lookup, self._reunwrap)
 
     def _reunwrap(self, mask_pad: np.ndarray, level: int):
         """The pixels ``mask_pad`` ((H+2, W+2) bool) unwrapped alone with the ``level``-th of

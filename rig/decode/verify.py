@@ -38,6 +38,8 @@ _N_BINS = 24
 _MIN_ARM, _MIN_IN, _MIN_OUT = 6, 8, 20
 #: a footprint scoring at most this is a cross absent (0: no drop at all, 1: the marker's drop)
 ABSENT_SCORE = 0.3
+#: pixels along the fringes a pixel off the components looks for one (as the marker search)
+_ALONG = 24
 
 
 class CrossEvidence(NamedTuple):
@@ -90,13 +92,35 @@ def _classify(du, dv, half_len, half_wid):
     return 2
 
 
+@numba.njit(inline="always", cache=True, nogil=True)
+def _carried(i, j, phi_pad, comp_pad, ord_pad, offsets, vertical):
+    """(absolute phase, component) of pixel (i, j) off the components: those of the nearest component
+    pixel along the fringes (within ``_ALONG``), plus the wrapped step between the two; (NaN, 0)
+    without one."""
+    hp, wp = phi_pad.shape
+    two_pi = 2.0 * math.pi
+    for d in range(1, _ALONG + 1):
+        for sgn in (-1, 1):
+            ii = i + sgn * d if vertical else i
+            jj = j if vertical else j + sgn * d
+            if not (1 <= jj < wp - 1 and 1 <= ii < hp - 1):
+                continue
+            c = comp_pad[ii, jj]
+            if c > 0:
+                step = phi_pad[i, j] - phi_pad[ii, jj]
+                step -= two_pi * math.floor(step / two_pi + 0.5)
+                return phi_pad[ii, jj] + two_pi * (ord_pad[ii, jj] + offsets[c]) + step, c
+    return np.nan, 0
+
+
 @numba.njit(cache=True, nogil=True)
-def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, offsets, anchored, table, pitch, vertical, rot, trans,
-           matrix, distortion, grid, centres, half_len, half_wid, sums, hist_in, hist_out):
-    """One pass over the anchored components' pixels: for each (component, cross), in ``sums``
-    (.., 10): 0/1 the sum and count of B/A inside, 2/3 in the ring, 4/5 and 6/7 inside each arm
-    (horizontal with the centre, vertical), 8/9 the sums of the inside pixels' x and y; the phase
-    bins of the inside (per arm) and ring pixels in ``hist_in`` / ``hist_out``."""
+def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, offsets, anchored, table, pitch, vertical, rot,
+           trans, matrix, distortion, grid, centres, half_len, half_wid, sums, hist_in, hist_out):
+    """One pass over the anchored components' pixels (and the ``carry_pad`` pixels, with the phase of
+    :func:`_carried`): for each (component, cross), in ``sums`` (.., 10): 0/1 the sum and count of
+    B/A inside, 2/3 in the ring, 4/5 and 6/7 inside each arm (horizontal with the centre, vertical),
+    8/9 the sums of the inside pixels' x and y; the phase bins of the inside (per arm) and ring
+    pixels in ``hist_in`` / ``hist_out``."""
     hp, wp = phi_pad.shape
     gh, gw = grid.shape
     nb = hist_out.shape[2]
@@ -104,10 +128,17 @@ def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, offsets, anchored, tabl
     for i in range(1, hp - 1):
         tab = table[i - 1]
         for j in range(1, wp - 1):
-            c = comp_pad[i, j]
-            if c <= 0 or c >= anchored.size or not anchored[c] or avg_pad[i, j] <= 0:
+            if avg_pad[i, j] <= 0:
                 continue
-            phase = phi_pad[i, j] + two_pi * (ord_pad[i, j] + offsets[c])
+            c = comp_pad[i, j]
+            if c > 0:
+                phase = phi_pad[i, j] + two_pi * (ord_pad[i, j] + offsets[c])
+            elif carry_pad[i, j]:
+                phase, c = _carried(i, j, phi_pad, comp_pad, ord_pad, offsets, vertical)
+            else:
+                continue
+            if c <= 0 or c >= anchored.size or not anchored[c]:
+                continue
             coord = phase * pitch / two_pi
             row = tab[j - 1]
             if row[6] == 0:
@@ -163,7 +194,8 @@ def _expected(hist_in, hist_out, mean_out, gamma, search) -> tuple[float, float]
 
 def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
                    avg_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, offsets: np.ndarray,
-                   anchored: np.ndarray, gamma: float, lookup: tuple[np.ndarray, np.ndarray]) -> CrossEvidence:
+                   anchored: np.ndarray, gamma: float, lookup: tuple[np.ndarray, np.ndarray],
+                   carry_pad: np.ndarray | None = None) -> CrossEvidence:
     """Score every cross on every anchored component at the place its fringe order puts the cross.
 
     Parameters
@@ -177,6 +209,9 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     anchored : (n_components + 1,) bool, the components to test
     gamma : float, the projector gamma the main cross was found with
     lookup : :func:`cross_lookup` of the search
+    carry_pad : (H+2, W+2) uint8 or None, usable pixels off every component that count for the
+        component nearest along the fringes, with its phase carried (the crosses themselves, which the
+        unwrapping cuts out of their surface when a projector gamma darkens them; as the marker search)
 
     Returns
     -------
@@ -188,7 +223,9 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     sums = np.zeros((n + 1, k, 10))
     hist_in = np.zeros((n + 1, k, 2, _N_BINS))
     hist_out = np.zeros((n + 1, k, _N_BINS))
-    _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, np.asarray(offsets, np.int64),
+    if carry_pad is None:
+        carry_pad = np.zeros(np.shape(comp_pad), np.uint8)
+    _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, np.asarray(offsets, np.int64),
            np.asarray(anchored, np.bool_), table, float(search.pitch), search.orientation is Orientation.vertical,
            search.R, np.asarray(search.T, np.float64).reshape(3), search.projector_matrix,
            search.projector_distortion, grid, centres, search.arm_length / 2, search.arm_width / 2,
@@ -257,8 +294,9 @@ class Verification(NamedTuple):
 
 
 def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
-                   avg_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray, anchors: ComponentAnchors,
-                   gamma: float, lookup: tuple[np.ndarray, np.ndarray], reunwrap) -> Verification:
+                   avg_pad: np.ndarray, valid_pad: np.ndarray, comp_pad: np.ndarray, ord_pad: np.ndarray,
+                   anchors: ComponentAnchors, gamma: float, lookup: tuple[np.ndarray, np.ndarray],
+                   reunwrap) -> Verification:
     """Check every anchored component against the crosses its fringe order puts on it.
 
     A component on which some cross is absent where its order puts one, and none confirmed, is
@@ -272,11 +310,14 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     (``via`` :data:`rig.decode.marker.VIA_CROSS`) that is not confirmed at the place that order puts
     it (not seen whole there) is left out too: nothing confirms it.
 
-    ``comp_pad`` (and the pixels it labels) is modified in place; see :func:`cross_evidence` for
-    the other parameters.
+    ``valid_pad`` ((H+2, W+2) uint8): the usable pixels; those off every component count with the
+    phase carried from the nearest component along the fringes (``carry_pad`` of
+    :func:`cross_evidence`). ``comp_pad`` (and the pixels it labels) is modified in place; see
+    :func:`cross_evidence` for the other parameters.
     """
+    carry = ((valid_pad != 0) & (comp_pad == 0)).view(np.uint8)
     evidence = cross_evidence(search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, anchors.offsets,
-                              anchors.anchored, gamma, lookup)
+                              anchors.anchored, gamma, lookup, carry)
     anchored = anchors.anchored.copy()
     contradicted = []
     for c in np.flatnonzero(anchored & (evidence.absent > 0)):
@@ -284,8 +325,8 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         size = int(rows.size)
         left_out = size
         if evidence.confirmed[c] > 0:
-            left_out = _cut_down(int(c), evidence, search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad,
-                                 anchors, gamma, lookup, reunwrap)
+            left_out = _cut_down(int(c), evidence, search, table, phi_pad, mod_pad, avg_pad, carry, comp_pad,
+                                 ord_pad, anchors, gamma, lookup, reunwrap)
         if left_out < 0 or left_out == size:
             anchored[c] = False
             left_out = size
@@ -316,7 +357,7 @@ def _label_near(labels: np.ndarray, x: float, y: float, r: int = 3) -> int:
     return int(values[counts.argmax()])
 
 
-def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad,
+def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, avg_pad, carry, comp_pad, ord_pad,
               anchors, gamma, lookup, reunwrap) -> int:
     """Cut component ``c`` down to its pieces that hold confirmed crosses (see :func:`verify_anchors`):
     the pixels left out, or -1 when no level separates the confirmed crosses from the absent ones."""
@@ -345,7 +386,7 @@ def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, 
         check = np.zeros_like(anchors.anchored)
         check[c] = True
         again = cross_evidence(search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, anchors.offsets, check,
-                               gamma, lookup)
+                               gamma, lookup, carry)
         if again.absent[c] == 0:
             return int((mask & ~keep).sum())
         comp_pad[mask] = c  # not yet: back to the whole component, a stricter level
