@@ -100,6 +100,8 @@ def cmd_track(args) -> int:
                 frames.append(tracker.initialize(xyz, landmarks, texture))
             except (LandmarkError, ScanError) as exc:
                 raise CommandError(f"first frame {path}: {exc}") from exc
+            if frames[-1].message:
+                print(f"tracker: warning: first frame {path}: {frames[-1].message}", file=sys.stderr)
         else:
             frames.append(tracker.track(xyz, texture))
         f = frames[-1]

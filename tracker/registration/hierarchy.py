@@ -89,7 +89,8 @@ class TrackerConfig(BaseModel):
                                                    "that a region without landmarks (lips in a decoder's hole) or "
                                                    "without the neck below it (the chin) still comes in")
     feature_beta: PositiveFloat = Field(30.0, description="weight of a landmark against one data sample")
-    landmark_max_distance_mm: PositiveFloat = Field(5.0, description="a landmark farther from the scan is rejected")
+    landmark_max_distance_mm: PositiveFloat = Field(5.0, description="a landmark farther from the scan is left out "
+                                                    "(named in the first frame's message)")
     min_landmarks: PositiveInt = 6
     failure_factor: PositiveFloat = Field(2.0, description="fail when the residual exceeds this many times the median")
     failure_excess_mm: PositiveFloat = Field(0.15, description="... and exceeds the median by at least this")
@@ -373,7 +374,9 @@ class Tracker:
         Raises
         ------
         LandmarkError
-            Too few usable landmarks, or landmarks off the scan's surface.
+            Too few usable landmarks (landmarks farther than ``landmark_max_distance_mm`` from the scan's
+            surface are left out, and named in the result's ``message``; fewer than ``min_landmarks`` left
+            is an error).
         ScanError
             An empty or tiny scan.
         """
@@ -386,10 +389,19 @@ class Tracker:
         surface = self._prepare(xyz, texture, (targets.min(0) - margin, targets.max(0) + margin))
         d = closest_points(surface, targets, max_distance=np.inf, exact=True).distance
         off = [n for n, dd in zip(numbers, d) if dd > cfg.landmark_max_distance_mm]
+        left_out = ""
         if off:
-            raise LandmarkError(f"landmarks: expected points on the scan's surface (within "
-                                f"{cfg.landmark_max_distance_mm} mm), landmarks {off} are "
-                                f"{np.round(d[[numbers.index(n) for n in off]], 1).tolist()} mm away")
+            # a landmark off the scan (at an edge, in a hole, a mistaken click) is left out, not a stop
+            away = np.round(d[[numbers.index(n) for n in off]], 1).tolist()
+            if len(numbers) - len(off) < cfg.min_landmarks:
+                raise LandmarkError(f"landmarks: expected points on the scan's surface (within "
+                                    f"{cfg.landmark_max_distance_mm} mm), landmarks {off} are {away} mm away, "
+                                    f"which leaves fewer than {cfg.min_landmarks}")
+            left_out = (f"landmarks {off} left out: {away} mm from the scan's surface (more than "
+                        f"{cfg.landmark_max_distance_mm} mm)")
+            keep = [k for k, n in enumerate(numbers) if n not in off]
+            numbers = [numbers[k] for k in keep]
+            targets = targets[keep]
         t_scan = time.perf_counter()
         fine_idx = self.template.landmark_indices(numbers)
         generic_fine = self.model.fine_rest
@@ -453,7 +465,7 @@ class Tracker:
                            translation=tr, residual_rms_mm=rms, inlier_fraction=inl,
                            timing_ms=MappingProxyType({k: 1e3 * v for k, v in timing.items()}),
                            converged=MappingProxyType({"rigid": icp.converged, "global": glob.converged,
-                                                       "local": local.converged}))
+                                                       "local": local.converged}), message=left_out)
 
     # -- later frames -----------------------------------------------------------------------------------------
     def _attempt(self, surface: ScanSurface, q, rotation, translation, wide: bool, stages=("rigid", "global", "local"),

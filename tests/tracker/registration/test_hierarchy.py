@@ -131,7 +131,7 @@ def test_empty_first_scan_is_a_clear_error():
         Tracker().initialize(xyz, seq.landmarks(0))
 
 
-def test_missing_or_off_surface_landmarks_are_clear_errors():
+def test_missing_landmarks_are_clear_errors_and_off_surface_ones_are_left_out_and_named():
     seq = make_sequence("neutral", 1, rng=15)
     xyz = seq.scan(0).xyz
     lm = seq.landmarks(0)
@@ -142,8 +142,14 @@ def test_missing_or_off_surface_landmarks_are_clear_errors():
     moved = dict(lm)
     for k in (49, 55):
         moved[k] = [lm[k][0], lm[k][1], lm[k][2] - 25.0]
-    with pytest.raises(LandmarkError, match=r"\[49, 55\]"):
-        Tracker().initialize(xyz, moved)
+    first = Tracker().initialize(xyz, moved)  # a mistaken click doesn't stop the session
+    assert "[49, 55] left out" in first.message
+    assert not first.failed and first.residual_rms_mm < 0.35
+    few = {k: lm[k] for k in (31, 37, 40, 43, 46, 49, 55)}
+    for k in (49, 55):
+        few[k] = moved[k]
+    with pytest.raises(LandmarkError, match=r"\[49, 55\].*fewer than 6"):
+        Tracker().initialize(xyz, few)
 
 
 def test_tiny_scan_gives_a_flagged_frame_and_tracking_goes_on():
