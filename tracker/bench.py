@@ -33,7 +33,10 @@ from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import Tracker, TrackerConfig
 from tracker.registration.rigid import umeyama
 
-__all__ = ["run_bench"]
+__all__ = ["run_bench", "BEFORE_CONFIG"]
+
+#: The tracker's settings before issue 15 (the ICT heads), for before/after figures in one run.
+BEFORE_CONFIG = TrackerConfig()
 
 ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "global"),
              "local only": ("rigid", "local")}

@@ -180,6 +180,8 @@ def cmd_synth(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    if args.heads is not None:
+        return _bench_heads(args)
     from tracker.bench import run_bench
 
     kinds = tuple(args.kinds.split(","))
@@ -187,6 +189,38 @@ def cmd_bench(args) -> int:
                         scans=args.scans)
     print(json.dumps(results))
     return 0
+
+
+def _bench_heads(args) -> int:
+    from rig.bench_robustness import BenchError
+    from tracker.bench_heads import run_heads_bench
+
+    if args.heads != "ict":
+        raise CommandError(f"--heads: expected 'ict' (the ICT-FaceKit heads), got {args.heads!r}")
+    baseline = None
+    if args.baseline:
+        from tracker.bench import BEFORE_CONFIG
+
+        baseline = BEFORE_CONFIG
+    try:
+        run_heads_bench(heads_path=args.heads_path, n_frames=args.frames if getattr(args, "frames_given", False) else 40,
+                        n_sequences=args.sequences, seed=args.seed,
+                        scans=args.scans if getattr(args, "scans_given", False) else "fringe", landmark_noise_mm=args.landmark_noise,
+                        sequences_per_rig=args.sequences_per_rig,
+                        peer_frames=args.peer_frames if getattr(args, "peer_frames_given", False) else 8, peers=not args.no_peers,
+                        baseline=baseline, estimated_calibration=not args.true_calibration,
+                        log=lambda line: print(line, flush=True))
+    except (BenchError, ValueError) as exc:
+        raise CommandError(str(exc)) from exc
+    return 0
+
+
+class _Given(argparse.Action):
+    """Store the value and note that it was given (``<dest>_given``): the ICT bench has other defaults."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -212,13 +246,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, metavar="DIR")
     p.set_defaults(func=cmd_synth)
     p = sub.add_parser("bench", help="speed and accuracy with peers; last line JSON")
-    p.add_argument("--frames", type=int, default=30)
+    p.add_argument("--frames", type=int, default=30, action=_Given, help="frames per sequence (default 30; "
+                   "--heads: 40)")
     p.add_argument("--kinds", default="smile,brows_up,jaw_open,mixed")
-    p.add_argument("--peer-frames", type=int, default=3)
+    p.add_argument("--peer-frames", type=int, default=3, action=_Given, help="frames the peers run on "
+                   "(default 3; --heads: the first 8 of every sequence)")
     p.add_argument("--no-peers", action="store_true")
-    p.add_argument("--scans", default="direct", choices=("direct", "fringe"),
+    p.add_argument("--scans", default="direct", choices=("direct", "fringe"), action=_Given,
                    help="direct sampling (fast) or the full simulated rig: fringe images rendered and decoded "
-                        "(~2 s per frame to make)")
+                        "(~2 s per frame to make); default direct (--heads: fringe)")
+    p.add_argument("--heads", choices=("ict",), default=None,
+                   help="the ICT-FaceKit heads instead of the own face: real heads on random lab-calibrated rigs, "
+                        "2 mm landmark error, markers off the landmarks, failed frames counted "
+                        "(tracker/bench_heads.py)")
+    p.add_argument("--heads-path", metavar="NPZ", help="the ICT head model (default "
+                   "$FACETRACK_DATA/ict-facekit/ict_head.npz)")
+    p.add_argument("--sequences", type=int, default=8, help="--heads: sequences (the kinds in turn; default 8)")
+    p.add_argument("--seed", type=int, default=2, help="--heads: seed of the sequences and rigs (default 2, "
+                   "never used to tune; 1 is the tuning seed)")
+    p.add_argument("--landmark-noise", type=float, default=2.0, help="--heads: landmark error per axis, mm")
+    p.add_argument("--sequences-per-rig", type=int, default=2, help="--heads: sequences sharing a random rig")
+    p.add_argument("--true-calibration", action="store_true", help="--heads: decode with the true calibration "
+                   "instead of the lab's estimate")
+    p.add_argument("--baseline", action="store_true", help="also run the tracker's settings before issue 15 "
+                   "on the same scans, side by side")
     p.set_defaults(func=cmd_bench)
     from tracker.worker import add_parser as add_worker_parser
 
