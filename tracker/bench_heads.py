@@ -34,9 +34,12 @@ Peers: ``trimesh.registration.nricp_amberg`` and ``nricp_sumner`` on the same sc
 landmarks, registering the tracker's template at its first subdivision level (4K nodes:
 the 16K-node mesh costs them 4-10 times more), aligned to the landmarks by the same
 similarity; the first frame with the landmarks as constraints, each later one from the
-previous result. Their settings (:data:`PEER_SETTINGS`, distance thresholds in mm and
-stiffness schedules for millimetre-scale meshes) were chosen by :func:`sweep_peers` on
-tuning seeds. They are slow, so they run on the first ``peer_frames`` frames of every
+previous result, after a trimmed rigid ICP (:func:`_rigid_prealign`: the head moves
+several mm a frame, and from the last frame's mesh the closest points are the wrong ones;
+seed 1, 4 fringe sequences x 4 frames: Amberg 10.3 mm without it, 5.6 mm with it;
+Sumner 10.8 and 6.4 mm). Their
+settings (:data:`PEER_SETTINGS`, distance thresholds in mm and stiffness schedules for
+millimetre-scale meshes) were chosen by :func:`sweep_peers` on tuning seeds. They are slow, so they run on the first ``peer_frames`` frames of every
 sequence, and the tracker is reported on those same frames beside them.
 """
 
@@ -61,11 +64,11 @@ __all__ = ["PEER_SETTINGS", "held_vertices", "score_sequence", "pooled_rms", "Se
 #: (distance thresholds in mm; the steps as each function takes them: Amberg ``[stiffness, landmark
 #: weight, normal weight, iterations]``, Sumner ``[smoothness, identity, closest-point, landmark, normal]``).
 PEER_SETTINGS = {
-    "nricp_amberg": {"distance_threshold_mm": 6.0,
+    "nricp_amberg": {"distance_threshold_mm": 6.0, "rigid_icp": True,
                      "steps_first": [[0.01, 10, 0.5, 10], [0.02, 5, 0.5, 10], [0.03, 2.5, 0.5, 10],
                                      [0.01, 0, 0.0, 10]],
                      "steps_next": [[0.02, 0, 0.5, 5], [0.01, 0, 0.0, 5]]},
-    "nricp_sumner": {"distance_threshold_mm": 6.0,
+    "nricp_sumner": {"distance_threshold_mm": 6.0, "rigid_icp": True,
                      "steps_first": [[1, 0.001, 1.0, 1000, 0], [1, 0.001, 1.0, 1000, 0], [10, 0.001, 1.0, 1000, 0],
                                      [100, 0.001, 1.0, 1000, 0]],
                      "steps_next": [[10, 0.001, 1.0, 0, 0], [100, 0.001, 1.0, 0, 0]]},
@@ -212,6 +215,30 @@ def _peer_template():
     return v, np.asarray(sub.faces, dtype=np.int64), dict(zip(numbers, (int(i) for i in near)))
 
 
+def _rigid_prealign(source: np.ndarray, points: np.ndarray, threshold_mm: float,
+                    iterations: int = 60) -> np.ndarray:
+    """``source`` (N, 3) moved rigidly onto ``points`` (P, 3) by ICP on the closest pairs within a distance
+    shrinking from 3 ``threshold_mm`` to ``threshold_mm`` (the template reaches past the scan's edges:
+    pairs there would drag it)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(points)
+    x = source
+    for k in range(iterations):
+        limit = threshold_mm * max(1.0, 3.0 * 0.85 ** k)
+        d, j = tree.query(x, distance_upper_bound=limit)
+        ok = np.isfinite(d)
+        if ok.sum() < 50:
+            break
+        step = umeyama(x[ok], points[j[ok]], with_scale=False)
+        x_new = step.apply(x)
+        moved = float(np.abs(x_new - x).max())
+        x = x_new
+        if moved < 1e-3:
+            break
+    return x
+
+
 def run_peer(name: str, scans, landmarks, n_frames: int, settings: dict | None = None, stride: int = 3):
     """A peer on the first ``n_frames`` scans.
 
@@ -248,6 +275,11 @@ def run_peer(name: str, scans, landmarks, n_frames: int, settings: dict | None =
                 res = fn(mesh, pts, source_landmarks=idx, target_positions=targets, steps=s["steps_first"],
                          distance_threshold=threshold, use_faces=False, use_vertex_normals=False)
             else:
+                if s.get("rigid_icp", False):
+                    # the head moves several mm a frame: a trimmed rigid ICP takes the motion out first, so
+                    # the non-rigid steps start from closest points that are the right ones
+                    mesh = trimesh.Trimesh(_rigid_prealign(source, pts, s["distance_threshold_mm"]), faces,
+                                           process=False)
                 res = fn(mesh, pts, steps=s["steps_next"], distance_threshold=threshold, use_faces=False,
                          use_vertex_normals=False)
             res = np.asarray(res, dtype=np.float64)

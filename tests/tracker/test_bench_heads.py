@@ -119,3 +119,15 @@ def test_the_command_refuses_bad_counts_with_a_clear_error(heads_path, capsys):
 
     assert main(["bench", "--heads", "ict", "--heads-path", str(heads_path), "--frames", "1", "--no-peers"]) == 2
     assert "n_frames >= 2" in capsys.readouterr().err
+
+
+def test_the_peers_rigid_prealignment_takes_out_a_head_motion():
+    from tracker.bench_heads import _rigid_prealign
+
+    rng = np.random.default_rng(0)
+    surface = rng.uniform(-40, 40, (4000, 2))
+    points = np.column_stack([surface, 500.0 + 0.02 * (surface ** 2).sum(1)])
+    source = points[::8] + np.array([4.0, -3.0, 2.0])  # a mesh left where the head was a frame ago
+    extra = np.column_stack([rng.uniform(60, 90, (100, 2)), np.full(100, 480.0)])  # past the scan's edge
+    moved = _rigid_prealign(np.vstack([source, extra]), points, threshold_mm=6.0)
+    assert np.abs(moved[: len(source)] - points[::8]).max() < 0.3
