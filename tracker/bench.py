@@ -36,9 +36,8 @@ from tracker.registration.rigid import umeyama
 __all__ = ["run_bench", "BEFORE_CONFIG"]
 
 #: The tracker's settings before issue 15 (the ICT heads), for before/after figures in one run
-#: (``tracker bench --heads ict --baseline``). No setting has changed for issue 15 yet, so this is
-#: ``TrackerConfig()``; a change of defaults made for the ICT heads pins the old values here.
-BEFORE_CONFIG = TrackerConfig()
+#: (``tracker bench --heads ict --baseline``): the defaults changed for the ICT heads at their old values.
+BEFORE_CONFIG = TrackerConfig(failure_min_inliers=0.5, failure_inlier_ratio=0.85)
 
 ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "global"),
              "local only": ("rigid", "local")}

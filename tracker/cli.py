@@ -202,13 +202,15 @@ def _bench_heads(args) -> int:
         from tracker.bench import BEFORE_CONFIG
 
         baseline = BEFORE_CONFIG
+
+    def given(name, default):  # the ICT bench's own default where the option wasn't given
+        return getattr(args, name) if getattr(args, f"{name}_given", False) else default
+
     try:
-        run_heads_bench(heads_path=args.heads_path, n_frames=args.frames if getattr(args, "frames_given", False) else 40,
-                        n_sequences=args.sequences, seed=args.seed,
-                        scans=args.scans if getattr(args, "scans_given", False) else "fringe", landmark_noise_mm=args.landmark_noise,
-                        sequences_per_rig=args.sequences_per_rig,
-                        peer_frames=args.peer_frames if getattr(args, "peer_frames_given", False) else 8, peers=not args.no_peers,
-                        baseline=baseline, estimated_calibration=not args.true_calibration,
+        run_heads_bench(heads_path=args.heads_path, n_frames=given("frames", 40), n_sequences=args.sequences,
+                        seed=args.seed, scans=given("scans", "fringe"), landmark_noise_mm=args.landmark_noise,
+                        sequences_per_rig=args.sequences_per_rig, peer_frames=given("peer_frames", 8),
+                        peers=not args.no_peers, baseline=baseline, estimated_calibration=not args.true_calibration,
                         log=lambda line: print(line, flush=True))
     except (BenchError, ValueError) as exc:
         raise CommandError(str(exc)) from exc

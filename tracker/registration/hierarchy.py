@@ -95,8 +95,13 @@ class TrackerConfig(BaseModel):
     failure_factor: PositiveFloat = Field(2.0, description="fail when the residual exceeds this many times the median")
     failure_excess_mm: PositiveFloat = Field(0.15, description="... and exceeds the median by at least this")
     failure_abs_mm: PositiveFloat = Field(1.5, description="fail above this residual whatever the history")
-    failure_min_inliers: float = Field(0.5, gt=0.0, le=1.0)
-    failure_inlier_ratio: float = Field(0.85, gt=0.0, le=1.0, description="fail below this share of the median inliers")
+    failure_min_inliers: float = Field(0.3, gt=0.0, le=1.0, description="fail below this share of the fine "
+                                       "mesh's samples with a scan point (was 0.5)")
+    failure_inlier_ratio: float = Field(0.6, gt=0.0, le=1.0, description="fail below this share of the median "
+                                        "inliers (was 0.85: a fringe scan that loses the far cheek to "
+                                        "unanchored components drops the share from ~0.7 to ~0.5 while the fit "
+                                        "stays at 0.23 mm; rejecting it held the mesh while the head moved on: "
+                                        "ICT heads, seed 1, mixed sequence 15.8 mm -> 0.49 mm)")
     failure_motion_mm: PositiveFloat = Field(15.0, description="fail when the mesh jumps farther in one frame")
     failure_window: PositiveInt = 10
     global_rigid: bool = Field(False, description="refine the rigid pose with the global parameters")
