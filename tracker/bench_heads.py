@@ -37,9 +37,9 @@ similarity; the first frame with the landmarks as constraints, each later one fr
 previous result, after a trimmed rigid ICP (:func:`_rigid_prealign`: the head moves
 several mm a frame, and from the last frame's mesh the closest points are the wrong ones;
 seed 1, 4 fringe sequences x 4 frames: Amberg 10.3 mm without it, 5.6 mm with it;
-Sumner 10.8 and 6.4 mm). Their
-settings (:data:`PEER_SETTINGS`, distance thresholds in mm and stiffness schedules for
-millimetre-scale meshes) were chosen by :func:`sweep_peers` on tuning seeds. They are slow, so they run on the first ``peer_frames`` frames of every
+Sumner 10.8 and 6.4 mm). Their settings (:data:`PEER_SETTINGS`, distance thresholds in mm
+and stiffness schedules for millimetre-scale meshes) were chosen by :func:`sweep_peers` on
+tuning seeds. They are slow, so they run on the first ``peer_frames`` frames of every
 sequence, and the tracker is reported on those same frames beside them.
 """
 
@@ -63,12 +63,15 @@ __all__ = ["PEER_SETTINGS", "held_vertices", "score_sequence", "pooled_rms", "Se
 #: The peers' settings for millimetre-scale meshes, chosen by :func:`sweep_peers` on tuning seeds
 #: (distance thresholds in mm; the steps as each function takes them: Amberg ``[stiffness, landmark
 #: weight, normal weight, iterations]``, Sumner ``[smoothness, identity, closest-point, landmark, normal]``).
+#: The sweep (seed 1, fringe scans, smile / jaw_open / mixed / smile_one_side x 4 frames, with the rigid
+#: pre-alignment): Amberg 3 mm 1.57 (stiffer later steps) or 2.02, 6 mm 3.59 or 5.60, 12 mm 11.06 or 9.83;
+#: Sumner 3 mm 3.98 or 4.04, 6 mm 6.43 or 4.30, 12 mm 13.48 or more (marker RMS, mm).
 PEER_SETTINGS = {
-    "nricp_amberg": {"distance_threshold_mm": 6.0, "rigid_icp": True,
+    "nricp_amberg": {"distance_threshold_mm": 3.0, "rigid_icp": True,
                      "steps_first": [[0.01, 10, 0.5, 10], [0.02, 5, 0.5, 10], [0.03, 2.5, 0.5, 10],
                                      [0.01, 0, 0.0, 10]],
-                     "steps_next": [[0.02, 0, 0.5, 5], [0.01, 0, 0.0, 5]]},
-    "nricp_sumner": {"distance_threshold_mm": 6.0, "rigid_icp": True,
+                     "steps_next": [[0.1, 0, 0.5, 5], [0.05, 0, 0.0, 5]]},
+    "nricp_sumner": {"distance_threshold_mm": 3.0, "rigid_icp": True,
                      "steps_first": [[1, 0.001, 1.0, 1000, 0], [1, 0.001, 1.0, 1000, 0], [10, 0.001, 1.0, 1000, 0],
                                      [100, 0.001, 1.0, 1000, 0]],
                      "steps_next": [[10, 0.001, 1.0, 0, 0], [100, 0.001, 1.0, 0, 0]]},
