@@ -332,6 +332,24 @@ def sweep_peers(sequences, n_frames: int, thresholds_mm=(3.0, 6.0, 12.0), log=pr
 # --------------------------------------------------------------------------- the benchmark
 
 
+def _heads_path(heads_path=None):
+    """The head model file: ``heads_path``, else ``$FACETRACK_DATA/ict-facekit/ict_head.npz``; ValueError
+    naming both ways when there is none."""
+    import os
+    from pathlib import Path
+
+    if heads_path is not None:
+        if not Path(heads_path).is_file():
+            raise ValueError(f"--heads-path: no such file {heads_path}")
+        return Path(heads_path)
+    root = os.environ.get("FACETRACK_DATA")
+    path = Path(root) / "ict-facekit" / "ict_head.npz" if root else None
+    if path is None or not path.is_file():
+        raise ValueError(f"no head model: give --heads-path NPZ (an ict_head.npz) or set FACETRACK_DATA to the data "
+                         f"folder holding ict-facekit/ict_head.npz (FACETRACK_DATA={root!r})")
+    return path
+
+
 def _seed(seed: int, *key: int) -> np.random.SeedSequence:
     return np.random.SeedSequence(int(seed), spawn_key=tuple(int(k) for k in key))
 
@@ -512,7 +530,6 @@ def run_heads_bench(heads_path=None, n_frames: int = 40, n_sequences: int = 8, s
     kinds : the kinds in turn (default :data:`rig.sim.head_sequence.HEAD_KINDS`)
     log : print-like function of the report's lines
     """
-    from rig.bench_robustness import heads_path_from
     from rig.sim.head_sequence import HEAD_KINDS
     from rig.sim.heads import HeadModel
 
@@ -524,7 +541,7 @@ def run_heads_bench(heads_path=None, n_frames: int = 40, n_sequences: int = 8, s
                          f"{landmark_noise_mm}, {peer_frames}")
     kinds = tuple(HEAD_KINDS if kinds is None else kinds)
     config = TrackerConfig() if config is None else config
-    model = HeadModel(heads_path_from(heads_path))
+    model = HeadModel(_heads_path(heads_path))
     methods = {"tracker": config} if baseline is None else {"tracker": config, "baseline": baseline}
     tally = _Tally(methods=methods, peer_frames=min(peer_frames, n_frames) if peers else 0)
     start = time.perf_counter()

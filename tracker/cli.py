@@ -192,7 +192,6 @@ def cmd_bench(args) -> int:
 
 
 def _bench_heads(args) -> int:
-    from rig.bench_robustness import BenchError
     from tracker.bench_heads import run_heads_bench
 
     if args.heads != "ict":
@@ -212,7 +211,7 @@ def _bench_heads(args) -> int:
                         sequences_per_rig=args.sequences_per_rig, peer_frames=given("peer_frames", 8),
                         peers=not args.no_peers, baseline=baseline, estimated_calibration=not args.true_calibration,
                         log=lambda line: print(line, flush=True))
-    except (BenchError, ValueError) as exc:
+    except ValueError as exc:
         raise CommandError(str(exc)) from exc
     return 0
 

@@ -101,7 +101,7 @@ def test_the_command_ends_with_the_json_of_its_figures(heads_path, capsys):
     assert last["sequences"] == 2 and last["landmark_noise_mm"] == 2.0 and last["calibration"] == "estimated"
 
 
-def test_the_command_refuses_other_heads_and_a_missing_model(tmp_path, capsys):
+def test_the_command_refuses_other_heads_and_a_missing_model(tmp_path, capsys, monkeypatch):
     from tracker.cli import main
 
     with pytest.raises(SystemExit) as exc:
@@ -112,6 +112,9 @@ def test_the_command_refuses_other_heads_and_a_missing_model(tmp_path, capsys):
     assert main(["bench", "--heads", "ict", "--heads-path", str(missing), "--no-peers"]) == 2
     err = capsys.readouterr().err
     assert "tracker: error:" in err and str(missing) in err
+    monkeypatch.delenv("FACETRACK_DATA", raising=False)
+    assert main(["bench", "--heads", "ict", "--no-peers"]) == 2
+    assert "FACETRACK_DATA" in capsys.readouterr().err
 
 
 def test_the_command_refuses_bad_counts_with_a_clear_error(heads_path, capsys):
