@@ -33,7 +33,11 @@ from tracker.evaluate import marker_errors
 from tracker.registration.hierarchy import Tracker, TrackerConfig
 from tracker.registration.rigid import umeyama
 
-__all__ = ["run_bench"]
+__all__ = ["run_bench", "BEFORE_CONFIG"]
+
+#: The tracker's settings before issue 15 (the ICT heads), for before/after figures in one run
+#: (``tracker bench --heads ict --baseline``): the defaults changed for the ICT heads at their old values.
+BEFORE_CONFIG = TrackerConfig(failure_min_inliers=0.5, failure_inlier_ratio=0.85)
 
 ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "global"),
              "local only": ("rigid", "local")}
