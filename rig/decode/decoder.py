@@ -593,6 +593,7 @@ class Decoder:
         crosses = None
         shift = None
         contradicted = ()
+        refused = None
         if found.found and self.anchor_settings is not None:
             ws = self._workspace
             anchored = np.zeros(reg.n_components + 1, bool)
@@ -614,6 +615,8 @@ class Decoder:
                 check = self._verify_anchors(f, reg, anchors, found.gamma)
                 anchors = check.anchors
                 contradicted = check.contradicted
+                refused = check.refused
+                ws.qbin_pad[check.cut_pad] = 255  # no hole of a cut part: its order is what was refused
                 if not anchors.anchored[component]:
                     confirmed = int(check.evidence.confirmed[component])
                     found = MarkerResult.not_found(
@@ -635,7 +638,7 @@ class Decoder:
                            reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
                            min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
                            scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
-                           offsets=anchors.offsets if reg.n_components > 1 else None)
+                           offsets=anchors.offsets if reg.n_components > 1 else None, refused=refused)
                 if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own,
                     # folded into the marker's component by the cloud kernel
                     shift = _fold_shifts(anchors, component)

@@ -286,11 +286,15 @@ class Verification(NamedTuple):
     contradicted : tuple of Contradiction, the components left out whole (``left_out == pixels``:
         crosses absent where their order puts them, and none confirmed, or no stricter unwrapping that
         parts them) or cut down (crosses confirmed on a part, absent on another)
+    refused : (n_components + 1,) bool, the components left out whole
+    cut_pad : (H+2, W+2) bool, the pixels cut off the components cut down (now of no component)
     """
 
     anchors: ComponentAnchors
     evidence: CrossEvidence
     contradicted: tuple[Contradiction, ...]
+    refused: np.ndarray
+    cut_pad: np.ndarray
 
 
 def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
@@ -316,6 +320,7 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     :func:`cross_evidence` for the other parameters.
     """
     carry = ((valid_pad != 0) & (comp_pad == 0)).view(np.uint8)
+    labelled = comp_pad > 0
     evidence = cross_evidence(search, table, phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, anchors.offsets,
                               anchors.anchored, gamma, lookup, carry)
     anchored = anchors.anchored.copy()
@@ -343,7 +348,7 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     offsets = np.where(anchored, anchors.offsets, 0).astype(anchors.offsets.dtype)
     out = anchors._replace(anchored=anchored, offsets=offsets, n_anchored=int(anchored.sum()),
                            via=np.where(anchored, anchors.via, -1).astype(anchors.via.dtype))
-    return Verification(out, evidence, tuple(contradicted))
+    return Verification(out, evidence, tuple(contradicted), anchors.anchored & ~anchored, labelled & (comp_pad == 0))
 
 
 def _label_near(labels: np.ndarray, x: float, y: float, r: int = 3) -> int:

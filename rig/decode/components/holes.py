@@ -61,7 +61,7 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
                min_links: int = 2, min_dn: float = 3.0, component_sizes: np.ndarray | None = None, scratch=None,
                row_lo: np.ndarray | None = None, row_hi: np.ndarray | None = None,
                offsets: np.ndarray | None = None, edge_links: int = 4, dark_links: int = 16,
-               between_links: int = 32, strong_links: int = 16) -> int:
+               between_links: int = 32, strong_links: int = 16, refused: np.ndarray | None = None) -> int:
     """Give fringe orders to the usable pixels that the unwrapping left out inside an anchored component,
     hole by hole and piece by piece (see :mod:`rig.decode.components.holes`).
 
@@ -89,6 +89,8 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
     scratch : None, or (hole (N,) int32, stack (N,) int32, members (>= max_hole + 1,) int32) work
         arrays with N the padded pixel count (the decoder passes its own)
     row_lo, row_hi : (H+2,) int64 or None, first and last usable column of each padded row (default: all)
+    refused : None, or (n_components + 1,) bool, components whose fringe order was refused (a cross
+        contradicts it): never filled, whatever their size; they block a hole as a large component does
     offsets : None, or (n_components + 1,) int fringe-order offsets of the anchored components
         (absolute order = order + offsets[c]): then a hole may touch several anchored components, its
         links to each count in one frame, and it is filled in the frame of the first it meets (the
@@ -110,6 +112,8 @@ def fill_holes(phi_pad: np.ndarray, avg_pad: np.ndarray, qbin_pad: np.ndarray, v
         row_hi = np.full(hp, wp - 1, np.int64)
     pixels = _Pixels(phi_pad.ravel(), avg_pad.ravel(), qbin_pad.ravel(), valid_pad.ravel(), kr_pad.ravel(),
                      kd_pad.ravel(), near_pad.ravel(), hp, wp)
+    if refused is not None:
+        sizes = np.where(np.asarray(refused, bool), max(int(max_open), 0) + 1, sizes)
     components = _Components(comp_pad.ravel(), ord_pad.ravel(), _kinds(anchored, sizes, int(max_open)), frame)
     rules = _Rules(float(min_dn), float(max_jump), int(ordering), int(max_hole), int(min_links), 400,
                    offsets is not None, int(edge_links), int(dark_links), int(between_links), int(strong_links))

@@ -258,6 +258,28 @@ def test_the_lips_are_filled_piece_by_piece_with_their_true_orders():
     assert np.abs(err[filled]).max() < np.pi
 
 
+def test_a_refused_component_is_never_filled_and_blocks_its_hole():
+    """The lips' own component, its fringe order refused (a cross contradicted it): it stays out, whatever
+    its size, and the pieces that touch it are not filled either (a hole touching a component without order)."""
+    phase, wrapped, valid, average, lips = _lips_scene()
+    ws, reg = _unwrapped(wrapped, valid, average)
+    target = int(reg.lab_pad[10 + 1, 10 + 1])
+    labels = reg.lab_pad[1:-1, 1:-1]
+    lip = [c for c in np.unique(labels[lips]) if c not in (0, target)]
+    anchored = np.zeros(reg.n_components + 1, bool)
+    anchored[target] = True
+    refused = np.zeros_like(anchored)
+    refused[lip] = True
+    comp, order = reg.lab_pad.copy(), reg.ord_pad.copy()
+    fill_holes(ws.phi_pad, _pad(average, np.float32), ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad,
+               ws.near_pad, comp, order, anchored, 1, refused=refused)
+    comp = comp[1:-1, 1:-1]
+    was = np.isin(labels, lip)
+    assert was.any() and not (comp[was] == target).any()
+    _, plain, _ = _fill(ws, reg, average, target)
+    assert (plain[was] == target).any()  # (not refused, it is filled)
+
+
 def test_a_piece_beside_nothing_is_left_out_though_its_links_agree():
     """The jaw line over the neck at the silhouette: a brighter patch one whole fringe off (invisible in
     the wrapped phase) reaches the background. Every link from the face gives it the same wrong order, so
