@@ -31,7 +31,9 @@ case is the same whatever the number of workers, and ``--only`` runs (and
 
 Each set is decoded by ``rig.decode.Decoder(estimated_calibration, spec)``
 and scored against the simulator's truth, counting every pixel the decoder
-emitted (:func:`score_scan`):
+emitted (:func:`score_scan`); the same set decoded without the crosses' check
+(``verify=False``, :mod:`rig.decode.verify`) is scored beside it, the peer of
+the JSON's ``unverified``:
 
 * **wrong-order pixels**: emitted pixels whose absolute phase is ``pi`` or more
   from the true phase (``2 pi * projector coordinate along the fringes /
@@ -325,7 +327,8 @@ def _failed_case(index: int, rig_index: int, reason: str) -> dict:
     return {"case": index, "rig": rig_index, "failed": reason, "ok": False, "warnings": [], "decode_ms": math.nan,
             "n_points": 0, "wrong_order_pixels": 0, "wrong_order_pixels_centre": 0, "wrong_by_region": {},
             "face_coverage": 0.0, "neck_coverage": 0.0, "ears_coverage": 0.0, "depth_rms_mm": math.nan,
-            "depth_median_abs_mm": math.nan, "depth_p99_abs_mm": math.nan, "n_depth": 0}
+            "depth_median_abs_mm": math.nan, "depth_p99_abs_mm": math.nan, "n_depth": 0,
+            "unverified": {"ok": False, "wrong_order_pixels": 0, "face_coverage": 0.0, "neck_coverage": 0.0}}
 
 
 def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str | None = None,
@@ -364,11 +367,12 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
            "calibration": None if calibration is None else {"describe": calibration.describe(),
                                                             **calibration.as_dict()},
            "cases": [], "seconds": seconds}
-    decoder = None
+    decoder = peer = None
     if calibration is not None:
         t = time.perf_counter()
         try:
             decoder = Decoder(calibration.calibration, rig.spec)
+            peer = Decoder(calibration.calibration, rig.spec, verify=False)
         except DecodeError as exc:
             failure = f"decoder failed: {exc}"
         seconds["decoder"] += time.perf_counter() - t
@@ -388,6 +392,8 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
         seconds["decode"] += decode_s
         t = time.perf_counter()
         score = score_scan(scan.xyz, scan.absolute_phase, scan.mask, truth)
+        unverified = peer.decode(rendered.images)
+        peer_score = score_scan(unverified.xyz, unverified.absolute_phase, unverified.mask, truth)
         seconds["score"] += time.perf_counter() - t
         record = {"case": index, "rig": rig_index, "failed": None, "ok": bool(scan.status.ok),
                   "warnings": list(scan.status.warnings), "decode_ms": 1000 * decode_s,
@@ -400,7 +406,10 @@ def run_rig(seed: int, rig_index: int, case_indices, heads_path: str, save: str 
                   "distance_mm": placement.distance_mm, "offset_mm": list(placement.offset_mm),
                   "expression": expression, "gain": exposure.gain, "gain_clipped": exposure.clipped,
                   "exposure_us": exposure_us,
-                  "skin_level_dn": exposure.level_dn, **asdict(score)}
+                  "skin_level_dn": exposure.level_dn, **asdict(score),
+                  "unverified": {"ok": bool(unverified.status.ok), "wrong_order_pixels": peer_score.wrong_order_pixels,
+                                 "face_coverage": peer_score.face_coverage,
+                                 "neck_coverage": peer_score.neck_coverage}}
         if save is not None:
             t = time.perf_counter()
             _save_case(Path(save) / f"case_{index:04d}", rendered, truth, rig, calibration.calibration, rig.spec,
@@ -470,12 +479,26 @@ def _case_line(c: dict, rig_describe: str) -> str:
             f"{' (' + regions + ')' if regions else ''} centre={c['wrong_order_pixels_centre']} "
             f"face={_fmt(c['face_coverage'], '.1f', 100, '%')} neck={_fmt(c['neck_coverage'], '.0f', 100, '%')} "
             f"ears={_fmt(c['ears_coverage'], '.0f', 100, '%')} rms={_fmt(c['depth_rms_mm'], '.3f', unit='mm')} "
-            f"decode={c['decode_ms']:.0f}ms warnings={len(c['warnings'])}")
+            f"decode={c['decode_ms']:.0f}ms warnings={len(c['warnings'])} "
+            f"(unverified: wrong={c['unverified']['wrong_order_pixels']} "
+            f"face={_fmt(c['unverified']['face_coverage'], '.1f', 100, '%')})")
 
 
 def _median(values) -> float:
     v = np.asarray([x for x in values if x is not None and not math.isnan(x)], np.float64)
     return float(np.median(v)) if v.size else math.nan
+
+
+def _peer_summary(peer: list[dict]) -> dict:
+    """The same set's figures from the peer decoder (without the crosses' check) in the same run."""
+    face = np.asarray([c["face_coverage"] for c in peer], np.float64)
+    face = face[np.isfinite(face)]
+    wrong = [c["wrong_order_pixels"] for c in peer]
+    return {"decoder": "Decoder(verify=False)", "wrong_order_pixels": int(sum(wrong)),
+            "cases_with_wrong_orders": int(sum(w > 0 for w in wrong)),
+            "face_coverage_median": float(np.median(face)) if face.size else math.nan,
+            "face_coverage_at_least_95_fraction": float(np.mean(face >= 0.95)) if face.size else math.nan,
+            "neck_coverage_median": _median(c["neck_coverage"] for c in peer)}
 
 
 def summarize(rigs: list[dict], seconds: float, **settings) -> dict:
@@ -517,6 +540,7 @@ def summarize(rigs: list[dict], seconds: float, **settings) -> dict:
         "calibration_projector_rms_px_median": _median(c["projector_rms_px"] for c in cals),
         "calibration_baseline_error_mm_max": max((abs(c["errors"]["baseline_mm"]) for c in cals), default=math.nan),
         "rigs_by_side": {s: sum(r["rig"]["side"] == s for r in rigs) for s in ("left", "right", "above")},
+        "unverified": _peer_summary([c["unverified"] for c in cases]),
         "stage_seconds": {k: round(v, 1) for k, v in stage.items()},
         "seconds": round(seconds, 1),
         **settings,

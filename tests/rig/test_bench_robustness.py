@@ -179,6 +179,11 @@ def test_a_run_ends_with_the_json_of_its_figures(two_cases):
     assert (last["cases_with_wrong_orders"] > 0) == (last["wrong_order_pixels"] > 0)
     assert last["wrong_order_pixels"] <= last["wrong_order_pixels_centre"]
     assert sum(1 for line in lines if line.startswith("case ")) == 2
+    # the peer in the same run: the same sets without the crosses' check, which only ever takes out
+    peer = last["unverified"]
+    assert peer["decoder"] == "Decoder(verify=False)"
+    assert peer["wrong_order_pixels"] >= last["wrong_order_pixels"]
+    assert peer["face_coverage_median"] >= last["face_coverage_median"] - 1e-12
 
 
 @pytest.mark.slow
