@@ -5,7 +5,7 @@ it plans the job's (recording, results) pairs (:func:`rig.batch.plan_items`: up-
 skipped unless ``job.overwrite``), runs them on a LocalCluster of ``job.workers`` processes
 (:func:`rig.batch.run_batch`), and reports the progress as its status (``batch_*``, ``tracked``, ``fps``).
 The summary files go to ``<session>/batch/``. As after a replay, the results of a recording of the
-simulated subject get its skin markers (:func:`rig.service.pipeline_controller.add_subject_markers`), so
+simulated subject get its skin markers (:func:`rig.service.subject_markers.add_subject_markers`), so
 the sessions' marker downloads work. A batch in which any recording failed ends with an error that names
 how many and the first reason (the session is then ``failed``, as ``rig batch`` exits 1).
 """
@@ -77,10 +77,10 @@ class BatchRun:
         """The simulated subject's skin markers into the results of the recordings tracked now."""
         from pathlib import Path
 
-        from rig.service.pipeline_controller import _subject_of_recording, add_subject_markers
+        from rig.service.subject_markers import add_subject_markers, subject_of_recording
 
         for s in report.summaries:
-            subject = _subject_of_recording(Path(s.recording)) if s.status == "tracked" else None
+            subject = subject_of_recording(Path(s.recording)) if s.status == "tracked" else None
             if subject is not None:
                 try:
                     add_subject_markers(s.results, subject)

@@ -34,7 +34,6 @@ What the adapter expects of ``rig.pipeline`` (the contract):
 
 from __future__ import annotations
 
-import json
 import math
 import threading
 import time
@@ -46,6 +45,7 @@ from rig.sim.clock import ClockKind
 from rig.pipeline.status import PipelineStatus
 from rig.service.controller import ControllerError, Job, JobKind, LiveSink, RecordingUnreadable, RunStatus
 from rig.service.errors import ServiceError
+from rig.service.subject_markers import add_subject_markers, subject_of_recording
 
 __all__ = ["PipelineController", "PipelineRun", "default_controller", "add_subject_markers", "load_landmarks_file"]
 
@@ -58,64 +58,6 @@ def _num(x) -> float | None:
     except (TypeError, ValueError):
         return None
     return x if math.isfinite(x) else None
-
-
-def _subject_of_recording(path: Path) -> dict | None:
-    """The simulated subject a recording was made of (its ``rig_settings`` attribute), or None."""
-    import h5py
-
-    try:
-        with h5py.File(path, "r", locking=False) as f:
-            text = f.attrs.get("rig_settings")
-    except OSError:
-        return None
-    if isinstance(text, bytes):
-        text = text.decode()
-    try:
-        settings = json.loads(text) if isinstance(text, str) else {}
-    except ValueError:
-        return None
-    subject = settings.get("subject") if isinstance(settings, dict) else None
-    return dict(subject) if isinstance(subject, dict) and settings.get("source", "simulated") == "simulated" else None
-
-
-def add_subject_markers(results_path: str | Path, subject: dict) -> int:
-    """Add the simulated subject's skin markers to a results file; returns the frames marked.
-
-    The markers are attached to the tracked mesh in its first good frame (the closest point on its
-    triangles to each true marker, as :mod:`tracker.evaluate` does) and carried by those
-    barycentric coordinates to every frame: ``/markers`` (T, M, 3) float32 mm, NaN for failed
-    frames; ``/marker_truth`` (T, M, 3) float32, the subject's true markers at each set's time
-    (``/set_time``); attribute ``marker_names`` (JSON list).
-    """
-    import h5py
-
-    from rig.pipeline.simulated import SimulatedSubject
-    from tracker.evaluate import attach_markers, marker_positions
-
-    with h5py.File(results_path, "a") as f:
-        if "vertices" not in f or "faces" not in f or f["vertices"].shape[0] == 0:
-            return 0
-        vertices = f["vertices"][()]
-        faces = f["faces"][()].astype(np.int64)
-        times = f["set_time"][()] if "set_time" in f else None
-        if times is None:
-            return 0
-        truth_of = SimulatedSubject(subject)
-        truth = truth_of.markers_at(times).astype(np.float32)
-        good = np.flatnonzero(np.isfinite(vertices).all(axis=(1, 2)))
-        if good.size == 0:
-            return 0
-        attachment = attach_markers(vertices[good[0]].astype(np.float64), faces, truth[good[0]].astype(np.float64))
-        tracked = np.full(truth.shape, np.nan, np.float32)
-        for k in good:
-            tracked[k] = marker_positions(vertices[k], faces, attachment)
-        for name, data in (("markers", tracked), ("marker_truth", truth)):
-            if name in f:
-                del f[name]
-            f.create_dataset(name, data=data)
-        f.attrs["marker_names"] = json.dumps(list(truth_of.marker_names))
-        return int(len(times))
 
 
 def load_landmarks_file(path: str | Path) -> dict[int, list[float]]:
@@ -155,7 +97,7 @@ class PipelineRun:
         self.subject = None
         if job.kind is JobKind.replay:
             source = str(job.source_recording)
-            self.subject = _subject_of_recording(job.source_recording)
+            self.subject = subject_of_recording(job.source_recording)
             kwargs = dict(results_path=job.results_path, realtime=job.realtime)
         else:
             source = "simulated" if rig_config is None else "hardware"
