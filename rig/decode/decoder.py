@@ -176,6 +176,19 @@ def _fold_shifts(anchors: ComponentAnchors, target: int) -> np.ndarray:
     return shift
 
 
+class _Anchoring(NamedTuple):
+    """What :meth:`Decoder._anchor` gives the triangulation: the marker (not found when the crosses
+    contradict it), its component, the anchored components, the further crosses' anchoring, the
+    shifts of the components folded into the marker's, and the contradicted components."""
+
+    found: MarkerResult
+    component: int
+    n_anchored: int
+    crosses: object  # rig.decode.marker.CrossAnchoring or None
+    shift: np.ndarray | None
+    contradicted: tuple
+
+
 def _alone(component: int, offset: int) -> ComponentAnchors:
     """ComponentAnchors of the marker's component alone (the only one unwrapped)."""
     n = component + 1
@@ -588,60 +601,7 @@ class Decoder:
                                 "comes from a further cross at ({:.1f}, {:.1f})".format(*self._camera_xy(*further.pixel)))
                 found = further
         t3 = clock()
-        component = found.component if found.found else 0
-        n_anchored = 1 if found.found else 0
-        crosses = None
-        shift = None
-        contradicted = ()
-        refused = None
-        if found.found and self.anchor_settings is not None:
-            ws = self._workspace
-            anchored = np.zeros(reg.n_components + 1, bool)
-            anchored[component] = True
-            if reg.n_components > 1:
-                anchors = anchor_components(f.phi_pad, f.mod_pad, f.avg_pad, ws.valid_pad, reg.lab_pad, reg.ord_pad,
-                                            reg.n_components, component, found.fringe_offset, self.ordering,
-                                            self.shadow_side, self.anchor_settings, row_lo=reg.row_lo,
-                                            row_hi=reg.row_hi)
-                # the further crosses anchor the components they fall on (checked against the links)
-                crosses = anchor_with_crosses(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad,
-                                              ws.valid_pad, reg.lab_pad, reg.ord_pad, reg.n_components, anchors,
-                                              component, found.gamma, self.ordering, self.shadow_side,
-                                              self.anchor_settings, row_lo=reg.row_lo, row_hi=reg.row_hi)
-                anchors = crosses.anchors
-            else:
-                anchors = _alone(component, found.fringe_offset)
-            if self.verify:
-                check = self._verify_anchors(f, reg, anchors, found.gamma)
-                anchors = check.anchors
-                contradicted = check.contradicted
-                refused = check.refused
-                ws.qbin_pad[check.cut_pad] = 255  # no hole of a cut part: its order is what was refused
-                if not anchors.anchored[component]:
-                    confirmed = int(check.evidence.confirmed[component])
-                    found = MarkerResult.not_found(
-                        f"the marker's fringe order is contradicted: {int(check.evidence.absent[component])} crosses "
-                        "are absent where it puts them on the marker's surface, " +
-                        (f"{confirmed} confirmed, and no stricter unwrapping parts them" if confirmed else
-                         "none confirmed"))
-                    component = 0
-            if found.found:
-                anchored = anchors.anchored.copy()
-                n_anchored = anchors.n_anchored
-                # islands of the marker's surface join it before the holes are filled (a hole between
-                # them is inside one surface); components behind a shadow stay apart until after
-                if reg.n_components > 1:
-                    merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
-                    anchored[anchors.via == 0] = False
-                near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
-                fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad, near, reg.lab_pad,
-                           reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
-                           min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
-                           scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
-                           offsets=anchors.offsets if reg.n_components > 1 else None, refused=refused)
-                if n_anchored > 1:  # the other surfaces: behind a shadow (via 1) or with a cross of their own,
-                    # folded into the marker's component by the cloud kernel
-                    shift = _fold_shifts(anchors, component)
+        found, component, n_anchored, crosses, shift, contradicted = self._anchor(f, reg, found)
         t4 = clock()
         cloud = self._triangulate(f, reg.lab_pad, reg.ord_pad, component, found.fringe_offset, shift=shift)
         xyz, absolute, wrapped, quality, mask, n_points, n_other = cloud
@@ -674,6 +634,60 @@ class Decoder:
             return self._fail(status, texture, wrapped, MarkerNotFoundError, f"images: {found.reason}")
         return Scan(xyz=xyz, texture=texture, quality=quality, mask=mask, wrapped_phase=wrapped,
                     absolute_phase=absolute, status=status)
+
+    def _anchor(self, f, reg, found: MarkerResult) -> _Anchoring:
+        """The marker's component and the others anchored to it (links, further crosses), checked
+        against the crosses (:meth:`_verify_anchors`), merged and their holes filled."""
+        component = found.component if found.found else 0
+        if not found.found or self.anchor_settings is None:
+            return _Anchoring(found, component, 1 if found.found else 0, None, None, ())
+        ws = self._workspace
+        crosses = None
+        if reg.n_components > 1:
+            anchors = anchor_components(f.phi_pad, f.mod_pad, f.avg_pad, ws.valid_pad, reg.lab_pad, reg.ord_pad,
+                                        reg.n_components, component, found.fringe_offset, self.ordering,
+                                        self.shadow_side, self.anchor_settings, row_lo=reg.row_lo, row_hi=reg.row_hi)
+            # the further crosses anchor the components they fall on (checked against the links)
+            crosses = anchor_with_crosses(self.marker, self.phase_to_depth, f.phi_pad, f.mod_pad, f.avg_pad,
+                                          ws.valid_pad, reg.lab_pad, reg.ord_pad, reg.n_components, anchors,
+                                          component, found.gamma, self.ordering, self.shadow_side,
+                                          self.anchor_settings, row_lo=reg.row_lo, row_hi=reg.row_hi)
+            anchors = crosses.anchors
+        else:
+            anchors = _alone(component, found.fringe_offset)
+        contradicted, refused = (), None
+        if self.verify:
+            check = self._verify_anchors(f, reg, anchors, found.gamma)
+            anchors, contradicted, refused = check.anchors, check.contradicted, check.refused
+            ws.qbin_pad[check.cut_pad] = 255  # no hole of a cut part: its order is what was refused
+            if not anchors.anchored[component]:
+                confirmed = int(check.evidence.confirmed[component])
+                found = MarkerResult.not_found(
+                    f"the marker's fringe order is contradicted: {int(check.evidence.absent[component])} crosses "
+                    "are absent where it puts them on the marker's surface, " +
+                    (f"{confirmed} confirmed, and no stricter unwrapping parts them" if confirmed else "none confirmed"))
+                return _Anchoring(found, 0, 0, crosses, None, contradicted)
+        self._fill(f, reg, anchors, component, refused)
+        # the other surfaces (behind a shadow, via 1, or with a cross of their own) are folded into the
+        # marker's component by the cloud kernel
+        shift = _fold_shifts(anchors, component) if anchors.n_anchored > 1 else None
+        return _Anchoring(found, component, anchors.n_anchored, crosses, shift, contradicted)
+
+    def _fill(self, f, reg, anchors: ComponentAnchors, component: int, refused: np.ndarray | None) -> None:
+        """The islands of the marker's surface merged into it, then every anchored component's holes filled."""
+        ws = self._workspace
+        anchored = anchors.anchored.copy()
+        # islands of the marker's surface join it before the holes are filled (a hole between them is
+        # inside one surface); components behind a shadow stay apart until after
+        if reg.n_components > 1:
+            merge_anchored(reg.lab_pad, reg.ord_pad, anchors, component, reg.row_lo, reg.row_hi, only_via=0)
+            anchored[anchors.via == 0] = False
+        near = ws.near_pad if self.unwrap_settings.cut_drop_radius > 0 else ws.drop_pad
+        fill_holes(f.phi_pad, f.avg_pad, ws.qbin_pad, ws.valid_pad, ws.kr_pad, ws.kd_pad, near, reg.lab_pad,
+                   reg.ord_pad, anchored, self.ordering, self.unwrap_settings.max_jump,
+                   min_dn=self.anchor_settings.shadow_min_dn, component_sizes=reg.sizes,
+                   scratch=(ws.nxt, ws.rest, ws.c_p), row_lo=reg.row_lo, row_hi=reg.row_hi,
+                   offsets=anchors.offsets if reg.n_components > 1 else None, refused=refused)
 
     def _decode_geometric(self, f, warnings: list[str], timings, t0: float, t1: float, reg=None) -> Scan:
         """Fringe orders from the depth range's minimum phase map: pixel by pixel (``reg`` None, no
