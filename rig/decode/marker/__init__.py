@@ -43,7 +43,7 @@ of the marker (a curve: the camera lens distorts it). The search:
    :data:`GAMMA_RANGE` is tried and the one that brings the best score
    nearest 1 is kept for the decision.
 4. **Further crosses.** The pattern's further crosses (``spec.marker.extra_centers``:
-   by default on the forehead and the neck) each have their own epipolar curve
+   by default a lattice over the whole projector frame) each have their own epipolar curve
    (:class:`CrossCurve`, precomputed by :func:`marker_search`). After the links
    between components (:func:`rig.decode.components.anchor_components`), each
    unanchored component of at least ``min_component`` pixels that a further
