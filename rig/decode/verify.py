@@ -28,6 +28,7 @@ from rig.decode._kernels import project_distorted
 from rig.decode.components import ComponentAnchors
 from rig.decode.errors import DecodeError
 from rig.decode.marker import VIA_CROSS, MarkerSearch, expected_marker_ratios
+from rig.decode.marker._candidates import _carried_phase
 from rig.patterns import Orientation
 
 __all__ = ["CrossEvidence", "cross_evidence", "cross_lookup", "Contradiction", "Verification", "verify_anchors"]
@@ -38,8 +39,6 @@ _N_BINS = 24
 _MIN_ARM, _MIN_IN, _MIN_OUT = 6, 8, 20
 #: a footprint scoring at most this is a cross absent (0: no drop at all, 1: the marker's drop)
 ABSENT_SCORE = 0.3
-#: pixels along the fringes a pixel off the components looks for one (as the marker search)
-_ALONG = 24
 
 
 class CrossEvidence(NamedTuple):
@@ -92,32 +91,12 @@ def _classify(du, dv, half_len, half_wid):
     return 2
 
 
-@numba.njit(inline="always", cache=True, nogil=True)
-def _carried(i, j, phi_pad, comp_pad, ord_pad, offsets, vertical):
-    """(absolute phase, component) of pixel (i, j) off the components: those of the nearest component
-    pixel along the fringes (within ``_ALONG``), plus the wrapped step between the two; (NaN, 0)
-    without one."""
-    hp, wp = phi_pad.shape
-    two_pi = 2.0 * math.pi
-    for d in range(1, _ALONG + 1):
-        for sgn in (-1, 1):
-            ii = i + sgn * d if vertical else i
-            jj = j if vertical else j + sgn * d
-            if not (1 <= jj < wp - 1 and 1 <= ii < hp - 1):
-                continue
-            c = comp_pad[ii, jj]
-            if c > 0:
-                step = phi_pad[i, j] - phi_pad[ii, jj]
-                step -= two_pi * math.floor(step / two_pi + 0.5)
-                return phi_pad[ii, jj] + two_pi * (ord_pad[ii, jj] + offsets[c]) + step, c
-    return np.nan, 0
-
-
 @numba.njit(cache=True, nogil=True)
-def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, offsets, anchored, table, pitch, vertical, rot,
-           trans, matrix, distortion, grid, centres, half_len, half_wid, sums, hist_in, hist_out):
+def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, identity, offsets, anchored, table, pitch,
+           vertical, rot, trans, matrix, distortion, grid, centres, half_len, half_wid, sums, hist_in, hist_out):
     """One pass over the anchored components' pixels (and the ``carry_pad`` pixels, with the phase of
-    :func:`_carried`): for each (component, cross), in ``sums`` (.., 10): 0/1 the sum and count of
+    the nearest component pixel along the fringes, as the marker search carries it; ``identity``:
+    ``arange(n_components + 1)``, int32): for each (component, cross), in ``sums`` (.., 10): 0/1 the sum and count of
     B/A inside, 2/3 in the ring, 4/5 and 6/7 inside each arm (horizontal with the centre, vertical),
     8/9 the sums of the inside pixels' x and y; the phase bins of the inside (per arm) and ring
     pixels in ``hist_in`` / ``hist_out``."""
@@ -134,7 +113,7 @@ def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, offsets, anc
             if c > 0:
                 phase = phi_pad[i, j] + two_pi * (ord_pad[i, j] + offsets[c])
             elif carry_pad[i, j]:
-                phase, c = _carried(i, j, phi_pad, comp_pad, ord_pad, offsets, vertical)
+                phase, c = _carried_phase(i, j, -1, 0, phi_pad, comp_pad, ord_pad, identity, offsets, vertical)
             else:
                 continue
             if c <= 0 or c >= anchored.size or not anchored[c]:
@@ -225,7 +204,8 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     hist_out = np.zeros((n + 1, k, _N_BINS))
     if carry_pad is None:
         carry_pad = np.zeros(np.shape(comp_pad), np.uint8)
-    _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, np.asarray(offsets, np.int64),
+    _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, np.arange(n + 1, dtype=np.int32),
+           np.asarray(offsets, np.int32),
            np.asarray(anchored, np.bool_), table, float(search.pitch), search.orientation is Orientation.vertical,
            search.R, np.asarray(search.T, np.float64).reshape(3), search.projector_matrix,
            search.projector_distortion, grid, centres, search.arm_length / 2, search.arm_width / 2,
