@@ -55,8 +55,11 @@ def first_batch(recordings, client, tmp_path_factory):
     return out, report, seen
 
 
-def _partials(folder):
-    return sorted(p.name for p in folder.rglob(".*.partial"))
+def _partials(folder, tasks_only: bool = False):
+    """The partial files under ``folder``; ``tasks_only``: the tasks' partial results
+    (``.NAME.HOST-PID.partial``) alone, not the results writer's own short-lived
+    ``..NAME.HOST-PID.partial.PID.partial`` while it creates one."""
+    return sorted(p.name for p in folder.rglob(".*.partial") if not (tasks_only and p.name.startswith("..")))
 
 
 def test_every_recording_is_tracked_on_the_workers(first_batch, client):
@@ -186,7 +189,7 @@ def test_a_worker_killed_in_a_task_gets_the_task_retried_and_the_batch_completes
     killed = None
     deadline = time.monotonic() + 300
     while killed is None and batch.is_alive() and time.monotonic() < deadline:
-        for name in _partials(out):  # .NAME.HOST-PID.partial: a task has begun writing NAME
+        for name in _partials(out, tasks_only=True):  # .NAME.HOST-PID.partial: a task has begun writing NAME
             pid = int(name.rsplit(".", 2)[-2].rsplit("-", 1)[-1])
             if pid in pids:
                 os.kill(pid, signal.SIGKILL)
