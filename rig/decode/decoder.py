@@ -478,6 +478,9 @@ class Decoder:
         if c.absent == 0 and c.confirmed == 0:
             return (f"{where}: the further cross that gave its fringe order is not seen whole where that order "
                     "puts it: its order is uncertain and it is left out")
+        if c.left_out == 0:
+            return (f"{where}: {c.absent} crosses of the marker are absent where its fringe order puts them, "
+                    f"on one smooth surface with {c.confirmed} confirmed (no stricter unwrapping parts them): kept")
         if c.left_out == c.pixels:
             why = (f"{c.absent} crosses of the marker are absent where its fringe order puts them"
                    + (f" ({c.confirmed} confirmed elsewhere on it, and no stricter unwrapping parts them)"

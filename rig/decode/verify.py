@@ -288,11 +288,13 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
     joined with a wrong relative order (a depth step of a whole number of fringes the unwrapping
     could not see): it is unwrapped again alone, with stricter thresholds (``reunwrap(mask_pad,
     level)`` -> (labels_pad, orders_pad), for levels 0, 1, ... until it returns None), until no
-    piece holds both a confirmed and an absent cross; the pieces that hold confirmed crosses stay,
-    in the component's frame, and the rest of it is left out. When no level separates them, the
-    component is left out whole. A component whose order came from a further cross
-    (``via`` :data:`rig.decode.marker.VIA_CROSS`) that is not confirmed at the place that order puts
-    it (not seen whole there) is left out too: nothing confirms it.
+    piece holds both a confirmed and an absent cross, and every absent one lies on a piece; the
+    pieces that hold confirmed crosses stay, in the component's frame, and the rest of it is left
+    out. When no level separates them, the absent crosses lie on one smooth surface with the
+    confirmed ones: the component is kept when more are confirmed than absent (``left_out`` 0,
+    named all the same) and left out whole otherwise. A component whose order came from a further
+    cross (``via`` :data:`rig.decode.marker.VIA_CROSS`) that is not confirmed at the place that
+    order puts it (not seen whole there) is left out too: nothing confirms it.
 
     ``valid_pad`` ((H+2, W+2) uint8): the usable pixels; those off every component count with the
     phase carried from the nearest component along the fringes (``carry_pad`` of
@@ -312,7 +314,11 @@ def verify_anchors(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         if evidence.confirmed[c] > 0:
             left_out = _cut_down(int(c), evidence, search, table, phi_pad, mod_pad, avg_pad, carry, comp_pad,
                                  ord_pad, anchors, gamma, lookup, reunwrap)
-        if left_out < 0 or left_out == size:
+        if left_out < 0 and evidence.confirmed[c] > evidence.absent[c]:
+            # no stricter unwrapping parts them: the absent crosses lie on one smooth surface with more
+            # confirmed ones, a cross hidden there (motion, a crease), not a wrong order; kept, and named
+            left_out = 0
+        elif left_out < 0 or left_out == size:
             anchored[c] = False
             left_out = size
         centre = (float(cols.mean()) - 1.0, float(rows.mean()) - 1.0) if size else (math.nan, math.nan)
@@ -344,8 +350,9 @@ def _label_near(labels: np.ndarray, x: float, y: float, r: int = 3) -> int:
 
 def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, avg_pad, carry, comp_pad, ord_pad,
               anchors, gamma, lookup, reunwrap) -> int:
-    """Cut component ``c`` down to its pieces that hold confirmed crosses (see :func:`verify_anchors`):
-    the pixels left out, or -1 when no level separates the confirmed crosses from the absent ones."""
+    """Cut component ``c`` down to its pieces that hold confirmed crosses, once a stricter unwrapping
+    puts the absent crosses on pieces of their own (see :func:`verify_anchors`): the pixels left out,
+    or -1 when no level parts them."""
     score = evidence.score[c]
     good = [evidence.pixel[c, k] for k in np.flatnonzero(score >= search.min_score)]
     bad = [evidence.pixel[c, k] for k in np.flatnonzero(score <= ABSENT_SCORE)]
@@ -359,7 +366,7 @@ def _cut_down(c: int, evidence: CrossEvidence, search, table, phi_pad, mod_pad, 
         labels, orders = pieces
         g = {_label_near(labels, x, y) for x, y in good} - {0}
         b = {_label_near(labels, x, y) for x, y in bad}
-        if not g or g & b:
+        if not g or 0 in b or g & b:  # an absent cross on no piece, or on a confirmed one: not parted
             continue
         keep = np.zeros(mask.shape, bool)
         for piece in g:

@@ -72,14 +72,16 @@ def test_a_contradicted_part_comes_out_nan_with_a_warning_naming_it(case):
     assert np.isnan(scan.xyz[gone]).all() and np.isnan(scan.absolute_phase[gone]).all()
 
 
-def test_with_no_stricter_unwrapping_the_marker_surface_is_refused_not_guessed(case):
+def test_with_no_stricter_unwrapping_a_lone_absent_cross_among_confirmed_ones_is_named_not_trusted(case):
+    # Nothing parts the absent cross from the confirmed ones: they lie on one smooth surface, where a
+    # cross can be hidden (motion, a crease) without a wrong order. The surface is kept, and named.
     rig, images, truth = case
     decoder = Decoder(rig.calibration, rig.spec)
-    decoder._reunwrap = lambda mask, level: None  # nothing parts the confirmed crosses from the absent one
+    decoder._reunwrap = lambda mask, level: None
     scan = decoder.decode(images)
-    assert not scan.status.ok and np.isnan(scan.xyz).all()
-    assert any(re.search(r"fringe order is contradicted: \d+ crosses are absent .* \d+ confirmed", w)
-               for w in scan.status.warnings), scan.status.warnings
+    assert scan.status.ok and scan.status.n_contradicted >= 1 and scan.status.pixels_contradicted == 0
+    assert any(re.search(r"the component of \d+ px around pixel .* absent .* on one smooth surface with \d+ "
+                         r"confirmed .*: kept", w) for w in scan.status.warnings), scan.status.warnings
 
 
 def test_a_fringe_order_off_by_one_shows_no_cross_where_it_puts_them(case):
