@@ -23,6 +23,21 @@ from tests.rig.service.fakes import FakeController, surface
 
 ROOT = Path(__file__).resolve().parents[3]
 
+#: the process groups of the services started here (each in a session of its own)
+_GROUPS: list[int] = []
+
+
+@pytest.fixture(autouse=True)
+def _reap_orphans():
+    """After each test, kill what a killed service left running (its pipeline's source and worker live
+    on as orphans: nothing stops them), so that they don't load the machine for the tests after."""
+    yield
+    while _GROUPS:
+        try:
+            os.killpg(_GROUPS.pop(), signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
 
 class ServiceProcess:
     """The service with the fake controller in a child process on 127.0.0.1."""
@@ -31,7 +46,8 @@ class ServiceProcess:
         self.port_file = tmp / f"port-{time.monotonic_ns()}"
         self.proc = subprocess.Popen([sys.executable, "-m", "tests.rig.service.serve_fake", str(data_dir),
                                       str(self.port_file), *(["--pipeline"] if pipeline else [])], cwd=ROOT,
-                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, start_new_session=True)
+        _GROUPS.append(self.proc.pid)
         port = wait_for(lambda: self.port_file.is_file() and self.port_file.read_text(), timeout_s=30,
                         what="the service process to listen")
         self.client = httpx.Client(base_url=f"http://127.0.0.1:{port}", timeout=10)
