@@ -8,7 +8,6 @@ name the data folder holding ict-facekit/ict_head.npz.
 import argparse
 import json
 import math
-import os
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import pytest
 from rig.bench_robustness import (MAIN_EXPRESSIONS, BenchError, CaseTruth, add_parser, draw_expression, draw_placement,
                                   heads_path_from, load_case, run_robustness, score_scan)
 from rig.sim.heads import REGIONS
+from tests.data import ict_head_path
 
 FACE, NECK = REGIONS.index("face"), REGIONS.index("neck")
 
@@ -147,12 +147,7 @@ def test_bad_counts_are_refused():
 
 @pytest.fixture(scope="module")
 def heads():
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no ICT-FaceKit head model")
-    path = Path(root) / "ict-facekit" / "ict_head.npz"
-    if not path.is_file():
-        pytest.skip(f"FACETRACK_DATA={root} has no ict-facekit/ict_head.npz")
+    path = ict_head_path()
     return path
 
 

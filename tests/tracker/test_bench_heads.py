@@ -5,12 +5,11 @@ does not name the data folder holding ict-facekit/ict_head.npz.
 """
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
+from tests.data import ict_head_path
 from tracker.bench_heads import held_vertices, pooled_rms, score_sequence
 
 
@@ -79,12 +78,7 @@ def test_the_peers_thresholds_are_in_millimetres_of_the_face():
 
 @pytest.fixture(scope="module")
 def heads_path():
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no ICT-FaceKit head model")
-    path = Path(root) / "ict-facekit" / "ict_head.npz"
-    if not path.is_file():
-        pytest.skip(f"FACETRACK_DATA={root} has no ict-facekit/ict_head.npz")
+    path = ict_head_path()
     return path
 
 

@@ -4,8 +4,6 @@ Tests that need the ICT-FaceKit head model are skipped, with the reason, when FA
 name the data folder holding ict-facekit/ict_head.npz.
 """
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,6 +11,7 @@ import pytest
 from rig.sim.head_sequence import (HEAD_KINDS, HEAD_MARKER_NAMES, MIN_MARKER_LANDMARK_MM, head_expression_weights,
                                    make_head_sequence)
 from rig.sim.heads import REGIONS
+from tests.data import ict_head_path
 
 
 def test_every_kind_starts_neutral_and_stays_within_the_shapes_range():
@@ -50,12 +49,7 @@ def test_bad_kind_or_counts_are_refused():
 
 @pytest.fixture(scope="module")
 def model():
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no ICT-FaceKit head model")
-    path = Path(root) / "ict-facekit" / "ict_head.npz"
-    if not path.is_file():
-        pytest.skip(f"FACETRACK_DATA={root} has no ict-facekit/ict_head.npz")
+    path = ict_head_path()
     from rig.sim.heads import HeadModel
 
     return HeadModel(path)
