@@ -43,7 +43,7 @@ from typing import NamedTuple
 import numpy as np
 
 from rig.calibration import Calibration
-from rig.sim.render import GroundTruth, PixelGeometry, Renderer, RenderSettings
+from rig.sim.render import GroundTruth, PixelGeometry, Renderer, RenderSettings, checked_set
 from rig.sim.scenes import Mesh, Scene
 
 __all__ = ["supersampled_calibration", "AreaRenderedSet", "AreaRenderer", "ExposureGain", "exposure_gain"]
@@ -196,17 +196,8 @@ class AreaRenderer:
         -------
         AreaRenderedSet: images (N, H, W) uint8, the truth at pixel centres and the subpixels' truth.
         """
-        patterns = np.asarray(patterns)
-        if patterns.ndim != 3:
-            raise ValueError(f"patterns: expected (N, Hp, Wp) uint8, got shape {patterns.shape}")
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        patterns, times, reference_index = checked_set(patterns, times, reference_index)
         n = len(patterns)
-        if times.shape != (n,):
-            raise ValueError(f"times: expected {n} times (one per pattern), got {times.shape[0]}")
-        if reference_index is None:
-            reference_index = n // 2
-        if not 0 <= reference_index < n:
-            raise ValueError(f"reference_index: expected 0 <= index < {n}, got {reference_index}")
         rng = np.random.default_rng(rng)
         emitted = self.emitted(patterns)
         meshes = [scene.mesh_at(float(t)) for t in times]

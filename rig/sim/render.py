@@ -70,6 +70,7 @@ from rig.sim._render_kernels import (
 from rig.sim.scenes import Mesh, Scene, rigid_points
 
 __all__ = [
+    "checked_set",
     "RenderSettings",
     "PixelGeometry",
     "GroundTruth",
@@ -283,6 +284,23 @@ class _SampleGrid:
 
 
 # --------------------------------------------------------------------------- renderer
+
+
+def checked_set(patterns, times, reference_index: int | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """:meth:`Renderer.render_set`'s arguments checked: (patterns (N, Hp, Wp), times (N,) float64 s,
+    reference_index, the middle one when None). Raises ValueError naming the wrong one."""
+    patterns = np.asarray(patterns)
+    if patterns.ndim != 3:
+        raise ValueError(f"patterns: expected (N, Hp, Wp) uint8, got shape {patterns.shape}")
+    times = np.asarray(times, dtype=np.float64).reshape(-1)
+    n = len(patterns)
+    if times.shape != (n,):
+        raise ValueError(f"times: expected {n} times (one per pattern), got {times.shape[0]}")
+    if reference_index is None:
+        reference_index = n // 2
+    if not 0 <= reference_index < n:
+        raise ValueError(f"reference_index: expected 0 <= index < {n}, got {reference_index}")
+    return patterns, times, reference_index
 
 
 class Renderer:
@@ -531,17 +549,8 @@ class Renderer:
         -------
         RenderedSet: images (N, H, W) uint8 and their GroundTruth.
         """
-        patterns = np.asarray(patterns)
-        if patterns.ndim != 3:
-            raise ValueError(f"patterns: expected (N, Hp, Wp) uint8, got shape {patterns.shape}")
-        times = np.asarray(times, dtype=np.float64).reshape(-1)
+        patterns, times, reference_index = checked_set(patterns, times, reference_index)
         n = len(patterns)
-        if times.shape != (n,):
-            raise ValueError(f"times: expected {n} times (one per pattern), got {times.shape[0]}")
-        if reference_index is None:
-            reference_index = n // 2
-        if not 0 <= reference_index < n:
-            raise ValueError(f"reference_index: expected 0 <= index < {n}, got {reference_index}")
         rng = np.random.default_rng(rng)
         emitted = self.emitted(patterns)
         h, w = self.image_shape
