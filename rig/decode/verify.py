@@ -27,7 +27,7 @@ import numpy as np
 from rig.decode._kernels import project_distorted
 from rig.decode.components import ComponentAnchors
 from rig.decode.errors import DecodeError
-from rig.decode.marker import VIA_CROSS, MarkerSearch, expected_marker_ratios
+from rig.decode.marker import VIA_CROSS, MarkerSearch, expected_cross_ratios
 from rig.decode.marker._candidates import _carried_phase
 from rig.patterns import Orientation
 
@@ -164,11 +164,13 @@ def _tally(phi_pad, mod_pad, avg_pad, comp_pad, ord_pad, carry_pad, identity, of
                 hist_out[c, k, b] += 1.0
 
 
-def _expected(hist_in, hist_out, mean_out, gamma, search) -> tuple[float, float]:
-    """(r0, rm) of :func:`rig.decode.marker.expected_marker_ratios` (1 and the contrast for a linear projector)."""
+def _expected(hist_in, hist_out, mean_out, gamma, search) -> np.ndarray:
+    """(3, 2) ``(r0, rm)`` of the whole cross and of each arm (:func:`rig.decode.marker.expected_cross_ratios`;
+    1 and the contrast for a linear projector)."""
     if gamma == 1.0:
-        return 1.0, float(search.contrast)
-    return expected_marker_ratios(hist_in, hist_out, mean_out, gamma, search)
+        return np.tile([1.0, float(search.contrast)], (3, 1))
+    return expected_cross_ratios(np.concatenate([hist_in.sum(axis=0)[None], hist_in]), hist_out, mean_out, gamma,
+                                 search)
 
 
 def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray, mod_pad: np.ndarray,
@@ -219,12 +221,11 @@ def cross_evidence(search: MarkerSearch, table: np.ndarray, phi_pad: np.ndarray,
         mean_out = s[2] / s[3]
         if not mean_out > 0:
             continue
-        r0, rm = _expected(hist_in[c, kk].sum(axis=0), hist_out[c, kk], mean_out, gamma, search)
+        (r0, rm), *arms = _expected(hist_in[c, kk], hist_out[c, kk], mean_out, gamma, search)
         if not r0 - rm > 1e-3:
             continue
         best = (r0 - s[0] / s[1] / mean_out) / (r0 - rm)
-        for arm in (0, 1):  # a cross darkens both its arms: each must dip on its own
-            a0, am = _expected(hist_in[c, kk, arm], hist_out[c, kk], mean_out, gamma, search)
+        for arm, (a0, am) in enumerate(arms):  # a cross darkens both its arms: each must dip on its own
             if a0 - am > 1e-3:
                 best = min(best, (a0 - s[4 + 2 * arm] / s[5 + 2 * arm] / mean_out) / (a0 - am))
         score[c, kk] = best

@@ -79,9 +79,11 @@ epipolar curves and the footprint test are additions).
 from rig.decode.marker._anchor import VIA_CROSS, CrossAnchoring, anchor_with_crosses
 from rig.decode.marker._find import (ComponentMarkers, MarkerResult, find_component_markers, find_further_marker,
                                      find_marker)
-from rig.decode.marker._response import GAMMA_RANGE, expected_marker_ratios, modulation_ratio_model
+from rig.decode.marker._response import (GAMMA_RANGE, expected_cross_ratios, expected_marker_ratios,
+                                        modulation_ratio_model)
 from rig.decode.marker._search import CrossCurve, MarkerSearch, marker_search
 
 __all__ = ["MarkerResult", "MarkerSearch", "CrossCurve", "marker_search", "find_marker", "modulation_ratio_model",
-           "expected_marker_ratios", "GAMMA_RANGE", "ComponentMarkers", "find_component_markers", "CrossAnchoring",
+           "expected_marker_ratios", "expected_cross_ratios", "GAMMA_RANGE", "ComponentMarkers",
+           "find_component_markers", "CrossAnchoring",
            "anchor_with_crosses", "find_further_marker", "VIA_CROSS"]

@@ -12,7 +12,7 @@ import numpy as np
 from rig.decode.errors import DecodeError
 from rig.decode.marker._candidates import _centre_ratios, _curve_candidates, _on_further_curves
 from rig.decode.marker._footprint import Projection, Unwrapped, _footprint_ratios
-from rig.decode.marker._response import GAMMA_RANGE, expected_marker_ratios
+from rig.decode.marker._response import GAMMA_RANGE, expected_cross_ratios
 from rig.decode.marker._search import _N_PHASE_BINS, CrossCurve, MarkerSearch
 from rig.decode.triangulate import PhaseToDepth
 from rig.patterns import Orientation
@@ -151,15 +151,15 @@ def _best_gamma(search: MarkerSearch, gammas, measured, ratios: np.ndarray, n: i
         for c, h_in, h_out, m_out, arms in measured:
             if min(h_in[0].sum(), h_in[1].sum()) < _MIN_ARM_PIXELS:
                 continue  # both arms of the cross must be seen (a single dark streak is no cross)
-            r0, rm = expected_marker_ratios(h_in.sum(axis=0), h_out, m_out, g, search)
+            (r0, rm), *arm_ratios = expected_cross_ratios(np.concatenate([h_in.sum(axis=0)[None], h_in]), h_out,
+                                                          m_out, g, search)
             if not r0 - rm > 1e-3:
                 continue
             sc[c] = (r0 - ratios[c]) / (r0 - rm)
             expected[c] = rm
             # a cross darkens both its arms: each must dip on its own
-            for arm in (0, 1):
+            for arm, (a0, am) in enumerate(arm_ratios):
                 n_arm = h_in[arm].sum()
-                a0, am = expected_marker_ratios(h_in[arm], h_out, m_out, g, search)
                 if a0 - am > 1e-3:
                     sc[c] = min(sc[c], (a0 - arms[arm] / n_arm / m_out) / (a0 - am))
         trials.append((g, sc, expected))

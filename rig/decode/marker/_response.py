@@ -65,40 +65,55 @@ def expected_marker_ratios(hist_in: np.ndarray, hist_out: np.ndarray, mean_out: 
     around the footprint equal the measured ``mean_out`` (``a = 0`` when even that is below it).
     For ``gamma = 1`` the ratios are 1 and ``contrast`` whatever ``a``.
     """
-    hist_in = np.asarray(hist_in, np.float64)
-    hist_out = np.asarray(hist_out, np.float64)
-    nb = hist_in.size
+    (r0, rm), = expected_cross_ratios(np.asarray(hist_in, np.float64)[None], hist_out, mean_out, gamma, search)
+    return float(r0), float(rm)
+
+def expected_cross_ratios(hists_in: np.ndarray, hist_out: np.ndarray, mean_out: float, gamma: float,
+                          search: MarkerSearch) -> np.ndarray:
+    """:func:`expected_marker_ratios` of several footprints that share one surround (a cross and
+    each of its arms): ``hists_in`` (K, B) -> (K, 2) ``(r0, rm)`` per footprint. The room light is
+    solved once, from the surround.
+
+    Each binned model is a per-bin mean over the fine samples, so its weighted sum over the bins
+    is a weighted sum over the samples (:func:`_sample_weights`): no binning per evaluation.
+    """
+    hists_in = np.asarray(hists_in, np.float64)
+    nb = hists_in.shape[1]
     (be1, ae1, b1, n1), (bem, aem, bm, nm) = _binned_model(search, gamma, nb)
-    w_in = hist_in / hist_in.sum()
-    w_out = hist_out / hist_out.sum()
+    w_out = _sample_weights(np.asarray(hist_out, np.float64)[None], b1, n1)[0]
+    a = _room_light(w_out, be1, ae1, float(mean_out)) if gamma != 1.0 else 0.0
+    ref = w_out @ (be1 / (a + ae1))
+    r0 = _sample_weights(hists_in, b1, n1) @ (be1 / (a + ae1))
+    rm = _sample_weights(hists_in, bm, nm) @ (bem / (a + aem))
+    return np.stack([r0, rm], axis=1) / ref
 
-    def binned(be, ae, b, n, a):
-        q = be / (a + ae)
-        total = np.bincount(b, weights=q, minlength=nb)
-        return np.where(n > 0, total / np.maximum(n, 1), q.mean())  # an empty bin: the mean
+def _sample_weights(hists: np.ndarray, b: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """(K, S) weights ``W`` with ``W @ q`` = the normalized histogram times the per-bin mean of ``q``
+    over the samples in each bin (an empty bin takes the mean of all samples)."""
+    w = hists / hists.sum(axis=1, keepdims=True)
+    empty = w[:, n == 0].sum(axis=1, keepdims=True)
+    return w[:, b] / n[b] + empty / b.size
 
-    # the binned model without room light (a = 0) depends on the patterns, the gamma and the bins
-    # only: kept in search.models with them
-    key = ("no room light", float(gamma), int(nb))
-    if key not in search.models:
-        search.models[key] = (binned(be1, ae1, b1, n1, 0.0), binned(bem, aem, bm, nm, 0.0))
-    dark1, darkm = search.models[key]
+#: the largest room light over projector light the model considers (a = c0 / c1)
+_MAX_ROOM_LIGHT = 100.0
 
-    def out_model(a: float) -> float:
-        return float(w_out @ (dark1 if a == 0.0 else binned(be1, ae1, b1, n1, a)))
+def _room_light(w_out: np.ndarray, be: np.ndarray, ae: np.ndarray, mean_out: float) -> float:
+    """The room light ``a`` >= 0 at which the surround's model ``sum_s w_s be_s / (a + ae_s)``
+    equals ``mean_out`` (0 when even ``a = 0`` gives less).
 
+    The model is a convex decreasing function of ``a``: Newton's steps from ``a = 0`` rise to the
+    root without overshooting it."""
     a = 0.0
-    # (a linear response gives the same ratios whatever the room light: no need to fit it)
-    if gamma != 1.0 and out_model(0.0) > mean_out:
-        lo, hi = 0.0, 100.0
-        for _ in range(30):  # out_model decreases with a; 100 / 2**30 is far below what matters
-            mid = 0.5 * (lo + hi)
-            lo, hi = (mid, hi) if out_model(mid) > mean_out else (lo, mid)
-        a = 0.5 * (lo + hi)
-    ref = out_model(a)
-    if a == 0.0:
-        return float(w_in @ dark1) / ref, float(w_in @ darkm) / ref
-    return float(w_in @ binned(be1, ae1, b1, n1, a)) / ref, float(w_in @ binned(bem, aem, bm, nm, a)) / ref
+    for _ in range(60):
+        q = be / (a + ae)
+        f = w_out @ q - mean_out
+        if not f > 0:
+            break
+        step = f / (w_out @ (q / (a + ae)))  # -f / f'(a), f' = -sum w be / (a + ae)^2
+        a = min(a + step, _MAX_ROOM_LIGHT)
+        if step <= 1e-9 * (1.0 + a) or a == _MAX_ROOM_LIGHT:
+            break
+    return a
 
 #: projector gammas tried by ``marker_search(..., projector_gamma="search")`` (1: linear, 3: the most
 #: a projector is expected to bend its levels)
