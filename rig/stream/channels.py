@@ -33,6 +33,7 @@ from __future__ import annotations
 import os
 import time
 from collections import OrderedDict, deque
+from pathlib import Path
 from typing import Mapping
 
 import numpy as np
@@ -469,7 +470,10 @@ class EventReceiver(_Owned):
 
 def process_alive(pid: int | None) -> bool:
     """Whether process ``pid`` (a peer's parent: the service, say) still runs; True for None or pid <= 1
-    (nothing to watch)."""
+    (nothing to watch).
+
+    A process that was killed but not yet reaped by its own parent (a zombie) is gone: it still answers
+    ``kill(pid, 0)``, and a child that trusted that would outlive it (and capture on, for hours)."""
     if pid is None or pid <= 1 or os.getppid() == pid:
         return True
     try:
@@ -478,7 +482,16 @@ def process_alive(pid: int | None) -> bool:
         return False
     except PermissionError:
         return True
-    return True
+    return not _is_zombie(pid)
+
+
+def _is_zombie(pid: int) -> bool:
+    """Whether ``pid`` has exited and waits to be reaped (Linux ``/proc``; False where it can't tell)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat[stat.rfind(")") + 1:].split()[:1] == ["Z"]
 
 
 class HeartbeatThread:

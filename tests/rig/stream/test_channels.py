@@ -200,3 +200,25 @@ def test_a_malformed_event_is_dropped_and_counted_and_the_next_one_arrives(conte
             push.close(linger=0)
     assert got is not None and got.kind == "heartbeat" and got.seq == 5
     assert rx.stats["malformed"] == 2
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs Linux /proc to see a zombie")
+def test_a_killed_parent_not_yet_reaped_counts_as_gone():
+    """A service killed with SIGKILL stays a zombie until its own parent reaps it; it still answers
+    kill(pid, 0). Its decoder process must see it gone, or it captures on as an orphan."""
+    from rig.stream import process_alive
+
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        assert process_alive(proc.pid)
+        proc.kill()
+        deadline = time.monotonic() + 10
+        while Path(f"/proc/{proc.pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z":
+            assert time.monotonic() < deadline, "the killed child never became a zombie"
+            time.sleep(0.01)
+        os.kill(proc.pid, 0)  # the zombie answers the plain check
+        assert not process_alive(proc.pid)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert not process_alive(proc.pid)
