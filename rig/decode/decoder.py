@@ -58,6 +58,7 @@ from rig.decode.marker import MarkerResult, anchor_with_crosses, find_further_ma
 from rig.decode.triangulate import ordering_sign, phase_to_depth_table
 from rig.decode.texture import correct_texture_in_place, cross_texture_model
 from rig.decode.unwrap import UnwrapSettings, _check_settings, _unwrap_regions
+from rig.decode.smooth import smooth_phase
 from rig.decode.verify import Verification, cross_lookup, verify_anchors
 from rig.patterns import PatternSpec
 from rig.scan import Scan, ScanStatus
@@ -89,6 +90,36 @@ STRICTER_UNWRAP = (dict(max_curvature=0.8), dict(max_curvature=0.8, texture_step
 
 #: ``shift`` of a component that :func:`_cloud_kernel` does not fold into the triangulated one.
 _NO_SHIFT = np.int32(-(2 ** 31))
+
+
+@numba.njit(inline="always", fastmath=True, cache=True, nogil=True)
+def _table_depth(tab, j, phase, c_scale, one):
+    """``(t, z)``: the curve parameter and the depth of absolute ``phase`` at column ``j`` of the
+    phase-to-depth table's row ``tab`` (``one``: 1 in the table's precision)."""
+    t = (phase * c_scale - tab[j, 5]) * tab[j, 6]
+    return t, (one + tab[j, 4] * t) / (tab[j, 0] + t * (tab[j, 1] + t * (tab[j, 2] + t * tab[j, 3])))
+
+
+@numba.njit(fastmath=True, cache=True, nogil=True)
+def _retriangulate_kernel(absolute, smoothed, mask, table, pitch, xyz):
+    """The emitted points moved to their ``smoothed`` phase (``absolute`` and ``xyz`` in place); a
+    point whose smoothed phase leaves its pixel's curve keeps its own."""
+    h, w = mask.shape
+    c_scale = np.float32(pitch / (2 * math.pi))
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    for i in range(h):
+        tab = table[i]
+        for j in range(w):
+            if not mask[i, j] or tab[j, 6] == zero:
+                continue
+            phase = np.float32(smoothed[i, j])
+            t, z = _table_depth(tab, j, phase, c_scale, one)
+            if abs(t) <= one and z > zero:
+                xyz[i, j, 0] = z * tab[j, 7]
+                xyz[i, j, 1] = z * tab[j, 8]
+                xyz[i, j, 2] = z
+                absolute[i, j] = phase
 
 
 @numba.njit(fastmath=True, cache=True, nogil=True)
@@ -154,8 +185,7 @@ def _cloud_kernel(phi_pad, mod_pad, comp_pad, ord_pad, component, offset, shift,
             if cs == zero:  # no parallax at this pixel (its curve is all zeros: 1 / 0 would raise)
                 continue
             phase = phr[j + u1] + two_pi * np.float32(orr[j + u1] + k)
-            t = (phase * c_scale - tab[j, 5]) * cs
-            z = (one + tab[j, 4] * t) / (tab[j, 0] + t * (tab[j, 1] + t * (tab[j, 2] + t * tab[j, 3])))
+            t, z = _table_depth(tab, j, phase, c_scale, one)
             if abs(t) <= one and z > zero:
                 xr[3 * j] = z * tab[j, 7]
                 xr[3 * j + 1] = z * tab[j, 8]
@@ -301,6 +331,10 @@ class Decoder:
     verify : bool; with the marker, check every anchored component against the crosses its fringe
         order puts on it (:mod:`rig.decode.verify`): a component a cross contradicts is cut down to
         the parts the crosses confirm, or left out (default True)
+    phase_smoothing_px : float >= 0; the camera's noise averaged out of the absolute phase by a
+        local plane fit in a Gaussian window of this sigma (:mod:`rig.decode.smooth`; default 1.5 px:
+        about a threefold lower phase noise, detail under about 4 px flattened); 0 keeps each
+        pixel's own phase
 
     Raises
     ------
@@ -328,7 +362,7 @@ class Decoder:
                  saturation_level: float | None = None, unwrap: UnwrapSettings = FACE_UNWRAP,
                  strict: bool = False, anchor: AnchorSettings | None = AnchorSettings(),
                  absolute_phase: str = "marker", depth_frame: str = "camera",
-                 phase_correction: str = "auto", verify: bool = True):
+                 phase_correction: str = "auto", verify: bool = True, phase_smoothing_px: float = 1.5):
         if not isinstance(calibration, Calibration):
             raise DecodeError(f"calibration: expected a Calibration, got {type(calibration).__name__}")
         spec = PatternSpec() if spec is None else spec
@@ -339,6 +373,9 @@ class Decoder:
         if saturation_level is not None and not saturation_level > 0:
             raise DecodeError(f"saturation_level: expected a positive value (DN) or None, got {saturation_level}")
         _check_settings(unwrap)
+        if not (phase_smoothing_px >= 0 and math.isfinite(phase_smoothing_px)):
+            raise DecodeError(f"phase_smoothing_px: expected a sigma >= 0 in pixels (0: off), got {phase_smoothing_px!r}")
+        self.phase_smoothing_px = float(phase_smoothing_px)
         self.calibration = calibration
         # the working frame: epipolar lines along the rows (a projector above the camera: a quarter turn)
         self._turns = epipolar_turns(calibration)
@@ -439,6 +476,12 @@ class Decoder:
         n_points, n_other = _cloud_kernel(f.phi_pad, f.mod_pad, comp_pad, ord_pad, int(component), int(offset),
                                           shift, self._table, float(self.spec.pitch), ws.row_lo, ws.row_hi, *arrays)
         return CloudArrays(*arrays, int(n_points), int(n_other))
+
+    def _smooth(self, xyz: np.ndarray, absolute: np.ndarray, mask: np.ndarray) -> None:
+        """The emitted points moved to their smoothed phase (:mod:`rig.decode.smooth`), in place."""
+        if self.phase_smoothing_px > 0 and mask.any():
+            smoothed = smooth_phase(absolute, mask, self.phase_smoothing_px)
+            _retriangulate_kernel(absolute, smoothed, mask, self._table, float(self.spec.pitch), xyz)
 
     def _uncross(self, f, xyz: np.ndarray, absolute: np.ndarray) -> np.ndarray:
         """The fringe kernel's texture (in place) with the marker's crosses taken out at the
@@ -608,6 +651,7 @@ class Decoder:
         t4 = clock()
         cloud = self._triangulate(f, reg.lab_pad, reg.ord_pad, component, found.fringe_offset, shift=shift)
         xyz, absolute, wrapped, quality, mask, n_points, n_other = cloud
+        self._smooth(xyz, absolute, mask)
         t5 = clock()
         texture = self._uncross(f, xyz, absolute)
         if timings is not None:
@@ -750,6 +794,7 @@ class Decoder:
         if n_unusable:
             warnings.append(f"{n_unusable} usable pixels see more than one fringe of the depth range along their "
                             "ray and are left out")
+        self._smooth(xyz, absolute, mask)
         t3 = clock()
         texture = self._uncross(f, xyz, absolute)
         if timings is not None:
