@@ -120,7 +120,13 @@ def test_absolute_phase_function_matches_the_decoder(calibration, no_marker, geo
                                                 rng=4)
     scan = geometric_decoder.decode(rendered.images)
     phase = absolute_phase(scan.wrapped_phase, geometric_decoder.geometric, valid=scan.mask)
-    np.testing.assert_allclose(phase[scan.mask], scan.absolute_phase[scan.mask], atol=1e-4)
+    # the same fringe orders (the decoder's phase is smoothed after: within its noise of the pixel's own)
+    orders = np.rint((scan.absolute_phase[scan.mask] - phase[scan.mask]) / (2 * np.pi))
+    assert not orders.any()
+    assert np.abs(scan.absolute_phase[scan.mask] - phase[scan.mask]).max() < 0.2
+    unsmoothed = Decoder(calibration, no_marker, absolute_phase="geometric", depth_range=SLAB,
+                         phase_smoothing_px=0).decode(rendered.images)
+    np.testing.assert_allclose(phase[scan.mask], unsmoothed.absolute_phase[scan.mask], atol=1e-4)
 
 
 def test_projection_matrices_with_a_world_range(calibration):
