@@ -1,9 +1,11 @@
 """The ``tracker`` command.
 
-``tracker track SCAN... --landmarks LM.json --out OUT``
+``tracker track SCAN... [--landmarks LM.json] --out OUT``
     track a sequence of scans (``.npz`` organized scans with ``xyz`` and
     optionally ``texture``, or ``.ply`` point clouds), in time order, from
-    the first frame's landmarks (JSON: iBUG-68 number -> [x, y, z] mm). ``OUT``
+    the first frame's landmarks (JSON: iBUG-68 number -> [x, y, z] mm), or
+    without them from the face found in the first scan
+    (:mod:`tracker.registration.autoinit`). ``OUT``
     ending in ``.npz`` gets ``vertices`` (T, N, 3) float32 mm (camera frame;
     NaN rows for failed frames) and ``faces`` (F, 3) int, plus per-frame
     ``failed``, ``recovered``, ``residual_rms_mm``, ``parameters``,
@@ -84,7 +86,7 @@ def cmd_track(args) -> int:
     out = Path(args.out)
     if out.suffix.lower() not in (".npz", ".obj", ".ply"):
         raise CommandError(f"--out {out}: expected a .npz, .obj or .ply path, got {out.suffix!r}")
-    landmarks = load_landmarks(Path(args.landmarks))
+    landmarks = None if args.landmarks is None else load_landmarks(Path(args.landmarks))
     template = None
     if args.template:
         try:
@@ -229,7 +231,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("track", help="track a sequence of scans")
     p.add_argument("scans", nargs="+", metavar="SCAN", help=".npz (xyz, texture) or .ply scans, in time order")
-    p.add_argument("--landmarks", required=True, metavar="LM.json", help="first frame's iBUG-68 landmarks (mm)")
+    p.add_argument("--landmarks", default=None, metavar="LM.json", help="first frame's iBUG-68 landmarks (mm); "
+                   "without: found in the first scan")
     p.add_argument("--out", required=True, metavar="OUT", help=".npz, or .obj/.ply for one mesh per frame")
     p.add_argument("--template", metavar="MESH", help="own template (.obj/.ply with a .json beside it)")
     p.set_defaults(func=cmd_track)

@@ -7,8 +7,15 @@
   may wait for it; the decoder waits for its credit: backpressure);
 - initializes :class:`tracker.registration.hierarchy.Tracker` on the scan
   that carries the first frame's landmarks (the session's first scan; a
-  restarted worker gets it again first, so tracking resumes), and tracks
-  every later scan;
+  restarted worker gets it again first, so tracking resumes), or, when no
+  landmarks come, on the first scan with a face in it (found by
+  :mod:`tracker.registration.autoinit`), and tracks every later scan;
+- loses the face after ``LOST_AFTER`` failed frames in a row (the head
+  turned away, the person stood up, an empty frame) and initializes again by
+  itself on the next scan with a face; results in between are marked
+  (``failed``, ``face_in_view`` False, ``message`` "no face in view: ...")
+  and the heartbeats' ``face`` says "no face in view" (the scans still come
+  and are acked: recording never waits for the tracker);
 - sends one ``result`` per scan (the tracked meshes, parameters, pose,
   residual, timing; wire format :mod:`rig.stream.wire`) and a ``heartbeat``
   every ``--heartbeat-s`` from a thread of its own (so it beats while a frame
@@ -34,7 +41,13 @@ import zlib
 
 import numpy as np
 
-__all__ = ["run_worker", "ScanTracker", "tracking_texture", "add_parser", "main"]
+__all__ = ["run_worker", "ScanTracker", "tracking_texture", "add_parser", "main", "LOST_AFTER", "NO_FACE"]
+
+#: failed frames in a row after which the worker drops the tracker and initializes again on the next scan
+#: with a face (one failed frame is often a glitch that the next frame, tracked from the last good one, undoes)
+LOST_AFTER = 2
+#: the status (heartbeats' ``face``) and the results' message prefix while no face is tracked
+NO_FACE = "no face in view"
 
 
 def tracking_texture(xyz: np.ndarray, texture: np.ndarray) -> np.ndarray:
@@ -77,15 +90,16 @@ def _load_resume(path) -> dict | None:
 
 
 def _track(tracker, landmarks, xyz, texture, resume_state):
-    """Initialize a new tracker on a scan with ``landmarks``, or track the scan with the current one.
+    """Initialize a new tracker on a scan with ``landmarks`` (or, without a tracker and landmarks, on the face
+    found in the scan), or track the scan with the current one.
 
     Returns ``(tracker, frame, message)``: the tracker to go on with (None after a failed
     initialization), the tracked frame (None when the scan gave none) and why not.
     """
-    from tracker.registration.hierarchy import LandmarkError, Tracker
+    from tracker.registration.hierarchy import LandmarkError, NoFaceError, Tracker
     from tracker.registration.surface import ScanError
 
-    init = landmarks is not None
+    init = landmarks is not None or tracker is None
     frame = None
     message = ""
     try:
@@ -94,10 +108,11 @@ def _track(tracker, landmarks, xyz, texture, resume_state):
             frame = tracker.initialize(xyz, landmarks, texture)
             if resume_state is not None:
                 tracker.resume(*(resume_state[k] for k in ("parameters", "rotation", "translation", "fine_vertices")))
-        elif tracker is None:
-            message = "not initialized: no scan with landmarks came first"
         else:
             frame = tracker.track(xyz, texture)
+    except NoFaceError as exc:
+        message = f"{NO_FACE}: {exc}"
+        tracker = None
     except (LandmarkError, ScanError) as exc:
         message = f"initialization failed: {exc}" if init else str(exc)
         if init:
@@ -124,6 +139,33 @@ class ScanTracker:
         self.generation, self.delay_s, self.resume_state, self.stats = int(generation), delay_s, resume_state, stats
         self.tracker = None
         self.faces_sent = False
+        self.failed_in_a_row = 0
+        self.initialized_once = False
+        self.faces, self.parameter_names = None, ()
+        self.stats.setdefault("face", "waiting for the first face")
+        self.stats.setdefault("reinitialized", 0)
+
+    def _step(self, landmarks, xyz, texture):
+        """Track (or initialize on) one scan; keeps the face's state: (frame or None, message, initialized
+        on it)."""
+        init = landmarks is not None or self.tracker is None
+        resume = None if self.initialized_once else self.resume_state  # a restarted worker's first init only
+        self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, resume)
+        if init and frame is not None:
+            self.stats["reinitialized"] += int(self.initialized_once)
+            self.initialized_once = True
+            self.faces, self.parameter_names = self.tracker.template.fine_faces, self.tracker.model.names
+        if frame is not None and not frame.failed:
+            self.failed_in_a_row = 0
+            self.stats["face"] = "tracking"
+            return frame, message, init
+        self.failed_in_a_row += 1
+        if self.tracker is not None and self.failed_in_a_row >= LOST_AFTER:
+            self.tracker = None  # lost: initialize again on the next scan with a face
+            message = f"{NO_FACE}: {LOST_AFTER} frames in a row not tracked ({frame.message if frame else message})"
+        if self.tracker is None and self.initialized_once:
+            self.stats["face"] = NO_FACE
+        return frame, message, init
 
     def result(self, msg) -> tuple[dict, dict]:
         """Track the scan of ``msg``; the result's meta and arrays (wire format of :mod:`rig.stream.wire`)."""
@@ -133,31 +175,32 @@ class ScanTracker:
         crc = zlib.crc32(xyz.data) & 0xFFFFFFFF
         texture = tracking_texture(xyz, msg.arrays["texture"])
         landmarks = _landmarks(msg.meta)
-        self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, self.resume_state)
+        frame, message, init = self._step(landmarks, xyz, texture)
         if self.delay_s > 0:
             time.sleep(self.delay_s)
         meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),
                 "host_time": float(msg.meta["host_time"]), "generation": self.generation,
-                "scan_seq": msg.seq, "scan_crc32": crc, "init": landmarks is not None, "scan_ok": bool(msg.meta["ok"]),
+                "scan_seq": msg.seq, "scan_crc32": crc, "init": bool(init and frame is not None),
+                "scan_ok": bool(msg.meta["ok"]), "auto_init": bool(init and landmarks is None and frame is not None),
                 "worker_ms": 1e3 * (time.perf_counter() - t0)}
         if frame is None:
             self.stats["failed"] += 1
             meta.update(failed=True, recovered=False, residual_rms_mm=None, inlier_fraction=0.0,
-                        message=message, frame=-1, timing_ms={})
+                        message=message, frame=-1, timing_ms={}, face_in_view=False)
             return meta, {"fine_vertices": np.zeros((0, 3), np.float32), "parameters": np.zeros(0)}
         self.stats["tracked"] += 1
         self.stats["failed"] += int(frame.failed)
         meta.update(failed=bool(frame.failed), recovered=bool(frame.recovered),
                     residual_rms_mm=float(frame.residual_rms_mm),
-                    inlier_fraction=float(frame.inlier_fraction), message=frame.message,
-                    frame=int(frame.index), timing_ms=dict(frame.timing_ms))
+                    inlier_fraction=float(frame.inlier_fraction), message=message or frame.message,
+                    frame=int(frame.index), timing_ms=dict(frame.timing_ms), face_in_view=not frame.failed)
         arrays = {"fine_vertices": frame.fine_vertices, "coarse_vertices": frame.coarse_vertices,
                   "parameters": np.asarray(frame.parameters, np.float64),
                   "rotation": np.asarray(frame.rotation, np.float64),
                   "translation": np.asarray(frame.translation, np.float64)}
         if not self.faces_sent:
-            arrays["faces"] = self.tracker.template.fine_faces.astype(np.int32)
-            meta["parameter_names"] = list(self.tracker.model.names)
+            arrays["faces"] = self.faces.astype(np.int32)
+            meta["parameter_names"] = list(self.parameter_names)
             self.faces_sent = True
         return meta, arrays
 

@@ -51,16 +51,26 @@ from tracker.model.deformation import DEFAULT_PARAMETERS, FaceModel, build_face_
 from tracker.model.mesh import subdivide, vertex_normals
 from tracker.model.template import FaceTemplate, generic_face
 from tracker.registration.ffd import local_registration, texture_residual
+from tracker.registration.autoinit import AutoInitConfig, FaceDetection, find_face
 from tracker.registration.global_fit import fit_global
 from tracker.registration.rigid import rigid_icp, umeyama
 from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
 from tracker.registration.texture import EdgeStretch, TextureTerm, sample_texture, texture_pyramid, vertex_pixels
 
-__all__ = ["TrackerConfig", "FrameResult", "Tracker", "LandmarkError", "track_sequence", "TrackingResult"]
+__all__ = ["TrackerConfig", "FrameResult", "Tracker", "LandmarkError", "NoFaceError", "track_sequence",
+           "TrackingResult"]
 
 
 class LandmarkError(ValueError):
     """First-frame landmarks that can't initialise tracking."""
+
+
+class NoFaceError(LandmarkError):
+    """The automatic initialisation found no face in the scan (``detection`` says why)."""
+
+    def __init__(self, detection: FaceDetection):
+        super().__init__(detection.message)
+        self.detection = detection
 
 
 class TrackerConfig(BaseModel):
@@ -92,6 +102,13 @@ class TrackerConfig(BaseModel):
     landmark_max_distance_mm: PositiveFloat = Field(5.0, description="a landmark farther from the scan is left out "
                                                     "(named in the first frame's message)")
     min_landmarks: PositiveInt = 6
+    landmark_sigma_mm: PositiveFloat = Field(2.0, description="the landmarks' error (per axis) that "
+                                             "feature_beta is for: landmarks given with another sigma weigh "
+                                             "feature_beta x (landmark_sigma_mm / sigma)^2")
+    auto_landmark_sigma_mm: PositiveFloat = Field(5.0, description="the error assumed for automatic landmarks "
+                                                  "(the generic template's landmarks after a fit to the scan)")
+    autoinit: AutoInitConfig = Field(default_factory=AutoInitConfig, description="the automatic "
+                                     "initialisation's settings (first frame without landmarks)")
     failure_factor: PositiveFloat = Field(2.0, description="fail when the residual exceeds this many times the median")
     failure_excess_mm: PositiveFloat = Field(0.15, description="... and exceeds the median by at least this")
     failure_abs_mm: PositiveFloat = Field(1.5, description="fail above this residual whatever the history")
@@ -277,6 +294,7 @@ class Tracker:
         mob = np.array([names[k] in mobile for k in self.template.region_labels])
         self._rigid_weights = np.where(mob, self.config.mobile_weight, 1.0)
         self._state: _State | None = None
+        self.detection: FaceDetection | None = None  # the first frame's, when it had no landmarks
         self._frame = 0
         self._carried: np.ndarray | None = None
         self._stretch: EdgeStretch | None = None  # the fine mesh's, against the subject's rest shape
@@ -361,16 +379,48 @@ class Tracker:
         rms = float(np.sqrt(np.mean(c.signed_distance[ok] ** 2))) if ok.any() else np.inf
         return rms, float(ok.mean())
 
+    def _landmarks_on_scan(self, xyz, texture, lm: dict[int, np.ndarray]):
+        """The prepared scan about the landmarks and the landmarks on its surface: (surface, numbers, targets
+        (L, 3), a message naming those left out)."""
+        cfg = self.config
+        numbers = sorted(lm)
+        targets = np.stack([lm[n] for n in numbers])
+        margin = 70.0
+        surface = self._prepare(xyz, texture, (targets.min(0) - margin, targets.max(0) + margin))
+        d = closest_points(surface, targets, max_distance=np.inf, exact=True).distance
+        off = [n for n, dd in zip(numbers, d) if dd > cfg.landmark_max_distance_mm]
+        if not off:
+            return surface, numbers, targets, ""
+        # a landmark off the scan (at an edge, in a hole, a mistaken click) is left out, not a stop
+        away = np.round(d[[numbers.index(n) for n in off]], 1).tolist()
+        if len(numbers) - len(off) < cfg.min_landmarks:
+            raise LandmarkError(f"landmarks: expected points on the scan's surface (within "
+                                f"{cfg.landmark_max_distance_mm} mm), landmarks {off} are {away} mm away, "
+                                f"which leaves fewer than {cfg.min_landmarks}")
+        message = (f"landmarks {off} left out: {away} mm from the scan's surface (more than "
+                   f"{cfg.landmark_max_distance_mm} mm)")
+        keep = [k for k, n in enumerate(numbers) if n not in off]
+        return surface, [numbers[k] for k in keep], targets[keep], message
+
     # -- first frame ------------------------------------------------------------------------------------------
-    def initialize(self, xyz, landmarks: Mapping, texture=None) -> FrameResult:
+    def detect(self, xyz, texture=None) -> FaceDetection:
+        """Find the face in a scan and its landmarks with the tracker's template (:func:`find_face`)."""
+        return find_face(xyz, self.template, self._parameters, texture, self.config.autoinit)
+
+    def initialize(self, xyz, landmarks: Mapping | None = None, texture=None,
+                   landmark_sigma_mm: float | None = None) -> FrameResult:
         """Register the template to the first scan and make it the subject's rest shape.
 
         Parameters
         ----------
         xyz : (H, W, 3) organized scan or (N, 3) points, mm, camera frame
         landmarks : mapping iBUG number (int or str, 1-based) -> [x, y, z] mm
-            on the first scan; numbers the template lacks are ignored.
+            on the first scan; numbers the template lacks are ignored. None: found in the scan
+            (:meth:`detect`; the detection is kept as ``self.detection``).
         texture : optional scan texture
+        landmark_sigma_mm : float, optional, the landmarks' error per axis (mm): they weigh
+            ``feature_beta * (config.landmark_sigma_mm / sigma)^2`` (default ``config.landmark_sigma_mm``
+            for given landmarks, ``config.auto_landmark_sigma_mm`` for automatic ones)
 
         Returns
         -------
@@ -378,6 +428,8 @@ class Tracker:
 
         Raises
         ------
+        NoFaceError (a LandmarkError)
+            No landmarks given and no face found in the scan.
         LandmarkError
             Too few usable landmarks (landmarks farther than ``landmark_max_distance_mm`` from the scan's
             surface are left out, and named in the result's ``message``; fewer than ``min_landmarks`` left
@@ -387,26 +439,23 @@ class Tracker:
         """
         cfg = self.config
         t_start = time.perf_counter()
+        self.detection = None
+        found = ""
+        if landmarks is None:
+            self.detection = self.detect(xyz, texture)
+            if not self.detection.found:
+                raise NoFaceError(self.detection)
+            landmarks = dict(self.detection.landmarks)
+            found = f"automatic landmarks: {self.detection.message}"
+            sigma = cfg.auto_landmark_sigma_mm if landmark_sigma_mm is None else landmark_sigma_mm
+        else:
+            sigma = cfg.landmark_sigma_mm if landmark_sigma_mm is None else landmark_sigma_mm
+        if not (np.isfinite(sigma) and sigma > 0):
+            raise LandmarkError(f"landmark_sigma_mm: expected a positive number of mm, got {sigma!r}")
+        beta = cfg.feature_beta * (cfg.landmark_sigma_mm / sigma) ** 2
         lm = _check_landmarks(landmarks, self.template, cfg.min_landmarks)
-        numbers = sorted(lm)
-        targets = np.stack([lm[n] for n in numbers])
-        margin = 70.0
-        surface = self._prepare(xyz, texture, (targets.min(0) - margin, targets.max(0) + margin))
-        d = closest_points(surface, targets, max_distance=np.inf, exact=True).distance
-        off = [n for n, dd in zip(numbers, d) if dd > cfg.landmark_max_distance_mm]
-        left_out = ""
-        if off:
-            # a landmark off the scan (at an edge, in a hole, a mistaken click) is left out, not a stop
-            away = np.round(d[[numbers.index(n) for n in off]], 1).tolist()
-            if len(numbers) - len(off) < cfg.min_landmarks:
-                raise LandmarkError(f"landmarks: expected points on the scan's surface (within "
-                                    f"{cfg.landmark_max_distance_mm} mm), landmarks {off} are {away} mm away, "
-                                    f"which leaves fewer than {cfg.min_landmarks}")
-            left_out = (f"landmarks {off} left out: {away} mm from the scan's surface (more than "
-                        f"{cfg.landmark_max_distance_mm} mm)")
-            keep = [k for k, n in enumerate(numbers) if n not in off]
-            numbers = [numbers[k] for k in keep]
-            targets = targets[keep]
+        surface, numbers, targets, left_out = self._landmarks_on_scan(xyz, texture, lm)
+        left_out = "; ".join(m for m in (found, left_out) if m)
         t_scan = time.perf_counter()
         fine_idx = self.template.landmark_indices(numbers)
         generic_fine = self.model.fine_rest
@@ -438,10 +487,10 @@ class Tracker:
         t_fine = time.perf_counter()
         local = local_registration(surface, fine_cam, None, cfg.init_spacings_mm, cfg.init_iterations,
                                    cfg.local_alpha, cfg.init_band_mm, feature_index=fine_idx,
-                                   feature_targets=targets, beta=cfg.feature_beta, exact=True)
+                                   feature_targets=targets, beta=beta, exact=True)
         local = local_registration(surface, local.vertices, None, (4.0, 2.0), (3, 3), cfg.local_alpha,
                                    (2.0, 1.5), feature_index=fine_idx, feature_targets=targets,
-                                   beta=cfg.feature_beta)
+                                   beta=beta)
         t_local = time.perf_counter()
         # The subject's rest shape in the model frame.
         rot, tr = glob.rotation, glob.translation
@@ -612,7 +661,7 @@ class Tracker:
             can't be used or a fit that the recovery couldn't bring back.
         """
         if self._state is None:
-            raise RuntimeError("track: call initialize() with the first frame and its landmarks first")
+            raise RuntimeError("track: call initialize() with the first frame first")
         unknown = set(stages) - {"rigid", "global", "local"}
         if unknown:
             raise ValueError(f"stages: expected a subset of ('rigid', 'global', 'local'), got {sorted(unknown)}")
@@ -675,7 +724,7 @@ class Tracker:
                            message=message)
 
 
-def track_sequence(scans: Sequence, landmarks: Mapping, template: FaceTemplate | None = None,
+def track_sequence(scans: Sequence, landmarks: Mapping | None, template: FaceTemplate | None = None,
                    config: TrackerConfig | None = None, textures: Sequence | None = None,
                    stages: Sequence[str] = ("rigid", "global", "local")) -> TrackingResult:
     """Track a sequence of scans (the first one with its landmarks).
@@ -683,7 +732,7 @@ def track_sequence(scans: Sequence, landmarks: Mapping, template: FaceTemplate |
     Parameters
     ----------
     scans : sequence of (H, W, 3) organized scans or (N, 3) point clouds, mm
-    landmarks : mapping iBUG number -> [x, y, z] mm on the first scan
+    landmarks : mapping iBUG number -> [x, y, z] mm on the first scan, or None (found in it)
     template, config : optional
     textures : optional sequence of textures, one per scan
     stages : stages per later frame (see :meth:`Tracker.track`)
