@@ -18,6 +18,10 @@
 ``tracker synth --kind KIND --frames N --out DIR``
     write a synthetic sequence: scans ``DIR/scan_0000.npz``..., ``landmarks.json``,
     ``markers.npz``.
+``tracker bench-init [--cases 50] [--sequences 8] [--frames 40] [--seed S] [--scans fringe|direct]``
+    the automatic initialisation on ICT heads (landmark error, faces found), on scans with no face
+    (false faces) and tracking from it beside tracking from given landmarks
+    (:mod:`tracker.bench_init`); the last line is JSON.
 ``tracker bench [--frames N] [--kinds K,...] [--scans direct|fringe] [--no-peers]``
     speed and accuracy side by side with the peers; the last line is JSON.
     ``--scans fringe`` makes every scan by the full simulated rig (fringes
@@ -218,6 +222,19 @@ def _bench_heads(args) -> int:
     return 0
 
 
+def cmd_bench_init(args) -> int:
+    from tracker.bench_init import run_init_bench
+
+    try:
+        run_init_bench(heads_path=args.heads_path, n_cases=args.cases, cases_per_rig=args.cases_per_rig,
+                       n_sequences=args.sequences, n_frames=args.frames, seed=args.seed, scans=args.scans,
+                       landmark_noise_mm=args.landmark_noise, estimated_calibration=not args.true_calibration,
+                       log=lambda line: print(line, flush=True))
+    except ValueError as exc:
+        raise CommandError(str(exc)) from exc
+    return 0
+
+
 class _Given(argparse.Action):
     """Store the value and note that it was given (``<dest>_given``): the ICT bench has other defaults."""
 
@@ -275,6 +292,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--baseline", action="store_true", help="also run the tracker's settings before issue 15 "
                    "on the same scans, side by side")
     p.set_defaults(func=cmd_bench)
+    p = sub.add_parser("bench-init", help="the automatic initialisation on ICT heads and no-face scans, and "
+                       "tracking from it beside given landmarks; last line JSON")
+    p.add_argument("--heads-path", metavar="NPZ", help="the ICT head model (default "
+                   "$FACETRACK_DATA/ict-facekit/ict_head.npz)")
+    p.add_argument("--cases", type=int, default=50, help="landmark cases (random ICT heads; default 50)")
+    p.add_argument("--cases-per-rig", type=int, default=10, help="landmark cases sharing a random rig")
+    p.add_argument("--sequences", type=int, default=8, help="tracking sequences (0: none; default 8)")
+    p.add_argument("--frames", type=int, default=40, help="frames per tracking sequence (default 40)")
+    p.add_argument("--seed", type=int, default=2, help="seed of everything (default 2, never used to tune)")
+    p.add_argument("--scans", default="fringe", choices=("fringe", "direct"))
+    p.add_argument("--landmark-noise", type=float, default=2.0, help="the given landmarks' error per axis, mm")
+    p.add_argument("--true-calibration", action="store_true", help="decode with the true calibration")
+    p.set_defaults(func=cmd_bench_init)
     from tracker.worker import add_parser as add_worker_parser
 
     add_worker_parser(sub)

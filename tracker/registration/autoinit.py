@@ -23,8 +23,10 @@ model):
 "No face" is decided by physical tests on the final fit, not by a score tuned to a case: the share
 of the face region on the scan (``min_face_inliers``), the fit's RMS distance
 (``max_rms_mm``), the subject's size against the template's (``scale_range``: a hand is not a
-head) and the scan's protrusion at the fitted nose tip against the template's own
-(``min_nose_protrusion``: a plane, or a cheek, has no nose). An empty or tiny scan is "no face" too.
+head), the scan's protrusion at the fitted nose tip against the template's own
+(``min_nose_protrusion``: a plane, or a cheek, has no nose) and the relief of the scan under the face
+region, its RMS distance from its best quadric, against the template's (``min_relief``: a ball or a
+plate is smooth; a face has a nose, eye sockets and a mouth). An empty or tiny scan is "no face" too.
 
 References
 ----------
@@ -51,7 +53,8 @@ from tracker.registration.global_fit import fit_global
 from tracker.registration.rigid import rigid_icp, umeyama
 from tracker.registration.surface import ScanError, ScanSurface, closest_points, prepare_scan
 
-__all__ = ["AutoInitConfig", "FaceDetection", "NoseCandidates", "find_face", "nose_candidates", "protrusion"]
+__all__ = ["AutoInitConfig", "FaceDetection", "NoseCandidates", "find_face", "nose_candidates", "protrusion",
+           "quadric_relief"]
 
 #: iBUG-68 numbers whose box on the template is its face region, and the landmarks :func:`find_face`
 #: gives (the inner face: brows, eyes, nose, mouth; the jaw line 1-17 is the template's outline, not a
@@ -89,6 +92,8 @@ class AutoInitConfig(BaseModel):
                                                              "by their landmarks 1.06-1.18)")
     min_nose_protrusion: float = Field(0.4, gt=0.0, description="the scan's protrusion at the fitted nose "
                                        "tip over the template's own there (ICT heads 0.63-0.86; a plane 0)")
+    min_relief: float = Field(0.5, gt=0.0, description="the scan's relief under the face region (RMS from its "
+                              "best quadric: quadric_relief) over the template's own")
     landmark_max_distance_mm: PositiveFloat = Field(4.0, description="a landmark farther from the scan "
                                                     "(in a hole, in the shadow) is not given")
 
@@ -116,6 +121,7 @@ class FaceDetection:
         nose's is reported, not tested: the generic nose is too unlike real ones)
     residual_rms_mm : float, RMS distance of the face region's inliers
     nose_protrusion : float, the scan's protrusion at the fitted nose tip over the template's
+    relief : float, the scan's relief under the face region over the template's (:func:`quadric_relief`)
     n_hypotheses : int, poses tried
     seconds : float
     message : str
@@ -131,6 +137,7 @@ class FaceDetection:
     nose_inliers: float
     residual_rms_mm: float
     nose_protrusion: float
+    relief: float
     n_hypotheses: int
     seconds: float
     message: str
@@ -223,6 +230,7 @@ class _TemplateParts:
     nose: np.ndarray
     nose_tip: np.ndarray
     nose_protrusion_mm: float
+    relief_mm: float
 
 
 def _template_parts(template: FaceTemplate, config: AutoInitConfig) -> _TemplateParts:
@@ -243,7 +251,20 @@ def _template_parts(template: FaceTemplate, config: AutoInitConfig) -> _Template
     seen_from = fine - np.array([0.0, 0.0, -600.0])
     own = protrusion(_voxel_thin(seen_from, config.voxel_mm), (tip - np.array([0.0, 0.0, -600.0]))[None],
                      config.protrusion_radius_mm)[0]
-    return _TemplateParts(sites, normals, face, nose, tip, float(own))
+    return _TemplateParts(sites, normals, face, nose, tip, float(own), quadric_relief(sites[face]))
+
+
+def quadric_relief(points: np.ndarray) -> float:
+    """RMS distance (mm) of ``points`` (N, 3), model frame (z along the view), from the least-squares quadric
+    height field ``z = f(x, y)`` over them: what a ball, a plate or a cheek lacks and a face has (the nose,
+    the eye sockets, the mouth). NaN for fewer than 12 points."""
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 12:
+        return float("nan")
+    x, y = p[:, 0] - p[:, 0].mean(), p[:, 1] - p[:, 1].mean()
+    a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    coef, *_ = np.linalg.lstsq(a, p[:, 2], rcond=None)
+    return float(np.sqrt(np.mean((p[:, 2] - a @ coef) ** 2)))
 
 
 def _turn(yaw_deg: float, pitch_deg: float) -> np.ndarray:
@@ -263,6 +284,15 @@ class _Score(NamedTuple):
     nose: float
     rms: float
     cost: float
+
+
+def _scan_relief(surface, parts: _TemplateParts, rotation, translation, scale, inlier_mm) -> float:
+    """:func:`quadric_relief` of the scan points under the template's face region (in the template's frame)
+    over the template's own."""
+    x = scale * parts.sites[parts.face] @ rotation.T + translation
+    c = closest_points(surface, x, parts.normals[parts.face] @ rotation.T, max_distance=inlier_mm, exact=True)
+    local = (c.points[c.valid] - translation) @ rotation / scale
+    return quadric_relief(local) / max(parts.relief_mm, 1e-6)
 
 
 def _score(surface, parts: _TemplateParts, rotation, translation, scale, inlier_mm, exact=False) -> _Score:
@@ -334,7 +364,7 @@ def _fit_expression(surface: ScanSurface, template: FaceTemplate, parameters, ro
     return fine @ glob.rotation.T + glob.translation, glob.rotation, glob.translation
 
 
-def _verdict(face: float, rms: float, scale: float, bump: float, config: AutoInitConfig) -> str:
+def _verdict(face: float, rms: float, scale: float, bump: float, relief: float, config: AutoInitConfig) -> str:
     """Why the fit is not a face ("" when it is): each failed physical test, named with its value."""
     why = []
     if face < config.min_face_inliers:
@@ -346,12 +376,14 @@ def _verdict(face: float, rms: float, scale: float, bump: float, config: AutoIni
         why.append(f"size {scale:.2f} x the template's (expected {lo}-{hi})")
     if not bump >= config.min_nose_protrusion:
         why.append(f"nose protrusion {bump:.2f} x the template's (expected >= {config.min_nose_protrusion})")
+    if not relief >= config.min_relief:
+        why.append(f"relief {relief:.2f} x the template's (expected >= {config.min_relief}: a smooth surface)")
     return "; ".join(why)
 
 
 def _no_face(message: str, t0: float, tried: int = 0, **figures) -> FaceDetection:
     base = dict(rotation=np.eye(3), translation=np.zeros(3), scale=float("nan"), face_inliers=0.0,
-                nose_inliers=0.0, residual_rms_mm=float("inf"), nose_protrusion=float("nan"))
+                nose_inliers=0.0, residual_rms_mm=float("inf"), nose_protrusion=float("nan"), relief=float("nan"))
     base.update(figures)
     return FaceDetection(found=False, landmarks=MappingProxyType({}), confidence=0.0, n_hypotheses=tried,
                          seconds=time.perf_counter() - t0, message=f"no face: {message}", **base)
@@ -397,9 +429,10 @@ def find_face(xyz, template: FaceTemplate, parameters, texture=None,
     tip = fine[template.landmarks[NOSE_TIP]]
     bump = float(protrusion(_voxel_thin(surface.points, cfg.voxel_mm), tip[None], cfg.protrusion_radius_mm)[0]
                  / max(parts.nose_protrusion_mm, 1e-6))
+    relief = _scan_relief(surface, parts, r, t, scale, cfg.inlier_mm)
     figures = dict(rotation=r, translation=t, scale=scale, face_inliers=face, nose_inliers=nose,
-                   residual_rms_mm=rms, nose_protrusion=bump)
-    why = _verdict(face, rms, scale, bump, cfg)
+                   residual_rms_mm=rms, nose_protrusion=bump, relief=relief)
+    why = _verdict(face, rms, scale, bump, relief, cfg)
     if why:
         return _no_face(why, t0, tried, **figures)
     landmarks = _project_landmarks(surface, template, fine, cfg.landmark_max_distance_mm)

@@ -112,3 +112,16 @@ def test_tracker_track_without_landmarks_writes_the_results(tmp_path, capsys):
     with np.load(out) as z:
         assert z["vertices"].shape[:2] == (2, generic_face().n_fine) and not z["failed"].any()
         assert np.all(z["residual_rms_mm"] < 0.5)
+
+
+def test_quadric_relief_tells_a_face_from_a_ball_or_a_plate():
+    from tracker.registration.autoinit import quadric_relief
+
+    rng = np.random.default_rng(1)
+    xy = rng.uniform(-50, 50, (3000, 2))
+    ball = np.column_stack([xy, np.sqrt(100.0 ** 2 - (xy ** 2).sum(1))])
+    plate = np.column_stack([xy, 0.3 * xy[:, 0] + rng.normal(0, 0.2, len(xy))])
+    face = generic_face().fine_vertices
+    face = face[(np.abs(face[:, 0]) < 50) & (np.abs(face[:, 1] + 5) < 50)]
+    assert quadric_relief(ball) < 0.3 and quadric_relief(plate) < 0.25
+    assert quadric_relief(face) > 3.0  # the nose, the eye sockets, the mouth
