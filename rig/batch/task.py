@@ -6,7 +6,9 @@ worker's one thread, or a notebook's): the recording's frames
 (:func:`rig.record.replay.replay_frames`) into a :class:`rig.capture.SetAssembler`,
 each set into a :class:`rig.decode.Decoder`, the first scan with a point cloud
 and at least 6 landmarks on it initializing the tracker (the landmarks given,
-or the recording's simulated subject's, as the decoder process takes them),
+or the recording's simulated subject's, as the decoder process takes them;
+a recording of a real rig without landmarks given: the first scan with a point
+cloud, and the tracker finds the face in it or in a later one),
 every scan as a ``scan`` message (:class:`rig.stream.wire.Message`) into
 :class:`tracker.worker.ScanTracker` (what the tracking worker process runs), and
 each result into a :class:`rig.pipeline.results.ResultsWriter`. There is no
@@ -174,7 +176,8 @@ def _decoder_for(recording, calibration):
 
 
 def _landmarks_source(landmarks, settings: dict):
-    """The first frame's landmarks given (a mapping), or the recording's simulated subject (whose truth gives them)."""
+    """The first frame's landmarks given (a mapping), or the recording's simulated subject (whose truth gives them),
+    or neither (a recording of a real rig): the tracker finds the face itself (:mod:`tracker.registration.autoinit`)."""
     if landmarks is not None:
         if not isinstance(landmarks, Mapping):
             raise TypeError(f"landmarks: expected a mapping iBUG number -> [x, y, z] mm or None, got "
@@ -182,8 +185,7 @@ def _landmarks_source(landmarks, settings: dict):
         return {int(k): [float(c) for c in v] for k, v in landmarks.items()}, None
     subject = settings.get("subject")
     if not isinstance(subject, dict) or settings.get("source", "simulated") != "simulated":
-        raise ValueError("landmarks: the recording is not of the simulated rig (no subject in its rig_settings), "
-                         "so the first frame's landmarks must be given (--landmarks LM.json)")
+        return None, None
     from rig.pipeline.simulated import SimulatedSubject
 
     return None, SimulatedSubject(subject)
@@ -232,13 +234,15 @@ def _track_sets(recording, decoder, tracker, writer, landmarks, subject, tally: 
                 "timestamps": [float(t) for t in ps.timestamps], "ok": bool(scan.status.ok),
                 "n_points": int(scan.status.n_points), "decode_ms": 1e3 * (t1 - t0)}
         if not initialized:
+            auto = landmarks is None and subject is None  # no landmarks: the tracker finds the face
             lm = landmarks
-            if lm is None and scan.status.ok:
+            if lm is None and subject is not None and scan.status.ok:
                 lm = subject.landmarks_on_scan(set_time, scan.xyz)
-            if not scan.status.ok or not lm or len(lm) < MIN_LANDMARKS:
+            if not scan.status.ok or not (auto or (lm and len(lm) >= MIN_LANDMARKS)):
                 tally.skipped_before_init += 1
                 return
-            meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
+            if lm:
+                meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
             initialized = True
         message = Message(kind="scan", seq=tally.frames - 1, time=time.time(), meta=meta,
                           arrays={"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality})

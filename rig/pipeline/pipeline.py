@@ -124,7 +124,8 @@ class Pipeline:
     clock : ClockKind or its value: "simulated" (as fast as rendering goes) or "realtime" (the projector's period)
     recording_path : path or None, live: record the raw frames here (HDF5, rig.record layout)
     results_path : path or None, write the tracked meshes here (:mod:`rig.pipeline.results`)
-    landmarks : mapping iBUG number -> [x, y, z] mm on the first frame, or "scene" (the simulated subject's truth)
+    landmarks : mapping iBUG number -> [x, y, z] mm on the first frame, "scene" (the simulated subject's truth)
+        or "auto" (the tracking worker finds the face in the scans itself)
     mode : "set" or "sliding" (3D frames per set, or one per camera frame)
     realtime : bool, replay at the recorded timing
     speed : float, replay speed with ``realtime`` (0.5: half the recorded rate)
@@ -153,8 +154,9 @@ class Pipeline:
             raise PipelineError(f"speed: expected a positive replay speed, got {speed}")
         if n_sets is not None and (not isinstance(n_sets, int) or n_sets < 1):
             raise PipelineError(f"n_sets: expected an int >= 1 or None, got {n_sets!r}")
-        if not (landmarks == "scene" or isinstance(landmarks, Mapping)):
-            raise PipelineError(f"landmarks: expected a mapping iBUG number -> [x, y, z] or 'scene', got {landmarks!r}")
+        if not (landmarks in ("scene", "auto") or isinstance(landmarks, Mapping)):
+            raise PipelineError(f"landmarks: expected a mapping iBUG number -> [x, y, z], 'scene' or 'auto', got "
+                                f"{landmarks!r}")
         self.source_mode, replay_path, rig_config = self._source_of(source, rig_config, landmarks, track)
         for name, p in (("recording_path", recording_path), ("results_path", results_path)):
             if p is not None and not Path(p).parent.is_dir():
@@ -166,7 +168,7 @@ class Pipeline:
             raise PipelineError("recording_path: a replay doesn't record again (the recording is its source)")
         self.recording_path = None if recording_path is None else str(recording_path)
         self.results_path = None if results_path is None else str(results_path)
-        lm = landmarks if landmarks == "scene" else {str(k): [float(c) for c in v] for k, v in landmarks.items()}
+        lm = landmarks if landmarks in ("scene", "auto") else {str(k): [float(c) for c in v] for k, v in landmarks.items()}
         self._config = dict(mode=self.source_mode, subject=dict(subject or {}), n_sets=n_sets, clock=ClockKind(clock), seed=int(seed),
                             recording_path=self.recording_path, replay_path=None if replay_path is None else str(replay_path),
                             rig_config=rig_config,
@@ -244,8 +246,9 @@ class Pipeline:
             raise PipelineError(str(exc)) from exc
         if track and landmarks == "scene" and config.camera.backend is not CameraBackend.simulated:
             raise PipelineError("landmarks: tracking from the rig needs the first frame's landmarks (iBUG number -> "
-                                "[x, y, z] mm); 'scene' is the simulated subject's truth. Give them, or record "
-                                "without tracking (track=False)")
+                                "[x, y, z] mm) or 'auto'; 'scene' is the simulated subject's truth. Give them, "
+                                "let the tracker find the face (landmarks='auto'), or record without tracking "
+                                "(track=False)")
         return str(Path(rig_config).resolve())
 
     # ---------------------------------------------------------------------------------------- public

@@ -75,7 +75,8 @@ class SourceConfig:
     realtime : bool, replay at the recorded timing (else as fast as possible)
     speed : float, replay speed of the realtime mode (2: twice as fast)
     assembler_mode : "set" or "sliding"
-    landmarks : dict iBUG number -> [x, y, z] mm, or "scene" (the simulated subject's truth)
+    landmarks : dict iBUG number -> [x, y, z] mm, "scene" (the simulated subject's truth) or "auto" (none:
+        the worker finds the face in the scans, :mod:`tracker.registration.autoinit`)
     period_us, exposure_us : projector period and camera exposure, µs
     preview_every : int, publish a preview of every n-th scan
     max_backlog : int, frames the capture may run ahead of the decoder
@@ -258,6 +259,8 @@ class _Decoding:
 
     The first scan streamed carries the first frame's landmarks (the tracker initializes on it);
     scans before one with a point cloud and at least 6 landmarks on it are skipped and counted.
+    With ``landmarks="auto"`` the first scan with a point cloud goes without landmarks (the worker
+    finds the face in it, or in a later one).
     Without tracking, only the sets a preview shows are decoded.
     """
 
@@ -265,7 +268,8 @@ class _Decoding:
                  subject):
         self.config, self.decoder, self.server, self.preview = config, decoder, server, preview
         self.stats, self.stop_event, self.exposure_s, self.subject = stats, stop_event, exposure_s, subject
-        self.landmarks = None if config.landmarks == "scene" else config.landmarks
+        self.auto = config.landmarks == "auto"
+        self.landmarks = None if config.landmarks in ("scene", "auto") else config.landmarks
         self.initialized = False
         self.n_scans = 0
 
@@ -317,11 +321,12 @@ class _Decoding:
                 "n_points": int(scan.status.n_points), "decode_ms": decode_ms}
         init = False
         if not self.initialized:
-            lm = self._first_landmarks(scan, set_time)
-            if not scan.status.ok or not lm or len(lm) < 6:
+            lm = None if self.auto else self._first_landmarks(scan, set_time)
+            if not scan.status.ok or not (self.auto or (lm and len(lm) >= 6)):
                 self.stats["skipped_before_init"] += 1
                 return
-            meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
+            if lm:
+                meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
             init = self.initialized = True
         arrays = {"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality}  # xyz: NaN where invalid
         try:

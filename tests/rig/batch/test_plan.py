@@ -256,14 +256,14 @@ def test_a_truncated_recording_is_reported_as_truncated(noise_recording, tmp_pat
     assert s.status == "failed" and "truncated" in s.error and "rig recording repair" in s.error, s.error
 
 
-def test_a_recording_of_a_real_rig_needs_landmarks(noise_recording, tmp_path):
+def test_a_recording_of_a_real_rig_is_tracked_with_or_without_landmarks(noise_recording, tmp_path):
     import h5py
 
     real = tmp_path / "real.h5"
     real.write_bytes(noise_recording.read_bytes())
     with h5py.File(real, "a") as f:
         f.attrs["rig_settings"] = json.dumps({"source": "hardware"})
-    s = track_recording(real, tmp_path / "out.h5")
-    assert s.status == "failed" and "the first frame's landmarks must be given (--landmarks LM.json)" in s.error
+    s = track_recording(real, tmp_path / "out.h5")  # without landmarks the tracker would find the face itself
+    assert s.status == "failed" and "decoding failed" in s.error  # it got as far as decoding
     s = track_recording(real, tmp_path / "out.h5", landmarks={int(k): v for k, v in LANDMARKS.items()})
     assert s.status == "failed" and "decoding failed" in s.error  # it got as far as decoding

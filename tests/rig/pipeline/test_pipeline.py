@@ -126,6 +126,18 @@ def test_replay_gives_the_same_scans_and_meshes_as_the_live_session(live, tmp_pa
     assert s["drops"]["lossless"] == 0
 
 
+def test_a_replay_without_landmarks_finds_the_face_and_tracks_every_set(live, tmp_path):
+    p, _, d = live
+    replay = Pipeline(str(d / "rec.h5"), results_path=tmp_path / "auto.h5", landmarks="auto")
+    _run(replay)
+    s = replay.status().to_dict()
+    assert s["state"] == "finished", s["error"]
+    r = replay.results()
+    assert r.frame_index.tolist() == list(range(N_SETS)) and not r.failed.any()
+    assert np.all(r.residual_rms_mm < 0.5)
+    assert s["drops"]["skipped_before_init"] == 0 and s["worker"]["stats"]["face"] == "tracking"
+
+
 def test_a_record_only_session_counts_the_sets_it_decodes_for_the_preview(tmp_path):
     """Without tracking only the previews' sets are decoded: those decodes are the session's
     decoded sets (its decode rate and time), the others are recorded undecoded."""
