@@ -7,11 +7,12 @@ model):
 1. **Nose-tip candidates** (:func:`nose_candidates`): on the scan thinned to a voxel grid, the
    *protrusion* of each point is its height above the least-squares plane of its neighbours within
    ``protrusion_radius_mm`` (towards the camera); the highest local maxima, at least
-   ``candidate_separation_mm`` apart, are the candidates.
+   ``candidate_separation_mm`` apart, are the candidates. They are tried in that order, and the
+   first whose fit (steps 2-3) passes the tests below is the face.
 2. **Multi-hypothesis robust rigid alignment**: the template's coarse sites, turned by every yaw and
    pitch of a grid (``yaw_deg`` x ``pitch_deg``) with their nose tip on a candidate, are aligned by
-   trimmed point-to-plane ICP (:func:`tracker.registration.rigid.rigid_icp`), first with a wide
-   then with a narrow rejection distance. Each pose is scored by the share of the template's
+   trimmed point-to-plane ICP (:func:`tracker.registration.rigid.rigid_icp`, the nose weighing
+   ``nose_weight``), first with a wide then with a narrow rejection distance. Each pose is scored by the share of the template's
    *face region* (the box of its inner-face landmarks, iBUG 18-68) that lies on the scan (within
    ``inlier_mm``, normals compatible); the best one wins.
 3. **Scale and expression**: a trimmed similarity ICP (Umeyama on closest points) gives the
@@ -73,6 +74,7 @@ class AutoInitConfig(BaseModel):
     protrusion_radius_mm: PositiveFloat = Field(35.0, description="neighbourhood of the protrusion's plane: "
                                                 "about the nose's length, so the nose tip stands out most")
     candidate_separation_mm: PositiveFloat = 30.0
+    nose_weight: PositiveFloat = Field(5.0, description="ICP weight of the template's nose sites (others 1)")
     nose_shift_mm: PositiveFloat = Field(15.0, description="a pose whose ICP took the template's nose tip "
                                          "farther from its candidate is dropped (the generic template fits a "
                                          "face loosely, so the protrusion keeps the nose where it is)")
@@ -310,15 +312,17 @@ def _score(surface, parts: _TemplateParts, rotation, translation, scale, inlier_
 def _best_pose(surface: ScanSurface, parts: _TemplateParts, candidates: NoseCandidates, config: AutoInitConfig):
     """The best rigid pose over every candidate, yaw and pitch: (rotation, translation, score, n tried)."""
     best, tried = None, 0
+    weights = np.where(parts.nose, config.nose_weight, 1.0)  # the nose, the most telling part, holds the fit
     for centre in candidates.points:
         for yaw in config.yaw_deg:
             for pitch in config.pitch_deg:
                 r0 = _turn(yaw, pitch)
                 t0 = centre - r0 @ parts.nose_tip
                 wide = rigid_icp(surface, parts.sites, parts.normals, rotation=r0, translation=t0, max_iter=15,
-                                 max_distance=20.0, trim=0.7, tol=1e-3)
+                                 max_distance=20.0, trim=0.7, tol=1e-3, weights=weights)
                 near = rigid_icp(surface, parts.sites, parts.normals, rotation=wide.rotation,
-                                 translation=wide.translation, max_iter=15, max_distance=6.0, trim=0.85, tol=1e-4)
+                                 translation=wide.translation, max_iter=15, max_distance=6.0, trim=0.85, tol=1e-4,
+                                 weights=weights)
                 tried += 1
                 if np.linalg.norm(near.rotation @ parts.nose_tip + near.translation - centre) > config.nose_shift_mm:
                     continue  # the template's nose left the candidate: another part of the scan took it
@@ -417,13 +421,28 @@ def find_face(xyz, template: FaceTemplate, parameters, texture=None,
     candidates = nose_candidates(surface.points, cfg)
     if len(candidates.points) == 0:
         return _no_face("nothing protrudes from the scan (no nose-tip candidate)", t0)
-    r, t, score, tried = _best_pose(surface, parts, candidates, cfg)
+    # the most protruding candidate whose fit passes every test is the nose; the others are tried in turn
+    tried, reasons, first_fail = 0, [], None
+    for k in range(len(candidates.points)):
+        fit = _fit_at(surface, template, parameters, parts, candidates.points[k], cfg)
+        tried += fit["tried"]
+        if not fit["why"]:
+            return _face(surface, template, fit, tried, t0, cfg)
+        reasons.append(f"candidate {k + 1}: {fit['why']}")
+        first_fail = first_fail or fit
+    return _no_face("; ".join(reasons), t0, tried, **(first_fail.get("figures") or {}))
+
+
+def _fit_at(surface, template, parameters, parts: _TemplateParts, centre, cfg: AutoInitConfig) -> dict:
+    """The template fitted with its nose tip on ``centre``: the pose over the yaw/pitch grid, the size, the
+    expression, and the tests' verdict (``why``: "" when it is a face)."""
+    r, t, score, tried = _best_pose(surface, parts, NoseCandidates(centre[None], np.zeros(1)), cfg)
     if r is None or score.face < 0.5 * cfg.min_face_inliers:
-        return _no_face(f"no pose puts the template's face region on the scan (best {score.face:.0%})", t0, tried)
+        return {"why": "no pose puts the template's face region on the scan with its nose there", "tried": tried}
     r, t, scale = _similarity_icp(surface, parts, r, t)
     lo, hi = cfg.scale_range
     if not lo <= scale <= hi:
-        return _no_face(f"size {scale:.2f} x the template's (expected {lo}-{hi})", t0, tried, scale=scale)
+        return {"why": f"size {scale:.2f} x the template's (expected {lo}-{hi})", "tried": tried}
     fine, r, t = _fit_expression(surface, template, parameters, r, t, scale)
     face, nose, rms, _ = _score(surface, parts, r, t, scale, cfg.inlier_mm, exact=True)
     tip = fine[template.landmarks[NOSE_TIP]]
@@ -432,16 +451,20 @@ def find_face(xyz, template: FaceTemplate, parameters, texture=None,
     relief = _scan_relief(surface, parts, r, t, scale, cfg.inlier_mm)
     figures = dict(rotation=r, translation=t, scale=scale, face_inliers=face, nose_inliers=nose,
                    residual_rms_mm=rms, nose_protrusion=bump, relief=relief)
-    why = _verdict(face, rms, scale, bump, relief, cfg)
-    if why:
-        return _no_face(why, t0, tried, **figures)
-    landmarks = _project_landmarks(surface, template, fine, cfg.landmark_max_distance_mm)
-    confidence = float(np.clip(face * min(bump, 1.0) * (1.0 - rms / cfg.max_rms_mm), 0.0, 1.0))
+    return {"why": _verdict(face, rms, scale, bump, relief, cfg), "tried": tried, "figures": figures, "fine": fine}
+
+
+def _face(surface, template, fit: dict, tried: int, t0: float, cfg: AutoInitConfig) -> FaceDetection:
+    f = fit["figures"]
+    landmarks = _project_landmarks(surface, template, fit["fine"], cfg.landmark_max_distance_mm)
+    confidence = float(np.clip(f["face_inliers"] * min(f["nose_protrusion"], 1.0)
+                               * (1.0 - f["residual_rms_mm"] / cfg.max_rms_mm), 0.0, 1.0))
     return FaceDetection(found=True, landmarks=MappingProxyType(landmarks), confidence=confidence,
                          n_hypotheses=tried, seconds=time.perf_counter() - t0,
                          message=(f"face found: {len(landmarks)} landmarks, confidence {confidence:.2f} "
-                                  f"({face:.0%} of the face region and {nose:.0%} of the nose on the scan, "
-                                  f"RMS {rms:.2f} mm, size {scale:.2f})"), **figures)
+                                  f"({f['face_inliers']:.0%} of the face region and {f['nose_inliers']:.0%} of the "
+                                  f"nose on the scan, RMS {f['residual_rms_mm']:.2f} mm, size {f['scale']:.2f})"),
+                         **f)
 
 
 def _project_landmarks(surface: ScanSurface, template: FaceTemplate, fine_cam: np.ndarray,
