@@ -12,9 +12,10 @@ model):
 2. **Multi-hypothesis robust rigid alignment**: the template's coarse sites, turned by every yaw and
    pitch of a grid (``yaw_deg`` x ``pitch_deg``) with their nose tip on a candidate, are aligned by
    trimmed point-to-plane ICP (:func:`tracker.registration.rigid.rigid_icp`, the nose weighing
-   ``nose_weight``), first with a wide then with a narrow rejection distance. Each pose is scored by the share of the template's
-   *face region* (the box of its inner-face landmarks, iBUG 18-68) that lies on the scan (within
-   ``inlier_mm``, normals compatible); the best one wins.
+   ``nose_weight``), first with a wide then with a narrow rejection distance; a pose whose nose
+   left the candidate (``nose_shift_mm``) is dropped. Each pose is scored by the truncated mean
+   squared distance of the template's *face region* (the box of its inner-face landmarks, iBUG
+   18-68) to the scan (a point off it counts ``inlier_mm``, normals must agree); the best one wins.
 3. **Scale and expression**: a trimmed similarity ICP (Umeyama on closest points) gives the
    subject's size; the global model (:func:`tracker.registration.global_fit.fit_global`), on the
    template at that size, fits the expression (an open jaw, a smile) and refines the pose.

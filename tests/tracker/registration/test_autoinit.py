@@ -80,7 +80,8 @@ def test_the_synthetic_subject_s_face_and_landmarks_are_found():
     det = find_face(scan.xyz, generic_face(), DEFAULT_PARAMETERS, scan.texture)
     assert det.found and 0.0 < det.confidence <= 1.0
     err = _errors(det.landmarks, seq.landmarks(0))
-    assert len(err) >= 30 and np.median(err) < 6.5  # the template's own landmarks fit it to 4.0 at best (one similarity)
+    # the template's own landmarks fit this subject's to 4.0 mm at best (median, by one similarity)
+    assert len(err) >= 30 and np.median(err) < 6.5
 
 
 def test_an_ict_head_s_face_and_landmarks_are_found():
@@ -95,7 +96,6 @@ def test_an_ict_head_s_face_and_landmarks_are_found():
         assert det.found, det.message
         truth = {n: p for n, p in enumerate(seq.true_landmarks(0), start=1)}
         err = _errors(det.landmarks, truth)
-        print(seed, np.median(err), len(err))
         assert len(err) >= 25 and np.median(err) < 12.0, (seed, np.median(err))
 
 
