@@ -48,6 +48,9 @@ __all__ = ["run_worker", "ScanTracker", "tracking_texture", "add_parser", "main"
 LOST_AFTER = 2
 #: the status (heartbeats' ``face``) and the results' message prefix while no face is tracked
 NO_FACE = "no face in view"
+#: s of scan time between searches for a face while none is in view (a search costs 1-3 s of CPU; the scans
+#: in between are marked, not searched, so the worker keeps up)
+SEARCH_EVERY_S = 0.5
 
 
 def tracking_texture(xyz: np.ndarray, texture: np.ndarray) -> np.ndarray:
@@ -142,15 +145,21 @@ class ScanTracker:
         self.failed_in_a_row = 0
         self.initialized_once = False
         self.faces, self.parameter_names = None, ()
+        self.last_search = None  # set time of the last search that found no face
         self.stats.setdefault("face", "waiting for the first face")
         self.stats.setdefault("reinitialized", 0)
 
-    def _step(self, landmarks, xyz, texture):
+    def _step(self, landmarks, xyz, texture, set_time=None):
         """Track (or initialize on) one scan; keeps the face's state: (frame or None, message, initialized
         on it)."""
         init = landmarks is not None or self.tracker is None
+        if (init and landmarks is None and self.last_search is not None and set_time is not None
+                and 0.0 <= set_time - self.last_search < SEARCH_EVERY_S):
+            return None, f"{NO_FACE}: next search {SEARCH_EVERY_S} s after the last", False
         resume = None if self.initialized_once else self.resume_state  # a restarted worker's first init only
         self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, resume)
+        if init and landmarks is None:
+            self.last_search = None if frame is not None or set_time is None else float(set_time)
         if init and frame is not None:
             self.stats["reinitialized"] += int(self.initialized_once)
             self.initialized_once = True
@@ -175,7 +184,8 @@ class ScanTracker:
         crc = zlib.crc32(xyz.data) & 0xFFFFFFFF
         texture = tracking_texture(xyz, msg.arrays["texture"])
         landmarks = _landmarks(msg.meta)
-        frame, message, init = self._step(landmarks, xyz, texture)
+        set_time = msg.meta.get("set_time")
+        frame, message, init = self._step(landmarks, xyz, texture, None if set_time is None else float(set_time))
         if self.delay_s > 0:
             time.sleep(self.delay_s)
         meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),

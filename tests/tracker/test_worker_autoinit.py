@@ -41,3 +41,18 @@ def test_worker_initializes_without_landmarks_marks_the_gap_and_finds_the_face_a
     assert gap[-1]["message"].startswith(NO_FACE)
     assert again["init"] and again["auto_init"] and not again["failed"] and again["residual_rms_mm"] < 0.5
     assert stats["reinitialized"] == 1 and stats["face"] == "tracking"
+
+
+def test_while_no_face_is_in_view_the_worker_searches_twice_a_second_and_marks_the_scans_between():
+    stats = {"received": 0, "tracked": 0, "failed": 0}
+    worker = ScanTracker(0, 0.0, None, stats)
+    wall = np.zeros((48, 64, 3), np.float32) + np.array([0.0, 0.0, 600.0], np.float32)
+    wall[..., 0], wall[..., 1] = np.meshgrid(np.linspace(-200, 200, 64), np.linspace(-150, 150, 48))
+    messages = []
+    for k, t in enumerate((0.0, 0.1, 0.2, 0.6)):  # set times, s
+        m = _message(wall, np.ones(wall.shape[:2]), k)
+        m.meta["set_time"] = t
+        messages.append(worker.result(m)[0]["message"])
+    assert all(m.startswith(NO_FACE) for m in messages)
+    searched = [not m.startswith(f"{NO_FACE}: next search") for m in messages]
+    assert searched == [True, False, False, True]
