@@ -3,11 +3,13 @@
 The numerical core of the tracker; imports nothing from ``rig``.
 """
 
+from tracker.registration.autoinit import AutoInitConfig, FaceDetection, find_face
 from tracker.registration.ffd import ControlLattice, LocalResult, control_lattice, lattice_weights, local_registration
 from tracker.registration.global_fit import GlobalResult, fit_global
 from tracker.registration.hierarchy import (
     FrameResult,
     LandmarkError,
+    NoFaceError,
     Tracker,
     TrackerConfig,
     TrackingResult,
@@ -24,6 +26,7 @@ from tracker.registration.surface import (
 from tracker.registration.texture import TexturePyramid, TextureTerm, texture_pyramid, vertex_pixels
 
 __all__ = [
+    "AutoInitConfig", "FaceDetection", "NoFaceError", "find_face",
     "ControlLattice", "Correspondences", "FrameResult", "GlobalResult", "IcpResult", "LandmarkError",
     "LocalResult", "ScanError", "ScanSurface", "SimilarityTransform", "Tracker", "TrackerConfig",
     "TrackingResult", "closest_points", "control_lattice", "fit_global", "lattice_weights", "local_registration",
