@@ -19,7 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from rig.batch.task import SUMMARY_ATTR, MIN_LANDMARKS, RecordingSummary
+from rig.batch.task import AUTO, SUMMARY_ATTR, MIN_LANDMARKS, RecordingSummary
 
 __all__ = ["BatchError", "BatchItem", "BatchPlan", "find_recordings", "plan_batch", "plan_items", "up_to_date",
            "load_landmarks", "RECORDING_SUFFIXES"]
@@ -50,8 +50,8 @@ class BatchPlan:
     up_to_date : summaries (``status`` "skipped") of the recordings whose results are up to date
     summary_dir : Path, where ``summary.json`` and ``summary.csv`` go
     calibration : Path or None, the calibration file to decode with instead of each recording's own
-    landmarks : dict or None, iBUG number -> [x, y, z] mm for every recording's first frame (None: each
-        recording's simulated subject)
+    landmarks : dict, "auto" or None, iBUG number -> [x, y, z] mm for every recording's first frame ("auto":
+        the tracker finds the face; None: each recording's simulated subject, or found on a real rig's)
     order : the recordings in the order given (the summary's order)
     """
 
@@ -59,7 +59,7 @@ class BatchPlan:
     up_to_date: tuple[RecordingSummary, ...]
     summary_dir: Path
     calibration: Path | None = None
-    landmarks: dict | None = None
+    landmarks: dict | str | None = None
     order: tuple[Path, ...] = field(default=())
 
     @property
@@ -67,25 +67,24 @@ class BatchPlan:
         return len(self.to_run) + len(self.up_to_date)
 
 
-def load_landmarks(landmarks) -> dict | None:
-    """The batch's ``landmarks`` argument as a mapping (or None: each recording's simulated subject).
+def load_landmarks(landmarks) -> dict | str | None:
+    """The batch's ``landmarks`` argument as a mapping, "auto", or None (each recording's simulated subject).
 
-    ``landmarks`` is None, a mapping iBUG number -> [x, y, z] mm, the path of such a JSON file, or "auto".
+    ``landmarks`` is None, a mapping iBUG number -> [x, y, z] mm, the path of such a JSON file, or "auto"
+    (the tracker finds the face in each recording's scans, :mod:`tracker.registration.autoinit`; a
+    recording of a real rig without landmarks is tracked so anyway).
 
     Raises
     ------
     BatchError
-        "auto" (the tracker's own first-frame landmarks are not built yet), or a file that can't be used.
+        A file that can't be used, or too few landmarks.
     """
     if landmarks is None:
         return None
     if isinstance(landmarks, Mapping):
         out = {int(k): [float(c) for c in v] for k, v in landmarks.items()}
-    elif str(landmarks) == "auto":
-        raise BatchError("landmarks: 'auto' needs the tracker to find the first frame's landmarks itself, which "
-                         "facetrack can't do yet (issue 16, the face detector of the first scan, is not built); "
-                         "give a landmarks file (JSON: iBUG-68 number -> [x, y, z] mm), or leave it out for "
-                         "recordings of the simulated rig (their subject's landmarks are used)")
+    elif str(landmarks) == AUTO:
+        return AUTO
     else:
         from tracker.landmarks_file import read_landmarks
 
@@ -228,12 +227,13 @@ def _mtime(path: Path) -> int | None:
         return None
 
 
-def up_to_date(item: BatchItem, calibration: Path | None = None, landmarks: Mapping | None = None
+def up_to_date(item: BatchItem, calibration: Path | None = None, landmarks: Mapping | str | None = None
                ) -> RecordingSummary | None:
     """The summary (``status`` "skipped") of an item whose results are up to date, else None.
 
     Up to date: the results file is complete, newer than the recording and than ``calibration``, and made
-    with that calibration (None: the recording's own) and those landmarks (None: the simulated subject's).
+    with that calibration (None: the recording's own) and those landmarks (None: the simulated subject's,
+    "auto": found by the tracker).
     """
     results, recording = Path(item.results), Path(item.recording)
     t_results, t_recording = _mtime(results), _mtime(recording)
@@ -248,7 +248,8 @@ def up_to_date(item: BatchItem, calibration: Path | None = None, landmarks: Mapp
     made_with = session.get("calibration")
     if (None if made_with is None else str(made_with)) != (None if calibration is None else str(calibration)):
         return None
-    want = None if landmarks is None else {str(k): [float(c) for c in v] for k, v in landmarks.items()}
+    want = landmarks if landmarks is None or landmarks == AUTO else \
+        {str(k): [float(c) for c in v] for k, v in landmarks.items()}
     had = session.get("landmarks_given")
     if want != had:
         return None

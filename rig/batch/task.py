@@ -41,11 +41,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["RecordingSummary", "track_recording", "partial_path", "SUMMARY_ATTR", "worker_name",
+__all__ = ["RecordingSummary", "track_recording", "partial_path", "SUMMARY_ATTR", "AUTO", "worker_name",
            "MIN_LANDMARKS", "PROGRESS_TOPIC"]
 
 #: the results file's attribute holding the batch's summary of it (JSON of :class:`RecordingSummary`)
 SUMMARY_ATTR = "batch_summary"
+#: the ``landmarks`` that asks the tracker to find the face itself (:mod:`tracker.registration.autoinit`)
+AUTO = "auto"
 #: landmarks the first scan must have a point at for the tracker's first fit (as the decoder process asks)
 MIN_LANDMARKS = 6
 #: the Dask event topic a task reports its frames done on (``{"key": task key, "frames": n}``), about once a second
@@ -177,10 +179,13 @@ def _decoder_for(recording, calibration):
 
 def _landmarks_source(landmarks, settings: dict):
     """The first frame's landmarks given (a mapping), or the recording's simulated subject (whose truth gives them),
-    or neither (a recording of a real rig): the tracker finds the face itself (:mod:`tracker.registration.autoinit`)."""
+    or neither ("auto", or a recording of a real rig): the tracker finds the face itself
+    (:mod:`tracker.registration.autoinit`)."""
+    if isinstance(landmarks, str) and landmarks == AUTO:
+        return None, None
     if landmarks is not None:
         if not isinstance(landmarks, Mapping):
-            raise TypeError(f"landmarks: expected a mapping iBUG number -> [x, y, z] mm or None, got "
+            raise TypeError(f"landmarks: expected a mapping iBUG number -> [x, y, z] mm, 'auto' or None, got "
                             f"{type(landmarks).__name__}")
         return {int(k): [float(c) for c in v] for k, v in landmarks.items()}, None
     subject = settings.get("subject")
@@ -281,7 +286,7 @@ def _no_start_error(tally: _Tally, landmarks_given: bool) -> str:
 
 def track_recording(recording: str | os.PathLike, results: str | os.PathLike, *,
                     calibration: str | os.PathLike | None = None,
-                    landmarks: Mapping | None = None) -> RecordingSummary:
+                    landmarks: Mapping | str | None = None) -> RecordingSummary:
     """Decode and track one recording into a results file, as ``rig replay`` would; never raises for the
     recording's faults (they are the summary's ``error``).
 
@@ -292,8 +297,9 @@ def track_recording(recording: str | os.PathLike, results: str | os.PathLike, *,
         Replaced only when this run completes.
     calibration : path of a calibration file (OpenCV FileStorage YAML) to decode with instead of the
         recording's own (a corrected calibration), or None
-    landmarks : mapping iBUG-68 number -> [x, y, z] mm of the first tracked frame, or None for the
-        recording's simulated subject (a recording of the simulated rig carries it)
+    landmarks : mapping iBUG-68 number -> [x, y, z] mm of the first tracked frame, "auto" (the tracker finds
+        the face), or None for the recording's simulated subject (a recording of the simulated rig carries it;
+        a real rig's is tracked as with "auto")
 
     Returns
     -------
@@ -333,7 +339,8 @@ def _run(recording: Path, results: Path, partial: Path, calibration, landmarks, 
         # or other landmarks (rig.batch.plan.up_to_date)
         session = {"source": "batch", "recording": str(recording.resolve()),
                    "calibration": None if calibration is None else str(Path(calibration).resolve()),
-                   "landmarks_given": None if given is None else {str(k): v for k, v in given.items()}}
+                   "landmarks_given": landmarks if landmarks == AUTO else
+                   None if given is None else {str(k): v for k, v in given.items()}}
         decoder = _decoder_for(rec, calibration)
         tracker = ScanTracker(0, 0.0, None, {"received": 0, "tracked": 0, "failed": 0})
         writer = ResultsWriter(partial, session=session)

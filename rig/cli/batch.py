@@ -40,7 +40,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--calibration", metavar="CAL.yaml", help="decode with this calibration instead of each "
                    "recording's own (a corrected one)")
     p.add_argument("--landmarks", metavar="auto|FILE", help="first frame's iBUG-68 landmarks for every recording "
-                   "(JSON, mm); default: the simulated subject's, for recordings of the simulated rig")
+                   "(JSON, mm), or 'auto': the tracker finds the face in each recording's scans; default: the "
+                   "simulated subject's for recordings of the simulated rig, found for a real rig's")
     p.add_argument("--force", action="store_true", help="track every recording, also those up to date")
     p.set_defaults(func=cmd_batch)
     return p

@@ -87,10 +87,9 @@ def test_plans_that_cant_work_are_refused_naming_why(tmp_path):
         plan_batch([tmp_path / "x"], tmp_path / "out", calibration=tmp_path / "cal.yaml")
 
 
-def test_auto_landmarks_are_a_clear_error_until_the_tracker_finds_them(tmp_path):
+def test_auto_landmarks_are_planned_and_bad_landmark_files_refused(tmp_path):
     _touch(tmp_path / "s1.h5", T0)
-    with pytest.raises(BatchError, match=r"'auto' needs the tracker .*issue 16.* give a landmarks file"):
-        plan_batch([tmp_path / "s1.h5"], tmp_path / "out", landmarks="auto")
+    assert plan_batch([tmp_path / "s1.h5"], tmp_path / "out", landmarks="auto").landmarks == "auto"
     few = tmp_path / "few.json"
     few.write_text(json.dumps({"31": [0, 0, 800]}))
     with pytest.raises(BatchError, match=r"landmarks .*few.json: expected at least 6 landmarks .* got 1"):
@@ -126,6 +125,9 @@ def test_up_to_date_is_complete_newer_and_made_the_same_way(tmp_path):
     _results(res, T0 + 5 * 10**9, landmarks=LANDMARKS)
     assert up_to_date(item, landmarks={int(k): v for k, v in LANDMARKS.items()}) is not None
     assert up_to_date(item) is None
+    assert up_to_date(item, landmarks="auto") is None  # made from given landmarks, not found ones
+    _results(res, T0 + 6 * 10**9, landmarks="auto")
+    assert up_to_date(item, landmarks="auto") is not None and up_to_date(item) is None
 
 
 def test_a_skipped_recording_keeps_the_summary_its_batch_stored(tmp_path):
@@ -217,12 +219,6 @@ def test_rig_batch_without_dask_says_what_to_install(tmp_path, monkeypatch, caps
     assert "Dask distributed, which is not installed" in err and "pip install 'facetrack[batch]'" in err
 
 
-def test_rig_batch_refuses_auto_landmarks_before_starting_anything(tmp_path, capsys):
-    _touch(tmp_path / "s1.h5", T0)
-    assert main(["batch", str(tmp_path / "s1.h5"), "--out", str(tmp_path / "out"), "--landmarks", "auto"]) == 2
-    assert "issue 16" in capsys.readouterr().err
-
-
 @pytest.fixture(scope="module")
 def noise_recording(tmp_path_factory):
     """A recording of 4 sets of camera noise from the simulated rig's calibration: it decodes to nothing."""
@@ -267,3 +263,5 @@ def test_a_recording_of_a_real_rig_is_tracked_with_or_without_landmarks(noise_re
     assert s.status == "failed" and "decoding failed" in s.error  # it got as far as decoding
     s = track_recording(real, tmp_path / "out.h5", landmarks={int(k): v for k, v in LANDMARKS.items()})
     assert s.status == "failed" and "decoding failed" in s.error  # it got as far as decoding
+    s = track_recording(noise_recording, tmp_path / "out.h5", landmarks="auto")  # the simulated rig's, found
+    assert s.status == "failed" and "decoding failed" in s.error
