@@ -2,13 +2,14 @@
 
 ::
 
-    rig replay REC.h5 --results OUT.h5 [--landmarks LM.json] [--realtime [--speed S]] [--mode set|sliding]
+    rig replay REC.h5 --results OUT.h5 [--landmarks auto|LM.json] [--realtime [--speed S]] [--mode set|sliding]
 
 The recording plays into the same pipeline as live capture (decoder process, ZeroMQ, tracking
 worker); the tracked meshes go to ``--results`` (the layout of :mod:`rig.pipeline.results`). A
 recording of the simulated rig carries its subject, whose first-frame landmarks are used when
-``--landmarks`` isn't given; any other recording needs them (a JSON object from iBUG-68 number to
-``[x, y, z]`` mm, as ``tracker track`` takes).
+``--landmarks`` isn't given; in any other recording the tracker finds the face itself
+(:mod:`tracker.registration.autoinit`), as ``--landmarks auto`` asks for any recording. Landmarks
+given are a JSON object from iBUG-68 number to ``[x, y, z]`` mm, as ``tracker track`` takes.
 """
 
 from __future__ import annotations
@@ -28,8 +29,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                               description=__doc__.split("\n\n")[0])
     p.add_argument("recording", metavar="REC.h5", help="a recording (rig record, rig import, the service)")
     p.add_argument("--results", required=True, metavar="OUT.h5", help="tracked meshes (HDF5)")
-    p.add_argument("--landmarks", metavar="LM.json", help="first frame's iBUG-68 landmarks, mm (default: the "
-                   "simulated subject's, for a recording of the simulated rig)")
+    p.add_argument("--landmarks", metavar="auto|LM.json", help="first frame's iBUG-68 landmarks, mm, or 'auto': "
+                   "the tracker finds the face (default: the simulated subject's for a recording of the "
+                   "simulated rig, found for any other)")
     p.add_argument("--realtime", action="store_true", help="play at the recorded timing (default: as fast as "
                    "decoding and tracking go)")
     p.add_argument("--speed", type=float, default=1.0, help="with --realtime: playback speed (default 1)")
@@ -37,6 +39,24 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="one 3D frame per phase-shift set, or one per camera frame (default set)")
     p.set_defaults(func=cmd_replay)
     return p
+
+
+def _landmarks(recording: Path, given: str | None, load):
+    """What the pipeline initializes the tracker from: the file given, "auto", or the simulated subject
+    ("scene") of a recording that has one (else "auto")."""
+    if given == "auto":
+        return "auto"
+    if given is not None:
+        return load(given)
+    from rig.record import Recording, RecordingError
+
+    try:
+        with Recording.open(recording) as rec:
+            settings = rec.settings
+    except (RecordingError, OSError):
+        return "scene"  # the pipeline names what is wrong with the file
+    simulated = isinstance(settings.get("subject"), dict) and settings.get("source", "simulated") == "simulated"
+    return "scene" if simulated else "auto"
 
 
 def cmd_replay(args) -> int:
@@ -50,7 +70,7 @@ def cmd_replay(args) -> int:
     if results.resolve() == recording.resolve():
         raise CommandError(f"--results {results}: that is the recording itself")
     try:
-        landmarks = "scene" if args.landmarks is None else load_landmarks_file(args.landmarks)
+        landmarks = _landmarks(recording, args.landmarks, load_landmarks_file)
         pipeline = Pipeline(str(recording), results_path=results, landmarks=landmarks, realtime=args.realtime,
                             speed=args.speed, mode=args.mode)
     except (PipelineError, ValueError) as exc:

@@ -130,3 +130,22 @@ def test_demo_records_and_tracks_a_smile_live(tmp_path, capsys):
         order = np.argsort(f["frame_index"][()])
         np.testing.assert_allclose(f["vertices"][()][order], meshes["vertices"], atol=0.05)
     assert main(["replay", str(tmp_path / "missing.h5"), "--results", str(tmp_path / "r.h5")]) == 2
+
+
+@pytest.mark.parametrize("settings, given, expected", [
+    ({"source": "simulated", "subject": {"kind": "smile", "n_frames": 10}}, None, "scene"),
+    ({"source": "hardware"}, None, "auto"),  # a real rig's recording: the tracker finds the face
+    ({"source": "simulated", "subject": {"kind": "smile", "n_frames": 10}}, "auto", "auto"),
+])
+def test_replay_tracks_from_the_subject_or_the_face_it_finds(tmp_path, settings, given, expected):
+    from rig.cli.replay import _landmarks
+    from rig.devices import Frame
+    from rig.patterns import PatternSpec
+    from rig.record import Recorder
+    from rig.sim.calibration import simulated_calibration
+
+    path = tmp_path / "rec.h5"
+    with Recorder(path, simulated_calibration(), PatternSpec(), settings) as rec:
+        rec.write(Frame(np.zeros((480, 640), np.uint8), 0, 0.0, 8000.0, 0))
+    assert _landmarks(path, given, load=lambda p: pytest.fail("no file to load")) == expected
+    assert _landmarks(path, "lm.json", load=lambda p: {"loaded": p}) == {"loaded": "lm.json"}
