@@ -12,9 +12,10 @@ so the session's marker downloads hold the tracked markers and their error.
 
 With a rig configuration (``rig serve --rig-config FILE``) live runs capture from its devices
 (``Pipeline("hardware", rig_config=FILE)``; ``projector.transport: emulated`` and
-``camera.device_class: BaslerCamEmu`` make a dry run without hardware). Tracking from real devices needs the
-first frame's landmarks (``rig serve --landmarks LM.json``, the JSON of DESIGN.md: iBUG number -> [x, y, z]
-mm); without them a tracking request is refused with 409 and recording (with its live preview) still works.
+``camera.device_class: BaslerCamEmu`` make a dry run without hardware). Tracking from real devices starts
+from the first frame's landmarks when the service has them (``rig serve --landmarks LM.json``, the JSON of
+DESIGN.md: iBUG number -> [x, y, z] mm); without them the tracking worker finds the face in the scans itself
+(:mod:`tracker.registration.autoinit`), as it does in a replay of a recording without a simulated subject.
 Record-only runs never start a tracking worker (``track=False``), on any rig.
 
 What the adapter expects of ``rig.pipeline`` (the contract):
@@ -109,11 +110,9 @@ class PipelineRun:
                 kwargs["rig_config"] = rig_config
         # the controller's landmarks (rig serve --landmarks) are those of the person at the rig: live runs only
         given = job.landmarks if job.landmarks is not None or job.kind is JobKind.replay else landmarks
-        landmarks = "scene" if given is None else dict(given)
-        if job.kind is JobKind.track and landmarks == "scene" and not simulated_rig:
-            raise ControllerError("tracking from the rig needs the first frame's landmarks, and none were given "
-                                  "(rig serve --landmarks LM.json: iBUG number -> [x, y, z] mm); record without "
-                                  "tracking, or replay a recording of the simulated subject")
+        # without landmarks: the simulated subject's truth where there is one, else the tracker finds the face
+        has_subject = self.subject is not None if job.kind is JobKind.replay else simulated_rig
+        landmarks = dict(given) if given is not None else "scene" if has_subject else "auto"
         try:
             self.pipeline = Pipeline(source, landmarks=landmarks, mode=job.mode, **kwargs, **options)
         except (PipelineError, ValueError, TypeError) as exc:

@@ -147,24 +147,25 @@ def test_tracking_session_on_the_fake_dlpc350_and_the_emulator_matches_the_simul
           f"{hw['status']['residual_rms_mm']:.3f} mm")
 
 
-def test_without_landmarks_the_hardware_rig_records_and_refuses_to_track(emulator_present, tmp_path):
+def test_without_landmarks_the_hardware_rig_tracks_whatever_face_it_finds_and_records_every_frame(
+        emulator_present, tmp_path):
+    """No landmarks given: the tracking worker searches the scans for a face itself. Camera noise holds
+    none, so every frame is marked "no face in view", and the recording keeps every frame."""
     rng = np.random.default_rng(0)
     images = rng.integers(0, 256, (6, 480, 640), dtype=np.uint8)
     controller = PipelineController(rig_config=emulated_rig(tmp_path / "rig", images), n_sets=2)
     with LiveServer(tmp_path / "data", controller=controller) as live, \
             httpx.Client(base_url=live.url, timeout=60) as c:
-        assert c.post("/api/sessions", json={"name": "t"}).status_code == 201
-        r = c.post("/api/sessions/t/tracking/start", json={"record": True})
-        assert r.status_code == 409 and "needs the first frame's landmarks" in r.json()["detail"]
-        assert "--landmarks" in r.json()["detail"]
-        session = run_session(c, "r", "recording")
+        session = run_session(c, "t", "tracking", {"record": True})
         assert session["state"] == "completed", session
-        assert session["recording"]["n_frames"] == 6 and session["results"] is None
-        status = c.get("/api/sessions/r/status").json()
+        status = c.get("/api/sessions/t/status").json()
         assert status["tracked"] == 0 and status["dropped_frames"] == 0
-        recording = _read_recording(c.get("/api/sessions/r/recording.h5").content)
+        recording = _read_recording(c.get("/api/sessions/t/recording.h5").content)
+        tracked = controller._runs[-1].pipeline.status().to_dict()
+        record_only = run_session(c, "r", "recording")
+        assert record_only["state"] == "completed" and record_only["results"] is None
     np.testing.assert_array_equal(recording["frames"], images)
-    assert recording["triggers"].tolist() == list(range(6))
+    assert tracked["tracking"] is True and tracked["worker"]["stats"]["face"] != "tracking", tracked["worker"]
     pipeline = controller._runs[-1].pipeline.status().to_dict()
     assert pipeline["tracking"] is False and pipeline["worker"]["pids"] == []  # record-only: no tracking worker
     assert pipeline["hardware"]["projector_shown"] == [0, 1, 2, 0, 1, 2]
