@@ -8,9 +8,12 @@ every emitted point is replaced by the value at its centre of a plane fitted, by
 squares, to the phases of its neighbours in a Gaussian window of ``sigma_px``. A plane (not a
 mean) because the absolute phase rises by about 2 pi per fringe period across the image: a mean over
 a window cut by a hole or a silhouette would shift by that slope times the window's off-centre
-weight. With ``sigma_px = 1.5`` the fit averages about ``4 pi sigma^2 / 3`` = 9 pixels' worth of
-independent noise (the plane's own two degrees of freedom taken off), so the phase noise falls about
-threefold; detail finer than the window (about 2 mm on a face at 0.5 mm a pixel) is flattened.
+weight. Inside a surface the fit is a weighted mean of about ``4 pi sigma^2`` pixels' worth of
+independent noise (20 at the decoder's 1.25 px), so the phase noise falls about fourfold there, less
+at edges where fewer neighbours are left; detail finer than the window (about 3 mm on a face at
+0.5 mm a pixel) is flattened, and a curved surface's phase is biased by its curvature times
+``sigma^2 / 2``: on the project's own face, a phase RMS of 0.031 rad becomes 0.013 at 1 px, 0.016 at
+1.5 px and 0.021 at 2 px, the larger windows losing more to the curvature than they gain on the noise.
 
 A neighbour only counts if its phase lies within :data:`GATE_RAD` of the plane of the centre's own
 gradient (from its nearest neighbours): the fit never averages across a step between two surfaces
