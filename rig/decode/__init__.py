@@ -5,11 +5,15 @@
 - :mod:`rig.decode.marker`: the absolute-phase marker
 - :mod:`rig.decode.components`: fringe orders of the components the marker doesn't reach
   (projector shadows and enclosed islands)
+- :mod:`rig.decode.verify`: every anchored component's fringe order checked against the crosses it
+  puts on it
+- :mod:`rig.decode.frame`: the working frame (a projector above the camera: a quarter turn)
 - :mod:`rig.decode.geometric`: absolute phase without a marker, from a known depth range
   (the geometric constraint of An, Hyun & Zhang 2016)
 - :mod:`rig.decode.temporal`: marker-less sequences: fringe orders carried from frame to frame
 - :mod:`rig.decode.lut`: the phase-error look-up table and the projector's gamma (Zhang & Yau 2007)
 - :mod:`rig.decode.triangulate`: camera rays against the projector's surfaces of equal phase
+- :mod:`rig.decode.smooth`: the camera's noise averaged out of the absolute phase (a local plane fit)
 - :mod:`rig.decode.texture`: the texture inside the marker's crosses, as without them
 - :mod:`rig.decode.decoder`: :class:`Decoder`, all of it for one calibrated rig
 """
