@@ -131,7 +131,7 @@ def _recording(args) -> int:
 
             raise RecordingError(f"{args.action}: expected the recording FILE")
         if args.action == "repair":
-            from rig.record.recording import repair_recording
+            from rig.record.repair import repair_recording
 
             repaired = repair_recording(args.file, args.out)
             print(repaired.describe())

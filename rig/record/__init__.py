@@ -10,8 +10,8 @@ from rig.record.recording import (
     calibration_from_text,
     calibration_text,
     clear_write_flag,
-    repair_recording,
 )
+from rig.record.repair import repair_recording
 from rig.record.importers import import_bsc_hand, import_image_folder
 from rig.record.replay import replay_frames
 

@@ -18,7 +18,8 @@ from rig.devices import Frame
 from rig.patterns import PatternSpec
 from rig.record import Recorder, Recording, RecordingError, RecordingFormatError, replay_frames
 from rig.cli.record import add_parser
-from rig.record.recording import check_not_truncated, clear_write_flag, read_superblock, repair_recording
+from rig.record.recording import check_not_truncated, clear_write_flag, read_superblock
+from rig.record.repair import repair_recording
 from rig.sim.calibration import simulated_calibration
 
 pytestmark = pytest.mark.timeout(60)  # reading past the cut in SWMR mode used to wait for ever
