@@ -47,38 +47,67 @@ def _evaluate(base, w, theta, out):
         out[i, 2] += szz
 
 
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _tensor_weights(w, i, e):
+    """The 64 tensor weights ``w_x[a] w_y[b] w_z[c]`` of row ``i`` into ``e`` (64,), index ``16 a + 4 b + c``."""
+    for a in range(4):
+        for b in range(4):
+            wab = w[i, 0, a] * w[i, 1, b]
+            for c in range(4):
+                e[16 * a + 4 * b + c] = wab * w[i, 2, c]
+
+
+@numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
+def _gather_support(cmap, theta, bx, by, bz, local):
+    """The 64 control points of the support whose first control point is (bx, by, bz) into ``local`` (3, 64)."""
+    for a in range(4):
+        for b in range(4):
+            row = cmap[bx + a, by + b, bz]
+            for c in range(4):
+                m = 16 * a + 4 * b + c
+                for k in range(3):
+                    local[k, m] = theta[row + c, k]
+
+
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _evaluate_compact(base, w, cmap, theta, out):
-    """``out[i] += sum_j B_j(x_i) theta_j`` with ``theta`` (K, 3) on the compact lattice ``cmap``."""
+    """``out[i] += sum_j B_j(x_i) theta_j`` with ``theta`` (K, 3) on the compact lattice ``cmap``.
+
+    Rows with the same first control point as the row before (rows in lattice order) reuse its gathered
+    support, so the sum is 3 dot products of 64 contiguous values."""
     n = base.shape[0]
+    e = np.empty(64)
+    local = np.empty((3, 64))
+    cx, cy, cz = -1, -1, -1
     for i in range(n):
         bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
+        if bx != cx or by != cy or bz != cz:
+            _gather_support(cmap, theta, bx, by, bz, local)
+            cx, cy, cz = bx, by, bz
+        _tensor_weights(w, i, e)
         sx = 0.0
         syy = 0.0
         szz = 0.0
-        for a in range(4):
-            wa = w[i, 0, a]
-            for b in range(4):
-                wab = wa * w[i, 1, b]
-                row = cmap[bx + a, by + b, bz]
-                for c in range(4):
-                    wabc = wab * w[i, 2, c]
-                    j = row + c
-                    sx += wabc * theta[j, 0]
-                    syy += wabc * theta[j, 1]
-                    szz += wabc * theta[j, 2]
+        for m in range(64):
+            sx += e[m] * local[0, m]
+            syy += e[m] * local[1, m]
+            szz += e[m] * local[2, m]
         out[i, 0] += sx
         out[i, 1] += syy
         out[i, 2] += szz
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
-def _add4(acc, k, row, c0, c1, c2, c3, v):
-    """``acc[k, row:row + 4] += (c0, c1, c2, c3) * v`` (4 consecutive control points along z)."""
-    acc[k, row] += c0 * v
-    acc[k, row + 1] += c1 * v
-    acc[k, row + 2] += c2 * v
-    acc[k, row + 3] += c3 * v
+def _flush_support(acc, cmap, bx, by, bz, local, n_k):
+    """``acc[k, support] += local[k]`` for the first ``n_k`` quantities, then ``local[:n_k] = 0``."""
+    for a in range(4):
+        for b in range(4):
+            row = cmap[bx + a, by + b, bz]
+            for c in range(4):
+                m = 16 * a + 4 * b + c
+                for k in range(n_k):
+                    acc[k, row + c] += local[k, m]
+                    local[k, m] = 0.0
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
@@ -91,9 +120,15 @@ def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
     - ``[4:7] += gamma w^2 (w / sum w^2) g rhs`` and ``[7:] += gamma w^2 g g^T`` (upper triangle:
       xx xy xz yy yz zz), the photometric term's 3x3 systems.
 
-    One row per quantity, so that the 4 control points along z of a support take one vector operation.
+    Rows with the same first control point as the row before (rows in lattice order) add into one
+    buffer of that support's 64 control points, which goes into ``acc`` when the support changes.
     """
     n = base.shape[0]
+    e = np.empty(64)
+    p = np.empty(64)
+    cube = np.empty(64)
+    local = np.zeros((13, 64))
+    cx, cy, cz = -1, -1, -1
     for i in range(n):
         om = omega[i]
         gm = gamma[i]
@@ -102,41 +137,45 @@ def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
         if not (data or photo):
             continue
         bx, by, bz = base[i, 0], base[i, 1], base[i, 2]
+        if bx != cx or by != cy or bz != cz:
+            if cx >= 0:
+                _flush_support(acc, cmap, cx, cy, cz, local, 13)
+            cx, cy, cz = bx, by, bz
         # sum of the 64 tensor weights' squares: the product of the per-axis sums
         s2 = 1.0
         for d in range(3):
             s2 *= w[i, d, 0] * w[i, d, 0] + w[i, d, 1] * w[i, d, 1] + w[i, d, 2] * w[i, d, 2] + w[i, d, 3] * w[i, d, 3]
-        t0 = target[i, 0] * om / s2
-        t1 = target[i, 1] * om / s2
-        t2 = target[i, 2] * om / s2
-        g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
-        gr = gm * rhs[i] / s2
-        r0, r1, r2 = gr * g0, gr * g1, gr * g2
-        q00, q01, q02 = gm * g0 * g0, gm * g0 * g1, gm * g0 * g2
-        q11, q12, q22 = gm * g1 * g1, gm * g1 * g2, gm * g2 * g2
-        z0, z1, z2, z3 = w[i, 2, 0], w[i, 2, 1], w[i, 2, 2], w[i, 2, 3]
-        for a in range(4):
-            for b in range(4):
-                wab = w[i, 0, a] * w[i, 1, b]
-                row = cmap[bx + a, by + b, bz]
-                e0, e1, e2, e3 = wab * z0, wab * z1, wab * z2, wab * z3  # the tensor weights w
-                p0, p1, p2, p3 = e0 * e0, e1 * e1, e2 * e2, e3 * e3  # w^2
-                c0, c1, c2, c3 = p0 * e0, p1 * e1, p2 * e2, p3 * e3  # w^3
-                if data:
-                    _add4(acc, 0, row, c0, c1, c2, c3, t0)
-                    _add4(acc, 1, row, c0, c1, c2, c3, t1)
-                    _add4(acc, 2, row, c0, c1, c2, c3, t2)
-                    _add4(acc, 3, row, p0, p1, p2, p3, om)
-                if photo:
-                    _add4(acc, 4, row, c0, c1, c2, c3, r0)
-                    _add4(acc, 5, row, c0, c1, c2, c3, r1)
-                    _add4(acc, 6, row, c0, c1, c2, c3, r2)
-                    _add4(acc, 7, row, p0, p1, p2, p3, q00)
-                    _add4(acc, 8, row, p0, p1, p2, p3, q01)
-                    _add4(acc, 9, row, p0, p1, p2, p3, q02)
-                    _add4(acc, 10, row, p0, p1, p2, p3, q11)
-                    _add4(acc, 11, row, p0, p1, p2, p3, q12)
-                    _add4(acc, 12, row, p0, p1, p2, p3, q22)
+        _tensor_weights(w, i, e)
+        for m in range(64):
+            p[m] = e[m] * e[m]  # w^2
+            cube[m] = p[m] * e[m]  # w^3
+        if data:
+            t0 = target[i, 0] * om / s2
+            t1 = target[i, 1] * om / s2
+            t2 = target[i, 2] * om / s2
+            for m in range(64):
+                local[0, m] += cube[m] * t0
+                local[1, m] += cube[m] * t1
+                local[2, m] += cube[m] * t2
+                local[3, m] += p[m] * om
+        if photo:
+            g0, g1, g2 = grad[i, 0], grad[i, 1], grad[i, 2]
+            gr = gm * rhs[i] / s2
+            r0, r1, r2 = gr * g0, gr * g1, gr * g2
+            q00, q01, q02 = gm * g0 * g0, gm * g0 * g1, gm * g0 * g2
+            q11, q12, q22 = gm * g1 * g1, gm * g1 * g2, gm * g2 * g2
+            for m in range(64):
+                local[4, m] += cube[m] * r0
+                local[5, m] += cube[m] * r1
+                local[6, m] += cube[m] * r2
+                local[7, m] += p[m] * q00
+                local[8, m] += p[m] * q01
+                local[9, m] += p[m] * q02
+                local[10, m] += p[m] * q11
+                local[11, m] += p[m] * q12
+                local[12, m] += p[m] * q22
+    if cx >= 0:
+        _flush_support(acc, cmap, cx, cy, cz, local, 13)
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
