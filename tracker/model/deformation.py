@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import NamedTuple
 
 import numba
@@ -279,6 +280,33 @@ def _site_correction_kernel(n_sites, n_parameters, ks, offsets, rows, delta, poi
     return touched, out, jac
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+class _KernelArrays(NamedTuple):
+    """:class:`FaceModel`'s arrays as the evaluation kernels take them: the rest shape, weights, directions,
+    pivots and rotate flags; the nodes each parameter moves (``active[offsets[k]:offsets[k + 1]]``); the
+    fine-level overrides flattened (parameter, fine rows, weight change and rest points per override, rows
+    of override ``o`` at ``override_offsets[o]:override_offsets[o + 1]``); each parameter's unit axis or
+    direction."""
+
+    rest: np.ndarray
+    weights: np.ndarray
+    directions: np.ndarray
+    pivots: np.ndarray
+    rotate: np.ndarray
+    active: np.ndarray
+    offsets: np.ndarray
+    override_parameters: np.ndarray
+    override_offsets: np.ndarray
+    override_rows: np.ndarray
+    override_delta: np.ndarray
+    override_points: np.ndarray
+    axes: np.ndarray
+
+
 @dataclass(frozen=True)
 class ModelEvaluation:
     """The model at one parameter vector.
@@ -346,18 +374,57 @@ class FaceModel:
     def names(self) -> tuple[str, ...]:
         return tuple(p.name for p in self.parameters)
 
-    @property
+    @cached_property
     def stiffness(self) -> np.ndarray:
-        """(P,) elastic stiffness kappa."""
-        return np.array([p.stiffness for p in self.parameters], dtype=np.float64)
+        """(P,) elastic stiffness kappa (read-only)."""
+        return _read_only(np.array([p.stiffness for p in self.parameters], dtype=np.float64))
 
-    @property
+    @cached_property
     def lower(self) -> np.ndarray:
-        return np.array([p.lower for p in self.parameters], dtype=np.float64)
+        """(P,) lower bounds of q (read-only)."""
+        return _read_only(np.array([p.lower for p in self.parameters], dtype=np.float64))
 
-    @property
+    @cached_property
     def upper(self) -> np.ndarray:
-        return np.array([p.upper for p in self.parameters], dtype=np.float64)
+        """(P,) upper bounds of q (read-only)."""
+        return _read_only(np.array([p.upper for p in self.parameters], dtype=np.float64))
+
+    @cached_property
+    def _kernel_arrays(self) -> "_KernelArrays":
+        """The model's parameters flattened once for the evaluation kernels (the global stage evaluates the
+        model a dozen times a frame)."""
+        rotate = self._kinds == _KINDS.index("rotate")
+        sizes = np.array([len(a) for a in self._active], dtype=np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        active = np.concatenate(self._active).astype(np.int64) if len(self._active) else np.zeros(0, np.int64)
+        overrides = self._fine_override
+        if overrides:
+            ks = np.array([k for k, _, _, _ in overrides], dtype=np.int64)
+            o_offsets = np.concatenate([[0], np.cumsum([len(r) for _, r, _, _ in overrides])]).astype(np.int64)
+            rows = np.concatenate([r for _, r, _, _ in overrides]).astype(np.int64)
+            delta = np.concatenate([d for _, _, d, _ in overrides]).astype(np.float64)
+            points = np.concatenate([p for _, _, _, p in overrides]).astype(np.float64)
+        else:
+            ks, o_offsets, rows = np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)
+            delta, points = np.zeros(0), np.zeros((0, 3))
+        arrays = _KernelArrays(
+            rest=np.array(self.rest, dtype=np.float64, order="C"), weights=np.array(self.weights, order="C"),
+            directions=np.array(self._directions, order="C"), pivots=np.array(self._pivots, order="C"),
+            rotate=rotate, active=active, offsets=offsets, override_parameters=ks, override_offsets=o_offsets,
+            override_rows=rows, override_delta=delta, override_points=points,
+            axes=np.array(self._directions[:, 0, :], dtype=np.float64, order="C"))
+        for a in arrays:
+            a.setflags(write=False)
+        return arrays
+
+    def _rotations(self, q: np.ndarray, parameters) -> np.ndarray:
+        """(P, 3, 3): the rotation of each rotate-kind parameter among ``parameters`` at ``q`` (zero elsewhere)."""
+        rotate = self._kernel_arrays.rotate
+        rotations = np.zeros((self.n_parameters, 3, 3))
+        for k in parameters:
+            if rotate[k]:
+                rotations[k] = rotation_about_axis(self._directions[k, 0], q[k])
+        return rotations
 
     @property
     def fine_rest(self) -> np.ndarray:
@@ -384,19 +451,13 @@ class FaceModel:
         ModelEvaluation
         """
         q = self._check_q(q)
-        s = np.array(self.rest, dtype=np.float64, order="C")
+        ka = self._kernel_arrays
+        s = ka.rest.copy()
         n_p = self.n_parameters if with_jacobian else 0
         jac = np.zeros((self.rest.shape[0], 3, n_p))
-        rotate = self._kinds == _KINDS.index("rotate")
-        rotations = np.zeros((self.n_parameters, 3, 3))
-        for k in np.flatnonzero(rotate):
-            rotations[k] = rotation_about_axis(self._directions[k, 0], q[k])
-        sizes = np.array([len(a) for a in self._active], dtype=np.int64)
-        offsets = np.concatenate([[0], np.cumsum(sizes)])
-        active = np.concatenate(self._active).astype(np.int64) if len(self._active) else np.zeros(0, np.int64)
-        _evaluate_kernel(np.ascontiguousarray(self.rest, dtype=np.float64), q, np.ascontiguousarray(self.weights),
-                         np.ascontiguousarray(self._directions), np.ascontiguousarray(self._pivots), rotate, rotations,
-                         active, offsets, bool(with_jacobian), s, jac)
+        rotations = self._rotations(q, range(self.n_parameters))
+        _evaluate_kernel(ka.rest, q, ka.weights, ka.directions, ka.pivots, ka.rotate, rotations, ka.active, ka.offsets,
+                         bool(with_jacobian), s, jac)
         return ModelEvaluation(vertices=s, jacobian=jac)
 
     def coarse(self, q) -> np.ndarray:
@@ -417,25 +478,12 @@ class FaceModel:
         """
         q = self._check_q(q)
         n_sites = int(n_sites)
-        overrides = self._fine_override
-        rotate = self._kinds == _KINDS.index("rotate")
-        rotations = np.zeros((self.n_parameters, 3, 3))
-        for k, _, _, _ in overrides:
-            if rotate[k]:
-                rotations[k] = rotation_about_axis(self._directions[k, 0], q[k])
-        if overrides:
-            ks = np.array([k for k, _, _, _ in overrides], dtype=np.int64)
-            offsets = np.concatenate([[0], np.cumsum([len(r) for _, r, _, _ in overrides])]).astype(np.int64)
-            rows = np.concatenate([r for _, r, _, _ in overrides]).astype(np.int64)
-            delta = np.concatenate([d for _, _, d, _ in overrides]).astype(np.float64)
-            points = np.concatenate([p for _, _, _, p in overrides]).astype(np.float64)
-        else:
-            ks, offsets, rows = np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)
-            delta, points = np.zeros(0), np.zeros((0, 3))
-        # the unit axis as rotation_about_axis takes it (translations: their direction, already unit)
-        axes = np.ascontiguousarray(self._directions[:, 0, :], dtype=np.float64)
-        touched, out, jac = _site_correction_kernel(n_sites, self.n_parameters, ks, offsets, rows, delta, points,
-                                                    rotate, axes, np.ascontiguousarray(self._pivots), rotations, q)
+        ka = self._kernel_arrays
+        rotations = self._rotations(q, ka.override_parameters)
+        # the unit axis as rotation_about_axis takes it (translations: their direction, already unit): ka.axes
+        touched, out, jac = _site_correction_kernel(n_sites, self.n_parameters, ka.override_parameters,
+                                                    ka.override_offsets, ka.override_rows, ka.override_delta,
+                                                    ka.override_points, ka.rotate, ka.axes, ka.pivots, rotations, q)
         return SiteCorrection(index=touched, correction=out, jacobian=jac)
 
     def fine_correction(self, q) -> np.ndarray:

@@ -253,9 +253,9 @@ def _row_weights(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice) 
 
 def _lattice_rows(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice):
     """``rows`` in lattice order of their first control point (stable) and their weights in that order."""
-    order = _lattice_order(_row_weights(points, rows, lattice).base, lattice.shape)
-    rows = rows[order]
-    return rows, _row_weights(points, rows, lattice)
+    weights = _row_weights(points, rows, lattice)
+    order = _lattice_order(weights.base, lattice.shape)
+    return rows[order], LatticeWeights(base=weights.base[order], weights=weights.weights[order])
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,7 +506,8 @@ def _level_rows(samples: _Samples, disp: np.ndarray, surface: ScanSurface, textu
     where[active] = np.arange(len(active))
     t_rows, carried, reliability = _texture_rows(texture, surface, pts, disp, tidx[:n_use], level)
     rest = np.flatnonzero(~live_rows[:samples.n_vertices]) if n_it else np.zeros(0, dtype=np.int64)
-    w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
+    # in lattice order too: the FFD's kernel reuses a support's control points along a run of rows
+    rest, w_rest = _lattice_rows(pts, rest, lattice) if len(rest) else (rest, None)
     # the control points that this level's points reach (the rest included: they take the level's
     # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
     compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
