@@ -200,9 +200,27 @@ def texture_residual(term: TextureTerm, surface: ScanSurface, vertices: np.ndarr
     if len(idx) and (idx.min() < 0 or idx.max() >= len(v)):
         raise ValueError(f"term: expected vertex indices in [0, {len(v)}), got [{idx.min()}, {idx.max()}]")
     lev = min(term.pyramid.n_levels, term.carried.shape[0]) - 1
-    _, minus_r, _, ok = texture_forces(term, surface, v[idx], lev, term.carried[lev],
+    x = v[idx]
+    order = _projected_image_order(surface, x)  # each sample on its own: the order only serves the caches
+    _, minus_r, _, ok = texture_forces(term, surface, x[order], lev, term.carried[lev][order],
                                         min_cos=np.cos(np.deg2rad(texture_max_view_deg)))
-    return TextureResidual(residual=np.where(ok, -minus_r, 0.0), valid=ok)
+    residual, valid = np.zeros(len(idx)), np.zeros(len(idx), dtype=bool)
+    residual[order] = np.where(ok, -minus_r, 0.0)
+    valid[order] = ok
+    return TextureResidual(residual=residual, valid=valid)
+
+
+def _projected_image_order(surface: ScanSurface, x: np.ndarray) -> np.ndarray:
+    """The points ``x`` (N, 3) in image order of their pinhole pixels (bands of 8 rows, then by column; see
+    :func:`_image_order`), so that the texture kernel walks the images and the pixel grid in memory order;
+    ``arange(N)`` without a pinhole projection."""
+    if surface.projection is None:
+        return np.arange(len(x))
+    fx, fy, cx, cy = surface.projection
+    with np.errstate(divide="ignore", invalid="ignore"):
+        band_row = np.nan_to_num(np.floor((fy * x[:, 1] / x[:, 2] + cy) / 8.0))
+        col = np.nan_to_num(fx * x[:, 0] / x[:, 2] + cx)
+    return _image_order(band_row, col)
 
 
 def _cell_key(base: np.ndarray, shape) -> np.ndarray:
@@ -532,12 +550,7 @@ def _texture_rows(texture: TextureTerm | None, surface: ScanSurface, pts: np.nda
         reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
     if surface.projection is None:
         return t_rows, carried_t, reliability_t
-    xt = _rows_sum(pts, disp, t_rows)
-    fx, fy, cx, cy = surface.projection
-    with np.errstate(divide="ignore", invalid="ignore"):
-        band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
-        col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
-    image_order = _image_order(band_row, col)
+    image_order = _projected_image_order(surface, _rows_sum(pts, disp, t_rows))
     if reliability_t is not None:
         reliability_t = reliability_t[image_order]
     return t_rows[image_order], np.ascontiguousarray(carried_t[image_order]), reliability_t

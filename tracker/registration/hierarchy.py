@@ -38,9 +38,9 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
-from typing import Mapping, Sequence
+from typing import Annotated, Mapping, Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -82,6 +82,11 @@ class TrackerConfig(BaseModel):
     local_iterations: tuple[PositiveInt, ...] = (2, 2, 2)
     local_band_mm: tuple[PositiveFloat, ...] = (5.0, 3.0, 2.0)
     local_alpha: float = Field(0.05, ge=0.0)
+    local_texture_mesh_levels: tuple[Annotated[int, Field(ge=0, le=2)], ...] | None = Field(None, description="per local level, the mesh "
+                                                               "level whose vertices carry texture samples (0: "
+                                                               "coarse nodes, 1: first subdivision, 2: the fine "
+                                                               "mesh); None: the finest local level on the fine "
+                                                               "mesh, each coarser one a mesh level down")
     init_spacings_mm: tuple[PositiveFloat, ...] = (40.0, 20.0, 10.0, 5.0, 2.5)
     init_iterations: tuple[PositiveInt, ...] = (4, 4, 4, 4, 4)
     init_band_mm: tuple[PositiveFloat, ...] = Field((25.0, 12.0, 8.0, 5.0, 3.0), description="narrow band "
@@ -284,7 +289,16 @@ class Tracker:
         # first subdivision's new ones, then the second's, so a prefix is a uniform subset
         n_levels = len(self.config.local_spacings_mm)
         prefix = (nc, self._n_level1, self.template.n_fine)
-        self._texture_counts = tuple(prefix[max(0, min(2, 2 - (n_levels - 1 - k)))] for k in range(n_levels))
+        mesh_levels = self.config.local_texture_mesh_levels
+        if mesh_levels is None:  # the finest lattice level on the fine mesh, each coarser one a level down
+            mesh_levels = tuple(max(0, min(2, 2 - (n_levels - 1 - k))) for k in range(n_levels))
+        if len(mesh_levels) != n_levels:
+            raise ValueError(f"config.local_texture_mesh_levels: expected one mesh level per local level "
+                             f"({n_levels}), got {mesh_levels}")
+        self._texture_counts = tuple(prefix[m] for m in mesh_levels)
+        # the leading fine vertices whose texture some stage samples (the global stage: the coarse sites):
+        # only their constancy is ever read
+        self._n_textured = max(self._texture_counts + (nc,))
 
     # -- helpers ---------------------------------------------------------------------------------------------
     @property
@@ -331,12 +345,16 @@ class Tracker:
     def _texture_constancy(self, term: TextureTerm, surface: ScanSurface, fine_cam: np.ndarray,
                            constancy: np.ndarray | None) -> np.ndarray:
         """The mean squared texture residual per vertex updated with this frame's (finest level, after the
-        local stage; vertices without a sample this frame keep theirs)."""
+        local stage; vertices without a sample this frame keep theirs). Only the vertices some stage samples
+        the texture of (the first ``_n_textured``) are updated: nothing reads the others'."""
         cfg = self.config
-        res = texture_residual(term, surface, fine_cam, texture_max_view_deg=cfg.texture_max_view_deg)
+        n = min(self._n_textured, len(term.index))
+        sampled = replace(term, index=term.index[:n], carried=term.carried[:, :n], counts=None, reliability=None)
+        res = texture_residual(sampled, surface, fine_cam, texture_max_view_deg=cfg.texture_max_view_deg)
         out = np.zeros(len(fine_cam)) if constancy is None else constancy.copy()
         a = cfg.texture_constancy_memory
-        out[res.valid] = a * out[res.valid] + (1.0 - a) * res.residual[res.valid] ** 2
+        rows = sampled.index[res.valid]
+        out[rows] = a * out[rows] + (1.0 - a) * res.residual[res.valid] ** 2
         return out
 
     def _roi(self, vertices: np.ndarray):

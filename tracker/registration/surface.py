@@ -56,9 +56,10 @@ class ScanSurface:
         the organized scan's pixels, for projective closest-point search
     stride : int
     window : int, half width (cells) of the projective search window
-    grid_points : (Hs, Ws, 3) float64 or None, the kept point of each grid
-        cell (NaN where none): the projective search reads its window here,
-        row by row, instead of through ``grid`` and ``points``
+    grid_points : (Hs, Ws, 3) float32 or float64 (the organized scan's
+        dtype) or None, the kept point of each grid cell (NaN where none): the
+        projective search reads its window here, row by row, instead of
+        through ``grid`` and ``points``
     pinhole_error_px : float, worst distance (pixels) between a kept point's
         pixel and its image by ``projection`` (bounds the projective search)
     """
@@ -204,12 +205,13 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
 @numba.njit(cache=True, nogil=True)
 def _kept_points(xyz, tex, has_texture, rows, cols, stride, hs, ws):
     """The kept pixels' points (float64) and texture, the grid of their indices (-1 where none) and the
-    grid of their points (NaN where none)."""
+    grid of their points (NaN where none) in the scan's dtype (float32 holds a float32 scan's points exactly
+    in half the memory the projective searches read)."""
     n = rows.shape[0]
     pts = np.empty((n, 3))
     tx = np.empty(n if has_texture else 0)
     grid = np.full((hs, ws), -1, np.int64)
-    grid_points = np.full((hs, ws, 3), np.nan)
+    grid_points = np.full((hs, ws, 3), np.nan, xyz.dtype)
     for i in range(n):
         r, c = rows[i], cols[i]
         gr, gc = r // stride, c // stride
