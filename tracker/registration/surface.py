@@ -203,15 +203,14 @@ def _organized_samples(xyz, stride, step, border_width, lo, hi):
 
 
 @numba.njit(cache=True, nogil=True)
-def _kept_points(xyz, tex, has_texture, rows, cols, stride, hs, ws):
-    """The kept pixels' points (float64) and texture, the grid of their indices (-1 where none) and the
-    grid of their points (NaN where none) in the scan's dtype (float32 holds a float32 scan's points exactly
-    in half the memory the projective searches read)."""
+def _kept_points(xyz, tex, has_texture, rows, cols, stride, grid_points):
+    """The kept pixels' points (float64) and texture, the grid of their indices (-1 where none), and the
+    grid of their points written into ``grid_points`` (Hs, Ws, 3), NaN on entry."""
     n = rows.shape[0]
+    hs, ws = grid_points.shape[0], grid_points.shape[1]
     pts = np.empty((n, 3))
     tx = np.empty(n if has_texture else 0)
     grid = np.full((hs, ws), -1, np.int64)
-    grid_points = np.full((hs, ws, 3), np.nan, xyz.dtype)
     for i in range(n):
         r, c = rows[i], cols[i]
         gr, gc = r // stride, c // stride
@@ -222,7 +221,7 @@ def _kept_points(xyz, tex, has_texture, rows, cols, stride, hs, ws):
             grid_points[gr, gc, k] = v
         if has_texture:
             tx[i] = tex[r, c]
-    return pts, tx, grid, grid_points
+    return pts, tx, grid
 
 
 def _cloud_normals(points: np.ndarray, tree: cKDTree, k: int = 12) -> tuple[np.ndarray, np.ndarray]:
@@ -305,8 +304,11 @@ def prepare_scan(xyz, texture=None, stride: int = 2, border_width: int = 2,
         border = border | ~(lengths < 4.0 * typical)
         hs, ws = -(-arr.shape[0] // stride), -(-arr.shape[1] // stride)
         tex_in = np.zeros((1, 1)) if tex is None else np.ascontiguousarray(tex)
-        pts, tx, grid, grid_points = _kept_points(np.ascontiguousarray(arr), tex_in, tex is not None, rows, cols,
-                                                  stride, hs, ws)
+        # in the scan's dtype: float32 holds a float32 scan's points exactly, in half the memory that the
+        # projective searches read
+        grid_points = np.full((hs, ws, 3), np.nan, dtype=arr.dtype)
+        pts, tx, grid = _kept_points(np.ascontiguousarray(arr), tex_in, tex is not None, rows, cols, stride,
+                                     grid_points)
         tx = None if tex is None else tx
         pix = np.stack([rows, cols], axis=1)
         projection, fit_err = _fit_pinhole(pts, rows, cols)

@@ -1,5 +1,7 @@
 """The scan surface: preparation, the projective closest-point search, the pinhole fit."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -128,6 +130,25 @@ def test_the_pixel_grids_hold_each_kept_point_in_its_cell(face_surface):
     assert (surface.grid >= 0).sum() == surface.n_points
     assert np.array_equal(surface.grid_points[cells[:, 0], cells[:, 1]], surface.points)
     assert np.all(np.isnan(surface.grid_points[surface.grid < 0]))
+
+
+def test_a_float32_scan_keeps_its_grid_of_points_in_float32_and_finds_the_same_closest_points():
+    tpl = generic_face()
+    scan = sample_scan(tpl.fine_vertices + np.array([0.0, 0.0, 800.0]), tpl.fine_faces, rng=np.random.default_rng(32))
+    xyz32 = scan.xyz.astype(np.float32)
+    s32 = prepare_scan(xyz32, stride=2)
+    assert s32.grid_points.dtype == np.float32
+    assert prepare_scan(xyz32.astype(np.float64), stride=2).grid_points.dtype == np.float64
+    # the same surface with its grid of points in float64: the same values, the same answers
+    s64 = dataclasses.replace(s32, grid_points=s32.grid_points.astype(np.float64))
+    cells = s32.pixels // s32.stride
+    assert np.array_equal(s32.grid_points[cells[:, 0], cells[:, 1]], s32.points)
+    rng = np.random.default_rng(33)
+    q = s32.points[rng.choice(s32.n_points, 3000)] + rng.normal(0.0, 1.5, (3000, 3))
+    c32, c64 = closest_points(s32, q, max_distance=4.0), closest_points(s64, q, max_distance=4.0)
+    assert c64.valid.mean() > 0.5
+    for name in ("index", "points", "normals", "distance", "signed_distance", "valid"):
+        assert np.array_equal(getattr(c32, name), getattr(c64, name)), name
 
 
 def test_a_stride_below_one_is_rejected():
