@@ -357,6 +357,21 @@ def _bspline_rows(points, rows, origin, spacing, shape, base, w):
 
 
 @numba.njit(cache=True, nogil=True)
+def _take_weights(base, w, order):
+    """``base[order]`` (N, 3) and ``w[order]`` (N, 3, 4): B-spline weights in another row order."""
+    n = order.shape[0]
+    base_out = np.empty((n, 3), np.int64)
+    w_out = np.empty((n, 3, 4))
+    for m in range(n):
+        i = order[m]
+        for k in range(3):
+            base_out[m, k] = base[i, k]
+            for c in range(4):
+                w_out[m, k, c] = w[i, k, c]
+    return base_out, w_out
+
+
+@numba.njit(cache=True, nogil=True)
 def _rows_sum(a, b, rows):
     """``a[rows] + b[rows]`` of two (N, 3) arrays."""
     out = np.empty((rows.shape[0], 3))

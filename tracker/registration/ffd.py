@@ -64,6 +64,7 @@ from tracker.registration._ffd_kernels import (
     _set_rows_difference,
     _solve_texture_cells,
     _sort_segments,
+    _take_weights,
 )
 from tracker.registration.surface import ScanSurface, closest_points
 from tracker.registration.texture import TextureTerm, texture_forces
@@ -273,7 +274,8 @@ def _lattice_rows(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice)
     """``rows`` in lattice order of their first control point (stable) and their weights in that order."""
     weights = _row_weights(points, rows, lattice)
     order = _lattice_order(weights.base, lattice.shape)
-    return rows[order], LatticeWeights(base=weights.base[order], weights=weights.weights[order])
+    base, w = _take_weights(weights.base, weights.weights, order)
+    return rows[order], LatticeWeights(base=base, weights=w)
 
 
 @dataclass(frozen=True, eq=False)
