@@ -16,7 +16,7 @@
 ``tracker synth --kind KIND --frames N --out DIR``
     write a synthetic sequence: scans ``DIR/scan_0000.npz``..., ``landmarks.json``,
     ``markers.npz``.
-``tracker bench [--frames N] [--kinds K,...] [--scans direct|fringe] [--no-peers]``
+``tracker bench [--frames N] [--kinds K,...] [--scans direct|fringe] [--no-peers] [--speed-baseline]``
     speed and accuracy side by side with the peers; the last line is JSON.
     ``--scans fringe`` makes every scan by the full simulated rig (fringes
     rendered and decoded) instead of direct sampling.
@@ -186,9 +186,20 @@ def cmd_bench(args) -> int:
 
     kinds = tuple(args.kinds.split(","))
     results = run_bench(n_frames=args.frames, kinds=kinds, peer_frames=args.peer_frames, peers=not args.no_peers,
-                        scans=args.scans)
+                        scans=args.scans, baseline=_baseline_config(args))
     print(json.dumps(results))
     return 0
+
+
+def _baseline_config(args):
+    """The settings ``--baseline`` (before issue 15) or ``--speed-baseline`` (before issue 17) name, or None."""
+    if args.baseline and args.speed_baseline:
+        raise CommandError("--baseline, --speed-baseline: expected one of them, got both")
+    if not (args.baseline or args.speed_baseline):
+        return None
+    from tracker.bench import BEFORE_CONFIG, BEFORE_SPEED_CONFIG
+
+    return BEFORE_CONFIG if args.baseline else BEFORE_SPEED_CONFIG
 
 
 def _bench_heads(args) -> int:
@@ -196,11 +207,7 @@ def _bench_heads(args) -> int:
 
     if args.heads != "ict":
         raise CommandError(f"--heads: expected 'ict' (the ICT-FaceKit heads), got {args.heads!r}")
-    baseline = None
-    if args.baseline:
-        from tracker.bench import BEFORE_CONFIG
-
-        baseline = BEFORE_CONFIG
+    baseline = _baseline_config(args)
 
     def given(name, default):  # the ICT bench's own default where the option wasn't given
         return getattr(args, name) if getattr(args, f"{name}_given", False) else default
@@ -271,6 +278,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "instead of the lab's estimate")
     p.add_argument("--baseline", action="store_true", help="also run the tracker's settings before issue 15 "
                    "on the same scans, side by side")
+    p.add_argument("--speed-baseline", action="store_true", help="also run the tracker's settings before issue 17 "
+                   "(the speed-up) on the same scans, side by side")
     p.set_defaults(func=cmd_bench)
     from tracker.worker import add_parser as add_worker_parser
 
