@@ -32,6 +32,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numba
 import numpy as np
 import scipy.sparse as sp
 
@@ -232,10 +233,22 @@ def _jacobian_rows(directions: np.ndarray, r: np.ndarray, js: np.ndarray, x: np.
     """Per site, the row ``d_i^T dx_i/d(omega, tau, q)`` of a direction ``d_i`` (K, 3), camera frame: the
     rotation about ``centroid`` and the translation first, when the pose is fitted (``centroid`` given)."""
     # d . (R dp/dq) = (R^T d) . dp/dq: the directions rotated into the model frame
-    cols = [np.einsum("ki,kip->kp", directions @ r, js)]
+    cols = [_directional_derivatives(np.ascontiguousarray(directions @ r), np.ascontiguousarray(js))]
     if centroid is not None:
         cols = [np.cross(x - centroid, directions), directions] + cols
     return np.concatenate(cols, axis=1)
+
+
+@numba.njit(cache=True, nogil=True)
+def _directional_derivatives(d, js):
+    """(K, P): ``sum_i d[k, i] js[k, i, p]``, each site's derivative along its direction (einsum "ki,kip->kp")."""
+    k_sites, n_p = js.shape[0], js.shape[2]
+    out = np.empty((k_sites, n_p))
+    for k in range(k_sites):
+        d0, d1, d2 = d[k, 0], d[k, 1], d[k, 2]
+        for p in range(n_p):
+            out[k, p] = d0 * js[k, 0, p] + d1 * js[k, 1, p] + d2 * js[k, 2, p]
+    return out
 
 
 def _linearise_texture(texture: TextureTerm, surface: ScanSurface, photometric: _Photometric, x: np.ndarray,

@@ -50,3 +50,21 @@ def test_a_texture_without_any_sample_leaves_the_geometric_fit_as_it_is(scene):
     carried = TextureTerm(pyramid=pyramid, index=np.arange(nc), carried=tracker._carried[:, :nc])
     c = _fit(tracker, first, surface, carried)
     assert not np.allclose(a.parameters, c.parameters)
+
+
+def test_the_jacobian_rows_are_each_direction_times_the_rotated_site_jacobian():
+    from tracker.registration.global_fit import _jacobian_rows
+    from tracker.registration.rigid import rotation_from_vector
+
+    rng = np.random.default_rng(21)
+    k_sites, n_p = 300, 17
+    d, x = rng.normal(size=(k_sites, 3)), rng.normal(0.0, 50.0, (k_sites, 3))
+    js = rng.normal(size=(k_sites, 3, n_p))
+    r = rotation_from_vector(np.array([0.1, -0.2, 0.05]))
+    centroid = x.mean(axis=0)
+    rows = _jacobian_rows(d, r, js, x, centroid)
+    # row k: d_k . dx_k/d(omega, tau, q), x_k = R s_k(q) + t rotated about the centroid
+    expected = np.stack([np.concatenate([np.cross(x[k] - centroid, d[k]), d[k], d[k] @ (r @ js[k])])
+                         for k in range(k_sites)])
+    assert np.allclose(rows, expected, rtol=0.0, atol=1e-12)
+    assert np.allclose(_jacobian_rows(d, r, js, x, None), expected[:, 6:], rtol=0.0, atol=1e-12)
