@@ -257,3 +257,20 @@ def test_the_first_fit_reaches_a_chin_without_neck_or_lower_lip_landmarks():
     # with 3 / 2 mm bands at the 5 / 2.5 mm levels: median 1.0 mm, a third within 0.5 mm
     assert np.median(dist) < 0.2
     assert np.mean(dist < 0.5) > 0.9
+
+
+def test_the_texture_samples_of_each_local_level_come_from_the_mesh_level_the_config_names():
+    from tracker.bench import BEFORE_SPEED_CONFIG
+
+    default = Tracker()
+    nc, nf = default.template.n_coarse, default.template.n_fine
+    n1 = default._n_level1
+    assert nc < n1 < nf
+    # before issue 17: the finest local level samples the texture of every fine vertex
+    assert Tracker(config=BEFORE_SPEED_CONFIG)._texture_counts == (nc, n1, nf)
+    one = Tracker(config=TrackerConfig(local_texture_mesh_levels=(0, 1, 1)))
+    assert one._texture_counts == (nc, n1, n1) and one._n_textured == n1
+    with pytest.raises(ValueError, match="expected one mesh level per local level"):
+        Tracker(config=TrackerConfig(local_texture_mesh_levels=(0, 1)))
+    with pytest.raises(ValueError, match="local_texture_mesh_levels"):
+        TrackerConfig(local_texture_mesh_levels=(0, 1, 3))

@@ -84,3 +84,43 @@ def test_texture_residual_checks_its_vertices(scene):
         texture_residual(term, surface, material[:, :2])
     with pytest.raises(ValueError, match="term"):
         texture_residual(term, surface, material[:10])
+
+
+def test_the_residual_of_each_vertex_is_its_own_whatever_the_order_of_the_others(scene):
+    # texture_residual samples in image order for the caches: shuffling the vertices shuffles the answers
+    from tracker.registration.texture import texture_forces
+
+    surface, pyramid, material, carried, inside, outside = scene
+    rng = np.random.default_rng(8)
+    points = material + rng.normal(0.0, 0.3, material.shape)
+    term = TextureTerm(pyramid=pyramid, index=np.arange(len(points)), carried=carried)
+    res = texture_residual(term, surface, points)
+    lev = len(SIGMAS) - 1
+    _, minus_r, _, ok = texture_forces(term, surface, points, lev, carried[lev])
+    assert ok.mean() > 0.8
+    assert np.array_equal(res.valid, ok)
+    assert np.array_equal(res.residual, np.where(ok, -minus_r, 0.0))
+    shuffle = rng.permutation(len(points))
+    shuffled = texture_residual(TextureTerm(pyramid=pyramid, index=np.arange(len(points)),
+                                            carried=carried[:, shuffle]), surface, points[shuffle])
+    assert np.array_equal(shuffled.residual, res.residual[shuffle])
+    assert np.array_equal(shuffled.valid, res.valid[shuffle])
+
+
+def test_the_tracker_updates_the_constancy_of_the_vertices_it_samples_the_texture_of_and_keeps_the_others(scene):
+    from tracker.registration import Tracker
+
+    surface, pyramid, material, carried, inside, outside = scene
+    tracker = Tracker()
+    n = len(material) // 3
+    tracker._n_textured = n  # as if only the first n vertices had texture samples in any stage
+    term = TextureTerm(pyramid=pyramid, index=np.arange(len(material)), carried=carried)
+    before = np.random.default_rng(9).uniform(0.0, 0.01, len(material))
+    points = material + [0.4, 0.0, 0.0]
+    got = tracker._texture_constancy(term, surface, points, before)
+    res = texture_residual(term, surface, points)
+    a = tracker.config.texture_constancy_memory
+    full = np.where(res.valid, a * before + (1.0 - a) * res.residual ** 2, before)
+    assert res.valid[:n].mean() > 0.8
+    assert np.array_equal(got[:n], full[:n])
+    assert np.array_equal(got[n:], before[n:])
