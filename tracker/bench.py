@@ -45,7 +45,9 @@ _BEFORE_SPEED = dict(local_texture_mesh_levels=(0, 1, 2), global_iterations=10, 
 BEFORE_CONFIG = TrackerConfig(failure_min_inliers=0.5, failure_inlier_ratio=0.85, **_BEFORE_SPEED)
 
 #: The tracker's settings before issue 17 (``tracker bench [--heads ict] --speed-baseline``): the fine
-#: mesh's texture samples on the finest local level, 10 global and 20 rigid iterations at most.
+#: mesh's texture samples on the finest local level, 10 global and 20 rigid iterations at most. Issue 17's
+#: speed-up is in the code, with the same results; the defaults are still these (fewer iterations or
+#: texture samples were measured and left: each made the ICT heads' figures a little worse).
 BEFORE_SPEED_CONFIG = TrackerConfig(**_BEFORE_SPEED)
 
 ABLATIONS = {"full": ("rigid", "global", "local"), "global only": ("rigid", "global"),
