@@ -99,21 +99,24 @@ def _evaluate_compact(base, w, cmap, theta, out):
 
 @numba.njit(cache=True, nogil=True, fastmath=True, inline="always")
 def _flush_support(acc, cmap, bx, by, bz, local, n_k):
-    """``acc[k, support] += local[k]`` for the first ``n_k`` quantities, then ``local[:n_k] = 0``."""
+    """``acc[support, k] += local[k]`` for the first ``n_k`` quantities, then ``local[:n_k] = 0``: the 4
+    consecutive control points along z of each (a, b) take one contiguous run of ``acc``."""
     for a in range(4):
         for b in range(4):
             row = cmap[bx + a, by + b, bz]
+            m = 16 * a + 4 * b
             for c in range(4):
-                m = 16 * a + 4 * b + c
                 for k in range(n_k):
-                    acc[k, row + c] += local[k, m]
-                    local[k, m] = 0.0
+                    acc[row + c, k] += local[k, m + c]
+    for k in range(n_k):
+        for m in range(64):
+            local[k, m] = 0.0
 
 
 @numba.njit(cache=True, nogil=True, fastmath=True)
 def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
-    """Data/feature and photometric samples in one pass (a row may be both) into ``acc`` (13, K) of the
-    compact lattice ``cmap`` (the B-spline approximation of Lee, Wolberg and Shin):
+    """Data/feature and photometric samples in one pass (a row may be both) into ``acc`` (K, 13) of the
+    compact lattice ``cmap`` (the B-spline approximation of Lee, Wolberg and Shin), per control point:
 
     - ``[:3] += omega w^2 (w / sum w^2) target`` and ``[3] += omega w^2``, the data and feature terms'
       numerator and denominator;
@@ -121,7 +124,9 @@ def _accumulate_terms(base, w, cmap, target, omega, grad, rhs, gamma, acc):
       xx xy xz yy yz zz), the photometric term's 3x3 systems.
 
     Rows with the same first control point as the row before (rows in lattice order) add into one
-    buffer of that support's 64 control points, which goes into ``acc`` when the support changes.
+    buffer of that support's 64 control points (a row of 64 per quantity, so that each row's
+    contribution is 64-wide loops), which goes into ``acc`` when the support changes (a control point's
+    13 quantities contiguous, so that the scattered adds touch few cache lines).
     """
     n = base.shape[0]
     e = np.empty(64)

@@ -603,16 +603,16 @@ def _gather_pulls(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.nd
 def _lattice_step(lv: _Level, terms: _RowTerms, theta: np.ndarray, alpha: float) -> np.ndarray:
     """The control points after one Jacobi step of the data, feature and membrane terms (and, where texture
     samples reach a control point, of its 3x3 photometric system)."""
-    acc = np.zeros((13, lv.compact.n))
+    acc = np.zeros((lv.compact.n, 13))
     _accumulate_terms(lv.weights.base, lv.weights.weights, lv.compact.index, terms.target, terms.omega,
                       terms.grad, terms.rhs, terms.gamma, acc)
-    num, den = np.ascontiguousarray(acc[:3].T), acc[3]
+    num, den = np.ascontiguousarray(acc[:, :3]), np.ascontiguousarray(acc[:, 3])
     reg = alpha * max(float(den.max()), 1e-9)
     rhs = np.empty_like(theta)
     new_theta = np.empty_like(theta)
     _membrane_step(theta, num, den, lv.compact.neighbours, reg, rhs, new_theta)
     if lv.has_texture:
-        _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
+        _solve_texture_cells(np.ascontiguousarray(acc[:, 7:]), den + reg, rhs, np.ascontiguousarray(acc[:, 4:7]),
                              theta, new_theta)
     return new_theta
 

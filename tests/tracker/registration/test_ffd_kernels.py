@@ -58,7 +58,7 @@ def test_the_accumulated_terms_are_lee_wolberg_shin_sums_over_the_samples(in_lat
     grad = rng.normal(size=(n, 3))
     rhs = rng.normal(size=n)
     gamma = np.where(rng.uniform(size=n) < 0.5, rng.uniform(0.1, 1.0, n), 0.0)  # texture rows, some both
-    acc = np.zeros((13, compact.n))
+    acc = np.zeros((compact.n, 13))
     _accumulate_terms(w.base, w.weights, compact.index, target, omega, grad, rhs, gamma, acc)
     tensor, number = _support(w, compact)
     s2 = (tensor ** 2).sum(axis=1)
@@ -73,4 +73,4 @@ def test_the_accumulated_terms_are_lee_wolberg_shin_sums_over_the_samples(in_lat
     expected = np.zeros((13, compact.n))
     for k in range(13):
         np.add.at(expected[k], number.ravel(), per_sample[:, k].ravel())
-    assert np.allclose(acc, expected, rtol=1e-12, atol=1e-12)
+    assert np.allclose(acc, expected.T, rtol=1e-12, atol=1e-12)
