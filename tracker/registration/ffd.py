@@ -64,6 +64,7 @@ from tracker.registration._ffd_kernels import (
     _set_rows_difference,
     _solve_texture_cells,
     _sort_segments,
+    _take_weights,
 )
 from tracker.registration.surface import ScanSurface, closest_points
 from tracker.registration.texture import TextureTerm, texture_forces
@@ -200,9 +201,27 @@ def texture_residual(term: TextureTerm, surface: ScanSurface, vertices: np.ndarr
     if len(idx) and (idx.min() < 0 or idx.max() >= len(v)):
         raise ValueError(f"term: expected vertex indices in [0, {len(v)}), got [{idx.min()}, {idx.max()}]")
     lev = min(term.pyramid.n_levels, term.carried.shape[0]) - 1
-    _, minus_r, _, ok = texture_forces(term, surface, v[idx], lev, term.carried[lev],
+    x = v[idx]
+    order = _projected_image_order(surface, x)  # each sample on its own: the order only serves the caches
+    _, minus_r, _, ok = texture_forces(term, surface, x[order], lev, term.carried[lev][order],
                                         min_cos=np.cos(np.deg2rad(texture_max_view_deg)))
-    return TextureResidual(residual=np.where(ok, -minus_r, 0.0), valid=ok)
+    residual, valid = np.zeros(len(idx)), np.zeros(len(idx), dtype=bool)
+    residual[order] = np.where(ok, -minus_r, 0.0)
+    valid[order] = ok
+    return TextureResidual(residual=residual, valid=valid)
+
+
+def _projected_image_order(surface: ScanSurface, x: np.ndarray) -> np.ndarray:
+    """The points ``x`` (N, 3) in image order of their pinhole pixels (bands of 8 rows, then by column; see
+    :func:`_image_order`), so that the texture kernel walks the images and the pixel grid in memory order;
+    ``arange(N)`` without a pinhole projection."""
+    if surface.projection is None:
+        return np.arange(len(x))
+    fx, fy, cx, cy = surface.projection
+    with np.errstate(divide="ignore", invalid="ignore"):
+        band_row = np.nan_to_num(np.floor((fy * x[:, 1] / x[:, 2] + cy) / 8.0))
+        col = np.nan_to_num(fx * x[:, 0] / x[:, 2] + cx)
+    return _image_order(band_row, col)
 
 
 def _cell_key(base: np.ndarray, shape) -> np.ndarray:
@@ -253,9 +272,10 @@ def _row_weights(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice) 
 
 def _lattice_rows(points: np.ndarray, rows: np.ndarray, lattice: ControlLattice):
     """``rows`` in lattice order of their first control point (stable) and their weights in that order."""
-    order = _lattice_order(_row_weights(points, rows, lattice).base, lattice.shape)
-    rows = rows[order]
-    return rows, _row_weights(points, rows, lattice)
+    weights = _row_weights(points, rows, lattice)
+    order = _lattice_order(weights.base, lattice.shape)
+    base, w = _take_weights(weights.base, weights.weights, order)
+    return rows[order], LatticeWeights(base=base, weights=w)
 
 
 @dataclass(frozen=True, eq=False)
@@ -506,7 +526,8 @@ def _level_rows(samples: _Samples, disp: np.ndarray, surface: ScanSurface, textu
     where[active] = np.arange(len(active))
     t_rows, carried, reliability = _texture_rows(texture, surface, pts, disp, tidx[:n_use], level)
     rest = np.flatnonzero(~live_rows[:samples.n_vertices]) if n_it else np.zeros(0, dtype=np.int64)
-    w_rest = _row_weights(pts, rest, lattice) if len(rest) else None
+    # in lattice order too: the FFD's kernel reuses a support's control points along a run of rows
+    rest, w_rest = _lattice_rows(pts, rest, lattice) if len(rest) else (rest, None)
     # the control points that this level's points reach (the rest included: they take the level's
     # deformation at its end), with the halo that keeps the membrane's Jacobi steps exact
     compact = _compact_lattice(wts.base if w_rest is None else np.concatenate([wts.base, w_rest.base]),
@@ -531,12 +552,7 @@ def _texture_rows(texture: TextureTerm | None, surface: ScanSurface, pts: np.nda
         reliability_t = np.asarray(texture.reliability, dtype=np.float64)[:n_use]
     if surface.projection is None:
         return t_rows, carried_t, reliability_t
-    xt = _rows_sum(pts, disp, t_rows)
-    fx, fy, cx, cy = surface.projection
-    with np.errstate(divide="ignore", invalid="ignore"):
-        band_row = np.nan_to_num(np.floor((fy * xt[:, 1] / xt[:, 2] + cy) / 8.0))
-        col = np.nan_to_num(fx * xt[:, 0] / xt[:, 2] + cx)
-    image_order = _image_order(band_row, col)
+    image_order = _projected_image_order(surface, _rows_sum(pts, disp, t_rows))
     if reliability_t is not None:
         reliability_t = reliability_t[image_order]
     return t_rows[image_order], np.ascontiguousarray(carried_t[image_order]), reliability_t
@@ -587,16 +603,16 @@ def _gather_pulls(surface: ScanSurface, samples: _Samples, lv: _Level, xa: np.nd
 def _lattice_step(lv: _Level, terms: _RowTerms, theta: np.ndarray, alpha: float) -> np.ndarray:
     """The control points after one Jacobi step of the data, feature and membrane terms (and, where texture
     samples reach a control point, of its 3x3 photometric system)."""
-    acc = np.zeros((13, lv.compact.n))
+    acc = np.zeros((lv.compact.n, 13))
     _accumulate_terms(lv.weights.base, lv.weights.weights, lv.compact.index, terms.target, terms.omega,
                       terms.grad, terms.rhs, terms.gamma, acc)
-    num, den = np.ascontiguousarray(acc[:3].T), acc[3]
+    num, den = np.ascontiguousarray(acc[:, :3]), np.ascontiguousarray(acc[:, 3])
     reg = alpha * max(float(den.max()), 1e-9)
     rhs = np.empty_like(theta)
     new_theta = np.empty_like(theta)
     _membrane_step(theta, num, den, lv.compact.neighbours, reg, rhs, new_theta)
     if lv.has_texture:
-        _solve_texture_cells(np.ascontiguousarray(acc[7:].T), den + reg, rhs, np.ascontiguousarray(acc[4:7].T),
+        _solve_texture_cells(np.ascontiguousarray(acc[:, 7:]), den + reg, rhs, np.ascontiguousarray(acc[:, 4:7]),
                              theta, new_theta)
     return new_theta
 
