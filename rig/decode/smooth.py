@@ -45,7 +45,8 @@ MIN_NEIGHBOURS = 6
 
 @numba.njit(inline="always", cache=True, nogil=True)
 def _slope(absolute, mask, i, j, di, dj):
-    """The phase's change per pixel at (i, j) along (di, dj): central, one-sided, or 0 (NaN: none)."""
+    """The phase's change per pixel at (i, j) along (di, dj): central, one-sided, or 0 with neither neighbour
+    emitted."""
     h, w = mask.shape
     i0, j0, i1, j1 = i - di, j - dj, i + di, j + dj
     lo = 0 <= i0 < h and 0 <= j0 < w and mask[i0, j0]
