@@ -11,6 +11,8 @@ GET      /api/health                                 service up, controller, tok
 POST     /api/sessions                               create a session
 GET      /api/sessions                               list sessions
 GET      /api/sessions/{name}                        one session, its runs and files
+PUT      /api/sessions/{name}/landmarks              the first frame's landmarks (before the first run)
+GET      /api/sessions/{name}/landmarks              the session's stored landmarks
 POST     /api/sessions/{name}/recording/start        record raw fringe frames
 POST     /api/sessions/{name}/recording/stop         stop recording
 POST     /api/sessions/{name}/tracking/start         live capture, decode, track (and record)
@@ -35,7 +37,7 @@ same-site cookie set by the dashboard's first page load, ``/?token=<token>``
 (the one URL that may carry it: answered with a redirect to ``/`` without it).
 
 The app is laid out as FastAPI's examples lay one out: one router per resource
-(:mod:`rig.service.routers`: sessions, control, files, events), the handlers'
+(:mod:`rig.service.routers`: sessions, landmarks, control, batch, files, events), the handlers'
 dependencies in :mod:`rig.service.deps`, the errors and their HTTP answers in
 :mod:`rig.service.errors`, the token in :mod:`rig.service.auth`, the shared state
 in :mod:`rig.service.state` and the settings in :mod:`rig.service.settings`; this
@@ -138,7 +140,7 @@ def create_app(data_dir: str | Path, token: str | None = None, controller: Contr
         return Health(ok=True, version=VERSION, controller=getattr(controller, "description", type(controller).__name__),
                       token_required=settings.token is not None)
 
-    for router in (routers.sessions, routers.control, routers.batch, routers.files,
+    for router in (routers.sessions, routers.landmarks, routers.control, routers.batch, routers.files,
                    routers.events):
         app.include_router(router)
 

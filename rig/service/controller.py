@@ -89,7 +89,10 @@ class Job:
     realtime : bool, replay paced at the recorded timestamps (else as fast as possible)
     mode : str, "set" (one 3D frame per phase-shift set) or "sliding" (one per camera frame)
     landmarks : mapping or None, iBUG number -> [x, y, z] mm of the first frame (None: the
-        controller finds them; the simulated rig knows its subject's)
+        controller finds them; the simulated rig knows its subject's); the service gives a session's
+        stored landmarks (``PUT /api/sessions/{name}/landmarks``) to its tracking and replay runs
+    landmark_sigma_mm : float or None, mm, the ``landmarks``' error per axis as given with them (None: the
+        tracker's default); the pipeline controller does not pass it on yet
     batch : tuple of (recording, results) paths, a ``batch`` job's recordings and where each one's
         results go (written under a temporary name, renamed when complete)
     workers : int or None, a ``batch`` job's worker processes (None: one per core)
@@ -106,6 +109,7 @@ class Job:
     realtime: bool = False
     mode: str = "set"
     landmarks: Mapping[int, list[float]] | None = None
+    landmark_sigma_mm: float | None = None
     batch: tuple[tuple[Path, Path], ...] = ()
     workers: int | None = None
     overwrite: bool = False

@@ -11,7 +11,7 @@ from __future__ import annotations
 from fastapi import HTTPException
 
 from rig.service.models import ErrorBody
-from rig.service.store import SessionExists, SessionNotFound, StoreError
+from rig.service.store import LandmarksUnreadable, SessionExists, SessionNotFound, StoreError
 
 __all__ = ["ServiceError", "http_error", "ERR_400", "ERR_401", "ERR_404", "ERR_409", "ERR_413", "ERR_507"]
 
@@ -30,13 +30,14 @@ ERR_507 = {507: {**_E, "description": "the data folder refused the write (unwrit
 
 
 def http_error(exc: Exception) -> HTTPException:
-    """The HTTP answer to a store error: 404 no such session, 409 it exists, 507 the disk refused, 422 a bad value.
+    """The HTTP answer to a store error: 404 no such session, 409 it exists (or its landmarks.json is damaged),
+    507 the disk refused, 422 a bad value.
 
     Any other exception is raised again (a bug, not the request's fault: 500).
     """
     if isinstance(exc, SessionNotFound):
         return HTTPException(404, str(exc))
-    if isinstance(exc, SessionExists):
+    if isinstance(exc, (SessionExists, LandmarksUnreadable)):
         return HTTPException(409, str(exc))
     if isinstance(exc, StoreError):
         return HTTPException(507, str(exc))

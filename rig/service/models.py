@@ -12,7 +12,7 @@ import enum
 import re
 from typing import Annotated
 
-from pydantic import BaseModel, ConfigDict, Field, StringConstraints, field_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, StringConstraints, field_validator
 
 __all__ = [
     "SESSION_NAME_PATTERN",
@@ -25,6 +25,10 @@ __all__ = [
     "TrackRequest",
     "ReplayRequest",
     "BatchRequest",
+    "MIN_LANDMARKS",
+    "LandmarkSource",
+    "LandmarksPut",
+    "Landmarks",
     "RunRecord",
     "FileInfo",
     "Session",
@@ -166,6 +170,67 @@ class BatchRequest(BaseModel):
         return names
 
 
+#: landmarks the tracker's first fit needs at least (as ``rig serve --landmarks`` demands)
+MIN_LANDMARKS = 6
+_IBUG_PATTERN = r"^(?:[1-9]|[1-5][0-9]|6[0-8])$"
+_IBUG_RE = re.compile(_IBUG_PATTERN)
+
+
+def _ibug_number(key: str) -> str:
+    if not _IBUG_RE.fullmatch(key):
+        raise ValueError("expected an iBUG-68 landmark number 1..68, as a string without leading zeros (e.g. '31')")
+    return key
+
+
+#: an iBUG-68 landmark number (1-based, as DESIGN.md's landmarks JSON writes it: "31" is the nose tip)
+IbugNumber = Annotated[str, AfterValidator(_ibug_number)]
+#: a coordinate in mm: a finite JSON number (no NaN, no Infinity, no string)
+Millimetres = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+#: a landmark's position, [x, y, z] mm in the scan's (camera) frame
+LandmarkPoint = tuple[Millimetres, Millimetres, Millimetres]
+
+
+class LandmarkSource(str, enum.Enum):
+    """Where a session's landmarks came from."""
+
+    given = "given"  #: PUT by a client (a person who placed them, a detector of its own)
+
+
+class LandmarksPut(BaseModel):
+    """The first frame's landmarks for the session's tracking or replay run (given before its first run)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    landmarks: dict[IbugNumber, LandmarkPoint] = Field(
+        description="DESIGN.md's landmarks JSON: iBUG-68 number (1..68, as a string) -> [x, y, z] in mm, in the "
+        f"scan's (camera) frame, at least {MIN_LANDMARKS} of them",
+        json_schema_extra={"minProperties": MIN_LANDMARKS, "maxProperties": 68,
+                           "propertyNames": {"pattern": _IBUG_PATTERN}},
+        examples=[{"31": [1.5, -2.0, 712.4], "37": [-33.0, -38.5, 742.0], "46": [31.8, -38.9, 741.2],
+                   "49": [-22.1, 28.0, 731.6], "55": [23.4, 27.6, 730.9], "9": [0.8, 68.3, 738.2]}])
+    sigma_mm: float | None = Field(None, gt=0.0, allow_inf_nan=False, strict=True,
+                                   description="the landmarks' error per axis, mm; null: the tracker's default for "
+                                   "given landmarks")
+
+    @field_validator("landmarks")
+    @classmethod
+    def _enough(cls, value: dict) -> dict:
+        if len(value) < MIN_LANDMARKS:
+            raise ValueError(f"expected at least {MIN_LANDMARKS} landmarks for the tracker's first fit, "
+                             f"got {len(value)}")
+        return value
+
+
+class Landmarks(BaseModel):
+    """A session's stored landmarks (its ``landmarks.json``), as its next tracking or replay run takes them."""
+
+    landmarks: dict[str, list[float]] = Field(description="iBUG-68 number -> [x, y, z] mm, camera frame, "
+                                              "in iBUG order")
+    sigma_mm: float | None = Field(None, description="their error per axis, mm; null: the tracker's default")
+    source: LandmarkSource = Field(description="where they came from")
+    updated: float = Field(description="when they were stored, s since the epoch")
+
+
 class RunRecord(BaseModel):
     """One run of a session (recording, live tracking or replay)."""
 
@@ -201,6 +266,8 @@ class Session(BaseModel):
     runs: list[RunRecord] = Field(default_factory=list)
     recording: FileInfo | None = Field(None, description="the raw fringe recording (recording.h5), if any")
     results: FileInfo | None = Field(None, description="the tracked meshes (results.h5), if any")
+    landmarks: FileInfo | None = Field(None, description="the first frame's landmarks given for its tracking or "
+                                       "replay run (landmarks.json; GET .../landmarks), if any")
 
 
 class SessionList(BaseModel):

@@ -9,6 +9,7 @@ Layout of the data folder::
             session.json          the session record (the truth; written atomically)
             recording.h5          raw fringe frames (rig.record layout), when recorded
             results.h5            tracked meshes (rig.service.results layout), when tracked
+            landmarks.json        the first frame's landmarks given for its tracking or replay run, when given
             exports/              downloads made from results.h5 (zips), rebuilt when stale
 
 The files are the truth: at start the index is rebuilt from the session
@@ -19,6 +20,10 @@ was running, when no service is running it any more, is marked
 
 ``session.json``: ``{"format": "facetrack-session", "format_version": 1,
 "name", "description", "created", "state", "error", "runs": [RunRecord...]}``.
+
+``landmarks.json``: ``{"format": "facetrack-landmarks", "format_version": 1, "source": "given",
+"sigma_mm": float or null, "updated", "landmarks": {iBUG number: [x, y, z] mm}}`` (the last DESIGN.md's
+landmarks JSON; :class:`rig.service.models.Landmarks` without the first two), written atomically.
 """
 
 from __future__ import annotations
@@ -36,17 +41,22 @@ from pathlib import Path
 from rig.service.models import (
     ACTIVE_STATES,
     FileInfo,
+    Landmarks,
+    LandmarkSource,
     RunRecord,
     Session,
     SessionState,
     check_session_name,
 )
 
-__all__ = ["StoreError", "SessionExists", "SessionNotFound", "SessionStore", "RECORDING_NAME", "RESULTS_NAME"]
+__all__ = ["StoreError", "SessionExists", "SessionNotFound", "LandmarksUnreadable", "SessionStore", "RECORDING_NAME",
+           "RESULTS_NAME", "LANDMARKS_NAME"]
 
 SESSION_FILE = "session.json"
 RECORDING_NAME = "recording.h5"
 RESULTS_NAME = "results.h5"
+LANDMARKS_NAME = "landmarks.json"
+LANDMARKS_FORMAT = "facetrack-landmarks"
 FORMAT = "facetrack-session"
 FORMAT_VERSION = 1
 _KEEP = object()  # update(): leave the field as it is
@@ -65,6 +75,10 @@ class SessionNotFound(StoreError, KeyError):
 
     def __str__(self) -> str:  # KeyError would quote the message
         return str(self.args[0]) if self.args else ""
+
+
+class LandmarksUnreadable(StoreError):
+    """A session's landmarks.json that can't be read back (edited by hand, damaged)."""
 
 
 def _h5_info(path: Path, frames_dataset: str) -> FileInfo | None:
@@ -92,7 +106,7 @@ def _h5_info(path: Path, frames_dataset: str) -> FileInfo | None:
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".session-", suffix=".tmp", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}-", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(data, fh, indent=2)
@@ -324,7 +338,14 @@ class SessionStore:
                 name=Path(r[0]).name, size_bytes=r[1], n_frames=r[2], complete=None if r[3] is None else bool(r[3]))
         return Session(name=name, description=description, created=created, state=SessionState(state), error=error,
                        runs=[RunRecord.model_validate(x) for x in json.loads(runs)],
-                       recording=files["recordings"], results=files["results"])
+                       recording=files["recordings"], results=files["results"], landmarks=self._landmarks_info(name))
+
+    def _landmarks_info(self, name: str) -> FileInfo | None:
+        try:
+            size = (self.session_dir(name) / LANDMARKS_NAME).stat().st_size
+        except FileNotFoundError:
+            return None
+        return FileInfo(name=LANDMARKS_NAME, size_bytes=size)
 
     # ------------------------------------------------------------------ API
 
@@ -388,6 +409,33 @@ class SessionStore:
                 raise StoreError(f"session {name!r}: can't write {SESSION_FILE}: {exc.strerror or exc}") from exc
             self._index(record)
             return self.get(name)
+
+    def landmarks(self, name: str) -> Landmarks | None:
+        """The session's stored landmarks (None when it has none); LandmarksUnreadable when its file can't be read."""
+        path = self.session_dir(name) / LANDMARKS_NAME
+        try:
+            data = json.loads(path.read_text(encoding="utf-8"))
+            if not isinstance(data, dict) or data.get("format") != LANDMARKS_FORMAT:
+                raise ValueError(f"not a {LANDMARKS_FORMAT} file")
+            return Landmarks.model_validate(data)
+        except FileNotFoundError:
+            return None
+        except (OSError, ValueError) as exc:  # pydantic's ValidationError is a ValueError
+            raise LandmarksUnreadable(f"session {name!r}: its {LANDMARKS_NAME} can't be read ({exc})") from exc
+
+    def put_landmarks(self, name: str, landmarks: dict[str, tuple[float, float, float]],
+                      sigma_mm: float | None) -> Landmarks:
+        """Store the session's given landmarks (iBUG number -> [x, y, z] mm, validated) in its landmarks.json."""
+        stored = Landmarks(landmarks={k: list(landmarks[k]) for k in sorted(landmarks, key=int)}, sigma_mm=sigma_mm,
+                           source=LandmarkSource.given, updated=time.time())
+        with self._lock:
+            self.get(name)
+            try:
+                _write_json_atomic(self.session_dir(name) / LANDMARKS_NAME,
+                                   {"format": LANDMARKS_FORMAT, "format_version": 1, **stored.model_dump(mode="json")})
+            except OSError as exc:
+                raise StoreError(f"session {name!r}: can't write {LANDMARKS_NAME}: {exc.strerror or exc}") from exc
+        return stored
 
     def refresh_files(self, name: str) -> Session:
         """Read the session's file sizes and frame counts again (after a run)."""

@@ -17,8 +17,8 @@ from rig.service.controller import ControllerError, Job, JobKind, RecordingUnrea
 from rig.service.deps import NameParam, SessionDep, StateDep, session_or_404
 from rig.service.errors import ERR_400, ERR_401, ERR_404, ERR_409, ERR_413, ERR_507, http_error
 from rig.service.live import SessionSink
-from rig.service.models import (RecordRequest, ReplayRequest, RunKind, RunRecord, Session, SessionState, Status,
-                                TrackRequest)
+from rig.service.models import (Landmarks, RecordRequest, ReplayRequest, RunKind, RunRecord, Session, SessionState,
+                                Status, TrackRequest)
 from rig.service.state import ActiveRun, ServiceState
 from rig.service.store import RECORDING_NAME, RESULTS_NAME, StoreError
 
@@ -54,6 +54,15 @@ def _replay_source(state: ServiceState, session: Session, source: str | None):
     return path
 
 
+def _given_landmarks(state: ServiceState, name: str) -> Landmarks | None:
+    """The landmarks stored for session ``name`` (PUT .../landmarks), for its tracking or replay run; 409 when
+    its landmarks.json can't be read (rather than tracking from other landmarks than those given)."""
+    try:
+        return state.store.landmarks(name)
+    except StoreError as exc:
+        raise http_error(exc) from exc
+
+
 def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, duration_s: float | None,
          realtime: bool, mode: str, source: str | None, overwrite: bool) -> Job:
     """The controller's job for a new run of ``session``; 409 when the session's files are in the way."""
@@ -71,12 +80,15 @@ def _job(state: ServiceState, session: Session, kind: RunKind, *, record: bool, 
         hint = "; replay with overwrite=true to replace them" if kind is RunKind.replay else \
             "; create a new session, or replay its recording with overwrite=true"
         raise HTTPException(409, f"session {name!r}: has tracked results already{hint}")
+    given = _given_landmarks(state, name) if results_path is not None else None
     if results_path is not None and overwrite:
         with contextlib.suppress(FileNotFoundError):
             results_path.unlink()
     return Job(session=name, kind=JobKind(kind.value), session_dir=folder, recording_path=recording_path,
                results_path=results_path, source_recording=source_path, duration_s=duration_s,
-               realtime=realtime, mode=mode)
+               realtime=realtime, mode=mode, landmarks=None if given is None else
+               {int(k): list(xyz) for k, xyz in given.landmarks.items()},
+               landmark_sigma_mm=None if given is None else given.sigma_mm)
 
 
 def _start(state: ServiceState, name: str, kind: RunKind, *, record: bool, duration_s: float | None = None,
