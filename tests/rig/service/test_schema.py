@@ -63,7 +63,7 @@ def test_every_operation_is_documented(server):
 
     spec = httpx.get(f"{server.url}/openapi.json").json()
     operations = {(m.upper(), p) for p, item in spec["paths"].items() for m in item}
-    assert len(operations) == 15
+    assert len(operations) == 17
     for path, item in spec["paths"].items():
         for method, op in item.items():
             assert op.get("summary"), (method, path)
@@ -95,7 +95,7 @@ def _run(operation, mode, checks, max_examples, **fixed):
 
 def test_api_conforms_to_its_schema(server):
     operations = _operations(server)
-    assert len(operations) == 15
+    assert len(operations) == 17
     for operation in operations:
         _run(operation, GenerationMode.POSITIVE, [*CHECKS, positive_data_acceptance], 30)
 
