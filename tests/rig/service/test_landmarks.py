@@ -174,3 +174,60 @@ def test_a_damaged_landmarks_file_refuses_the_run_rather_than_tracking_without_i
     assert r.status_code == 409 and "'s': its landmarks.json can't be read" in r.json()["detail"], r.text
     assert len(live.controller.jobs) == jobs and client.get("/api/sessions/s").json()["state"] == "created"
     assert client.get("/api/sessions/s/landmarks").status_code == 409
+
+
+class _Pipeline:
+    """Stands in for rig.pipeline.Pipeline: records what it was built with, runs until stopped."""
+
+    built: list[dict] = []
+
+    def __init__(self, source, **kwargs):
+        import threading
+
+        from rig.pipeline.modes import SourceMode
+
+        _Pipeline.built.append({"source": source, **kwargs})
+        self._ended = threading.Event()
+        self._source = SourceMode.simulated
+        self.state = "running"
+
+    def add_listener(self, fn) -> None:
+        pass
+
+    def start(self) -> None:
+        pass
+
+    def stop(self) -> None:
+        self.state = "finished"
+        self._ended.set()
+
+    def wait(self, timeout=None) -> bool:
+        return self._ended.wait(timeout)
+
+    def status(self):
+        from rig.pipeline.status import PipelineStatus
+
+        return PipelineStatus(state=self.state, error=None, source=self._source)
+
+
+def test_the_pipeline_tracks_from_the_put_landmarks_not_the_serve_ones_nor_the_subjects(tmp_path, monkeypatch):
+    pytest.importorskip("rig.pipeline")
+    import rig.pipeline
+
+    from rig.service.pipeline_controller import PipelineController
+
+    monkeypatch.setattr(rig.pipeline, "Pipeline", _Pipeline)
+    _Pipeline.built.clear()
+    serve_landmarks = {k: [0.0, 0.0, 600.0 + k] for k in (31, 37, 46, 49, 55, 9)}  # rig serve --landmarks
+    controller = PipelineController(clock="simulated", n_sets=2, landmarks=serve_landmarks)
+    with LiveServer(tmp_path / "data", controller=controller) as live, \
+            httpx.Client(base_url=live.url, timeout=10) as c:
+        for name, given in (("given", True), ("plain", False)):
+            c.post("/api/sessions", json={"name": name})
+            if given:
+                _put(c, name)
+            assert c.post(f"/api/sessions/{name}/tracking/start", json={}).status_code == 200
+            wait_for(lambda: c.post(f"/api/sessions/{name}/stop").status_code == 200, what="the run's end")
+    given_run, plain_run = _Pipeline.built
+    assert given_run["landmarks"] == EXPECTED_JOB_LANDMARKS
+    assert plain_run["landmarks"] == serve_landmarks  # without a PUT: rig serve --landmarks, as before
