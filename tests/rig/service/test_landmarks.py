@@ -99,6 +99,15 @@ def test_bad_landmarks_get_422_naming_the_field_and_change_nothing(client, what,
     assert client.get("/api/sessions/s").json() == session
 
 
+def test_a_body_over_the_service_s_limit_is_413_and_changes_nothing(client):
+    client.post("/api/sessions", json={"name": "s"})
+    before = _put(client, "s").json()
+    padded = json.dumps({"landmarks": GIVEN, "note": " " * (64 * 1024)})
+    r = _put_raw(client, "s", padded)
+    assert r.status_code == 413 and "at most 65536 bytes" in r.json()["detail"]
+    assert client.get("/api/sessions/s/landmarks").json() == before
+
+
 def test_a_put_on_a_finished_session_or_a_running_one_is_409_and_disturbs_nothing(client, live):
     _recorded(client, "done")
     r = _put(client, "done")
