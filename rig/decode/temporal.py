@@ -385,6 +385,7 @@ class SequenceDecoder:
         status = ScanStatus(ok=n_points > 0, marker_found=False, n_points=int(n_points), n_usable=f.n_valid,
                             n_saturated=f.n_saturated, n_components=n_components, n_components_dropped=n_refused,
                             pixels_dropped=pixels_refused, n_rejected=n_rejected, warnings=tuple(warnings))
+        d._smooth(xyz, absolute, mask)  # as the decoder smooths its own sets
         texture = d._uncross(f, xyz, absolute)
         if n_points == 0:
             return d._fail(status, texture, wrapped, DecodeError,

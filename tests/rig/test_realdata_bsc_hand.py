@@ -222,13 +222,20 @@ def test_tracking_decodes_at_least_90_percent_of_the_hand_in_every_window(tracke
 @pytest.mark.slow
 def test_tracking_agrees_with_the_fixed_slab_where_that_works(scans, tracked):
     """Frames 0-41, where SLAB holds the hand: the tracker's points have the fixed slab's absolute
-    phase (the same order), where both decode."""
+    phase (the same order), where both decode. Both smooth their phase over the points each emits, so
+    beside a point only one of them emits the phases differ by a little of the noise, never by an order."""
     for n in FRAMES:
         a, b = scans[n], tracked[n][0]
         both = a.mask & b.mask
         assert both.sum() >= 0.95 * a.mask.sum(), n
-        difference = (b.absolute_phase[both] - a.absolute_phase[both]).astype(np.float64)
-        assert np.all(np.abs(difference) < 1e-3), (n, int(np.sum(np.abs(difference) >= 1e-3)))
+        difference = np.abs(b.absolute_phase[both] - a.absolute_phase[both]).astype(np.float64)
+        assert np.all(difference < 0.5), (n, int(np.sum(difference >= 0.5)))  # an order apart is 2 pi
+        # where both emit the same points all around (the smoothing's window and the step test beyond it),
+        # the very same phase
+        alike = cv2.erode((a.mask == b.mask).astype(np.uint8), np.ones((11, 11), np.uint8)).astype(bool)
+        same = alike[both]
+        assert same.mean() > 0.5, n
+        assert np.all(difference[same] < 1e-3), (n, int(np.sum(difference[same] >= 1e-3)))
 
 
 @pytest.mark.slow
