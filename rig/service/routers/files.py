@@ -73,12 +73,14 @@ def _table_export(name: str, file: ExportName, results_path) -> Response:
 
 
 def _check_results(state: ServiceState, session: Session) -> None:
+    active = state.active.get(session.name)
+    # a run that tracks is busy with its results even before their file holds its first block
+    if active is not None and (session.results is not None or active.kind in (RunKind.track, RunKind.replay)):
+        raise HTTPException(409, f"session {session.name!r}: is {session.state.value}; its results are ready when "
+                            "the run ended")
     if session.results is None:
         raise HTTPException(404, f"session {session.name!r}: has no tracked results (track live or replay a "
                             "recording)")
-    if session.name in state.active:
-        raise HTTPException(409, f"session {session.name!r}: is {session.state.value}; its results are ready when "
-                            "the run ended")
 
 
 @router.get("/results/{file}", summary="Download the tracked results",

@@ -265,3 +265,29 @@ def test_live_events_carry_the_run_s_data(client, live):
     assert image.shape == expected.shape == (p["height"], p["width"])
     assert np.abs(image.astype(float) - expected).mean() < 6.0  # JPEG at quality 80
     assert any(k == "status" and d["running"] for k, d in events)
+
+
+@pytest.mark.parametrize("kind, has_results, expected", [
+    ("track", False, 409),   # tracking, its results file not listed yet (before its first block): busy, not missing
+    ("track", True, 409),
+    ("record", False, 404),  # a recording run makes no results: there are none
+    (None, False, 404),
+    (None, True, None),
+])
+def test_results_while_a_run_goes_are_busy_not_missing(kind, has_results, expected):
+    from types import SimpleNamespace
+
+    from fastapi import HTTPException
+
+    from rig.service.models import RunKind
+    from rig.service.routers.files import _check_results
+
+    active = {} if kind is None else {"s": SimpleNamespace(kind=RunKind(kind))}
+    session = SimpleNamespace(name="s", results=object() if has_results else None,
+                              state=SimpleNamespace(value="tracking" if kind else "completed"))
+    if expected is None:
+        _check_results(SimpleNamespace(active=active), session)
+        return
+    with pytest.raises(HTTPException) as raised:
+        _check_results(SimpleNamespace(active=active), session)
+    assert raised.value.status_code == expected
