@@ -61,3 +61,12 @@ def wait_for(predicate, timeout_s: float = 10.0, what: str = "condition"):
             return value
         time.sleep(0.05)
     raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
+
+
+def recorded_session(client, name: str) -> dict:
+    """Create session ``name``, record at least 3 frames and stop; the session once its recording ended."""
+    client.post("/api/sessions", json={"name": name})
+    client.post(f"/api/sessions/{name}/recording/start", json={})
+    wait_for(lambda: client.get(f"/api/sessions/{name}/status").json()["recorded_frames"] >= 3, what="3 frames")
+    return wait_for(lambda: client.post(f"/api/sessions/{name}/stop").status_code == 200
+                    and client.get(f"/api/sessions/{name}").json(), what="the recording's end")

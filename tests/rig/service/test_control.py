@@ -9,7 +9,7 @@ import time
 import httpx
 
 from rig.service.controller import RunStatus
-from tests.rig.service.conftest import LiveServer, wait_for
+from tests.rig.service.conftest import LiveServer, recorded_session, wait_for
 from tests.rig.service.fakes import FakeController, FakeRun
 
 
@@ -108,16 +108,8 @@ def test_the_status_says_running_exactly_while_the_session_runs(tmp_path):
         assert status["state"] == "completed" and status["running"] is False
 
 
-def _recorded(client, name: str) -> dict:
-    client.post("/api/sessions", json={"name": name})
-    client.post(f"/api/sessions/{name}/recording/start", json={})
-    wait_for(lambda: client.get(f"/api/sessions/{name}/status").json()["recorded_frames"] >= 3, what="3 frames")
-    return wait_for(lambda: client.post(f"/api/sessions/{name}/stop").status_code == 200
-                    and client.get(f"/api/sessions/{name}").json(), what="the recording's end")
-
-
 def test_a_replay_of_an_unreadable_recording_is_refused_naming_it_and_leaves_nothing(client, live, tmp_path):
-    _recorded(client, "rec")
+    recorded_session(client, "rec")
     path = tmp_path / "data" / "sessions" / "rec" / "recording.h5"
     path.write_bytes(b"\0" * 4096 + path.read_bytes()[4096:])  # its header overwritten
     client.post("/api/sessions", json={"name": "again"})
@@ -137,7 +129,7 @@ def test_a_replay_of_an_unreadable_recording_is_refused_naming_it_and_leaves_not
 
 
 def test_results_that_hold_no_frame_are_not_in_the_way_of_the_next_replay(client, live, tmp_path):
-    _recorded(client, "rec")
+    recorded_session(client, "rec")
     live.controller.fail_after = 0  # the replay fails before its first frame
     assert client.post("/api/sessions/rec/replay", json={}).status_code == 200
     failed = wait_for(lambda: (s := client.get("/api/sessions/rec").json())["state"] == "failed" and s,

@@ -8,7 +8,7 @@ import json
 import httpx
 import pytest
 
-from tests.rig.service.conftest import LiveServer, wait_for
+from tests.rig.service.conftest import LiveServer, recorded_session, wait_for
 
 #: six landmarks near a face 720 mm from the camera: nose tip, eye corners, mouth corners, chin
 GIVEN = {"31": [1.5, -2.0, 712.4], "37": [-33.0, -38.5, 742.0], "46": [31.8, -38.9, 741.2],
@@ -22,14 +22,6 @@ def _put(client, name: str, landmarks=GIVEN, **extra) -> httpx.Response:
 
 def _put_raw(client, name: str, text: str) -> httpx.Response:
     return client.put(f"/api/sessions/{name}/landmarks", content=text, headers={"Content-Type": "application/json"})
-
-
-def _recorded(client, name: str) -> dict:
-    client.post("/api/sessions", json={"name": name})
-    client.post(f"/api/sessions/{name}/recording/start", json={})
-    wait_for(lambda: client.get(f"/api/sessions/{name}/status").json()["recorded_frames"] >= 3, what="3 frames")
-    return wait_for(lambda: client.post(f"/api/sessions/{name}/stop").status_code == 200
-                    and client.get(f"/api/sessions/{name}").json(), what="the recording's end")
 
 
 def test_landmarks_put_are_got_back_and_listed_with_the_session(client, live, tmp_path):
@@ -109,7 +101,7 @@ def test_a_body_over_the_service_s_limit_is_413_and_changes_nothing(client):
 
 
 def test_a_put_on_a_finished_session_or_a_running_one_is_409_and_disturbs_nothing(client, live):
-    _recorded(client, "done")
+    recorded_session(client, "done")
     r = _put(client, "done")
     assert r.status_code == 409 and "its run has ended (state completed)" in r.json()["detail"]
     assert client.get("/api/sessions/done/landmarks").status_code == 404
@@ -159,7 +151,7 @@ def test_tracking_and_replay_runs_start_from_the_sessions_landmarks(client, live
     assert job.kind.value == "track" and job.landmarks == EXPECTED_JOB_LANDMARKS and job.landmark_sigma_mm == 1.0
     wait_for(lambda: client.post("/api/sessions/live/stop").status_code == 200, what="the tracking run's end")
 
-    _recorded(client, "rec")
+    recorded_session(client, "rec")
     assert live.controller.jobs[-1].landmarks is None  # a recording run tracks nothing
     client.post("/api/sessions", json={"name": "again"})
     _put(client, "again")
