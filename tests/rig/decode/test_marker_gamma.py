@@ -141,3 +141,44 @@ def test_without_a_calibrated_gamma_the_search_tries_the_plausible_range(calibra
         without = decoder.decode(renderer.render_set(scenes[name], fringe_patterns(PatternSpec(marker=None)),
                                                      TIMES, rng=6).images)
         assert not without.status.marker_found, (name, without.status.marker_score)
+
+
+@pytest.mark.parametrize("gamma", [1.4, 2.2])
+def test_the_cross_ratios_are_the_binned_model_at_the_room_light_that_explains_the_surround(calibration, spec,
+                                                                                             gamma):
+    """expected_cross_ratios against its definition, computed here the long way: the model's mean B/A
+    per phase bin (a bin without samples: the mean of all), the room light found by bisection so the
+    surround's histogram-weighted model equals the measured mean, and the footprints' ratios over it."""
+    from rig.decode.marker import expected_cross_ratios, modulation_ratio_model
+
+    search = marker_search(calibration, spec, (400.0, 1600.0), projector_gamma=gamma)
+    assert not search.phase_corrected  # the bins are the N-step formula's phase, no table taken off
+    nb = 24
+
+    def binned(levels, a):
+        be, ae, ph = modulation_ratio_model(levels, search.pseudo_inverse, gamma)
+        b = np.clip(((np.angle(np.exp(1j * ph)) + np.pi) * (nb / (2 * np.pi))).astype(int), 0, nb - 1)
+        q = be / (a + ae)
+        n = np.bincount(b, minlength=nb)
+        return np.where(n > 0, np.bincount(b, weights=q, minlength=nb) / np.maximum(n, 1), q.mean())
+
+    rng = np.random.default_rng(4)
+    for _ in range(5):
+        arms = rng.integers(0, 30, (2, nb)).astype(float)
+        arms[:, rng.random(nb) < 0.4] = 0  # bins the footprint doesn't reach
+        arms[:, 0] += 1
+        out = rng.integers(1, 60, nb).astype(float)
+        mean_out = float(rng.uniform(0.3, 0.8))
+        w_out = out / out.sum()
+        a = 0.0  # no room light when even none gives a surround darker than measured
+        if w_out @ binned(search.levels_out, 0.0) > mean_out:
+            lo, hi = 0.0, 100.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if w_out @ binned(search.levels_out, mid) > mean_out else (lo, mid)
+            a = 0.5 * (lo + hi)
+        ref = w_out @ binned(search.levels_out, a)
+        feet = np.concatenate([arms.sum(axis=0)[None], arms])
+        want = [[f / f.sum() @ binned(search.levels_out, a) / ref, f / f.sum() @ binned(search.levels_in, a) / ref]
+                for f in feet]
+        np.testing.assert_allclose(expected_cross_ratios(feet, out, mean_out, gamma, search), want, atol=1e-6)
