@@ -81,6 +81,12 @@ def _landmarks(meta) -> dict | None:
     return {int(k): v for k, v in lm.items()}
 
 
+def _landmark_sigma(meta) -> float | None:
+    """The landmarks' error per axis (mm) as given with them, or None (the tracker's default)."""
+    sigma = meta.get("landmark_sigma_mm")
+    return None if sigma is None else float(sigma)
+
+
 def _load_resume(path) -> dict | None:
     """The state a restarted worker resumes from (an .npz: parameters, rotation, translation, fine_vertices)."""
     if path is None:
@@ -92,9 +98,11 @@ def _load_resume(path) -> dict | None:
         return {k: np.array(z[k], dtype=np.float64) for k in ("parameters", "rotation", "translation", "fine_vertices")}
 
 
-def _track(tracker, landmarks, xyz, texture, resume_state):
+def _track(tracker, landmarks, xyz, texture, resume_state, landmark_sigma_mm=None):
     """Initialize a new tracker on a scan with ``landmarks`` (or, without a tracker and landmarks, on the face
     found in the scan), or track the scan with the current one.
+
+    ``landmark_sigma_mm``: the given landmarks' error per axis (None: the tracker's default).
 
     Returns ``(tracker, frame, message)``: the tracker to go on with (None after a failed
     initialization), the tracked frame (None when the scan gave none) and why not.
@@ -108,7 +116,8 @@ def _track(tracker, landmarks, xyz, texture, resume_state):
     try:
         if init:
             tracker = Tracker()
-            frame = tracker.initialize(xyz, landmarks, texture)
+            sigma = landmark_sigma_mm if landmarks is not None else None
+            frame = tracker.initialize(xyz, landmarks, texture, landmark_sigma_mm=sigma)
             if resume_state is not None:
                 tracker.resume(*(resume_state[k] for k in ("parameters", "rotation", "translation", "fine_vertices")))
         else:
@@ -149,7 +158,7 @@ class ScanTracker:
         self.stats.setdefault("face", "waiting for the first face")
         self.stats.setdefault("reinitialized", 0)
 
-    def _step(self, landmarks, xyz, texture, set_time=None):
+    def _step(self, landmarks, xyz, texture, set_time=None, landmark_sigma_mm=None):
         """Track (or initialize on) one scan; keeps the face's state: (frame or None, message, initialized
         on it)."""
         init = landmarks is not None or self.tracker is None
@@ -157,7 +166,7 @@ class ScanTracker:
                 and 0.0 <= set_time - self.last_search < SEARCH_EVERY_S):
             return None, f"{NO_FACE}: next search {SEARCH_EVERY_S} s after the last", False
         resume = None if self.initialized_once else self.resume_state  # a restarted worker's first init only
-        self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, resume)
+        self.tracker, frame, message = _track(self.tracker, landmarks, xyz, texture, resume, landmark_sigma_mm)
         if init and landmarks is None:
             self.last_search = None if frame is not None or set_time is None else float(set_time)
         if init and frame is not None:
@@ -185,7 +194,8 @@ class ScanTracker:
         texture = tracking_texture(xyz, msg.arrays["texture"])
         landmarks = _landmarks(msg.meta)
         set_time = msg.meta.get("set_time")
-        frame, message, init = self._step(landmarks, xyz, texture, None if set_time is None else float(set_time))
+        frame, message, init = self._step(landmarks, xyz, texture, None if set_time is None else float(set_time),
+                                          _landmark_sigma(msg.meta))
         if self.delay_s > 0:
             time.sleep(self.delay_s)
         meta = {"set_index": int(msg.meta["set_index"]), "set_time": msg.meta.get("set_time"),

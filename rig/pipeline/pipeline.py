@@ -116,8 +116,8 @@ class Pipeline:
     source : "simulated" (the simulated rig with a synthetic subject), "hardware" (the devices of ``rig_config``)
         or the path of a recording to replay
     rig_config : path, hardware: the rig configuration (:mod:`rig.config`; ``projector.transport: emulated`` and
-        ``camera.device_class: BaslerCamEmu`` for dry runs). Tracking needs ``landmarks`` unless its backends are
-        the simulated ones; without landmarks record with ``track=False``.
+        ``camera.device_class: BaslerCamEmu`` for dry runs). Tracking from devices that aren't the simulated ones
+        needs ``landmarks`` given or ``"auto"`` (``"scene"`` is the simulated subject's truth).
     n_sets : int, live: 3D frames to capture (None: until :meth:`stop`)
     subject : dict, live: the simulated subject's description (:class:`rig.pipeline.simulated.SimulatedSubject`;
         default a smile)
@@ -126,6 +126,8 @@ class Pipeline:
     results_path : path or None, write the tracked meshes here (:mod:`rig.pipeline.results`)
     landmarks : mapping iBUG number -> [x, y, z] mm on the first frame, "scene" (the simulated subject's truth)
         or "auto" (the tracking worker finds the face in the scans itself)
+    landmark_sigma_mm : float or None, the given landmarks' error per axis, mm: the tracker weighs them by it
+        (None: its default, 2 mm)
     mode : "set" or "sliding" (3D frames per set, or one per camera frame)
     realtime : bool, replay at the recorded timing
     speed : float, replay speed with ``realtime`` (0.5: half the recorded rate)
@@ -145,7 +147,7 @@ class Pipeline:
                  mode: str = "set", realtime: bool = False, speed: float = 1.0, seed: int = 0, heartbeat_s: float = 0.5,
                  heartbeat_timeout_s: float = 5.0, worker_start_timeout_s: float = 60.0, max_restarts: int = 5,
                  window: int = 2, worker_delay_s: float = 0.0, preview_every: int = 1, drain: bool = True,
-                 track: bool = True, rig_config=None):
+                 track: bool = True, rig_config=None, landmark_sigma_mm: float | None = None):
         if mode not in ("set", "sliding"):
             raise PipelineError(f"mode: expected 'set' or 'sliding', got {mode!r}")
         if clock not in tuple(ClockKind):
@@ -154,6 +156,8 @@ class Pipeline:
             raise PipelineError(f"speed: expected a positive replay speed, got {speed}")
         if n_sets is not None and (not isinstance(n_sets, int) or n_sets < 1):
             raise PipelineError(f"n_sets: expected an int >= 1 or None, got {n_sets!r}")
+        if landmark_sigma_mm is not None and not (landmark_sigma_mm > 0 and math.isfinite(landmark_sigma_mm)):
+            raise PipelineError(f"landmark_sigma_mm: expected a positive number of mm or None, got {landmark_sigma_mm!r}")
         if not (landmarks in ("scene", "auto") or isinstance(landmarks, Mapping)):
             raise PipelineError(f"landmarks: expected a mapping iBUG number -> [x, y, z], 'scene' or 'auto', got "
                                 f"{landmarks!r}")
@@ -172,7 +176,9 @@ class Pipeline:
         self._config = dict(mode=self.source_mode, subject=dict(subject or {}), n_sets=n_sets, clock=ClockKind(clock), seed=int(seed),
                             recording_path=self.recording_path, replay_path=None if replay_path is None else str(replay_path),
                             rig_config=rig_config,
-                            realtime=bool(realtime), speed=float(speed), assembler_mode=mode, landmarks=lm, preview_every=int(preview_every),
+                            realtime=bool(realtime), speed=float(speed), assembler_mode=mode, landmarks=lm,
+                            landmark_sigma_mm=None if landmark_sigma_mm is None else float(landmark_sigma_mm),
+                            preview_every=int(preview_every),
                             heartbeat_s=float(heartbeat_s), drain=bool(drain), track=bool(track))
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.worker_start_timeout_s = float(worker_start_timeout_s)

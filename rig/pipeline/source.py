@@ -77,6 +77,7 @@ class SourceConfig:
     assembler_mode : "set" or "sliding"
     landmarks : dict iBUG number -> [x, y, z] mm, "scene" (the simulated subject's truth) or "auto" (none:
         the worker finds the face in the scans, :mod:`tracker.registration.autoinit`)
+    landmark_sigma_mm : float or None, the given landmarks' error per axis, mm (None: the tracker's default)
     period_us, exposure_us : projector period and camera exposure, µs
     preview_every : int, publish a preview of every n-th scan
     max_backlog : int, frames the capture may run ahead of the decoder
@@ -100,6 +101,7 @@ class SourceConfig:
     speed: float = 1.0
     assembler_mode: str = "set"
     landmarks: object = "scene"
+    landmark_sigma_mm: float | None = None
     period_us: int = 8333
     exposure_us: float = 8000.0
     preview_every: int = 1
@@ -327,6 +329,8 @@ class _Decoding:
                 return
             if lm:
                 meta["landmarks"] = {str(k): [float(c) for c in v] for k, v in lm.items()}
+                if self.landmarks is not None and self.config.landmark_sigma_mm is not None:
+                    meta["landmark_sigma_mm"] = float(self.config.landmark_sigma_mm)
             init = self.initialized = True
         arrays = {"xyz": scan.xyz, "texture": scan.texture, "quality": scan.quality}  # xyz: NaN where invalid
         try:

@@ -92,7 +92,7 @@ class Job:
         controller finds them; the simulated rig knows its subject's); the service gives a session's
         stored landmarks (``PUT /api/sessions/{name}/landmarks``) to its tracking and replay runs
     landmark_sigma_mm : float or None, mm, the ``landmarks``' error per axis as given with them (None: the
-        tracker's default); the pipeline controller does not pass it on yet
+        tracker's default); the tracker weighs the landmarks by it
     batch : tuple of (recording, results) paths, a ``batch`` job's recordings and where each one's
         results go (written under a temporary name, renamed when complete)
     workers : int or None, a ``batch`` job's worker processes (None: one per core)

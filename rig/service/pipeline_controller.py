@@ -114,7 +114,9 @@ class PipelineRun:
         has_subject = self.subject is not None if job.kind is JobKind.replay else simulated_rig
         landmarks = dict(given) if given is not None else "scene" if has_subject else "auto"
         try:
-            self.pipeline = Pipeline(source, landmarks=landmarks, mode=job.mode, **kwargs, **options)
+            sigma = job.landmark_sigma_mm if job.landmarks is not None else None
+            self.pipeline = Pipeline(source, landmarks=landmarks, mode=job.mode, landmark_sigma_mm=sigma, **kwargs,
+                                     **options)
         except (PipelineError, ValueError, TypeError) as exc:
             raise ControllerError(str(exc)) from exc
         # a live run's duration counts from its first captured frame (the heartbeat that reports it, ~0.5 s),

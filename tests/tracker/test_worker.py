@@ -113,3 +113,28 @@ def test_worker_tracks_drops_malformed_messages_goes_on_and_stops():
         router.close(linger=0)
         rx.close()
         context.term()
+
+
+@pytest.mark.parametrize("meta, sigma", [
+    ({"landmarks": {"31": [0.0, 0.0, 600.0]}, "landmark_sigma_mm": 0.5}, 0.5),  # as given with them
+    ({"landmarks": {"31": [0.0, 0.0, 600.0]}}, None),  # the tracker's default
+])
+def test_the_landmarks_error_given_with_them_reaches_the_first_fit(monkeypatch, meta, sigma):
+    import tracker.registration.hierarchy as hierarchy
+    from rig.stream.wire import Message
+    from tracker.worker import ScanTracker
+
+    seen = {}
+
+    class FirstFit:
+        def initialize(self, xyz, landmarks, texture, landmark_sigma_mm=None):
+            seen.update(landmarks=landmarks, sigma=landmark_sigma_mm)
+            raise hierarchy.LandmarkError("not fitted here")
+
+    monkeypatch.setattr(hierarchy, "Tracker", FirstFit)
+    worker = ScanTracker(0, 0.0, None, {"received": 0, "tracked": 0, "failed": 0})
+    xyz = np.full((8, 8, 3), 600.0, np.float32)
+    msg = Message(kind="scan", seq=0, time=0.0, arrays={"xyz": xyz, "texture": np.ones((8, 8), np.float32)},
+                  meta={"set_index": 0, "set_time": 0.0, "host_time": 0.0, "ok": True, **meta})
+    worker.result(msg)
+    assert seen == {"landmarks": {31: [0.0, 0.0, 600.0]}, "sigma": sigma}

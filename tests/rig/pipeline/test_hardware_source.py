@@ -119,6 +119,9 @@ def test_pipeline_refuses_what_the_hardware_source_cant_do(tmp_path):
         Pipeline("hardware", rig_config=path)
     with pytest.raises(PipelineError, match=r"track: False .* a recording_path"):
         Pipeline("hardware", rig_config=path, track=False)
+    for sigma in (0.0, -1.0, float("inf")):
+        with pytest.raises(PipelineError, match=r"landmark_sigma_mm: expected a positive number of mm"):
+            Pipeline("simulated", landmark_sigma_mm=sigma)
     bad = tmp_path / "bad.yaml"
     bad.write_text("projector: {backend: dlpc350, transport: emulated, exposure_us: 9000}\n"
                    "camera: {backend: basler}\ncalibration: cal.yaml\n")

@@ -226,9 +226,10 @@ def test_the_pipeline_tracks_from_the_put_landmarks_not_the_serve_ones_nor_the_s
         for name, given in (("given", True), ("plain", False)):
             c.post("/api/sessions", json={"name": name})
             if given:
-                _put(c, name)
+                _put(c, name, sigma_mm=0.8)
             assert c.post(f"/api/sessions/{name}/tracking/start", json={}).status_code == 200
             wait_for(lambda: c.post(f"/api/sessions/{name}/stop").status_code == 200, what="the run's end")
     given_run, plain_run = _Pipeline.built
-    assert given_run["landmarks"] == EXPECTED_JOB_LANDMARKS
+    assert given_run["landmarks"] == EXPECTED_JOB_LANDMARKS and given_run["landmark_sigma_mm"] == 0.8
     assert plain_run["landmarks"] == serve_landmarks  # without a PUT: rig serve --landmarks, as before
+    assert plain_run["landmark_sigma_mm"] is None
