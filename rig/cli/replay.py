@@ -48,15 +48,9 @@ def _landmarks(recording: Path, given: str | None, load):
         return "auto"
     if given is not None:
         return load(given)
-    from rig.record import Recording, RecordingError
+    from rig.service.subject_markers import subject_of_recording
 
-    try:
-        with Recording.open(recording) as rec:
-            settings = rec.settings
-    except (RecordingError, OSError):
-        return "scene"  # the pipeline names what is wrong with the file
-    simulated = isinstance(settings.get("subject"), dict) and settings.get("source", "simulated") == "simulated"
-    return "scene" if simulated else "auto"
+    return "scene" if subject_of_recording(recording) is not None else "auto"
 
 
 def cmd_replay(args) -> int:
