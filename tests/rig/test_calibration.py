@@ -1,7 +1,6 @@
 """The calibration file of shared/DESIGN.md and the projection-matrix import."""
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -17,6 +16,7 @@ from rig.calibration import (
     save_calibration,
 )
 from rig.sim.calibration import simulated_calibration
+from tests.data import data_path
 
 
 def test_round_trip_keeps_every_key(tmp_path):
@@ -138,10 +138,8 @@ def test_singular_projection_matrix_is_refused():
 
 @pytest.mark.realdata
 def test_bsc_hand_projection_matrices_import():
-    data = os.environ.get("FACETRACK_DATA")
-    if not data:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    matrices = json.loads((Path(data) / "bsc-hand" / "projection_matrices.json").read_text())
+    path = data_path() / "bsc-hand" / "projection_matrices.json"
+    matrices = json.loads(path.read_text())
     cal = from_projection_matrices(matrices["camera1"], matrices["projector"], (640, 480), (1280, 800))
     p_cam, p_proj = (np.asarray(matrices[k]) for k in ("camera1", "projector"))
     world = np.array([[0.0, 0.0, -50.0, 1.0], [30.0, -20.0, 0.0, 1.0], [-40.0, 25.0, -100.0, 1.0]])

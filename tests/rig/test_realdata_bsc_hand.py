@@ -25,7 +25,6 @@ Skipped, with the reason, when FACETRACK_DATA does not name the data folder.
 """
 
 import json
-import os
 from pathlib import Path
 
 import cv2
@@ -38,6 +37,7 @@ from rig.decode.temporal import SequenceDecoder
 from rig.patterns import PatternSpec
 from rig.record import Recording
 from rig.record.importers import bsc_hand_spec, import_bsc_hand
+from tests.data import data_path
 
 
 pytestmark = pytest.mark.realdata
@@ -60,13 +60,7 @@ FRAMES = range(0, 42)
 
 @pytest.fixture(scope="module")
 def folder() -> Path:
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    path = Path(root) / "bsc-hand"
-    if not (path / "camera1").is_dir() or not (path / "projection_matrices.json").is_file():
-        pytest.skip(f"FACETRACK_DATA={root} has no bsc-hand/camera1 and projection_matrices.json")
-    return path
+    return data_path("bsc-hand/camera1/", "bsc-hand/projection_matrices.json") / "bsc-hand"
 
 
 @pytest.fixture(scope="module")

@@ -16,7 +16,6 @@ pixels with a three-step modulation above 20 DN:
 Skipped, with the reason, when FACETRACK_DATA does not name the data folder.
 """
 
-import os
 from pathlib import Path
 
 import cv2
@@ -27,6 +26,7 @@ from rig.decode import analyze_fringes
 from rig.decode.lut import (build_phase_error_table, correct_phase, correct_texture, fit_projector_gamma,
                             fit_table_scale, plane_reference_phase, texture_gain_table)
 from rig.patterns import PatternSpec
+from tests.data import data_path
 
 pytestmark = pytest.mark.realdata
 
@@ -40,13 +40,7 @@ def _wrap(x):
 
 @pytest.fixture(scope="module")
 def folder() -> Path:
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    path = Path(root) / "cpsd"
-    if not (path / "plane").is_dir() or not (path / "bust").is_dir():
-        pytest.skip(f"FACETRACK_DATA={root} has no cpsd/plane and cpsd/bust folders")
-    return path
+    return data_path("cpsd/plane/", "cpsd/bust/") / "cpsd"
 
 
 def _scene(folder: Path, name: str):

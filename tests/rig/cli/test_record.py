@@ -2,8 +2,6 @@
 
 import argparse
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -11,6 +9,7 @@ import pytest
 from rig.record import Recording
 from rig.record.bench import record_benchmark
 from rig.cli.record import add_parser
+from tests.data import data_path
 
 
 def run(argv) -> int:
@@ -52,11 +51,9 @@ def test_import_needs_a_calibration_or_bsc_hand(tmp_path, capsys):
 
 @pytest.mark.realdata
 def test_import_bsc_hand(tmp_path, capsys):
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
+    hand = data_path() / "bsc-hand"
     out = tmp_path / "hand.h5"
-    assert run(["import", str(Path(root) / "bsc-hand"), "--bsc-hand", "--out", str(out)]) == 0
+    assert run(["import", str(hand), "--bsc-hand", "--out", str(out)]) == 0
     assert "100 frames of 640x480 uint8, complete" in capsys.readouterr().out
 
 

@@ -3,26 +3,20 @@
 Skipped, with the reason, when FACETRACK_DATA does not name the data folder.
 """
 
-import os
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
 from rig.decode import analyze_fringes, unwrap_phase
+from tests.data import data_path
 
 pytestmark = pytest.mark.realdata
 
 
 @pytest.fixture(scope="module")
 def bust():
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    folder = Path(root) / "cpsd" / "bust"
-    if not folder.is_dir():
-        pytest.skip(f"FACETRACK_DATA={root} has no cpsd/bust folder")
+    folder = data_path("cpsd/bust/") / "cpsd" / "bust"
     steps = [cv2.imread(str(folder / f"f4_s{j:02d}.png"), cv2.IMREAD_GRAYSCALE) for j in (1, 5, 9)]
     reference = np.load(folder / "reference_unwrapped_phase.npy")
     mask = cv2.imread(str(folder / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0

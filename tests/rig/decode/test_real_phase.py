@@ -5,7 +5,6 @@ Unwrapping the same captures: tests/rig/decode/test_real_data.py.
 Skipped, with the reason, when FACETRACK_DATA does not name the data folder.
 """
 
-import os
 from pathlib import Path
 
 import cv2
@@ -13,19 +12,14 @@ import numpy as np
 import pytest
 
 from rig.decode.fringe import analyze_fringes
+from tests.data import data_path
 
 pytestmark = pytest.mark.realdata
 
 
 @pytest.fixture(scope="module")
 def data() -> Path:
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    path = Path(root)
-    if not (path / "cpsd").is_dir() or not (path / "bsc-hand").is_dir():
-        pytest.skip(f"FACETRACK_DATA={root} has no cpsd/ and bsc-hand/ folders")
-    return path
+    return data_path("cpsd/", "bsc-hand/")
 
 
 def _read(path: Path) -> np.ndarray:

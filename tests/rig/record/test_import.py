@@ -2,7 +2,6 @@
 
 import json
 import math
-import os
 from pathlib import Path
 
 import cv2
@@ -16,6 +15,7 @@ from rig.record import Recording, RecordingError
 from rig.record.importers import bsc_hand_spec, import_bsc_hand, import_image_folder
 from rig.record.replay import replay_frames
 from rig.sim.calibration import simulated_calibration
+from tests.data import data_path
 
 
 @pytest.fixture(scope="module")
@@ -81,13 +81,7 @@ def test_bad_folders_give_clear_errors_and_no_file(tmp_path, calibration):
 
 @pytest.fixture(scope="module")
 def bsc_hand() -> Path:
-    root = os.environ.get("FACETRACK_DATA")
-    if not root:
-        pytest.skip("FACETRACK_DATA is not set: no real captured data")
-    folder = Path(root) / "bsc-hand"
-    if not (folder / "camera1").is_dir():
-        pytest.skip(f"FACETRACK_DATA={root} has no bsc-hand/camera1 folder")
-    return folder
+    return data_path("bsc-hand/camera1/") / "bsc-hand"
 
 
 @pytest.fixture(scope="module")
